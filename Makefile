@@ -1,0 +1,41 @@
+# Set-up and main entry points. `make demo` and `make test` create .venv and install everything on first use;
+# afterwards they cost seconds (each install step is guarded by a stamp file).
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+TORCH_VERSION := 2.13.0
+STAMP := $(VENV)/.roboflow4d-installed
+
+.PHONY: setup demo test lint clean-venv
+
+setup: $(STAMP) $(VENV)/lavapipe/.checked
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# torch first: keep an installed one, otherwise the pinned CPU-friendly release (anything else may pull a
+# multi-GB CUDA build). Then the project with the simulator extra.
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install -q torch==$(TORCH_VERSION)
+	$(BIN)/pip install -q -e '.[maniskill,dev]'
+	touch $@
+
+# A CPU Vulkan driver for SAPIEN where no GPU driver exists (found at run time by roboflow4d.rendering).
+$(VENV)/lavapipe/.checked: scripts/setup_vulkan.sh | $(BIN)/python
+	bash scripts/setup_vulkan.sh $(VENV)/lavapipe
+	mkdir -p $(VENV)/lavapipe && touch $@
+
+demo: setup
+	$(BIN)/roboflow4d demo --out outputs/demo
+
+test: setup
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
+
+clean-venv:
+	rm -rf $(VENV)

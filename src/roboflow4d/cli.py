@@ -1,0 +1,132 @@
+"""The ``roboflow4d`` command. Thin: it parses arguments, builds configs, and calls library functions."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from roboflow4d.config import CollectConfig, FilterConfig, FlowConfig, SegmentConfig, TrackConfig
+from roboflow4d.errors import RoboFlow4DError
+
+
+def _cmd_collect(args: argparse.Namespace) -> None:
+    from roboflow4d.data.collect import collect
+
+    config = CollectConfig(env_id=args.env, num_demos=args.num_demos, seed=args.seed,
+                           max_attempts=args.max_attempts, resolution=args.resolution,
+                           sim_backend=args.sim_backend)
+    report = collect(config, args.out, overwrite=args.overwrite)
+    print(report.summary())
+    print(f"demos in {args.out}")
+
+
+def _flow_config(args: argparse.Namespace) -> FlowConfig:
+    return FlowConfig(
+        num_points=args.num_points, num_keyframes=args.num_keyframes, gamma=args.gamma, history=args.history,
+        stride=args.stride, val_fraction=args.val_fraction, split_seed=args.seed,
+        tracks=TrackConfig(method=args.track_method, num_candidates=max(args.candidates, args.num_points),
+                           seed=args.seed),
+        filters=FilterConfig(static_max_motion=args.static_max_motion, outlier_mad_k=args.outlier_mad_k,
+                             outlier_min_distance=args.outlier_min_distance, max_step=args.max_step),
+        segments=SegmentConfig(debounce=args.debounce, min_length=args.l_min),
+    )
+
+
+def _cmd_make_flows(args: argparse.Namespace) -> None:
+    from roboflow4d.data.flows import make_flows
+
+    report = make_flows(args.demos, args.out, _flow_config(args), teacher_file=args.teacher_features)
+    print(report.summary())
+    print(f"flows in {args.out}")
+
+
+def _cmd_show_flows(args: argparse.Namespace) -> None:
+    from roboflow4d.viz.flows import draw_flow_sample
+
+    print(f"picture in {draw_flow_sample(args.flows, args.index, args.out)}")
+
+
+def _cmd_envs(args: argparse.Namespace) -> None:
+    from roboflow4d.envs.maniskill import INSTRUCTIONS
+
+    for env_id, instruction in sorted(INSTRUCTIONS.items()):
+        print(f"{env_id:22s} {instruction}")
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    from roboflow4d.demo import run_demo
+
+    run_demo(Path(args.out), num_demos=args.num_demos)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="roboflow4d", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="motion-planned demonstrations, rendered, one HDF5 file per episode")
+    p.add_argument("--env", required=True, help="ManiSkill3 task id, e.g. PushCube-v1 (`roboflow4d envs` lists)")
+    p.add_argument("--num-demos", type=int, default=10, help="successful demos to keep")
+    p.add_argument("--seed", type=int, default=0, help="first seed; seeds are tried in order")
+    p.add_argument("--max-attempts", type=int, default=0, help="seeds to try at most (0: 2 * num-demos + 10)")
+    p.add_argument("--resolution", type=int, default=128, help="camera width = height in pixels")
+    p.add_argument("--sim-backend", default="auto", choices=["auto", "cpu", "gpu"])
+    p.add_argument("--overwrite", action="store_true", help="delete the folder's episodes and start afresh")
+    p.add_argument("--out", required=True, type=Path)
+    p.set_defaults(func=_cmd_collect)
+
+    d = FlowConfig()
+    p = sub.add_parser("make-flows", help="tracked demos -> goal-oriented 3D gripper flow samples (HDF5)")
+    p.add_argument("--demos", required=True, nargs="+", type=Path, help="one or more demo folders")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--num-points", type=int, default=d.num_points, help="N points per flow")
+    p.add_argument("--num-keyframes", type=int, default=d.num_keyframes, help="K keyframes per flow")
+    p.add_argument("--gamma", type=float, default=d.gamma, help="keyframe warp; > 1 denser near the goal")
+    p.add_argument("--history", type=int, default=d.history, help="n image frames per sample")
+    p.add_argument("--stride", type=int, default=d.stride, help="start-frame stride inside a segment")
+    p.add_argument("--debounce", type=int, default=d.segments.debounce, help="frames a gripper change must hold")
+    p.add_argument("--l-min", type=int, default=d.segments.min_length, help="shortest segment kept, frames")
+    p.add_argument("--track-method", default=d.tracks.method, choices=["mask", "mesh"])
+    p.add_argument("--candidates", type=int, default=d.tracks.num_candidates, help="points tracked before filtering")
+    p.add_argument("--static-max-motion", type=float, default=d.filters.static_max_motion)
+    p.add_argument("--outlier-mad-k", type=float, default=d.filters.outlier_mad_k)
+    p.add_argument("--outlier-min-distance", type=float, default=d.filters.outlier_min_distance)
+    p.add_argument("--max-step", type=float, default=d.filters.max_step)
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="episodes held out")
+    p.add_argument("--seed", type=int, default=0, help="seed of the point choice and the split")
+    p.add_argument("--teacher-features", type=Path, default=None,
+                   help="HDF5 of 3D teacher features per episode (default: the geometric teacher)")
+    p.set_defaults(func=_cmd_make_flows)
+
+    p = sub.add_parser("show-flows", help="draw one flow sample on its image and in 3D")
+    p.add_argument("--flows", required=True, type=Path)
+    p.add_argument("--index", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("flows.png"))
+    p.set_defaults(func=_cmd_show_flows)
+
+    p = sub.add_parser("envs", help="list the supported ManiSkill3 tasks and their instructions")
+    p.set_defaults(func=_cmd_envs)
+
+    p = sub.add_parser("demo", help="the main job on the embedded default (what `make demo` runs)")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    p.add_argument("--num-demos", type=int, default=3)
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except RoboFlow4DError as err:
+        print(f"roboflow4d {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"roboflow4d {args.command}: interrupted; finished work is kept, re-run to continue",
+              file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

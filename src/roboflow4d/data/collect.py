@@ -1,0 +1,143 @@
+"""``roboflow4d collect``: motion-planned demonstrations, replayed with the camera, one file per episode.
+
+Resumable: each seed's episode is written atomically as ``episode_<seed>.h5``, and ``collect.json`` records
+which seeds were kept and which failed, so a re-run skips both and continues with the next seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from roboflow4d.config import CollectConfig
+from roboflow4d.data.episodes import Episode, stack_frames, write_episode
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import TMP_SUFFIX, write_json
+
+MANIFEST = "collect.json"
+# Settings that must match for a folder to be resumed (num_demos and max_attempts may grow).
+_FIXED = ("env_id", "seed", "resolution", "control_mode", "mesh_points_per_link")
+
+
+def episode_path(out_dir: Path, seed: int) -> Path:
+    return out_dir / f"episode_{seed:06d}.h5"
+
+
+def episode_files(demo_dir: str | Path) -> list[Path]:
+    """The finished episode files of a demo folder, in seed order."""
+    demo_dir = Path(demo_dir)
+    if not demo_dir.is_dir():
+        raise RoboFlow4DError(f"demo folder {demo_dir} does not exist: run `roboflow4d collect --out {demo_dir}`")
+    files = sorted(demo_dir.glob("episode_*.h5"))
+    if not files:
+        raise RoboFlow4DError(f"no episode_*.h5 files in {demo_dir}: run `roboflow4d collect --out {demo_dir}`")
+    return files
+
+
+@dataclass
+class CollectReport:
+    env_id: str
+    kept: list[int] = field(default_factory=list)  # seeds whose episode is on disk
+    failed_plan: list[int] = field(default_factory=list)  # the motion planner found no successful solution
+    failed_replay: list[int] = field(default_factory=list)  # planned fine, but the rendered replay failed
+    seconds: float = 0.0
+    sim_backend: str = "cpu"
+
+    def summary(self) -> str:
+        tried = len(self.kept) + len(self.failed_plan) + len(self.failed_replay)
+        seeds = sorted(self.kept + self.failed_plan + self.failed_replay)
+        span = f"seeds {seeds[0]}..{seeds[-1]}" if seeds else "no seeds"
+        return (f"{self.env_id}: kept {len(self.kept)} demos of {tried} tried ({span}); "
+                f"{len(self.failed_plan)} planner failures, {len(self.failed_replay)} replay failures; "
+                f"{self.seconds:.0f} s")
+
+
+def _load_manifest(out_dir: Path, config: CollectConfig, overwrite: bool) -> CollectReport:
+    manifest = out_dir / MANIFEST
+    if overwrite:
+        for p in [*out_dir.glob("episode_*.h5"), manifest]:
+            p.unlink()
+        return CollectReport(config.env_id)
+    if not manifest.exists():
+        if any(out_dir.glob("episode_*.h5")):
+            raise RoboFlow4DError(f"{out_dir} holds episodes but no {MANIFEST}: use another --out or --overwrite")
+        return CollectReport(config.env_id)
+    data = json.loads(manifest.read_text())
+    old = data["config"]
+    diff = [k for k in _FIXED if old.get(k) != getattr(config, k)]
+    if diff:
+        raise RoboFlow4DError(
+            f"{out_dir} was collected with other settings ({', '.join(f'{k}={old.get(k)!r}' for k in diff)}): "
+            "use another --out, the same settings, or --overwrite"
+        )
+    report = CollectReport(config.env_id, **{k: data[k] for k in ("failed_plan", "failed_replay")})
+    report.seconds = float(data.get("seconds", 0.0))
+    # Trust the files, not the list: a kept seed whose file vanished is collected again.
+    report.kept = [s for s in data["kept"] if episode_path(out_dir, s).exists()]
+    return report
+
+
+def _save_manifest(out_dir: Path, config: CollectConfig, report: CollectReport) -> None:
+    write_json(out_dir / MANIFEST, {"config": dataclasses.asdict(config), **dataclasses.asdict(report)})
+
+
+def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = False,
+            progress: bool = True) -> CollectReport:
+    """Collect ``config.num_demos`` successful demos, trying seeds from ``config.seed`` upwards."""
+    from roboflow4d.envs import maniskill
+
+    maniskill.check_env_id(config.env_id)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob("*" + TMP_SUFFIX):  # left by an interrupted run
+        stale.unlink()
+    report = _load_manifest(out_dir, config, overwrite)
+    done = set(report.kept) | set(report.failed_plan) | set(report.failed_replay)
+    todo = [s for s in range(config.seed, config.seed + config.attempts) if s not in done]
+    if len(report.kept) >= config.num_demos or not todo:
+        return report
+
+    backend = maniskill.resolve_sim_backend(config.sim_backend)
+    report.sim_backend = backend
+    planning_env = maniskill.make_env(config.env_id, render=False, sim_backend="cpu",
+                                      control_mode=config.control_mode)
+    render_env = maniskill.make_env(config.env_id, render=True, resolution=config.resolution,
+                                    sim_backend=backend, control_mode=config.control_mode)
+    render_env.reset(seed=config.seed)
+    gripper = maniskill.gripper_info(render_env, config.mesh_points_per_link, seed=0)
+    start = time.perf_counter() - report.seconds
+    bar = tqdm(total=config.num_demos, initial=len(report.kept), desc=f"collect {config.env_id}",
+               disable=not progress, unit="demo")
+    try:
+        for seed in todo:
+            if len(report.kept) >= config.num_demos:
+                break
+            actions = maniskill.plan_demo(planning_env, seed)
+            if actions is None:
+                report.failed_plan.append(seed)
+            else:
+                frames, success = maniskill.replay(render_env, seed, actions)
+                if not success[-1]:
+                    report.failed_replay.append(seed)
+                else:
+                    write_episode(episode_path(out_dir, seed), Episode(
+                        env_id=config.env_id, seed=seed, instruction=maniskill.INSTRUCTIONS[config.env_id],
+                        control_mode=config.control_mode, sim_backend=backend, links=gripper.links,
+                        link_seg_ids=gripper.link_seg_ids, gripper_seg_ids=gripper.gripper_seg_ids,
+                        frames=stack_frames(frames), mesh_points=gripper.mesh_points, actions=actions,
+                        success=success, config_json=json.dumps(dataclasses.asdict(config)),
+                    ))
+                    report.kept.append(seed)
+                    bar.update(1)
+            report.seconds = time.perf_counter() - start
+            _save_manifest(out_dir, config, report)
+    finally:
+        bar.close()
+        planning_env.close()
+        render_env.close()
+    return report

@@ -1,0 +1,112 @@
+"""A PyTorch Dataset over a flow file (schema in :mod:`roboflow4d.data.flows`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from roboflow4d.data.flows import FLOW_SCHEMA_VERSION
+from roboflow4d.errors import RoboFlow4DError
+
+_SAMPLE_KEYS = ("flow", "visibility", "query_uv", "keyframe_t", "history_t", "episode", "start_t", "split",
+                "instruction")
+SPLITS = {"train": 0, "val": 1}
+
+
+def open_flow_file(path: str | Path) -> h5py.File:
+    """Open and check a flow file; errors name the file and how to remake it."""
+    path = Path(path)
+    fix = f"remake it with `roboflow4d make-flows --out {path}`"
+    if not path.is_file():
+        raise RoboFlow4DError(f"flow file {path} does not exist; {fix}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise RoboFlow4DError(f"{path} is not a readable HDF5 flow file ({err}); {fix}") from err
+    version = int(f.attrs.get("schema_version", -1))
+    if version != FLOW_SCHEMA_VERSION:
+        f.close()
+        raise RoboFlow4DError(f"{path}: flow schema_version {version}, expected {FLOW_SCHEMA_VERSION}; {fix}")
+    missing = [k for k in (*_SAMPLE_KEYS, "episode_names", "stats/position_mean") if k not in f]
+    if missing:
+        f.close()
+        raise RoboFlow4DError(f"{path} lacks {', '.join(missing)}; {fix}")
+    s, n, k, three = f["flow"].shape
+    expected = {"visibility": (s, n, k), "query_uv": (s, n, 2), "keyframe_t": (s, k), "episode": (s,),
+                "start_t": (s,), "split": (s,), "instruction": (s,)}
+    wrong = [f"{key} {f[key].shape} != {shape}" for key, shape in expected.items() if f[key].shape != shape]
+    if three != 3 or f["history_t"].shape[0] != s:
+        wrong.append(f"flow {f['flow'].shape} / history_t {f['history_t'].shape}")
+    if wrong:
+        f.close()
+        raise RoboFlow4DError(f"{path}: inconsistent shapes: {'; '.join(wrong)}; {fix}")
+    return f
+
+
+class FlowDataset(Dataset):
+    """Flow samples of one split.
+
+    Each item is a dict:
+
+    - ``images``: (n, 3, H, W) float32 in [0, 1], the history frames oldest first (last = start frame);
+    - ``instruction``: str;
+    - ``query_uv``: (N, 2) float32 pixel coordinates of the points at the start frame;
+    - ``flow``: (N, K, 3) float32, metres, world frame; ``visibility``: (N, K) float32 in [0, 1];
+    - ``teacher``: (D,) float32 teacher feature of the start frame;
+    - ``keyframe_t``: (K,) int64; ``episode``, ``start_t``: int64 scalars.
+    """
+
+    def __init__(self, path: str | Path, split: str = "train"):
+        if split not in (*SPLITS, "all"):
+            raise RoboFlow4DError(f"split must be 'train', 'val' or 'all', got {split!r}")
+        self.path = Path(path)
+        with open_flow_file(self.path) as f:
+            sel = np.ones(f["split"].shape[0], dtype=bool) if split == "all" else f["split"][()] == SPLITS[split]
+            self.indices = np.flatnonzero(sel)
+            if len(self.indices) == 0:
+                raise RoboFlow4DError(f"{self.path} has no {split!r} samples; re-run make-flows with more "
+                                      "episodes or another --val-fraction")
+            self.num_points, self.num_keyframes = f["flow"].shape[1:3]
+            self.history = f["history_t"].shape[1]
+            self.episode_names = [n.decode() if isinstance(n, bytes) else n for n in f["episode_names"][()]]
+            self.stats = {k: torch.from_numpy(f[f"stats/{k}"][()]) for k in f["stats"]}
+        self._file: h5py.File | None = None  # opened lazily, once per worker process
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _h5(self) -> h5py.File:
+        if self._file is None:
+            self._file = h5py.File(self.path, "r")
+        return self._file
+
+    def __getitem__(self, item: int) -> dict:
+        f = self._h5()
+        i = int(self.indices[item])
+        episode = int(f["episode"][i])
+        group = f[f"episodes/{episode}"]
+        history = f["history_t"][i]
+        frames, inverse = np.unique(history, return_inverse=True)
+        images = group["rgb"][frames][inverse]  # h5py needs increasing indices; history may repeat frame 0
+        start = int(f["start_t"][i])
+        instruction = f["instruction"][i]
+        return {
+            "images": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
+            "instruction": instruction.decode() if isinstance(instruction, bytes) else str(instruction),
+            "query_uv": torch.from_numpy(f["query_uv"][i]),
+            "flow": torch.from_numpy(f["flow"][i]),
+            "visibility": torch.from_numpy(f["visibility"][i]),
+            "teacher": torch.from_numpy(group["teacher"][start]),
+            "keyframe_t": torch.from_numpy(f["keyframe_t"][i].astype(np.int64)),
+            "episode": torch.tensor(episode),
+            "start_t": torch.tensor(start),
+        }
+
+    def __getstate__(self):  # h5py handles do not cross process boundaries
+        state = self.__dict__.copy()
+        state["_file"] = None
+        return state

@@ -1,0 +1,165 @@
+"""One demonstration episode on disk: an HDF5 file per episode, written atomically.
+
+Schema (``schema_version`` 1). T actions, T+1 observation frames, L tracked gripper links, camera H x W:
+
+===========================  =====================  ==========================================================
+dataset                      shape, dtype           meaning
+===========================  =====================  ==========================================================
+``obs/rgb``                  (T+1, H, W, 3) uint8   base camera image
+``obs/depth``                (T+1, H, W) int16      depth along the optical axis, millimetres (0 = no depth)
+``obs/segmentation``         (T+1, H, W) int16      per-pixel segmentation id (see ``link_seg_ids``)
+``camera/intrinsic``         (T+1, 3, 3) float32    OpenCV intrinsics K
+``camera/extrinsic``         (T+1, 3, 4) float32    world -> camera, OpenCV convention
+``proprio/qpos``             (T+1, J) float32       joint positions (last two: fingers)
+``proprio/qvel``             (T+1, J) float32       joint velocities
+``proprio/tcp_pose``         (T+1, 7) float32       TCP position and quaternion (w, x, y, z), world frame
+``proprio/finger_opening``   (T+1,) float32         distance between the fingers, metres
+``gripper/link_poses``       (T+1, L+1, 4, 4) f32   world poses of ``links`` then the TCP link
+``gripper/mesh_points``      (L, M, 3) float32      points on each link's visual mesh, link frame
+``actions``                  (T, A) float32         commanded actions (``control_mode``)
+``gripper_command``          (T,) float32           last action dimension: > 0 open, < 0 close
+``success``                  (T,) bool              the task's own success after each step
+===========================  =====================  ==========================================================
+
+Attributes: ``schema_version``, ``env_id``, ``seed``, ``instruction``, ``control_mode``, ``sim_backend``,
+``camera``, ``links`` (names), ``link_seg_ids`` (L,), ``gripper_seg_ids``, ``config`` (collect config JSON).
+The world frame is the robot base frame in these tasks (the Panda base sits at the origin).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import atomic_path
+
+SCHEMA_VERSION = 1
+DEPTH_UNIT = 0.001  # metres per stored depth unit
+
+_FRAME_KEYS = {
+    "obs/rgb": "rgb",
+    "obs/depth": "depth",
+    "obs/segmentation": "segmentation",
+    "camera/intrinsic": "intrinsic",
+    "camera/extrinsic": "extrinsic",
+    "proprio/qpos": "qpos",
+    "proprio/qvel": "qvel",
+    "proprio/tcp_pose": "tcp_pose",
+    "proprio/finger_opening": "finger_opening",
+    "gripper/link_poses": "link_poses",
+}
+_IMAGE_KEYS = ("obs/rgb", "obs/depth", "obs/segmentation")
+
+
+@dataclass
+class Episode:
+    """A demonstration in memory; field shapes as in the module docstring."""
+
+    env_id: str
+    seed: int
+    instruction: str
+    control_mode: str
+    sim_backend: str
+    links: tuple[str, ...]
+    link_seg_ids: np.ndarray
+    gripper_seg_ids: np.ndarray
+    frames: dict[str, np.ndarray]  # keyed by the short names of _FRAME_KEYS, each (T+1, ...)
+    mesh_points: np.ndarray
+    actions: np.ndarray
+    success: np.ndarray
+    config_json: str = "{}"
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def gripper_command(self) -> np.ndarray:
+        return self.actions[:, -1]
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        return self.frames["depth"].astype(np.float32) * DEPTH_UNIT
+
+    def link_pose(self, name: str) -> np.ndarray:
+        """(T+1, 4, 4) world pose of a tracked link or the TCP link (its name is last in the stored order)."""
+        names = (*self.links, "tcp")
+        if name not in names:
+            raise RoboFlow4DError(f"no link {name!r} in episode; links are {names}")
+        return self.frames["link_poses"][:, names.index(name)]
+
+
+def stack_frames(frames: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {key: np.stack([f[key] for f in frames]) for key in frames[0]}
+
+
+def write_episode(path: str | Path, episode: Episode) -> None:
+    """Write atomically: the file appears complete under its name, or not at all."""
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs.update(
+            schema_version=SCHEMA_VERSION, env_id=episode.env_id, seed=episode.seed,
+            instruction=episode.instruction, control_mode=episode.control_mode,
+            sim_backend=episode.sim_backend, camera="base_camera", links=list(episode.links),
+            link_seg_ids=episode.link_seg_ids, gripper_seg_ids=episode.gripper_seg_ids,
+            config=episode.config_json,
+        )
+        for key, short in _FRAME_KEYS.items():
+            data = episode.frames[short]
+            if key in _IMAGE_KEYS:
+                f.create_dataset(key, data=data, compression="gzip", compression_opts=4,
+                                 chunks=(1, *data.shape[1:]))
+            else:
+                f.create_dataset(key, data=data)
+        f["gripper/mesh_points"] = episode.mesh_points
+        f["actions"] = episode.actions
+        f["gripper_command"] = episode.gripper_command
+        f["success"] = episode.success
+
+
+def read_episode(path: str | Path, *, images: bool = True) -> Episode:
+    """Read and validate one episode file; a damaged file raises an error that names it and the fix."""
+    path = Path(path)
+    fix = f"delete {path} and re-run `roboflow4d collect` on its folder to remake it"
+    try:
+        with h5py.File(path, "r") as f:
+            version = int(f.attrs.get("schema_version", -1))
+            if version != SCHEMA_VERSION:
+                raise RoboFlow4DError(
+                    f"{path}: episode schema_version {version}, this roboflow4d reads {SCHEMA_VERSION}; {fix}"
+                )
+            keys = [k for k in _FRAME_KEYS if images or k not in _IMAGE_KEYS]
+            frames = {_FRAME_KEYS[k]: f[k][()] for k in keys}
+            episode = Episode(
+                env_id=str(f.attrs["env_id"]), seed=int(f.attrs["seed"]),
+                instruction=str(f.attrs["instruction"]), control_mode=str(f.attrs["control_mode"]),
+                sim_backend=str(f.attrs["sim_backend"]), links=tuple(str(x) for x in f.attrs["links"]),
+                link_seg_ids=np.asarray(f.attrs["link_seg_ids"]),
+                gripper_seg_ids=np.asarray(f.attrs["gripper_seg_ids"]),
+                frames=frames, mesh_points=f["gripper/mesh_points"][()], actions=f["actions"][()],
+                success=f["success"][()], config_json=str(f.attrs.get("config", "{}")),
+            )
+    except RoboFlow4DError:
+        raise
+    except (OSError, KeyError, ValueError) as err:
+        raise RoboFlow4DError(f"{path} is not a readable roboflow4d episode ({err}); {fix}") from err
+    _validate(episode, path, fix)
+    return episode
+
+
+def _validate(ep: Episode, path: Path, fix: str) -> None:
+    t1 = ep.num_steps + 1
+    bad = [name for name, arr in ep.frames.items() if arr.shape[0] != t1]
+    if ep.success.shape != (ep.num_steps,):
+        bad.append("success")
+    if ep.frames["link_poses"].shape[1:] != (len(ep.links) + 1, 4, 4):
+        bad.append("link_poses")
+    if ep.mesh_points.shape[0] != len(ep.links):
+        bad.append("mesh_points")
+    if bad:
+        raise RoboFlow4DError(f"{path}: inconsistent lengths in {', '.join(bad)} (truncated?); {fix}")
+    if not np.isfinite(ep.frames["link_poses"]).all():
+        raise RoboFlow4DError(f"{path}: non-finite link poses; {fix}")

@@ -1,0 +1,177 @@
+"""``roboflow4d make-flows``: tracked demonstrations -> goal-oriented flow samples in one HDF5 file.
+
+Flow-file schema (``schema_version`` 1). S samples, N points, K keyframes, n history frames, E episodes:
+
+=========================  ==================  ==============================================================
+dataset                    shape, dtype        meaning
+=========================  ==================  ==============================================================
+``flow``                   (S, N, K, 3) f32    point positions at the keyframes, world frame, metres
+``visibility``             (S, N, K) f32       1 where the camera sees the point at that keyframe, else 0
+``query_uv``               (S, N, 2) f32       the points' pixel coordinates at the start frame
+``keyframe_t``             (S, K) int32        frame index of each keyframe (t_0 = start, t_{K-1} = goal)
+``history_t``              (S, n) int32        image history frames, oldest first, ending at the start frame
+``episode``                (S,) int32          index into ``episode_names``
+``segment``                (S,) int32          atomic segment index within the episode
+``start_t``                (S,) int32          start frame
+``split``                  (S,) uint8          0 train, 1 validation (split by episode)
+``instruction``            (S,) str            the task instruction
+``episode_names``          (E,) str            e.g. ``PushCube-v1/episode_000003``
+``episodes/<i>/rgb``       (T+1, H, W, 3) u8   the episode's images, stored once (samples refer to them)
+``episodes/<i>/intrinsic`` (T+1, 3, 3) f32     camera intrinsics (OpenCV)
+``episodes/<i>/extrinsic`` (T+1, 3, 4) f32     world -> camera
+``episodes/<i>/teacher``   (T+1, D) f32        3D teacher feature per frame (see roboflow4d.data.teacher)
+``stats/*``                                    normalisation statistics over the training samples:
+                                               ``position_mean``/``position_std`` (3,),
+                                               ``displacement_mean``/``displacement_std`` (K, 3) of
+                                               flow[:, :, k] - flow[:, :, 0]
+=========================  ==================  ==============================================================
+
+Episode groups carry attributes ``name``, ``seed``, ``instruction``, ``split``, ``track_source``,
+``filter_counts`` (JSON) and ``segments`` (JSON list of [s, e]). The file carries ``schema_version``,
+``config`` (the FlowConfig as JSON) and ``teacher`` (which teacher made the features).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from roboflow4d.config import FlowConfig
+from roboflow4d.data.collect import episode_files
+from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times, start_frames
+from roboflow4d.data.teacher import geometric_teacher, imported_teacher
+from roboflow4d.data.tracks import gripper_tracks
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import atomic_path
+
+FLOW_SCHEMA_VERSION = 1
+_STR = h5py.string_dtype()
+
+
+@dataclass
+class FlowReport:
+    episodes: int = 0
+    samples: int = 0
+    train_samples: int = 0
+    val_samples: int = 0
+    segments_per_episode: dict[int, int] = field(default_factory=dict)  # number of segments -> episodes
+    track_sources: dict[str, int] = field(default_factory=dict)
+    filter_removed: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0
+    file_mb: float = 0.0
+
+    def summary(self) -> str:
+        return (f"{self.episodes} episodes -> {self.samples} samples ({self.train_samples} train, "
+                f"{self.val_samples} val); segments per episode {self.segments_per_episode}; "
+                f"points {self.track_sources}; filter removed {self.filter_removed}; "
+                f"{self.file_mb:.1f} MB in {self.seconds:.0f} s")
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> np.ndarray:
+    """Boolean (E,) mask of validation episodes: a seeded random choice of round(val_fraction * E)."""
+    num_val = round(val_fraction * num_episodes)
+    if val_fraction > 0 and num_episodes >= 2:
+        num_val = max(num_val, 1)
+    is_val = np.zeros(num_episodes, dtype=bool)
+    is_val[np.random.default_rng(seed).permutation(num_episodes)[:num_val]] = True
+    return is_val
+
+
+def _episode_samples(tracks, segments, config: FlowConfig) -> dict[str, list]:
+    out: dict[str, list] = {k: [] for k in ("flow", "visibility", "query_uv", "keyframe_t", "history_t",
+                                            "segment", "start_t")}
+    for index, segment in enumerate(segments):
+        for t in start_frames(segment, config.stride):
+            times = keyframe_times(int(t), segment[1], config.num_keyframes, config.gamma)
+            out["flow"].append(tracks.points[times].transpose(1, 0, 2))
+            out["visibility"].append(tracks.visibility[times].T)
+            out["query_uv"].append(tracks.uv[t])
+            out["keyframe_t"].append(times)
+            out["history_t"].append(np.maximum(np.arange(t - config.history + 1, t + 1), 0))
+            out["segment"].append(index)
+            out["start_t"].append(t)
+    return out
+
+
+def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig, *,
+               teacher_file: str | Path | None = None, progress: bool = True) -> FlowReport:
+    """Build the flow file from one or more demo folders; written atomically (all or nothing)."""
+    start = time.perf_counter()
+    files = [f for d in demo_dirs for f in episode_files(d)]
+    is_val = split_episodes(len(files), config.val_fraction, config.split_seed)
+    report = FlowReport(episodes=len(files))
+    samples: dict[str, list] = {}
+    out = Path(out)
+    with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs.update(schema_version=FLOW_SCHEMA_VERSION, config=json.dumps(dataclasses.asdict(config)),
+                       teacher=f"imported:{Path(teacher_file).name}" if teacher_file
+                       else f"geometric-grid{config.teacher_grid}")
+        names, instructions = [], []
+        for index, path in enumerate(tqdm(files, desc="make-flows", unit="episode", disable=not progress)):
+            episode = read_episode(path)
+            name = f"{path.parent.name}/{path.stem}"
+            tracks = gripper_tracks(episode, config.num_points, config.tracks, config.filters, name=str(path))
+            segments = atomic_segments(gripper_signal(episode.gripper_command), config.segments)
+            teacher = (imported_teacher(teacher_file, path.stem, episode.num_steps + 1) if teacher_file
+                       else geometric_teacher(episode, config.teacher_grid))
+            group = f.create_group(f"episodes/{index}")
+            group.create_dataset("rgb", data=episode.frames["rgb"], compression="gzip", compression_opts=4,
+                                 chunks=(1, *episode.frames["rgb"].shape[1:]))
+            group["intrinsic"] = episode.frames["intrinsic"]
+            group["extrinsic"] = episode.frames["extrinsic"]
+            group["teacher"] = teacher
+            group.attrs.update(name=name, seed=episode.seed, instruction=episode.instruction,
+                               split="val" if is_val[index] else "train", track_source=tracks.source,
+                               filter_counts=json.dumps(tracks.filter_counts), segments=json.dumps(segments))
+            per_episode = _episode_samples(tracks, segments, config)
+            count = len(per_episode["start_t"])
+            per_episode["episode"] = [index] * count
+            per_episode["split"] = [int(is_val[index])] * count
+            per_episode["instruction"] = [episode.instruction] * count
+            for key, values in per_episode.items():
+                samples.setdefault(key, []).extend(values)
+            names.append(name)
+            instructions.append(episode.instruction)
+            report.segments_per_episode[len(segments)] = report.segments_per_episode.get(len(segments), 0) + 1
+            report.track_sources[tracks.source] = report.track_sources.get(tracks.source, 0) + 1
+            for stage, removed in tracks.filter_counts.items():
+                report.filter_removed[stage] = report.filter_removed.get(stage, 0) + removed
+        if not samples.get("start_t"):
+            raise RoboFlow4DError("no flow samples: every segment was shorter than --l-min; lower --l-min")
+        f["episode_names"] = np.array(names, dtype=object).astype(_STR)
+        dtypes = {"flow": np.float32, "visibility": np.float32, "query_uv": np.float32, "keyframe_t": np.int32,
+                  "history_t": np.int32, "segment": np.int32, "start_t": np.int32, "episode": np.int32,
+                  "split": np.uint8}
+        for key, dtype in dtypes.items():
+            f.create_dataset(key, data=np.asarray(samples[key], dtype=dtype))
+        f.create_dataset("instruction", data=np.array(samples["instruction"], dtype=object), dtype=_STR)
+        split = np.asarray(samples["split"])
+        flow = np.asarray(samples["flow"], dtype=np.float32)
+        train = flow[split == 0] if (split == 0).any() else flow
+        for key, value in flow_statistics(train).items():
+            f[f"stats/{key}"] = value
+        report.samples = len(split)
+        report.val_samples = int(split.sum())
+        report.train_samples = report.samples - report.val_samples
+    report.seconds = time.perf_counter() - start
+    report.file_mb = out.stat().st_size / 2**20
+    return report
+
+
+def flow_statistics(flow: np.ndarray) -> dict[str, np.ndarray]:
+    """Normalisation statistics of (S, N, K, 3) flows (std floored at 1e-6)."""
+    displacement = flow - flow[:, :, :1]
+    return {
+        "position_mean": flow.reshape(-1, 3).mean(0).astype(np.float32),
+        "position_std": np.maximum(flow.reshape(-1, 3).std(0), 1e-6).astype(np.float32),
+        "displacement_mean": displacement.mean((0, 1)).astype(np.float32),
+        "displacement_std": np.maximum(displacement.std((0, 1)), 1e-6).astype(np.float32),
+    }

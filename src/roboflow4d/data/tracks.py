@@ -1,0 +1,123 @@
+"""Exact 3D tracks of points on the gripper, from the simulator's link poses.
+
+This stands in for the paper's Grounded-SAM2 + SpatialTrackerV2 pipeline: a point is attached to the gripper
+link it lies on, and its world position at every frame is that link's pose times its link-frame position.
+Two ways to choose the points (``TrackConfig.method``):
+
+- ``mask`` (the paper's): pixels inside the gripper's segmentation mask in the first frame, back-projected
+  with depth and attached to the link whose segmentation id they carry;
+- ``mesh``: points sampled on the gripper links' visual meshes (stored with each episode).
+
+Fallback (the paper's "no visible gripper -> scene flow"): in simulation the gripper's pose is known even
+when the camera does not see it, so with ``mask`` and fewer than ``min_mask_pixels`` gripper pixels in the
+first frame the episode falls back to ``mesh`` points and is marked ``mesh_fallback``; its occluded points get
+visibility 0, which the training loss ignores. Scene flow is therefore never needed for simulator data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from roboflow4d.config import FilterConfig, TrackConfig
+from roboflow4d.data.episodes import Episode
+from roboflow4d.data.filters import filter_tracks
+from roboflow4d.data.geometry import backproject, invert_pose, pixel_index, project
+from roboflow4d.errors import RoboFlow4DError
+
+
+@dataclass
+class GripperTracks:
+    """N tracked points through an episode of T+1 frames."""
+
+    points: np.ndarray  # (T+1, N, 3) world frame, metres
+    uv: np.ndarray  # (T+1, N, 2) pixel coordinates in the base camera
+    visibility: np.ndarray  # (T+1, N) float32 in {0, 1}
+    link_index: np.ndarray  # (N,) index into Episode.links
+    local: np.ndarray  # (N, 3) link-frame positions
+    source: str  # "mask", "mesh" or "mesh_fallback"
+    filter_counts: dict[str, int] = field(default_factory=dict)
+
+
+def track_points(episode: Episode, link_index: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """World positions (T+1, P, 3) of link-frame points attached to the given links."""
+    poses = episode.frames["link_poses"][:, link_index]  # (T+1, P, 4, 4)
+    return np.einsum("tpij,pj->tpi", poses[..., :3, :3], local) + poses[..., :3, 3]
+
+
+def visibility(episode: Episode, points: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Projected pixels (T+1, P, 2) and visibility (T+1, P): inside the image, on a gripper pixel, and at
+    the depth the camera measured there (within ``tolerance`` metres)."""
+    uv, z = project(points, episode.frames["intrinsic"], episode.frames["extrinsic"])
+    depth = episode.depth_m
+    seg = episode.frames["segmentation"]
+    h, w = depth.shape[1:]
+    rows, cols, inside = pixel_index(uv, h, w)
+    t = np.arange(len(points))[:, None]
+    on_gripper = np.isin(seg[t, rows, cols], episode.gripper_seg_ids)
+    depth_ok = np.abs(depth[t, rows, cols] - z) < tolerance
+    return uv.astype(np.float32), (inside & on_gripper & depth_ok & (z > 0)).astype(np.float32)
+
+
+def _mesh_candidates(episode: Episode, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    num_links, per_link = episode.mesh_points.shape[:2]
+    flat = rng.choice(num_links * per_link, size=min(count, num_links * per_link), replace=False)
+    return flat // per_link, episode.mesh_points.reshape(-1, 3)[flat]
+
+
+def _mask_candidates(episode: Episode, count: int, rng: np.random.Generator,
+                     min_pixels: int) -> tuple[np.ndarray, np.ndarray] | None:
+    seg, depth = episode.frames["segmentation"][0], episode.depth_m[0]
+    rows, cols = np.nonzero(np.isin(seg, episode.link_seg_ids) & (depth > 0))
+    if len(rows) < min_pixels:
+        return None
+    pick = rng.choice(len(rows), size=min(count, len(rows)), replace=False)
+    rows, cols = rows[pick], cols[pick]
+    world = backproject(rows, cols, depth[rows, cols], episode.frames["intrinsic"][0],
+                        episode.frames["extrinsic"][0])
+    link_of_id = {int(sid): i for i, sid in enumerate(episode.link_seg_ids)}
+    link_index = np.array([link_of_id[int(sid)] for sid in seg[rows, cols]])
+    link_from_world = invert_pose(episode.frames["link_poses"][0, link_index])
+    local = np.einsum("pij,pj->pi", link_from_world[:, :3, :3], world) + link_from_world[:, :3, 3]
+    return link_index, local
+
+
+def farthest_point_order(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of ``count`` points chosen by farthest-point sampling (even coverage of the gripper)."""
+    chosen = [int(rng.integers(len(points)))]
+    dist = np.linalg.norm(points - points[chosen[0]], axis=-1)
+    for _ in range(count - 1):
+        nxt = int(np.argmax(dist))
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.linalg.norm(points - points[nxt], axis=-1))
+    return np.array(chosen)
+
+
+def gripper_tracks(episode: Episode, num_points: int, tracks: TrackConfig, filters: FilterConfig,
+                   *, name: str = "episode") -> GripperTracks:
+    """Choose candidate points, track them, filter the tracks, and keep ``num_points`` spread over the gripper."""
+    rng = np.random.default_rng([tracks.seed, episode.seed])
+    source = tracks.method
+    picked = None
+    if tracks.method == "mask":
+        picked = _mask_candidates(episode, tracks.num_candidates, rng, tracks.min_mask_pixels)
+        if picked is None:
+            source = "mesh_fallback"
+    if picked is None:
+        picked = _mesh_candidates(episode, tracks.num_candidates, rng)
+    link_index, local = picked
+    points = track_points(episode, link_index, local)
+    keep, counts = filter_tracks(points, filters)
+    if keep.sum() < num_points:
+        raise RoboFlow4DError(
+            f"{name}: --num-points {num_points} is more than the {int(keep.sum())} gripper points available "
+            f"after filtering ({len(keep)} candidates, removed {counts}); lower --num-points, or raise "
+            "--candidates (and, for the mesh method, mesh_points_per_link at collect time)"
+        )
+    survivors = np.flatnonzero(keep)
+    order = survivors[farthest_point_order(points[0, survivors], num_points, rng)]
+    uv, vis = visibility(episode, points[:, order], tracks.depth_tolerance)
+    return GripperTracks(points=points[:, order].astype(np.float32), uv=uv, visibility=vis,
+                         link_index=link_index[order], local=local[order].astype(np.float32),
+                         source=source, filter_counts=counts)

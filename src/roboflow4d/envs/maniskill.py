@@ -1,0 +1,188 @@
+"""ManiSkill3 adapter: motion-planned demonstrations and ground-truth gripper state for flow data.
+
+Everything that touches ManiSkill or SAPIEN lives here. Arrays handed out are NumPy, batch dimension removed.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.rendering import configure_vulkan
+
+CAMERA = "base_camera"
+# Links whose motion is tracked; the TCP is stored too, for checks and for policies.
+GRIPPER_LINKS = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
+TCP_LINK = "panda_hand_tcp"
+# Links that count as "gripper" in the segmentation image (the pads have no visual mesh of their own).
+GRIPPER_SEG_LINKS = GRIPPER_LINKS + ("panda_leftfinger_pad", "panda_rightfinger_pad")
+
+# Natural-language instructions (ManiSkill tasks carry none). Tasks listed here ship a Panda motion-planning
+# solution in mani_skill.examples.motionplanning.panda.solutions.
+INSTRUCTIONS = {
+    "PushCube-v1": "push the cube to the goal region",
+    "PickCube-v1": "pick up the cube and move it to the goal position",
+    "StackCube-v1": "pick up the red cube and stack it on the green cube",
+    "PullCube-v1": "pull the cube to the goal region",
+    "LiftPegUpright-v1": "lift the peg and stand it upright",
+    "PegInsertionSide-v1": "insert the peg into the hole in the box",
+    "PlugCharger-v1": "plug the charger into the wall receptacle",
+    "PlaceSphere-v1": "place the sphere into the bin",
+    "PullCubeTool-v1": "use the tool to pull the cube closer",
+    "StackPyramid-v1": "stack the cubes into a pyramid",
+    "DrawTriangle-v1": "draw a triangle on the canvas",
+    "DrawSVG-v1": "draw the shape on the canvas",
+}
+
+
+def supported_env_ids() -> list[str]:
+    return sorted(INSTRUCTIONS)
+
+
+def check_env_id(env_id: str) -> None:
+    if env_id not in INSTRUCTIONS:
+        raise RoboFlow4DError(
+            f"unknown or unsupported env id {env_id!r}: choose one with a Panda motion-planning solution: "
+            + ", ".join(supported_env_ids())
+        )
+
+
+def resolve_sim_backend(backend: str) -> str:
+    if backend != "auto":
+        return backend
+    import torch
+
+    return "gpu" if torch.cuda.is_available() else "cpu"
+
+
+def _solution(env_id: str):
+    solutions = importlib.import_module("mani_skill.examples.motionplanning.panda.solutions")
+    return getattr(solutions, "solve" + env_id.split("-")[0])
+
+
+def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: str = "cpu",
+             control_mode: str = "pd_joint_pos"):
+    """A single ManiSkill env; with ``render`` the base camera gives RGB, depth and segmentation."""
+    check_env_id(env_id)
+    configure_vulkan()
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    kwargs: dict[str, Any] = dict(control_mode=control_mode, sim_backend=sim_backend, num_envs=1)
+    if render:
+        kwargs.update(obs_mode="rgb+depth+segmentation",
+                      sensor_configs=dict(width=resolution, height=resolution))
+    else:
+        kwargs.update(obs_mode="none")
+    return gym.make(env_id, **kwargs)
+
+
+class _ActionRecorder:
+    """Wraps an env for the motion planner and keeps every action it sends."""
+
+    def __init__(self, env):
+        self._env = env
+        self.actions: list[np.ndarray] = []
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, **kwargs):
+        self.actions = []
+        return self._env.reset(**kwargs)
+
+    def step(self, action):
+        self.actions.append(np.asarray(action, dtype=np.float32).reshape(-1).copy())
+        return self._env.step(action)
+
+
+def plan_demo(planning_env, seed: int) -> np.ndarray | None:
+    """Run ManiSkill's motion-planning solution for one seed; the actions (T, A) if it succeeded, else None."""
+    env_id = planning_env.unwrapped.spec.id
+    recorder = _ActionRecorder(planning_env)
+    try:
+        result = _solution(env_id)(recorder, seed=seed, debug=False, vis=False)
+    except Exception:  # the planners raise on unreachable poses; that is a failed demo, not a crash
+        return None
+    if result == -1 or not bool(np.asarray(result[-1]["success"]).reshape(-1)[0]):
+        return None
+    return np.stack(recorder.actions)
+
+
+def _np(x) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+@dataclass(frozen=True)
+class GripperInfo:
+    """Static facts about the gripper in one env: link names, segmentation ids, link-frame surface points."""
+
+    links: tuple[str, ...]
+    link_seg_ids: np.ndarray  # (L,) segmentation id of each tracked link
+    gripper_seg_ids: np.ndarray  # ids that count as gripper pixels (links + pads)
+    mesh_points: np.ndarray  # (L, M, 3) points on each link's visual mesh, in the link frame
+
+
+def gripper_info(env, points_per_link: int, seed: int) -> GripperInfo:
+    import sapien
+    import trimesh
+    from mani_skill.utils.geometry.trimesh_utils import get_render_shape_meshes
+
+    robot = env.unwrapped.agent.robot
+    rng = np.random.default_rng(seed)
+    points = []
+    for name in GRIPPER_LINKS:
+        body = robot.links_map[name]._objs[0].entity.find_component_by_type(sapien.render.RenderBodyComponent)
+        meshes = [m for shape in body.render_shapes for m in get_render_shape_meshes(shape)]
+        mesh = trimesh.util.concatenate(meshes)
+        # Area-weighted surface samples, drawn from our own generator so that they are reproducible.
+        areas = mesh.area_faces / mesh.area_faces.sum()
+        faces = rng.choice(len(areas), size=points_per_link, p=areas)
+        uv = rng.random((points_per_link, 2))
+        flip = uv.sum(1) > 1
+        uv[flip] = 1 - uv[flip]
+        tri = mesh.triangles[faces]
+        pts = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
+        points.append(pts.astype(np.float32))
+    seg = lambda names: np.array([int(_np(robot.links_map[n].per_scene_id).reshape(-1)[0]) for n in names])  # noqa: E731
+    return GripperInfo(GRIPPER_LINKS, seg(GRIPPER_LINKS), seg(GRIPPER_SEG_LINKS), np.stack(points))
+
+
+def observe(env, obs) -> dict[str, np.ndarray]:
+    """Everything recorded per observation frame, batch dimension removed."""
+    u = env.unwrapped
+    cam = obs["sensor_data"][CAMERA]
+    param = obs["sensor_param"][CAMERA]
+    robot = u.agent.robot
+    qpos = _np(robot.get_qpos())[0]
+    links = [_np(robot.links_map[n].pose.to_transformation_matrix())[0] for n in (*GRIPPER_LINKS, TCP_LINK)]
+    return {
+        "rgb": _np(cam["rgb"])[0].astype(np.uint8),
+        "depth": _np(cam["depth"])[0, ..., 0].astype(np.int16),
+        "segmentation": _np(cam["segmentation"])[0, ..., 0].astype(np.int16),
+        "intrinsic": _np(param["intrinsic_cv"])[0].astype(np.float32),
+        "extrinsic": _np(param["extrinsic_cv"])[0].astype(np.float32),
+        "qpos": qpos.astype(np.float32),
+        "qvel": _np(robot.get_qvel())[0].astype(np.float32),
+        "tcp_pose": _np(u.agent.tcp_pose.raw_pose)[0].astype(np.float32),
+        "link_poses": np.stack(links).astype(np.float32),
+        "finger_opening": np.float32(qpos[-2:].sum()),
+    }
+
+
+def replay(render_env, seed: int, actions: np.ndarray) -> tuple[list[dict[str, np.ndarray]], np.ndarray]:
+    """Replay planned actions with rendering: per-frame records (T+1) and per-step success (T,)."""
+    obs, _ = render_env.reset(seed=seed)
+    frames = [observe(render_env, obs)]
+    success = []
+    for action in actions:
+        obs, _, _, _, info = render_env.step(action[None])
+        frames.append(observe(render_env, obs))
+        success.append(bool(_np(info["success"]).reshape(-1)[0]))
+    return frames, np.array(success, dtype=bool)

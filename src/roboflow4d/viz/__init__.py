@@ -1,0 +1,1 @@
+"""Pictures of flows: projected tracks on images, 3D plots."""
