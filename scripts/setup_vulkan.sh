@@ -6,7 +6,7 @@
 # ICD file pointing at it. Nothing else on the system is changed. roboflow4d finds DEST/lvp_icd.json at run
 # time (see roboflow4d.rendering), so no environment needs to be sourced.
 set -euo pipefail
-DEST=${1:?usage: setup_vulkan.sh DEST}
+DEST=$(realpath -m "${1:?usage: setup_vulkan.sh DEST}")
 
 have_gpu_icd() {
   for d in /usr/share/vulkan/icd.d /etc/vulkan/icd.d; do

@@ -23,7 +23,8 @@ def _cmd_collect(args: argparse.Namespace) -> None:
 
 def _flow_config(args: argparse.Namespace) -> FlowConfig:
     return FlowConfig(
-        num_points=args.num_points, num_keyframes=args.num_keyframes, gamma=args.gamma, history=args.history,
+        num_points=args.num_points, num_keyframes=args.num_keyframes, gamma=args.gamma,
+        keyframe_warp=args.keyframe_warp, history=args.history,
         stride=args.stride, val_fraction=args.val_fraction, split_seed=args.seed,
         tracks=TrackConfig(method=args.track_method, num_candidates=max(args.candidates, args.num_points),
                            seed=args.seed),
@@ -82,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-points", type=int, default=d.num_points, help="N points per flow")
     p.add_argument("--num-keyframes", type=int, default=d.num_keyframes, help="K keyframes per flow")
     p.add_argument("--gamma", type=float, default=d.gamma, help="keyframe warp; > 1 denser near the goal")
+    p.add_argument("--keyframe-warp", default=d.keyframe_warp, choices=["goal", "paper"],
+                   help="goal: 1-(1-k/(K-1))^gamma, dense near the goal; paper: the printed (k/(K-1))^gamma")
     p.add_argument("--history", type=int, default=d.history, help="n image frames per sample")
     p.add_argument("--stride", type=int, default=d.stride, help="start-frame stride inside a segment")
     p.add_argument("--debounce", type=int, default=d.segments.debounce, help="frames a gripper change must hold")

@@ -116,6 +116,7 @@ class FlowConfig:
     num_points: int = 32  # N
     num_keyframes: int = 10  # K
     gamma: float = 1.5  # keyframe warp exponent; > 1 puts more keyframes near the goal
+    keyframe_warp: Literal["goal", "paper"] = "goal"  # see roboflow4d.data.segments.keyframe_warp
     history: int = 2  # n image frames ending at the start frame
     stride: int = 2  # start frames are taken every `stride` frames inside a segment
     val_fraction: float = 0.1  # episodes held out for validation
@@ -129,6 +130,7 @@ class FlowConfig:
         _require(self.num_points >= 1, f"--num-points must be >= 1, got {self.num_points}")
         _require(self.num_keyframes >= 2, f"--num-keyframes must be >= 2, got {self.num_keyframes}")
         _require(self.gamma > 0, f"--gamma must be > 0, got {self.gamma}")
+        _require(self.keyframe_warp in ("goal", "paper"), "--keyframe-warp must be 'goal' or 'paper'")
         _require(self.history >= 1, f"--history must be >= 1, got {self.history}")
         _require(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
         _require(0.0 <= self.val_fraction < 1.0, f"--val-fraction must be in [0, 1), got {self.val_fraction}")

@@ -90,7 +90,7 @@ def _episode_samples(tracks, segments, config: FlowConfig) -> dict[str, list]:
                                             "segment", "start_t")}
     for index, segment in enumerate(segments):
         for t in start_frames(segment, config.stride):
-            times = keyframe_times(int(t), segment[1], config.num_keyframes, config.gamma)
+            times = keyframe_times(int(t), segment[1], config.num_keyframes, config.gamma, config.keyframe_warp)
             out["flow"].append(tracks.points[times].transpose(1, 0, 2))
             out["visibility"].append(tracks.visibility[times].T)
             out["query_uv"].append(tracks.uv[t])

@@ -39,13 +39,29 @@ def atomic_segments(state: np.ndarray, config: SegmentConfig) -> list[tuple[int,
     return segments if changes else [(0, last)]
 
 
-def keyframe_times(start: int, end: int, num_keyframes: int, gamma: float) -> np.ndarray:
-    """t_k = floor(start + u_k (end - start)), u_k = (k / (K-1))^gamma, for k = 0..K-1.
+def keyframe_warp(num_keyframes: int, gamma: float, warp: str = "goal") -> np.ndarray:
+    """Warped keyframe positions u_k in [0, 1], k = 0..K-1.
+
+    The paper writes u_k = (k/(K-1))^gamma and says that gamma > 1 puts more keyframes near the goal; but that
+    formula, being convex, puts them near the *start*. ``warp="goal"`` (the default) does what the paper says
+    it intends: u_k = 1 - (1 - k/(K-1))^gamma, dense near the goal for gamma > 1. ``warp="paper"`` is the
+    printed formula, for comparison. Both are the identity for gamma = 1.
+    """
+    x = np.arange(num_keyframes) / (num_keyframes - 1)
+    if warp == "goal":
+        return 1.0 - (1.0 - x) ** gamma
+    if warp == "paper":
+        return x**gamma
+    raise ValueError(f"unknown keyframe warp {warp!r}")
+
+
+def keyframe_times(start: int, end: int, num_keyframes: int, gamma: float, warp: str = "goal") -> np.ndarray:
+    """t_k = floor(start + u_k (end - start)) with u_k from :func:`keyframe_warp`.
 
     Monotone non-decreasing, t_0 = start, t_{K-1} = end. When fewer than K frames remain, frames repeat
     (the flow then holds still at the repeated keyframes); start frames are never placed at the goal itself.
     """
-    u = (np.arange(num_keyframes) / (num_keyframes - 1)) ** gamma
+    u = keyframe_warp(num_keyframes, gamma, warp)
     times = np.floor(start + u * (end - start) + 1e-9).astype(np.int64)
     times[-1] = end
     return times

@@ -1,0 +1,45 @@
+"""Shared fixtures. Simulator data is made once per test session, on the real ManiSkill3 tasks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from roboflow4d.config import CollectConfig
+
+
+@pytest.fixture(scope="session")
+def push_demos(tmp_path_factory):
+    """Two PushCube-v1 demos (seeds 0, 1), collected uninterrupted."""
+    from roboflow4d.data.collect import collect
+
+    out = tmp_path_factory.mktemp("push_demos")
+    report = collect(CollectConfig(env_id="PushCube-v1", num_demos=2, seed=0), out, progress=False)
+    assert report.kept == [0, 1], report.summary()
+    return out
+
+
+@pytest.fixture(scope="session")
+def pick_demos(tmp_path_factory):
+    """One PickCube-v1 demo: reach, then grasp and carry."""
+    from roboflow4d.data.collect import collect
+
+    out = tmp_path_factory.mktemp("pick_demos")
+    report = collect(CollectConfig(env_id="PickCube-v1", num_demos=1, seed=0), out, progress=False)
+    assert len(report.kept) == 1, report.summary()
+    return out
+
+
+@pytest.fixture(scope="session")
+def push_flows(push_demos, tmp_path_factory):
+    from roboflow4d.config import FlowConfig
+    from roboflow4d.data.flows import make_flows
+
+    out = tmp_path_factory.mktemp("flows") / "push.h5"
+    make_flows([push_demos], out, FlowConfig(val_fraction=0.5), progress=False)
+    return out
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)

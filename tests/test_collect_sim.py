@@ -1,0 +1,100 @@
+"""End-to-end on the real simulator: demonstrations, their ground truth, resumption and bad input."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from roboflow4d.cli import main
+from roboflow4d.config import CollectConfig
+from roboflow4d.data.collect import MANIFEST, collect, episode_files
+from roboflow4d.data.episodes import read_episode
+from roboflow4d.errors import RoboFlow4DError
+
+pytestmark = pytest.mark.sim
+
+
+def test_episode_holds_every_per_step_record(push_demos):
+    ep = read_episode(episode_files(push_demos)[0])
+    t = ep.num_steps
+    assert 40 < t < 200
+    assert ep.frames["rgb"].shape == (t + 1, 128, 128, 3) and ep.frames["rgb"].dtype == np.uint8
+    assert ep.frames["depth"].shape == ep.frames["segmentation"].shape == (t + 1, 128, 128)
+    assert ep.frames["intrinsic"].shape == (t + 1, 3, 3) and ep.frames["extrinsic"].shape == (t + 1, 3, 4)
+    assert ep.frames["qpos"].shape == ep.frames["qvel"].shape == (t + 1, 9)
+    assert ep.frames["tcp_pose"].shape == (t + 1, 7)
+    assert ep.actions.shape == (t, 8) and ep.control_mode == "pd_joint_pos"
+    assert ep.success[-1] and ep.instruction == "push the cube to the goal region"
+    # the finger opening is the sum of the two finger joints; PushCube closes the gripper first
+    np.testing.assert_allclose(ep.frames["finger_opening"], ep.frames["qpos"][:, -2:].sum(1), atol=1e-6)
+    assert np.all(ep.gripper_command < 0)
+    assert (ep.frames["depth"] > 0).mean() > 0.5
+
+
+def test_collect_report_lists_kept_seeds(push_demos):
+    manifest = json.loads((push_demos / MANIFEST).read_text())
+    assert manifest["kept"] == [0, 1]
+    assert manifest["config"]["env_id"] == "PushCube-v1"
+
+
+def test_interrupted_collection_resumes_to_the_same_episodes(push_demos, tmp_path, monkeypatch):
+    from roboflow4d.envs import maniskill
+
+    real_replay = maniskill.replay
+    calls = {"n": 0}
+
+    def replay_then_interrupt(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # Ctrl-C while the second episode is being recorded
+        return real_replay(*args, **kwargs)
+
+    monkeypatch.setattr(maniskill, "replay", replay_then_interrupt)
+    config = CollectConfig(env_id="PushCube-v1", num_demos=2, seed=0)
+    with pytest.raises(KeyboardInterrupt):
+        collect(config, tmp_path, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [MANIFEST, "episode_000000.h5"]
+    (tmp_path / "episode_000001.h5.tmp").write_bytes(b"half-written by a killed run")
+
+    monkeypatch.setattr(maniskill, "replay", real_replay)
+    report = collect(config, tmp_path, progress=False)
+    assert report.kept == [0, 1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [MANIFEST, "episode_000000.h5", "episode_000001.h5"]
+    for name in ("episode_000000.h5", "episode_000001.h5"):
+        resumed, straight = read_episode(tmp_path / name), read_episode(push_demos / name)
+        np.testing.assert_array_equal(resumed.actions, straight.actions)
+        for key in straight.frames:
+            np.testing.assert_array_equal(resumed.frames[key], straight.frames[key], err_msg=key)
+
+    # a finished folder is not touched again; other settings on the same folder are refused
+    mtime = (tmp_path / "episode_000000.h5").stat().st_mtime_ns
+    assert collect(config, tmp_path, progress=False).kept == [0, 1]
+    assert (tmp_path / "episode_000000.h5").stat().st_mtime_ns == mtime
+    with pytest.raises(RoboFlow4DError, match="resolution=128"):
+        collect(CollectConfig(env_id="PushCube-v1", num_demos=2, resolution=64), tmp_path, progress=False)
+
+
+def test_unknown_env_and_zero_demos_are_refused_before_any_output(tmp_path, capsys):
+    assert main(["collect", "--env", "PushCub-v1", "--out", str(tmp_path / "a")]) == 2
+    assert "unknown or unsupported env id 'PushCub-v1'" in capsys.readouterr().err
+    assert main(["collect", "--env", "PushCube-v1", "--num-demos", "0", "--out", str(tmp_path / "b")]) == 2
+    assert "--num-demos must be at least 1" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_truncated_episode_file_is_named_with_the_fix(push_demos, tmp_path):
+    src = episode_files(push_demos)[0]
+    bad = tmp_path / src.name
+    bad.write_bytes(src.read_bytes()[: src.stat().st_size // 3])
+    with pytest.raises(RoboFlow4DError, match=f"{bad}.*delete .* re-run `roboflow4d collect`"):
+        read_episode(bad)
+    # a complete HDF5 file whose datasets disagree in length (an episode cut short)
+    short = tmp_path / "short.h5"
+    short.write_bytes(src.read_bytes())
+    with h5py.File(short, "a") as f:
+        data = f["success"][()]
+        del f["success"]
+        f["success"] = data[:-5]
+    with pytest.raises(RoboFlow4DError, match="inconsistent lengths in success"):
+        read_episode(short)

@@ -1,0 +1,137 @@
+"""Flow files made from real demonstrations: schema, keyframes, splits, teacher features, bad input."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from roboflow4d.cli import main
+from roboflow4d.config import FlowConfig
+from roboflow4d.data.collect import episode_files
+from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.flows import make_flows
+from roboflow4d.data.geometry import project
+from roboflow4d.errors import RoboFlow4DError
+
+pytestmark = pytest.mark.sim
+
+
+def _segments(f, episode):
+    return json.loads(f[f"episodes/{episode}"].attrs["segments"])
+
+
+def test_pushcube_is_one_atomic_task_and_pickcube_two(push_flows, pick_demos, tmp_path):
+    with h5py.File(push_flows) as f:
+        assert [len(_segments(f, i)) for i in range(len(f["episode_names"]))] == [1, 1]
+    out = tmp_path / "pick.h5"
+    report = make_flows([pick_demos], out, FlowConfig(val_fraction=0.0), progress=False)
+    assert report.segments_per_episode == {2: 1}
+    with h5py.File(out) as f:
+        (_, reach_end), (grasp_start, carry_end) = _segments(f, 0)
+        command = read_episode(episode_files(pick_demos)[0]).gripper_command
+        assert reach_end == grasp_start == int(np.argmax(command < 0))  # the goal of "reach": the closing frame
+        assert carry_end == len(command)
+
+
+def test_keyframes_start_at_the_start_frame_are_monotone_and_end_at_the_segment_goal(push_flows):
+    with h5py.File(push_flows) as f:
+        kt, start, episode, segment = (f[k][()] for k in ("keyframe_t", "start_t", "episode", "segment"))
+        assert np.all(kt[:, 0] == start)
+        assert np.all(np.diff(kt, axis=1) >= 0)
+        ends = np.array([_segments(f, e)[s][1] for e, s in zip(episode, segment, strict=True)])
+        assert np.all(kt[:, -1] == ends)
+
+
+def test_flow_is_the_tracked_points_at_the_keyframes(push_flows):
+    with h5py.File(push_flows) as f:
+        i = 5
+        flow, uv, e, t = f["flow"][i], f["query_uv"][i], int(f["episode"][i]), int(f["start_t"][i])
+        k, ext = f[f"episodes/{e}/intrinsic"][t], f[f"episodes/{e}/extrinsic"][t]
+        assert flow.shape == (32, 10, 3)
+        projected, _ = project(flow[:, 0], k, ext)
+        np.testing.assert_allclose(projected, uv, atol=1e-3)
+        assert np.linalg.norm(flow[:, -1] - flow[:, 0], axis=-1).mean() > 0.01  # the gripper moves to its goal
+
+
+def test_dataset_items_and_split_by_episode(push_flows):
+    train, val = FlowDataset(push_flows, "train"), FlowDataset(push_flows, "val")
+    item = train[0]
+    assert item["images"].shape == (2, 3, 128, 128) and 0.0 <= item["images"].min() <= item["images"].max() <= 1
+    assert item["flow"].shape == (32, 10, 3) and item["visibility"].shape == (32, 10)
+    assert item["query_uv"].shape == (32, 2) and item["teacher"].shape == (64,)
+    assert item["instruction"] == "push the cube to the goal region"
+    train_eps = {int(train[i]["episode"]) for i in range(len(train))}
+    val_eps = {int(val[i]["episode"]) for i in range(len(val))}
+    assert len(train_eps) == len(val_eps) == 1 and not train_eps & val_eps
+    # the history ends at the start frame; at the episode start it repeats frame 0
+    first = train[0]
+    assert int(first["start_t"]) == 0
+    np.testing.assert_array_equal(first["images"][0].numpy(), first["images"][1].numpy())
+
+
+def test_statistics_come_from_training_samples(push_flows):
+    train = FlowDataset(push_flows, "train")
+    flows = np.stack([train[i]["flow"].numpy() for i in range(len(train))])
+    np.testing.assert_allclose(train.stats["position_mean"].numpy(), flows.reshape(-1, 3).mean(0), atol=1e-5)
+    disp = flows - flows[:, :, :1]
+    np.testing.assert_allclose(train.stats["displacement_mean"].numpy(), disp.mean((0, 1)), atol=1e-5)
+
+
+def test_geometric_teacher_sees_the_table_plane(push_flows):
+    with h5py.File(push_flows) as f:
+        teacher = f["episodes/0/teacher"][0].reshape(4, 4, 4)
+    assert np.all((teacher[..., 3] >= 0) & (teacher[..., 3] <= 1))
+    assert np.abs(teacher[3, :, 2]).max() < 0.02  # bottom image row: the table top, z = 0 in the world frame
+
+
+def test_imported_teacher_features_are_used_and_checked(push_demos, tmp_path):
+    files = episode_files(push_demos)
+    teacher = tmp_path / "vggt.h5"
+    with h5py.File(teacher, "w") as f:
+        for path in files:
+            f[path.stem] = np.full((read_episode(path, images=False).num_steps + 1, 7), 3.0, np.float32)
+    out = tmp_path / "flows.h5"
+    make_flows([push_demos], out, FlowConfig(), teacher_file=teacher, progress=False)
+    assert FlowDataset(out, "all")[0]["teacher"].tolist() == [3.0] * 7
+    with h5py.File(teacher, "a") as f:
+        del f[files[1].stem]
+    with pytest.raises(RoboFlow4DError, match="has no dataset 'episode_000001'"):
+        make_flows([push_demos], tmp_path / "other.h5", FlowConfig(), teacher_file=teacher, progress=False)
+    assert not (tmp_path / "other.h5").exists()
+
+
+def test_too_many_points_stops_with_the_fix_and_leaves_no_file(push_demos, tmp_path, capsys):
+    out = tmp_path / "flows.h5"
+    code = main(["make-flows", "--demos", str(push_demos), "--out", str(out), "--num-points", "5000"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--num-points 5000 is more than the" in err and "lower --num-points" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_corrupt_demo_file_stops_make_flows_and_leaves_no_file(push_demos, tmp_path, capsys):
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for path in episode_files(push_demos):
+        (demos / path.name).write_bytes(path.read_bytes())
+    broken = demos / "episode_000001.h5"
+    broken.write_bytes(broken.read_bytes()[:5000])
+    out = tmp_path / "flows.h5"
+    assert main(["make-flows", "--demos", str(demos), "--out", str(out)]) == 2
+    assert f"{broken} is not a readable roboflow4d episode" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob("*.tmp"))
+
+
+def test_missing_or_empty_demo_folder_names_the_command(tmp_path, capsys):
+    assert main(["make-flows", "--demos", str(tmp_path), "--out", str(tmp_path / "f.h5")]) == 2
+    assert "no episode_*.h5 files" in capsys.readouterr().err
+
+
+def test_show_flows_draws_a_picture_and_checks_the_index(push_flows, tmp_path, capsys):
+    out = tmp_path / "flows.png"
+    assert main(["show-flows", "--flows", str(push_flows), "--index", "3", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
+    assert main(["show-flows", "--flows", str(push_flows), "--index", "99999", "--out", str(out)]) == 2
+    assert "out of range" in capsys.readouterr().err

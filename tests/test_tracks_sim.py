@@ -1,0 +1,71 @@
+"""Ground-truth gripper tracks against the simulator's own images and poses."""
+
+import numpy as np
+import pytest
+
+from roboflow4d.config import FilterConfig, TrackConfig
+from roboflow4d.data.collect import episode_files
+from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.geometry import pixel_index, project
+from roboflow4d.data.tracks import gripper_tracks, track_points
+
+pytestmark = pytest.mark.sim
+
+
+def _all_mesh_points(ep):
+    links, per_link = ep.mesh_points.shape[:2]
+    return np.repeat(np.arange(links), per_link), ep.mesh_points.reshape(-1, 3)
+
+
+def test_projected_points_that_the_depth_sees_fall_inside_the_gripper_mask(pick_demos):
+    ep = read_episode(episode_files(pick_demos)[0])
+    points = track_points(ep, *_all_mesh_points(ep))
+    uv, z = project(points, ep.frames["intrinsic"], ep.frames["extrinsic"])
+    rows, cols, inside = pixel_index(uv, 128, 128)
+    t = np.arange(len(points))[:, None]
+    seen = inside & (np.abs(ep.depth_m[t, rows, cols] - z) < 0.01)  # geometry only: no segmentation used
+    on_mask = np.isin(ep.frames["segmentation"][t, rows, cols], ep.gripper_seg_ids)
+    assert seen.sum() > 1000
+    assert on_mask[seen].mean() >= 0.95
+
+
+def test_hand_points_move_rigidly_with_the_tcp(pick_demos):
+    ep = read_episode(episode_files(pick_demos)[0])
+    link_index, local = _all_mesh_points(ep)
+    hand = link_index == ep.links.index("panda_hand")
+    points = track_points(ep, link_index[hand], local[hand])  # (T+1, P, 3)
+    # the TCP pose as the agent reports it (proprio), independent of the stored link poses
+    tcp = ep.frames["tcp_pose"]
+    w, x, y, z = tcp[:, 3:].T
+    rot = np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], 1)
+    in_tcp = np.einsum("tji,tpj->tpi", rot, points - tcp[:, None, :3])
+    assert np.abs(in_tcp - in_tcp[:1]).max() < 1e-4
+    assert np.linalg.norm(points[-1] - points[0], axis=-1).min() > 0.05  # and they did move
+
+
+@pytest.mark.parametrize("method", ["mask", "mesh"])
+def test_chosen_points_lie_on_the_gripper(pick_demos, method):
+    ep = read_episode(episode_files(pick_demos)[0])
+    tracks = gripper_tracks(ep, 32, TrackConfig(method=method), FilterConfig())
+    assert tracks.source == method
+    assert tracks.points.shape == (ep.num_steps + 1, 32, 3)
+    tcp = ep.frames["tcp_pose"][:, None, :3]
+    assert np.linalg.norm(tracks.points - tcp, axis=-1).max() < 0.2  # the Panda hand spans ~20 cm around the TCP
+    if method == "mask":  # sampled in the first frame's mask: all visible there
+        assert tracks.visibility[0].mean() == 1.0
+    assert 0.05 < tracks.visibility.mean() <= 1.0
+    assert tracks.filter_counts == {"static": 0, "outlier": 0, "jump": 0}
+
+
+def test_invisible_gripper_falls_back_to_mesh_points_with_zero_visibility(pick_demos):
+    ep = read_episode(episode_files(pick_demos)[0])
+    ep.frames["segmentation"] = np.zeros_like(ep.frames["segmentation"])  # the camera sees no gripper
+    tracks = gripper_tracks(ep, 16, TrackConfig(method="mask"), FilterConfig())
+    assert tracks.source == "mesh_fallback"
+    assert tracks.visibility.max() == 0.0
+    exact = track_points(ep, tracks.link_index, tracks.local)
+    np.testing.assert_allclose(tracks.points, exact, atol=1e-6)
