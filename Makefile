@@ -12,7 +12,6 @@ setup: $(STAMP) $(VENV)/lavapipe/.checked
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
 
 # torch first: keep an installed one, otherwise the pinned CPU-friendly release (anything else may pull a
 # multi-GB CUDA build). Then the project with the simulator extra.

@@ -18,6 +18,9 @@ def _cmd_collect(args: argparse.Namespace) -> None:
                            sim_backend=args.sim_backend)
     report = collect(config, args.out, overwrite=args.overwrite)
     print(report.summary())
+    if len(report.kept) < config.num_demos:
+        print(f"warning: asked for {config.num_demos} demos but only {len(report.kept)} succeeded within "
+              f"{config.attempts} seeds; raise --max-attempts to try more seeds", file=sys.stderr)
     print(f"demos in {args.out}")
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
 
@@ -24,12 +25,13 @@ def _require(condition: bool, message: str) -> None:
 def config_from_dict(cls: type[T], data: dict[str, Any]) -> T:
     """Rebuild a (possibly nested) config dataclass from :func:`dataclasses.asdict` output."""
     kwargs = {}
+    hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         if f.name not in data:
             continue
         value = data[f.name]
-        sub = f.type if isinstance(f.type, type) else _NESTED.get(str(f.type))
-        if sub is not None and dataclasses.is_dataclass(sub) and isinstance(value, dict):
+        sub = hints[f.name]
+        if dataclasses.is_dataclass(sub) and isinstance(value, dict):
             value = config_from_dict(sub, value)
         elif isinstance(value, list):
             value = tuple(value)
@@ -52,6 +54,7 @@ class CollectConfig:
     resolution: int = 128  # base camera width = height, pixels
     sim_backend: str = "auto"  # "auto" (GPU when present), "cpu" or "gpu"
     control_mode: str = "pd_joint_pos"  # what the motion planner commands
+    robot: str = "panda"  # the Panda without wrist camera everywhere: one third-person view is rendered
     mesh_points_per_link: int = 256  # link-frame surface samples stored per gripper link
 
     def __post_init__(self) -> None:
@@ -140,5 +143,3 @@ class FlowConfig:
             f"num_candidates ({self.tracks.num_candidates}) must be >= --num-points ({self.num_points})",
         )
 
-
-_NESTED = {"TrackConfig": TrackConfig, "FilterConfig": FilterConfig, "SegmentConfig": SegmentConfig}

@@ -21,7 +21,7 @@ from roboflow4d.fileio import TMP_SUFFIX, write_json
 
 MANIFEST = "collect.json"
 # Settings that must match for a folder to be resumed (num_demos and max_attempts may grow).
-_FIXED = ("env_id", "seed", "resolution", "control_mode", "mesh_points_per_link")
+_FIXED = ("env_id", "seed", "resolution", "control_mode", "mesh_points_per_link", "robot")
 
 
 def episode_path(out_dir: Path, seed: int) -> Path:
@@ -68,8 +68,8 @@ def _load_manifest(out_dir: Path, config: CollectConfig, overwrite: bool) -> Col
             raise RoboFlow4DError(f"{out_dir} holds episodes but no {MANIFEST}: use another --out or --overwrite")
         return CollectReport(config.env_id)
     data = json.loads(manifest.read_text())
-    old = data["config"]
-    diff = [k for k in _FIXED if old.get(k) != getattr(config, k)]
+    old = {**dataclasses.asdict(CollectConfig()), **data["config"]}  # settings added later take their default
+    diff = [k for k in _FIXED if old[k] != getattr(config, k)]
     if diff:
         raise RoboFlow4DError(
             f"{out_dir} was collected with other settings ({', '.join(f'{k}={old.get(k)!r}' for k in diff)}): "
@@ -105,9 +105,9 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
     backend = maniskill.resolve_sim_backend(config.sim_backend)
     report.sim_backend = backend
     planning_env = maniskill.make_env(config.env_id, render=False, sim_backend="cpu",
-                                      control_mode=config.control_mode)
+                                      control_mode=config.control_mode, robot=config.robot)
     render_env = maniskill.make_env(config.env_id, render=True, resolution=config.resolution,
-                                    sim_backend=backend, control_mode=config.control_mode)
+                                    sim_backend=backend, control_mode=config.control_mode, robot=config.robot)
     render_env.reset(seed=config.seed)
     gripper = maniskill.gripper_info(render_env, config.mesh_points_per_link, seed=0)
     start = time.perf_counter() - report.seconds

@@ -65,14 +65,18 @@ def _solution(env_id: str):
 
 
 def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: str = "cpu",
-             control_mode: str = "pd_joint_pos"):
-    """A single ManiSkill env; with ``render`` the base camera gives RGB, depth and segmentation."""
+             control_mode: str = "pd_joint_pos", robot: str = "panda"):
+    """A single ManiSkill env; with ``render`` the base camera gives RGB, depth and segmentation.
+
+    ``robot="panda"`` also for tasks whose default is ``panda_wristcam`` (StackCube-v1): the same arm and
+    gripper, without the wrist camera that would double the rendering time and is not used here.
+    """
     check_env_id(env_id)
     configure_vulkan()
     import gymnasium as gym
     import mani_skill.envs  # noqa: F401  (registers the tasks)
 
-    kwargs: dict[str, Any] = dict(control_mode=control_mode, sim_backend=sim_backend, num_envs=1)
+    kwargs: dict[str, Any] = dict(control_mode=control_mode, sim_backend=sim_backend, num_envs=1, robot_uids=robot)
     if render:
         kwargs.update(obs_mode="rgb+depth+segmentation",
                       sensor_configs=dict(width=resolution, height=resolution))
@@ -150,8 +154,11 @@ def gripper_info(env, points_per_link: int, seed: int) -> GripperInfo:
         tri = mesh.triangles[faces]
         pts = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
         points.append(pts.astype(np.float32))
-    seg = lambda names: np.array([int(_np(robot.links_map[n].per_scene_id).reshape(-1)[0]) for n in names])  # noqa: E731
-    return GripperInfo(GRIPPER_LINKS, seg(GRIPPER_LINKS), seg(GRIPPER_SEG_LINKS), np.stack(points))
+    def seg_ids(names):
+        return np.array([int(_np(robot.links_map[n].per_scene_id).reshape(-1)[0]) for n in names
+                         if n in robot.links_map])  # some task variants of the Panda have no finger pads
+
+    return GripperInfo(GRIPPER_LINKS, seg_ids(GRIPPER_LINKS), seg_ids(GRIPPER_SEG_LINKS), np.stack(points))
 
 
 def observe(env, obs) -> dict[str, np.ndarray]:

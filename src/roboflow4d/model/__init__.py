@@ -1,0 +1,1 @@
+"""The RoboFlow4D world model: encoders, 3D perceiver, FlowDiT and v-prediction diffusion."""

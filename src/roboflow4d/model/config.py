@@ -1,0 +1,109 @@
+"""World-model configuration and its named presets.
+
+``cpu-tiny`` (the default) builds small DINOv2 / SigLIP encoders from ``transformers`` configs and trains
+from scratch on a CPU. ``paper`` is the published model: DINOv2-base + SigLIP-base-patch16-224, width 768,
+10 FlowDiT blocks, 12 heads, K = 20, N = 100 (~0.76B parameters).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from roboflow4d.config import config_from_dict
+from roboflow4d.errors import RoboFlow4DError
+
+
+@dataclass(frozen=True)
+class EncoderSize:
+    """A transformer encoder built from a config when no pretrained weights are given."""
+
+    hidden: int = 64
+    layers: int = 2
+    heads: int = 4
+    patch: int = 8
+    mlp_ratio: int = 2
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    train_timesteps: int = 100
+    beta_schedule: str = "linear"  # any diffusers beta_schedule
+    beta_start: float = 1e-4
+    beta_end: float = 0.1
+    sampler: str = "ddim"  # "ddim" or "dpm" (DPM-Solver++)
+    sample_steps: int = 10
+    cfg_scale: float = 0.0  # w in (1 + w) v_c - w v_uncond; 0 disables guidance
+    p_uncond: float = 0.1  # condition dropout in training
+    lambda_smooth: float = 1e-3
+    lambda_align: float = 0.5
+    charbonnier_eps: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.sampler not in ("ddim", "dpm"):
+            raise RoboFlow4DError(f"sampler must be 'ddim' or 'dpm', got {self.sampler!r}")
+        if not 1 <= self.sample_steps <= self.train_timesteps:
+            raise RoboFlow4DError(f"sample_steps must be in [1, {self.train_timesteps}], got {self.sample_steps}")
+        if not 0.0 <= self.p_uncond < 1.0:
+            raise RoboFlow4DError(f"p_uncond must be in [0, 1), got {self.p_uncond}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    dim: int = 64  # C
+    depth: int = 4  # FlowDiT blocks
+    heads: int = 4
+    mlp_ratio: int = 4
+    num_points: int = 32  # N
+    num_keyframes: int = 10  # K
+    history: int = 2  # n
+    image_size: int = 64  # images are resized to this before the encoders
+    num_local: int = 16  # context tokens L (the FlowDiT's cross-attention memory)
+    num_3d_queries: int = 8
+    resampler_blocks: int = 2
+    teacher_dim: int = 64
+    text_max_length: int = 32
+    text_vocab_size: int = 258  # the byte tokenizer's; a pretrained SigLIP brings its own (32000 for base)
+    vision: EncoderSize = field(default_factory=EncoderSize)  # DINOv2 (local patch tokens)
+    siglip: EncoderSize = field(default_factory=EncoderSize)  # SigLIP (global image and text)
+    vision_weights: str | None = None  # DINOv2 hub id or local folder; None: built from `vision`
+    text_weights: str | None = None  # SigLIP hub id or local folder (text tower and global image tower)
+    freeze_encoders: bool = False
+    use_context_tokens: bool = True  # ablation switches
+    use_query_points: bool = True
+    use_alignment: bool = True
+    point_drop_prob: float = 0.3  # training: drop the query points so one model serves with and without
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+
+    def __post_init__(self) -> None:
+        if self.dim % self.heads:
+            raise RoboFlow4DError(f"dim {self.dim} must be divisible by heads {self.heads}")
+        if self.image_size % self.vision.patch or self.image_size % self.siglip.patch:
+            raise RoboFlow4DError(f"image_size {self.image_size} must be a multiple of the encoder patch sizes")
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ModelConfig:
+        return config_from_dict(cls, data)
+
+
+PRESETS = {
+    "cpu-tiny": ModelConfig(),
+    "paper": ModelConfig(
+        dim=768, depth=10, heads=12, num_points=100, num_keyframes=20, history=4, image_size=224,
+        num_local=16, num_3d_queries=8, resampler_blocks=3, teacher_dim=2048, text_max_length=64,
+        text_vocab_size=32000,
+        vision=EncoderSize(hidden=768, layers=12, heads=12, patch=14, mlp_ratio=4),
+        siglip=EncoderSize(hidden=768, layers=12, heads=12, patch=16, mlp_ratio=4),
+        freeze_encoders=True, point_drop_prob=0.3,
+        diffusion=DiffusionConfig(sample_steps=20, cfg_scale=2.0, p_uncond=0.2),
+    ),
+}
+
+
+def preset(name: str) -> ModelConfig:
+    if name not in PRESETS:
+        raise RoboFlow4DError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,176 @@
+"""Vision, text and point encoders (paper §3.2), on ``transformers`` models.
+
+Pretrained weights come from a hub id or a local folder (``ModelConfig.vision_weights`` for DINOv2,
+``text_weights`` for SigLIP, which gives both the text tower and the global image embedding). Without them the
+encoders are built from small configs and trained from scratch; their text tower then reads UTF-8 bytes
+(:class:`ByteTokenizer`), so no vocabulary file is needed.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from roboflow4d.model.config import ModelConfig
+from roboflow4d.model.layers import Attention, AttentionPool, mlp
+
+_DINO_MEAN, _DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+_SIGLIP_MEAN, _SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
+
+
+class ByteTokenizer:
+    """UTF-8 bytes as token ids (0 = padding, 1 = end of text, byte b -> b + 2), right-padded to a length."""
+
+    vocab_size = 258
+
+    def __call__(self, texts: list[str], max_length: int) -> torch.Tensor:
+        ids = torch.zeros(len(texts), max_length, dtype=torch.long)
+        for i, text in enumerate(texts):
+            data = [b + 2 for b in text.encode("utf-8")][: max_length - 1] + [1]
+            ids[i, : len(data)] = torch.tensor(data)
+        return ids
+
+
+def _dinov2(config: ModelConfig, hf_config: dict | None = None):
+    from transformers import Dinov2Config, Dinov2Model
+
+    if hf_config is not None:  # rebuilding a saved model: its architecture, its weights come later
+        return Dinov2Model(Dinov2Config.from_dict(hf_config))
+    if config.vision_weights:
+        return Dinov2Model.from_pretrained(config.vision_weights)
+    s = config.vision
+    return Dinov2Model(Dinov2Config(image_size=config.image_size, patch_size=s.patch, hidden_size=s.hidden,
+                                    num_hidden_layers=s.layers, num_attention_heads=s.heads, mlp_ratio=s.mlp_ratio))
+
+
+def _siglip(config: ModelConfig, hf_config: dict | None = None):
+    from transformers import SiglipConfig, SiglipModel
+
+    if hf_config is not None:
+        return SiglipModel(SiglipConfig.from_dict(hf_config))
+    if config.text_weights:
+        return SiglipModel.from_pretrained(config.text_weights)
+    s = config.siglip
+    common = dict(hidden_size=s.hidden, num_hidden_layers=s.layers, num_attention_heads=s.heads,
+                  intermediate_size=s.hidden * s.mlp_ratio)
+    return SiglipModel(SiglipConfig(
+        text_config=dict(vocab_size=config.text_vocab_size, max_position_embeddings=config.text_max_length,
+                         **common),
+        vision_config=dict(image_size=config.image_size, patch_size=s.patch, **common),
+    ))
+
+
+def _normalise(images: torch.Tensor, size: int, mean, std) -> torch.Tensor:
+    if images.shape[-1] != size or images.shape[-2] != size:
+        images = F.interpolate(images, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    mean = torch.tensor(mean, device=images.device).view(1, 3, 1, 1)
+    std = torch.tensor(std, device=images.device).view(1, 3, 1, 1)
+    return (images - mean) / std
+
+
+def _features(output) -> torch.Tensor:
+    """``get_*_features`` returns a tensor in some transformers releases and a model output in others."""
+    return output if isinstance(output, torch.Tensor) else output.pooler_output
+
+
+class ObservationEncoder(nn.Module):
+    """Images (B, n, 3, H, W) in [0, 1] and instructions -> G (B, C), context tokens L (B, M, C), text (B, C).
+
+    Context tokens: zero-mean learnable queries attend over the DINOv2 patch tokens of all n frames (a frame
+    embedding tells the frames apart). The paper initialises these queries at zero; identical queries would
+    stay identical under training, so they start from N(0, 0.02) instead. With ``use_context_tokens`` off
+    (the ablation), the n SigLIP global tokens serve as the context instead.
+    """
+
+    def __init__(self, config: ModelConfig, hf_configs: dict | None = None, tokenizer=None):
+        super().__init__()
+        self.config = config
+        c = config.dim
+        hf_configs = hf_configs or {}
+        self.dinov2 = _dinov2(config, hf_configs.get("dinov2"))
+        self.siglip = _siglip(config, hf_configs.get("siglip"))
+        self.tokenizer = tokenizer  # a pretrained SigLIP's own tokenizer (loaded lazily when None)
+        dino_dim = self.dinov2.config.hidden_size
+        siglip_dim = self.siglip.config.vision_config.hidden_size
+        text_dim = self.siglip.config.text_config.hidden_size
+        self.local_proj = nn.Linear(dino_dim, c)
+        self.global_proj = nn.Linear(siglip_dim, c)
+        self.text_proj = nn.Linear(text_dim, c)
+        self.frame_embed = nn.Parameter(torch.zeros(config.history, c))
+        self.context = AttentionPool(c, config.heads, num_queries=config.num_local)
+        if config.freeze_encoders:
+            for module in (self.dinov2, self.siglip):
+                module.requires_grad_(False)
+
+    def _tokenize(self, texts: list[str], device) -> dict[str, torch.Tensor]:
+        if self.config.text_weights:
+            if self.tokenizer is None:
+                from transformers import AutoTokenizer
+
+                self.tokenizer = AutoTokenizer.from_pretrained(self.config.text_weights)
+            tok = self.tokenizer(texts, padding="max_length", truncation=True,
+                                 max_length=self.config.text_max_length, return_tensors="pt")
+            return {"input_ids": tok["input_ids"].to(device)}
+        return {"input_ids": ByteTokenizer()(texts, self.config.text_max_length).to(device)}
+
+    def encode_text(self, texts: list[str], device) -> torch.Tensor:
+        return self.text_proj(_features(self.siglip.get_text_features(**self._tokenize(texts, device))))
+
+    def forward(self, images: torch.Tensor, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        b, n = images.shape[:2]
+        flat = images.flatten(0, 1)
+        size = self.config.image_size
+        local = self.dinov2(pixel_values=_normalise(flat, size, _DINO_MEAN, _DINO_STD)).last_hidden_state[:, 1:]
+        local = self.local_proj(local).view(b, n, -1, self.config.dim) + self.frame_embed[:n, None]
+        glob = _features(self.siglip.get_image_features(pixel_values=_normalise(flat, size, _SIGLIP_MEAN,
+                                                                                _SIGLIP_STD)))
+        glob = self.global_proj(glob).view(b, n, self.config.dim)
+        context = self.context(local.flatten(1, 2)) if self.config.use_context_tokens else glob
+        return glob.mean(1), context, self.encode_text(texts, images.device)
+
+
+class PointEncoder(nn.Module):
+    """2D query points (B, m, 2) in pixels -> pooled token Q (B, C) and per-point embeddings (B, m, C).
+
+    Q = MHA(learnable query, MLP(points)) as in the paper; it is zero where a sample has no points. The
+    per-point embeddings are added to the FlowDiT's tokens of the same point, so that each predicted track
+    knows which query point it belongs to.
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        c = config.dim
+        self.point_mlp = mlp(2, c, c)
+        self.pool = AttentionPool(c, config.heads)
+
+    def forward(self, uv: torch.Tensor, image_size: int, has_points: torch.Tensor):
+        tokens = self.point_mlp(uv / image_size * 2.0 - 1.0)
+        mask = has_points.to(tokens.dtype)
+        return self.pool(tokens)[:, 0] * mask[:, None], tokens * mask[:, None, None]
+
+
+class Perceiver3D(nn.Module):
+    """Learnable 3D queries + a Perceiver Resampler over the context tokens -> T_3D (B, C), and g(c_3D)."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        c = config.dim
+        self.queries = nn.Parameter(torch.randn(config.num_3d_queries, c) * 0.02)
+        self.blocks = nn.ModuleList()
+        for _ in range(config.resampler_blocks):
+            self.blocks.append(nn.ModuleDict(dict(
+                norm_q=nn.LayerNorm(c), norm_kv=nn.LayerNorm(c), attn=Attention(c, config.heads),
+                norm_ff=nn.LayerNorm(c), ff=mlp(c, 4 * c, c),
+            )))
+        self.out = mlp(c, c, c)
+        self.align = mlp(c, c, config.teacher_dim)  # the projector g to the teacher's feature space
+
+    def forward(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        q = self.queries.expand(context.shape[0], -1, -1)
+        for blk in self.blocks:
+            # Flamingo's resampler: the queries attend over [context; queries]
+            q = q + blk["attn"](blk["norm_q"](q), torch.cat([blk["norm_kv"](context), blk["norm_q"](q)], 1))
+            q = q + blk["ff"](blk["norm_ff"](q))
+        pooled = q.mean(1)
+        return self.out(pooled), self.align(pooled)

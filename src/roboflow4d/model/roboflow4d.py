@@ -1,0 +1,240 @@
+"""The RoboFlow4D world model: observation -> 3D gripper flow plan (B, N, K, 3), metres, world frame.
+
+The observation (images, instruction, optional query points) is encoded ONCE per plan into a
+:class:`Condition`; only the FlowDiT runs inside the denoising loop (the official release re-runs the
+encoders at every step). Classifier-free guidance batches the conditional and unconditional passes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import atomic_path
+from roboflow4d.model import diffusion
+from roboflow4d.model.config import ModelConfig
+from roboflow4d.model.encoders import ObservationEncoder, Perceiver3D, PointEncoder
+from roboflow4d.model.flow_dit import FlowDiT
+from roboflow4d.model.layers import timestep_embedding
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+@dataclass
+class Condition:
+    """An encoded observation: everything the FlowDiT needs, computed once per plan."""
+
+    cond: torch.Tensor  # (B, 4C) concat(G, T_3D, Q, T_text)
+    memory: torch.Tensor  # (B, M, C) context tokens for cross-attention
+    point_embed: torch.Tensor  # (B, N, C) per-point query embeddings (zero without points)
+    aligned: torch.Tensor  # (B, D) g(c_3D), for the alignment loss
+
+    def select(self, keep: torch.Tensor, null: Condition) -> Condition:
+        """Per sample, this condition where ``keep`` is True and ``null`` elsewhere."""
+        def mix(a, b):
+            return torch.where(keep.view(-1, *([1] * (a.dim() - 1))), a, b.expand_as(a))
+        return Condition(mix(self.cond, null.cond), mix(self.memory, null.memory),
+                         mix(self.point_embed, null.point_embed), self.aligned)
+
+    def repeat(self, times: int) -> Condition:
+        return Condition(*(x.repeat_interleave(times, 0) for x in (self.cond, self.memory, self.point_embed,
+                                                                    self.aligned)))
+
+    def cat(self, other: Condition) -> Condition:
+        return Condition(*(torch.cat([a, b.expand_as(a)]) for a, b in
+                           zip(dataclasses.astuple(self), dataclasses.astuple(other), strict=True)))
+
+
+class RoboFlow4D(nn.Module):
+    def __init__(self, config: ModelConfig, *, hf_configs: dict | None = None, tokenizer=None):
+        super().__init__()
+        self.config = config
+        c = config.dim
+        self.observation = ObservationEncoder(config, hf_configs, tokenizer)
+        self.points = PointEncoder(config)
+        self.perceiver = Perceiver3D(config)
+        self.dit = FlowDiT(config)
+        num_memory = config.num_local if config.use_context_tokens else config.history
+        self.null_cond = nn.Parameter(torch.zeros(1, 4 * c))
+        self.null_memory = nn.Parameter(torch.randn(1, num_memory, c) * 0.02)
+        self.register_buffer("position_mean", torch.zeros(3))
+        self.register_buffer("position_std", torch.ones(3))
+        self.register_buffer("teacher_mean", torch.zeros(config.teacher_dim))
+        self.register_buffer("teacher_std", torch.ones(config.teacher_dim))
+        self._alphas_cumprod = diffusion.training_scheduler(config.diffusion).alphas_cumprod
+
+    # ---- normalisation -------------------------------------------------------------------------------
+    def set_statistics(self, position_mean, position_std, teacher_mean=None, teacher_std=None) -> None:
+        self.position_mean.copy_(torch.as_tensor(position_mean))
+        self.position_std.copy_(torch.as_tensor(position_std))
+        if teacher_mean is not None:
+            self.teacher_mean.copy_(torch.as_tensor(teacher_mean))
+            self.teacher_std.copy_(torch.as_tensor(teacher_std).clamp_min(1e-6))
+
+    def normalise(self, flow: torch.Tensor) -> torch.Tensor:
+        return (flow - self.position_mean) / self.position_std
+
+    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.position_std + self.position_mean
+
+    # ---- the network ---------------------------------------------------------------------------------
+    def encode(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
+               has_points: torch.Tensor | None = None) -> Condition:
+        """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2)."""
+        b = images.shape[0]
+        glob, context, text = self.observation(images, instructions)
+        n = self.config.num_points
+        if query_uv is None or not self.config.use_query_points:
+            query_uv = torch.zeros(b, n, 2, device=images.device)
+            has_points = torch.zeros(b, dtype=torch.bool, device=images.device)
+        elif has_points is None:
+            has_points = torch.ones(b, dtype=torch.bool, device=images.device)
+        pooled_points, point_embed = self.points(query_uv, images.shape[-1], has_points)
+        t3d, aligned = self.perceiver(context)
+        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), context, point_embed, aligned)
+
+    def null_condition(self, like: Condition) -> Condition:
+        b = like.cond.shape[0]
+        return Condition(self.null_cond.expand(b, -1), self.null_memory.expand(b, -1, -1),
+                         torch.zeros_like(like.point_embed), like.aligned)
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, condition: Condition) -> torch.Tensor:
+        t_embed = timestep_embedding(t, self.config.dim)
+        return self.dit(x_t, t_embed, condition.cond, condition.memory, condition.point_embed)
+
+    # ---- training ------------------------------------------------------------------------------------
+    def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """L = L_diff + λ_align L_align + λ_smooth L_smooth on a batch from FlowDataset."""
+        cfg = self.config.diffusion
+        images, flow = batch["images"], batch["flow"]
+        b, device = flow.shape[0], flow.device
+
+        def bernoulli(p):
+            return torch.rand(b, generator=generator, device=device) < p
+
+        has_points = ~bernoulli(self.config.point_drop_prob)
+        condition = self.encode(images, batch["instruction"], batch["query_uv"], has_points)
+        condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
+        x0 = self.normalise(flow)
+        noise = torch.randn(x0.shape, generator=generator, device=device)
+        t = torch.randint(0, cfg.train_timesteps, (b,), generator=generator, device=device)
+        a = self._alphas_cumprod.to(device)[t].view(b, 1, 1, 1)
+        x_t = a.sqrt() * x0 + (1 - a).sqrt() * noise
+        v_target = a.sqrt() * noise - (1 - a).sqrt() * x0
+        v_pred = self.velocity(x_t, t, condition)
+        losses = {"diff": diffusion.weighted_v_loss(v_pred, v_target, batch["visibility"])}
+        x0_pred = diffusion.predicted_x0(x_t, v_pred, self._alphas_cumprod, t)
+        losses["smooth"] = diffusion.smoothness_loss(x0_pred, cfg.charbonnier_eps)
+        total = losses["diff"] + cfg.lambda_smooth * losses["smooth"]
+        if self.config.use_alignment:
+            teacher = (batch["teacher"] - self.teacher_mean) / self.teacher_std
+            losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
+            total = total + cfg.lambda_align * losses["align"]
+        losses["total"] = total
+        return losses
+
+    # ---- planning ------------------------------------------------------------------------------------
+    @torch.inference_mode()
+    def plan(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None, *,
+             num_samples: int = 1, steps: int | None = None, cfg_scale: float | None = None,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """Flow plans (B, S, N, K, 3) in metres; the observation is encoded once, then only the DiT runs."""
+        cfg = self.config.diffusion
+        w = cfg.cfg_scale if cfg_scale is None else cfg_scale
+        b = images.shape[0]
+        condition = self.encode(images, instructions, query_uv).repeat(num_samples)
+        if w != 0:
+            condition = condition.cat(self.null_condition(condition))
+        shape = (b * num_samples, self.config.num_points, self.config.num_keyframes, 3)
+
+        def denoise(x_t, t):
+            if w == 0:
+                return self.velocity(x_t, t, condition)
+            v = self.velocity(torch.cat([x_t, x_t]), torch.cat([t, t]), condition)  # one batched pass
+            return diffusion.guided(*v.chunk(2), w)
+
+        x0 = diffusion.sample(denoise, shape, cfg, steps=steps, generator=generator, device=images.device)
+        return self.denormalise(x0).view(b, num_samples, *shape[1:])
+
+    # ---- files ---------------------------------------------------------------------------------------
+    def save_pretrained(self, folder: str | Path) -> None:
+        from safetensors.torch import save_file
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        meta = {"model": dataclasses.asdict(self.config),
+                "transformers": {"dinov2": self.observation.dinov2.config.to_dict(),
+                                 "siglip": self.observation.siglip.config.to_dict()}}
+        if self.config.text_weights:
+            self.observation.encode_text(["x"], "cpu")  # make sure the tokenizer is loaded
+            self.observation.tokenizer.save_pretrained(folder / "tokenizer")
+        state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        with atomic_path(folder / WEIGHTS_NAME) as tmp:
+            save_file(state, str(tmp), metadata={"format": "pt"})
+        with atomic_path(folder / CONFIG_NAME) as tmp:
+            tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu") -> RoboFlow4D:
+        """Rebuild a saved model exactly; a folder whose config and tensors disagree is refused."""
+        from safetensors.torch import load_file
+
+        folder = Path(folder)
+        for name in (CONFIG_NAME, WEIGHTS_NAME):
+            if not (folder / name).is_file():
+                raise RoboFlow4DError(f"{folder} is not a RoboFlow4D model folder: {name} is missing")
+        meta = json.loads((folder / CONFIG_NAME).read_text())
+        try:
+            config = ModelConfig.from_dict(meta["model"])
+        except (KeyError, TypeError) as err:
+            raise RoboFlow4DError(f"{folder / CONFIG_NAME} is not a RoboFlow4D config: {err}") from err
+        tokenizer = None
+        if config.text_weights:
+            from transformers import AutoTokenizer
+
+            tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer")
+        model = cls(config, hf_configs=meta.get("transformers"), tokenizer=tokenizer)
+        state = load_file(str(folder / WEIGHTS_NAME))
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        mismatched = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+        if missing or unexpected or mismatched:
+            parts = [f"{label}: {', '.join(keys[:5])}{' ...' if len(keys) > 5 else ''}"
+                     for label, keys in (("missing", missing), ("unexpected", unexpected),
+                                         ("wrong shape", mismatched)) if keys]
+            raise RoboFlow4DError(f"{folder}: {WEIGHTS_NAME} does not match {CONFIG_NAME} ({'; '.join(parts)}); "
+                                  "save config and weights together with save_pretrained")
+        model.load_state_dict(state)
+        return model.to(device).eval()
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
+    """Parameter counts by module, as `roboflow4d info` prints them."""
+    obs = model.observation
+    rows = [
+        ("DINOv2 (local patch tokens)", count_parameters(obs.dinov2)),
+        ("SigLIP (global image + text)", count_parameters(obs.siglip)),
+        ("projections + context tokens", count_parameters(obs) - count_parameters(obs.dinov2)
+         - count_parameters(obs.siglip)),
+        ("point encoder", count_parameters(model.points)),
+        ("3D perceiver + align head", count_parameters(model.perceiver)),
+        ("FlowDiT: adaLN modulators", sum(count_parameters(b.modulation) for b in model.dit.blocks)
+         + count_parameters(model.dit.out_modulation)),
+        ("FlowDiT: the rest", count_parameters(model.dit) - sum(count_parameters(b.modulation)
+                                                               for b in model.dit.blocks)
+         - count_parameters(model.dit.out_modulation)),
+        ("null condition", model.null_cond.numel() + model.null_memory.numel()),
+    ]
+    return rows

@@ -1,0 +1,132 @@
+"""The world model on tiny sizes: shapes, diffusion identities, losses, guidance and files."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.model import diffusion
+from roboflow4d.model.config import DiffusionConfig, EncoderSize, ModelConfig
+from roboflow4d.model.roboflow4d import RoboFlow4D
+
+TINY = ModelConfig(dim=32, depth=2, heads=2, num_points=6, num_keyframes=5, history=2, image_size=32,
+                   num_local=4, num_3d_queries=2, resampler_blocks=1, teacher_dim=8, text_max_length=16,
+                   vision=EncoderSize(hidden=32, layers=1, heads=2, patch=8),
+                   siglip=EncoderSize(hidden=32, layers=1, heads=2, patch=8),
+                   diffusion=DiffusionConfig(sample_steps=4))
+
+
+def _batch(b=3, config=TINY, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    n, k = config.num_points, config.num_keyframes
+    return {"images": torch.rand(b, config.history, 3, 48, 48, generator=g),
+            "instruction": ["push the cube to the goal region"] * b,
+            "query_uv": torch.rand(b, n, 2, generator=g) * 48,
+            "flow": torch.randn(b, n, k, 3, generator=g) * 0.1, "visibility": torch.ones(b, n, k),
+            "teacher": torch.randn(b, config.teacher_dim, generator=g)}
+
+
+@pytest.fixture
+def model():
+    torch.manual_seed(0)
+    return RoboFlow4D(TINY)
+
+
+def test_shapes_through_every_module(model):
+    batch = _batch()
+    cond = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    assert cond.cond.shape == (3, 4 * 32) and cond.memory.shape == (3, 4, 32)
+    assert cond.point_embed.shape == (3, 6, 32) and cond.aligned.shape == (3, 8)
+    v = model.velocity(torch.randn(3, 6, 5, 3), torch.tensor([0, 5, 99]), cond)
+    assert v.shape == (3, 6, 5, 3)
+    plans = model.eval().plan(batch["images"][:2], batch["instruction"][:2], num_samples=3)
+    assert plans.shape == (2, 3, 6, 5, 3) and torch.isfinite(plans).all()
+
+
+def test_no_query_points_means_a_zero_point_token(model):
+    batch = _batch()
+    cond = model.encode(batch["images"], batch["instruction"], None)
+    assert torch.count_nonzero(cond.cond[:, 64:96]) == 0 and torch.count_nonzero(cond.point_embed) == 0
+
+
+def test_v_prediction_matches_the_closed_forms_and_diffusers():
+    scheduler = diffusion.training_scheduler(DiffusionConfig())
+    x0, noise = torch.randn(4, 6, 5, 3), torch.randn(4, 6, 5, 3)
+    t = torch.tensor([0, 10, 50, 99])
+    a = scheduler.alphas_cumprod[t].view(-1, 1, 1, 1)
+    x_t = scheduler.add_noise(x0, noise, t)
+    torch.testing.assert_close(x_t, a.sqrt() * x0 + (1 - a).sqrt() * noise)
+    v = scheduler.get_velocity(x0, noise, t)
+    torch.testing.assert_close(v, a.sqrt() * noise - (1 - a).sqrt() * x0)
+    torch.testing.assert_close(diffusion.predicted_x0(x_t, v, scheduler.alphas_cumprod, t), x0, atol=1e-5, rtol=0)
+
+
+def test_guidance_with_zero_weight_is_the_conditional_pass(model):
+    batch = _batch(b=1)
+    model.eval()
+    a = model.plan(batch["images"], batch["instruction"], cfg_scale=0.0, generator=torch.Generator().manual_seed(1))
+    b = model.plan(batch["images"], batch["instruction"], cfg_scale=1e-12, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=0)  # w≈0 through the batched (cond, uncond) path
+    assert diffusion.guided(torch.ones(2), torch.zeros(2), 0.0).tolist() == [1.0, 1.0]
+    assert diffusion.guided(torch.ones(2), torch.zeros(2), 2.0).tolist() == [3.0, 3.0]
+
+
+def test_visibility_weighting_ignores_fully_occluded_points():
+    pred, target = torch.zeros(1, 2, 3, 3), torch.zeros(1, 2, 3, 3)
+    target[:, 1] = 100.0  # wildly wrong, but occluded
+    weight = torch.tensor([[[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]])
+    assert diffusion.weighted_v_loss(pred, target, weight).item() == 0.0
+    target[:, 0] = 1.0
+    assert diffusion.weighted_v_loss(pred, target, weight).item() == pytest.approx(1.0)
+
+
+def test_smoothness_loss_is_zero_on_straight_constant_velocity_tracks():
+    t = torch.arange(7.0)
+    straight = (torch.tensor([0.1, -0.2, 0.05]) * t[:, None] + torch.tensor([1.0, 2.0, 3.0]))[None, None]
+    assert diffusion.smoothness_loss(straight, 1e-3).item() == pytest.approx(0.0, abs=1e-6)
+    bent = straight.clone()
+    bent[..., 3, :] += 0.5
+    assert diffusion.smoothness_loss(bent, 1e-3).item() > 0.1
+
+
+def test_save_load_round_trip_is_bit_exact(model, tmp_path):
+    model.set_statistics(torch.tensor([0.1, 0.2, 0.3]), torch.tensor([1.0, 2.0, 3.0]))
+    model.save_pretrained(tmp_path)
+    loaded = RoboFlow4D.from_pretrained(tmp_path)
+    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    batch = _batch(b=1)
+    plans = [m.eval().plan(batch["images"], batch["instruction"], generator=torch.Generator().manual_seed(3))
+             for m in (model, loaded)]
+    assert torch.equal(*plans)
+
+
+def test_a_folder_whose_config_and_tensors_disagree_is_refused(model, tmp_path):
+    model.save_pretrained(tmp_path)
+    meta = json.loads((tmp_path / "config.json").read_text())
+    meta["model"]["depth"] = 3
+    (tmp_path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(RoboFlow4DError, match=r"does not match config.json \(missing: dit.blocks.2"):
+        RoboFlow4D.from_pretrained(tmp_path)
+    with pytest.raises(RoboFlow4DError, match="is not a RoboFlow4D model folder: config.json is missing"):
+        RoboFlow4D.from_pretrained(tmp_path / "nothing")
+
+
+def test_training_drives_the_loss_down_on_a_handful_of_samples():
+    torch.manual_seed(0)
+    config = dataclasses.replace(TINY, point_drop_prob=0.0, diffusion=DiffusionConfig(p_uncond=0.0))
+    model = RoboFlow4D(config)
+    batch = _batch(b=4, config=config)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+
+    def loss_at(seed):  # the same noise and timesteps every time
+        return model.loss(batch, generator=torch.Generator().manual_seed(seed))["diff"]
+
+    before = loss_at(0).item()
+    for _ in range(200):
+        opt.zero_grad()
+        loss_at(0).backward()
+        opt.step()
+    assert loss_at(0).item() < 0.05 * before
