@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from roboflow4d.config import CollectConfig
+
+# Every tensor in the suite is tiny: extra threads only add synchronisation (10x slower on a busy machine).
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -58,6 +59,53 @@ def _cmd_envs(args: argparse.Namespace) -> None:
         print(f"{env_id:22s} {instruction}")
 
 
+def _cmd_train_flow(args: argparse.Namespace) -> None:
+    from roboflow4d.model.config import preset
+    from roboflow4d.model.train import TrainConfig, train_flow
+
+    model_config = preset(args.preset)
+    if args.vision_weights or args.text_weights:
+        model_config = model_config.replace(vision_weights=args.vision_weights, text_weights=args.text_weights)
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    print(f"model in {train_flow(args.flows, args.out, model_config, config)}")
+
+
+def _cmd_eval_flow(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.flow_metrics import evaluate_flow
+    from roboflow4d.fileio import write_json
+
+    result = evaluate_flow(args.model, args.flows, split=args.split, steps=args.steps, seed=args.seed,
+                           max_samples=args.max_samples)
+    print(json.dumps(result, indent=2))
+    out = args.out or Path(args.model) / f"eval_{args.split}.json"
+    write_json(out, {**result, "model": str(args.model), "flows": str(args.flows)})
+    print(f"saved {out}")
+
+
+def _cmd_plan(args: argparse.Namespace) -> None:
+    from roboflow4d.model.planning import plan_from_files
+
+    result = plan_from_files(args.model, args.image, args.instruction, history=args.history, points=args.points,
+                             steps=args.steps, num_samples=args.num_samples, seed=args.seed, out=args.out)
+    print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
+
+
+def _cmd_info(args: argparse.Namespace) -> None:
+    import torch
+
+    from roboflow4d.model.config import preset
+    from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
+
+    with torch.device("meta"):  # counts parameters without allocating them
+        model = RoboFlow4D(preset(args.preset))
+    rows = parameter_table(model)
+    total = sum(n for _, n in rows)
+    print(f"preset {args.preset}")
+    for name, n in rows:
+        print(f"  {name:32s} {n / 1e6:9.2f} M")
+    print(f"  {'total':32s} {total / 1e6:9.2f} M")
+
+
 def _cmd_demo(args: argparse.Namespace) -> None:
     from roboflow4d.demo import run_demo
 
@@ -109,6 +157,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--index", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("flows.png"))
     p.set_defaults(func=_cmd_show_flows)
+
+    p = sub.add_parser("train-flow", help="train the RoboFlow4D world model on a flow file")
+    p.add_argument("--flows", required=True, type=Path)
+    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny (default) or paper")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--vision-weights", default=None, help="DINOv2 hub id or local folder")
+    p.add_argument("--text-weights", default=None, help="SigLIP hub id or local folder (text + global image)")
+    p.set_defaults(func=_cmd_train_flow)
+
+    p = sub.add_parser("eval-flow", help="flow errors of a model and of the static / mean-motion baselines")
+    p.add_argument("--model", required=True, type=Path)
+    p.add_argument("--flows", required=True, type=Path)
+    p.add_argument("--split", default="val", choices=["train", "val", "all"])
+    p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the model's)")
+    p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None)
+    p.set_defaults(func=_cmd_eval_flow)
+
+    p = sub.add_parser("plan", help="one flow plan for one observation")
+    p.add_argument("--model", required=True, type=Path)
+    p.add_argument("--image", required=True, type=Path)
+    p.add_argument("--history", nargs="*", type=Path, default=[], help="earlier frames, oldest first")
+    p.add_argument("--instruction", required=True)
+    p.add_argument("--points", type=Path, default=None, help="JSON [[u, v], ...] or .npy of query points")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--num-samples", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("plan.json"))
+    p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("info", help="parameter count of a model preset, by module")
+    p.add_argument("--preset", default="cpu-tiny")
+    p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser("envs", help="list the supported ManiSkill3 tasks and their instructions")
     p.set_defaults(func=_cmd_envs)

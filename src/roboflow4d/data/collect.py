@@ -104,6 +104,11 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
 
     backend = maniskill.resolve_sim_backend(config.sim_backend)
     report.sim_backend = backend
+    import torch
+
+    threads = torch.get_num_threads()
+    if backend == "cpu":
+        torch.set_num_threads(1)  # the CPU simulator's tensors are tiny: threads only contend
     planning_env = maniskill.make_env(config.env_id, render=False, sim_backend="cpu",
                                       control_mode=config.control_mode, robot=config.robot)
     render_env = maniskill.make_env(config.env_id, render=True, resolution=config.resolution,
@@ -140,4 +145,5 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
         bar.close()
         planning_env.close()
         render_env.close()
+        torch.set_num_threads(threads)
     return report

@@ -72,6 +72,7 @@ class FlowDataset(Dataset):
                                       "episodes or another --val-fraction")
             self.num_points, self.num_keyframes = f["flow"].shape[1:3]
             self.history = f["history_t"].shape[1]
+            self.teacher_dim = f["episodes/0/teacher"].shape[1]
             self.episode_names = [n.decode() if isinstance(n, bytes) else n for n in f["episode_names"][()]]
             self.stats = {k: torch.from_numpy(f[f"stats/{k}"][()]) for k in f["stats"]}
         self._file: h5py.File | None = None  # opened lazily, once per worker process

@@ -1,0 +1,1 @@
+"""Metrics and reports: flow errors, rollouts, latencies."""

@@ -1,0 +1,66 @@
+"""``roboflow4d eval-flow``: flow errors of a model beside two baselines, on the same samples.
+
+- ``horizon_l2``: mean 3D distance between predicted and true point positions at the last keyframe (the
+  atomic goal), metres: the paper's metric;
+- ``ade``: the same distance averaged over all keyframes.
+
+Baselines: ``static`` (every point stays where it is at the start frame) and ``mean_motion`` (the start
+positions plus the training set's mean displacement per keyframe). Both use the true start positions, which
+the model has to infer from the image: they are strong baselines for where the gripper is.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.model.roboflow4d import RoboFlow4D
+from roboflow4d.model.train import _collate
+
+
+def flow_errors(pred: torch.Tensor, true: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-sample errors of (B, N, K, 3) flows: horizon_l2 and ade, each (B,)."""
+    dist = torch.linalg.norm(pred - true, dim=-1)  # (B, N, K)
+    return {"horizon_l2": dist[..., -1].mean(-1), "ade": dist.mean((-1, -2))}
+
+
+def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = "val", steps: int | None = None,
+                  cfg_scale: float | None = None, batch_size: int = 32, seed: int = 0,
+                  max_samples: int | None = None, progress: bool = True) -> dict:
+    model = RoboFlow4D.from_pretrained(model_dir)
+    dataset = FlowDataset(flow_file, split)
+    mean_disp = FlowDataset(flow_file, "train").stats["displacement_mean"]  # (K, 3)
+    loader = DataLoader(dataset, batch_size=batch_size, collate_fn=_collate, shuffle=False)
+    g = torch.Generator().manual_seed(seed)
+    sums: dict[str, float] = {}
+    count, seconds = 0, 0.0
+    for batch in tqdm(loader, desc="eval-flow", disable=not progress):
+        if max_samples is not None and count >= max_samples:
+            break
+        true = batch["flow"]
+        start = time.perf_counter()
+        pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], steps=steps,
+                          cfg_scale=cfg_scale, generator=g)[:, 0]
+        seconds += time.perf_counter() - start
+        static = true[:, :, :1].expand_as(true)
+        baselines = {"model": pred, "static": static, "mean_motion": static + mean_disp}
+        for name, flow in baselines.items():
+            for metric, values in flow_errors(flow, true).items():
+                key = f"{name}/{metric}"
+                sums[key] = sums.get(key, 0.0) + values.sum().item()
+        count += len(true)
+    result = {k: v / count for k, v in sums.items()}
+    summary = {
+        "horizon_l2": result["model/horizon_l2"], "ade": result["model/ade"],
+        "static": {"horizon_l2": result["static/horizon_l2"], "ade": result["static/ade"]},
+        "mean_motion": {"horizon_l2": result["mean_motion/horizon_l2"], "ade": result["mean_motion/ade"]},
+        "samples": count, "split": split, "steps": steps or model.config.diffusion.sample_steps,
+        "cfg_scale": model.config.diffusion.cfg_scale if cfg_scale is None else cfg_scale,
+        "seconds_per_sample": seconds / max(count, 1), "seed": seed,
+    }
+    return summary

@@ -1,0 +1,63 @@
+"""``roboflow4d plan``: one flow plan for one observation read from image files."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import write_json
+from roboflow4d.model.roboflow4d import RoboFlow4D
+
+
+def load_image(path: str | Path) -> torch.Tensor:
+    """An RGB image file -> (3, H, W) float32 in [0, 1]."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            array = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
+    except (OSError, ValueError) as err:
+        raise RoboFlow4DError(f"cannot read image {path}: {err}") from err
+    return torch.from_numpy(array).permute(2, 0, 1)
+
+
+def load_points(path: str | Path, num_points: int) -> torch.Tensor:
+    """Query points (N, 2) in pixels from a JSON list of [u, v] pairs or a .npy array."""
+    path = Path(path)
+    try:
+        points = np.load(path) if path.suffix == ".npy" else np.asarray(json.loads(path.read_text()), np.float32)
+    except (OSError, ValueError) as err:
+        raise RoboFlow4DError(f"cannot read query points {path}: {err}") from err
+    if points.ndim != 2 or points.shape[1] != 2 or not np.isfinite(points).all():
+        raise RoboFlow4DError(f"{path}: query points must be a finite (N, 2) list of pixel [u, v], got {points.shape}")
+    if len(points) != num_points:
+        raise RoboFlow4DError(f"{path}: the model plans for {num_points} points, the file has {len(points)}")
+    return torch.from_numpy(points.astype(np.float32))
+
+
+def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, *, history: list | None = None,
+                    points: str | Path | None = None, steps: int | None = None, num_samples: int = 1,
+                    seed: int = 0, out: str | Path | None = None) -> dict:
+    model = RoboFlow4D.from_pretrained(model_dir)
+    frames = [load_image(p) for p in [*(history or []), image]]
+    if len({f.shape for f in frames}) != 1:
+        raise RoboFlow4DError("the history images and the current image must have the same size")
+    n = model.config.history
+    frames = ([frames[0]] * max(n - len(frames), 0) + frames)[-n:]  # repeat the oldest, as in training
+    images = torch.stack(frames)[None]
+    uv = load_points(points, model.config.num_points)[None] if points else None
+    start = time.perf_counter()
+    flow = model.plan(images, [instruction], uv, steps=steps, num_samples=num_samples,
+                      generator=torch.Generator().manual_seed(seed))[0]
+    latency = time.perf_counter() - start
+    result = {"flow": flow.tolist(), "shape": list(flow.shape), "units": "metres, world frame",
+              "latency_s": latency, "instruction": instruction, "with_points": uv is not None,
+              "steps": steps or model.config.diffusion.sample_steps}
+    if out:
+        write_json(out, result)
+    return result
