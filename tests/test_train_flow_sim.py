@@ -5,10 +5,10 @@ import json
 import pytest
 import torch
 from safetensors.torch import load_file
+from test_model import TINY
 
 from roboflow4d.cli import main
 from roboflow4d.model.train import TrainConfig, train_flow
-from test_model import TINY
 
 pytestmark = pytest.mark.sim
 
