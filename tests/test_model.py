@@ -130,3 +130,14 @@ def test_training_drives_the_loss_down_on_a_handful_of_samples():
         loss_at(0).backward()
         opt.step()
     assert loss_at(0).item() < 0.05 * before
+
+
+def test_paper_preset_encoders_have_the_published_sizes(capsys):
+    from roboflow4d.cli import main
+
+    assert main(["info", "--preset", "paper"]) == 0
+    rows = {line[:34].strip(): float(line[34:].split()[0]) for line in capsys.readouterr().out.splitlines()[1:]}
+    assert rows["DINOv2 (local patch tokens)"] == pytest.approx(86.6, rel=0.02)  # dinov2-base
+    assert rows["SigLIP (global image + text)"] == pytest.approx(203.2, rel=0.01)  # siglip-base-patch16-224
+    assert rows["FlowDiT: adaLN modulators"] == pytest.approx(236.0, rel=0.03)  # the release's 10 modulators
+    assert rows["total"] == pytest.approx(sum(v for k, v in rows.items() if k != "total"), abs=0.05)
