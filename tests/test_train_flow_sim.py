@@ -31,8 +31,13 @@ def test_killed_and_resumed_training_ends_where_an_uninterrupted_run_does(push_f
     assert "val_total" in json.loads((tmp_path / "b/metrics.jsonl").read_text().splitlines()[-1])
 
 
-def test_eval_flow_reports_the_model_beside_both_baselines(push_flows, tmp_path, capsys):
-    model = train_flow(push_flows, tmp_path / "run", TINY, _config(), progress=False)
+@pytest.fixture(scope="module")
+def tiny_model(push_flows, tmp_path_factory):
+    return train_flow(push_flows, tmp_path_factory.mktemp("run"), TINY, _config(), progress=False)
+
+
+def test_eval_flow_reports_the_model_beside_both_baselines(tiny_model, push_flows, tmp_path):
+    model = tiny_model
     out = tmp_path / "eval.json"
     assert main(["eval-flow", "--model", str(model), "--flows", str(push_flows), "--max-samples", "8",
                  "--out", str(out)]) == 0
@@ -41,3 +46,26 @@ def test_eval_flow_reports_the_model_beside_both_baselines(push_flows, tmp_path,
         assert result[key] > 0 and result["static"][key] > 0 and result["mean_motion"][key] > 0
     assert result["static"]["ade"] < result["static"]["horizon_l2"]  # static error grows towards the goal
     assert result["samples"] >= 8
+
+
+def test_plan_from_image_files(tiny_model, push_flows, tmp_path, capsys):
+    import h5py
+    import numpy as np
+    from PIL import Image
+
+    with h5py.File(push_flows) as f:
+        frames, uv = f["episodes/0/rgb"][:2], f["query_uv"][1]
+    for i, frame in enumerate(frames):
+        Image.fromarray(frame).save(tmp_path / f"f{i}.png")
+    n = len(uv)  # the model takes N and K from the flow file it was trained on
+    (tmp_path / "points.json").write_text(json.dumps(uv.tolist()))
+    out = tmp_path / "plan.json"
+    args = ["plan", "--model", str(tiny_model), "--image", str(tmp_path / "f1.png"), "--history",
+            str(tmp_path / "f0.png"), "--instruction", "push the cube to the goal region", "--out", str(out)]
+    assert main([*args, "--points", str(tmp_path / "points.json")]) == 0
+    plan = json.loads(out.read_text())
+    assert plan["shape"] == [1, n, 10, 3] and plan["with_points"] and plan["latency_s"] > 0
+    assert np.isfinite(np.array(plan["flow"])).all()
+    (tmp_path / "bad.json").write_text(json.dumps([[1, 2]]))
+    assert main([*args, "--points", str(tmp_path / "bad.json")]) == 2
+    assert f"the model plans for {n} points, the file has 1" in capsys.readouterr().err
