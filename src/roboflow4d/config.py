@@ -54,7 +54,7 @@ class CollectConfig:
     resolution: int = 128  # base camera width = height, pixels
     sim_backend: str = "auto"  # "auto" (GPU when present), "cpu" or "gpu"
     control_mode: str = "pd_joint_pos"  # what the motion planner commands
-    robot: str = "panda"  # the Panda without wrist camera everywhere: one third-person view is rendered
+    robot: str = "auto"  # "auto": the Panda without wrist camera wherever the task allows it
     mesh_points_per_link: int = 256  # link-frame surface samples stored per gripper link
 
     def __post_init__(self) -> None:

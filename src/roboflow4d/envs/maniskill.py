@@ -34,9 +34,14 @@ INSTRUCTIONS = {
     "PlaceSphere-v1": "place the sphere into the bin",
     "PullCubeTool-v1": "use the tool to pull the cube closer",
     "StackPyramid-v1": "stack the cubes into a pyramid",
-    "DrawTriangle-v1": "draw a triangle on the canvas",
-    "DrawSVG-v1": "draw the shape on the canvas",
 }
+# The Panda without wrist camera where the task allows it (one third-person view is all that is rendered);
+# these two tasks support only the wrist-camera variant. (The drawing tasks use a stick, not a gripper.)
+_WRISTCAM_ONLY = ("PegInsertionSide-v1", "PlugCharger-v1")
+
+
+def default_robot(env_id: str) -> str:
+    return "panda_wristcam" if env_id in _WRISTCAM_ONLY else "panda"
 
 
 def supported_env_ids() -> list[str]:
@@ -65,13 +70,14 @@ def _solution(env_id: str):
 
 
 def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: str = "cpu",
-             control_mode: str = "pd_joint_pos", robot: str = "panda"):
+             control_mode: str = "pd_joint_pos", robot: str = "auto"):
     """A single ManiSkill env; with ``render`` the base camera gives RGB, depth and segmentation.
 
-    ``robot="panda"`` also for tasks whose default is ``panda_wristcam`` (StackCube-v1): the same arm and
-    gripper, without the wrist camera that would double the rendering time and is not used here.
+    ``robot="auto"`` is the Panda without wrist camera also for tasks whose default is ``panda_wristcam``
+    (StackCube-v1): the same arm and gripper, without a camera that would double the rendering time.
     """
     check_env_id(env_id)
+    robot = default_robot(env_id) if robot == "auto" else robot
     configure_vulkan()
     import gymnasium as gym
     import mani_skill.envs  # noqa: F401  (registers the tasks)
