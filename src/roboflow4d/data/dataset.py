@@ -47,6 +47,15 @@ def open_flow_file(path: str | Path) -> h5py.File:
     return f
 
 
+def collate_samples(items: list[dict]) -> dict:
+    """Stack FlowDataset items into a batch; strings (the instructions) stay a list."""
+    out = {}
+    for key in items[0]:
+        values = [item[key] for item in items]
+        out[key] = values if isinstance(values[0], str) else torch.stack(values)
+    return out
+
+
 class FlowDataset(Dataset):
     """Flow samples of one split.
 

@@ -18,9 +18,8 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.model.roboflow4d import RoboFlow4D
-from roboflow4d.model.train import _collate
 
 
 def flow_errors(pred: torch.Tensor, true: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -35,7 +34,7 @@ def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = 
     model = RoboFlow4D.from_pretrained(model_dir)
     dataset = FlowDataset(flow_file, split)
     mean_disp = FlowDataset(flow_file, "train").stats["displacement_mean"]  # (K, 3)
-    loader = DataLoader(dataset, batch_size=batch_size, collate_fn=_collate, shuffle=False)
+    loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
     g = torch.Generator().manual_seed(seed)
     sums: dict[str, float] = {}
     count, seconds = 0, 0.0

@@ -22,7 +22,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.model.checkpoint import load_training_state, save_training_state
@@ -51,14 +51,6 @@ class TrainConfig:
             raise RoboFlow4DError("--steps and --batch-size must be >= 1")
 
 
-def _collate(items: list[dict]) -> dict:
-    out = {}
-    for key in items[0]:
-        values = [item[key] for item in items]
-        out[key] = values if isinstance(values[0], str) else torch.stack(values)
-    return out
-
-
 def _batches(dataset, config: TrainConfig, start_step: int):
     """Batches for steps start_step, start_step+1, ...; epoch e is a permutation seeded by (seed, e)."""
     per_epoch = max(len(dataset) // config.batch_size, 1)
@@ -67,7 +59,7 @@ def _batches(dataset, config: TrainConfig, start_step: int):
         epoch, offset = divmod(step, per_epoch)
         order = np.random.default_rng([config.seed, epoch]).permutation(len(dataset))
         sampler = order[offset * config.batch_size:per_epoch * config.batch_size].tolist() or order.tolist()
-        loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=_collate,
+        loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=collate_samples,
                             num_workers=config.num_workers, drop_last=len(dataset) >= config.batch_size)
         for batch in loader:
             yield batch
@@ -99,7 +91,7 @@ def validate(model: RoboFlow4D, dataset: FlowDataset, *, batches: int = 4, batch
     model.eval()
     g = torch.Generator().manual_seed(seed)
     totals: dict[str, float] = {}
-    loader = DataLoader(dataset, batch_size=batch_size, collate_fn=_collate, shuffle=False)
+    loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
     with torch.no_grad():
         for i, batch in enumerate(loader):
             if i == batches:
