@@ -141,3 +141,16 @@ def test_paper_preset_encoders_have_the_published_sizes(capsys):
     assert rows["SigLIP (global image + text)"] == pytest.approx(203.2, rel=0.01)  # siglip-base-patch16-224
     assert rows["FlowDiT: adaLN modulators"] == pytest.approx(236.0, rel=0.03)  # the release's 10 modulators
     assert rows["total"] == pytest.approx(sum(v for k, v in rows.items() if k != "total"), abs=0.05)
+
+
+def test_the_shipped_pushcube_checkpoint_loads_and_plans():
+    from pathlib import Path
+
+    folder = Path(__file__).parents[1] / "checkpoints" / "pushcube-cpu-tiny"
+    model = RoboFlow4D.from_pretrained(folder)
+    assert (model.config.num_points, model.config.num_keyframes, model.config.history) == (32, 10, 2)
+    images = torch.rand(1, 2, 3, 128, 128, generator=torch.Generator().manual_seed(0))
+    plan = model.plan(images, ["push the cube to the goal region"], generator=torch.Generator().manual_seed(0))
+    assert plan.shape == (1, 1, 32, 10, 3) and torch.isfinite(plan).all()
+    # plans live in the robot's workspace (metres, base frame), not in normalised units
+    assert plan.abs().max() < 1.0 and plan[..., 2].min() > -0.05

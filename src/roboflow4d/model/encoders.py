@@ -56,7 +56,7 @@ def _siglip(config: ModelConfig, hf_config: dict | None = None):
                   intermediate_size=s.hidden * s.mlp_ratio)
     return SiglipModel(SiglipConfig(
         text_config=dict(vocab_size=config.text_vocab_size, max_position_embeddings=config.text_max_length,
-                         **common),
+                         pad_token_id=0, bos_token_id=None, eos_token_id=1, **common),
         vision_config=dict(image_size=config.image_size, patch_size=s.patch, **common),
     ))
 
