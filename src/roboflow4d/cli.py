@@ -66,6 +66,8 @@ def _cmd_train_flow(args: argparse.Namespace) -> None:
     model_config = preset(args.preset)
     if args.vision_weights or args.text_weights:
         model_config = model_config.replace(vision_weights=args.vision_weights, text_weights=args.text_weights)
+    if args.image_size:
+        model_config = model_config.replace(image_size=args.image_size)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     print(f"model in {train_flow(args.flows, args.out, model_config, config)}")
 
@@ -166,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=None, help="encoder input size (default: the preset's)")
     p.add_argument("--vision-weights", default=None, help="DINOv2 hub id or local folder")
     p.add_argument("--text-weights", default=None, help="SigLIP hub id or local folder (text + global image)")
     p.set_defaults(func=_cmd_train_flow)
