@@ -14,6 +14,11 @@ def transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return points @ np.swapaxes(pose[..., :3, :3], -1, -2) + pose[..., None, :3, 3]
 
 
+def transform_each(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Apply one pose per point: (..., P, 4, 4) poses to (P, 3) points -> (..., P, 3)."""
+    return np.einsum("...pij,pj->...pi", poses[..., :3, :3], points) + poses[..., :3, 3]
+
+
 def invert_pose(pose: np.ndarray) -> np.ndarray:
     """Inverse of (..., 4, 4) rigid transforms."""
     inv = np.zeros_like(pose)

@@ -23,7 +23,7 @@ import numpy as np
 from roboflow4d.config import FilterConfig, TrackConfig
 from roboflow4d.data.episodes import Episode
 from roboflow4d.data.filters import filter_tracks
-from roboflow4d.data.geometry import backproject, invert_pose, pixel_index, project
+from roboflow4d.data.geometry import backproject, invert_pose, pixel_index, project, transform_each
 from roboflow4d.errors import RoboFlow4DError
 
 
@@ -42,8 +42,7 @@ class GripperTracks:
 
 def track_points(episode: Episode, link_index: np.ndarray, local: np.ndarray) -> np.ndarray:
     """World positions (T+1, P, 3) of link-frame points attached to the given links."""
-    poses = episode.frames["link_poses"][:, link_index]  # (T+1, P, 4, 4)
-    return np.einsum("tpij,pj->tpi", poses[..., :3, :3], local) + poses[..., :3, 3]
+    return transform_each(local, episode.frames["link_poses"][:, link_index])
 
 
 def visibility(episode: Episode, points: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
@@ -78,8 +77,7 @@ def _mask_candidates(episode: Episode, count: int, rng: np.random.Generator,
                         episode.frames["extrinsic"][0])
     link_of_id = {int(sid): i for i, sid in enumerate(episode.link_seg_ids)}
     link_index = np.array([link_of_id[int(sid)] for sid in seg[rows, cols]])
-    link_from_world = invert_pose(episode.frames["link_poses"][0, link_index])
-    local = np.einsum("pij,pj->pi", link_from_world[:, :3, :3], world) + link_from_world[:, :3, 3]
+    local = transform_each(world, invert_pose(episode.frames["link_poses"][0, link_index]))
     return link_index, local
 
 

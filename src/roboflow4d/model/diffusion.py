@@ -63,11 +63,11 @@ def guided(v_cond: torch.Tensor, v_uncond: torch.Tensor, w: float) -> torch.Tens
 
 @torch.no_grad()
 def sample(denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], shape: tuple[int, ...],
-           config: DiffusionConfig, *, steps: int | None = None, generator: torch.Generator | None = None,
+           scheduler, steps: int, *, generator: torch.Generator | None = None,
            device: torch.device | str = "cpu") -> torch.Tensor:
-    """Run the sampler from Gaussian noise; ``denoise(x_t, t)`` returns the (guided) v for a batch."""
-    scheduler = sampling_scheduler(config)
-    scheduler.set_timesteps(steps or config.sample_steps, device=device)
+    """Run ``scheduler`` (from :func:`sampling_scheduler`, built once and reused: ``set_timesteps`` resets
+    it) from Gaussian noise; ``denoise(x_t, t)`` returns the (guided) v for a batch."""
+    scheduler.set_timesteps(steps, device=device)
     x = torch.randn(shape, generator=generator, device=device)
     for t in scheduler.timesteps:
         v = denoise(x, t.expand(shape[0]))

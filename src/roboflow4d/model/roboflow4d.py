@@ -68,7 +68,9 @@ class RoboFlow4D(nn.Module):
         self.register_buffer("position_std", torch.ones(3))
         self.register_buffer("teacher_mean", torch.zeros(config.teacher_dim))
         self.register_buffer("teacher_std", torch.ones(config.teacher_dim))
-        self._alphas_cumprod = diffusion.training_scheduler(config.diffusion).alphas_cumprod
+        self._noise_scheduler = diffusion.training_scheduler(config.diffusion)
+        self._alphas_cumprod = self._noise_scheduler.alphas_cumprod
+        self._sampler = diffusion.sampling_scheduler(config.diffusion)  # built once, not per plan
 
     # ---- normalisation -------------------------------------------------------------------------------
     def set_statistics(self, position_mean, position_std, teacher_mean=None, teacher_std=None) -> None:
@@ -125,9 +127,8 @@ class RoboFlow4D(nn.Module):
         x0 = self.normalise(flow)
         noise = torch.randn(x0.shape, generator=generator, device=device)
         t = torch.randint(0, cfg.train_timesteps, (b,), generator=generator, device=device)
-        a = self._alphas_cumprod.to(device)[t].view(b, 1, 1, 1)
-        x_t = a.sqrt() * x0 + (1 - a).sqrt() * noise
-        v_target = a.sqrt() * noise - (1 - a).sqrt() * x0
+        x_t = self._noise_scheduler.add_noise(x0, noise, t)
+        v_target = self._noise_scheduler.get_velocity(x0, noise, t)
         v_pred = self.velocity(x_t, t, condition)
         losses = {"diff": diffusion.weighted_v_loss(v_pred, v_target, batch["visibility"])}
         x0_pred = diffusion.predicted_x0(x_t, v_pred, self._alphas_cumprod, t)
@@ -160,7 +161,8 @@ class RoboFlow4D(nn.Module):
             v = self.velocity(torch.cat([x_t, x_t]), torch.cat([t, t]), condition)  # one batched pass
             return diffusion.guided(*v.chunk(2), w)
 
-        x0 = diffusion.sample(denoise, shape, cfg, steps=steps, generator=generator, device=images.device)
+        x0 = diffusion.sample(denoise, shape, self._sampler, steps or cfg.sample_steps, generator=generator,
+                              device=images.device)
         return self.denormalise(x0).view(b, num_samples, *shape[1:])
 
     # ---- files ---------------------------------------------------------------------------------------
