@@ -136,11 +136,43 @@ def test_paper_preset_encoders_have_the_published_sizes(capsys):
     from roboflow4d.cli import main
 
     assert main(["info", "--preset", "paper"]) == 0
-    rows = {line[:34].strip(): float(line[34:].split()[0]) for line in capsys.readouterr().out.splitlines()[1:]}
+    out = capsys.readouterr().out
+    rows = {line[:34].strip(): float(line[34:].split()[0]) for line in out.splitlines() if line.endswith(" M")}
     assert rows["DINOv2 (local patch tokens)"] == pytest.approx(86.6, rel=0.02)  # dinov2-base
     assert rows["SigLIP (global image + text)"] == pytest.approx(203.2, rel=0.01)  # siglip-base-patch16-224
     assert rows["FlowDiT: adaLN modulators"] == pytest.approx(236.0, rel=0.03)  # the release's 10 modulators
     assert rows["total"] == pytest.approx(sum(v for k, v in rows.items() if k != "total"), abs=0.05)
+    assert rows["total"] == pytest.approx(759.6, rel=0.05)  # the paper's 0.76B
+    assert f"{(rows['total'] / 759.609095 - 1) * 100:+.1f}%" in out
+
+
+def test_fourier_features_keep_the_coordinates_and_add_two_per_band():
+    from roboflow4d.model.layers import fourier_features
+
+    x = torch.tensor([[0.5, -0.25]])
+    f = fourier_features(x, 3)
+    assert f.shape == (1, 2 * (1 + 2 * 3))
+    torch.testing.assert_close(f[0, :2], x[0])
+    scaled = torch.pi * torch.tensor([1.0, 2.0, 4.0])[None] * x[0, :, None]  # (coordinate, band)
+    torch.testing.assert_close(f[0, 2:8], torch.sin(scaled).flatten())
+    torch.testing.assert_close(f[0, 8:], torch.cos(scaled).flatten())
+    assert fourier_features(x, 0) is x
+
+
+def test_point_features_are_the_patch_feature_under_each_point():
+    from roboflow4d.model.encoders import PointEncoder
+
+    torch.manual_seed(0)
+    enc = PointEncoder(TINY)
+    fmap = torch.randn(1, TINY.dim, 4, 4)  # a 4x4 patch grid over a 32x32 image: patches of 8 px
+    uv = torch.tensor([[[4.0, 4.0], [8.0 * 2 + 4, 8.0 * 3 + 4]]])  # the centres of patches (0, 0) and (3, 2)
+    has = torch.ones(1, dtype=torch.bool)
+    _, with_map = enc(uv, (32, 32), has, fmap)
+    _, without = enc(uv, (32, 32), has, torch.zeros_like(fmap))
+    expected = enc.feature_proj(torch.stack([fmap[0, :, 0, 0], fmap[0, :, 3, 2]])) - enc.feature_proj.bias
+    torch.testing.assert_close(with_map[0] - without[0], expected)
+    _, none = enc(uv, (32, 32), torch.zeros(1, dtype=torch.bool), fmap)
+    assert torch.count_nonzero(none) == 0
 
 
 def test_the_shipped_pushcube_checkpoint_loads_and_plans():

@@ -59,6 +59,12 @@ def _cmd_envs(args: argparse.Namespace) -> None:
         print(f"{env_id:22s} {instruction}")
 
 
+ABLATIONS = {  # --ablate NAME -> the ModelConfig switch it turns off
+    "context-tokens": "use_context_tokens", "query-points": "use_query_points", "alignment": "use_alignment",
+    "point-features": "point_image_features",
+}
+
+
 def _cmd_train_flow(args: argparse.Namespace) -> None:
     from roboflow4d.model.config import preset
     from roboflow4d.model.train import TrainConfig, train_flow
@@ -68,8 +74,39 @@ def _cmd_train_flow(args: argparse.Namespace) -> None:
         model_config = model_config.replace(vision_weights=args.vision_weights, text_weights=args.text_weights)
     if args.image_size:
         model_config = model_config.replace(image_size=args.image_size)
+    if args.ablate:
+        model_config = model_config.replace(**{ABLATIONS[name]: False for name in args.ablate})
+    _set_threads(args)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     print(f"model in {train_flow(args.flows, args.out, model_config, config)}")
+
+
+def _cmd_train_policy(args: argparse.Namespace) -> None:
+    from roboflow4d.policy.config import policy_preset
+    from roboflow4d.policy.train import train_policy
+    from roboflow4d.training import TrainConfig
+
+    _set_threads(args)
+    config = policy_preset(args.preset).replace(denoiser=args.policy)
+    if args.vision_weights:
+        config = config.replace(vision="resnet18", vision_weights=args.vision_weights)
+    if args.flow_noise is not None:
+        config = config.replace(flow_noise_std=args.flow_noise)
+    train = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    folder = train_policy(args.demos, args.out, config, train, flow=args.flow, flows=args.flows,
+                          max_plan_age=args.max_plan_age)
+    print(f"policy in {folder}")
+
+
+def _cmd_eval_policy(args: argparse.Namespace) -> None:
+    from roboflow4d.fileio import write_json
+    from roboflow4d.policy.train import evaluate_policy
+
+    result = evaluate_policy(args.run, max_samples=args.max_samples, seed=args.seed)
+    print(json.dumps(result, indent=2))
+    out = args.out or Path(args.run) / "eval_val.json"
+    write_json(out, result)
+    print(f"saved {out}")
 
 
 def _cmd_eval_flow(args: argparse.Namespace) -> None:
@@ -92,6 +129,9 @@ def _cmd_plan(args: argparse.Namespace) -> None:
     print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
 
 
+PAPER_PARAMETERS = 759_609_095  # the authors' release, counted with random weights
+
+
 def _cmd_info(args: argparse.Namespace) -> None:
     import torch
 
@@ -106,12 +146,33 @@ def _cmd_info(args: argparse.Namespace) -> None:
     for name, n in rows:
         print(f"  {name:32s} {n / 1e6:9.2f} M")
     print(f"  {'total':32s} {total / 1e6:9.2f} M")
+    if args.preset == "paper":
+        print(f"  the paper: 0.76B ({PAPER_PARAMETERS / 1e6:.1f} M in the authors' release); this preset "
+              f"{(total / PAPER_PARAMETERS - 1) * 100:+.1f}%")
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
     from roboflow4d.demo import run_demo
 
     run_demo(Path(args.out), num_demos=args.num_demos)
+
+
+def _training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
+    """The options every training command shares."""
+    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny (default) or paper")
+    p.add_argument("--out", required=True, type=Path, help="run folder (re-run the command to resume)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=batch_size)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+
+
+def _set_threads(args: argparse.Namespace) -> None:
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -162,16 +223,31 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train-flow", help="train the RoboFlow4D world model on a flow file")
     p.add_argument("--flows", required=True, type=Path)
-    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny (default) or paper")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
+    _training_arguments(p, batch_size=32)
     p.add_argument("--image-size", type=int, default=None, help="encoder input size (default: the preset's)")
     p.add_argument("--vision-weights", default=None, help="DINOv2 hub id or local folder")
     p.add_argument("--text-weights", default=None, help="SigLIP hub id or local folder (text + global image)")
+    p.add_argument("--ablate", action="append", choices=sorted(ABLATIONS), default=[],
+                   help="train without this module (repeatable): the paper's ablation")
     p.set_defaults(func=_cmd_train_flow)
+
+    p = sub.add_parser("train-policy", help="train a diffusion policy (dp or dit), with or without flow plans")
+    p.add_argument("--demos", required=True, type=Path, help="demo folder from `roboflow4d collect`")
+    p.add_argument("--policy", default="dp", choices=["dp", "dit"])
+    p.add_argument("--flow", default="none", help="none, oracle, or model:DIR (a trained RoboFlow4D)")
+    p.add_argument("--flows", type=Path, default=None, help="the flow file of these demos (for oracle / model)")
+    _training_arguments(p, batch_size=64)
+    p.add_argument("--max-plan-age", type=int, default=8, help="training plans are up to this many steps old")
+    p.add_argument("--flow-noise", type=float, default=None, help="metres of noise on training plans")
+    p.add_argument("--vision-weights", default=None, help="a transformers ResNet-18 hub id or local folder")
+    p.set_defaults(func=_cmd_train_policy)
+
+    p = sub.add_parser("eval-policy", help="held-out action error of a train-policy run")
+    p.add_argument("--run", required=True, type=Path, help="the --out folder of train-policy")
+    p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None)
+    p.set_defaults(func=_cmd_eval_policy)
 
     p = sub.add_parser("eval-flow", help="flow errors of a model and of the static / mean-motion baselines")
     p.add_argument("--model", required=True, type=Path)

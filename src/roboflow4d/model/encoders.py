@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from roboflow4d.model.config import ModelConfig
-from roboflow4d.model.layers import Attention, AttentionPool, mlp
+from roboflow4d.model.layers import Attention, AttentionPool, fourier_features, mlp
 
 _DINO_MEAN, _DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 _SIGLIP_MEAN, _SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
@@ -117,7 +117,9 @@ class ObservationEncoder(nn.Module):
     def encode_text(self, texts: list[str], device) -> torch.Tensor:
         return self.text_proj(_features(self.siglip.get_text_features(**self._tokenize(texts, device))))
 
-    def forward(self, images: torch.Tensor, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, images: torch.Tensor, texts: list[str]
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> G (B, C), context (B, M, C), text (B, C), and the start frame's patch grid (B, C, h, w)."""
         b, n = images.shape[:2]
         flat = images.flatten(0, 1)
         size = self.config.image_size
@@ -127,7 +129,9 @@ class ObservationEncoder(nn.Module):
                                                                                 _SIGLIP_STD)))
         glob = self.global_proj(glob).view(b, n, self.config.dim)
         context = self.context(local.flatten(1, 2)) if self.config.use_context_tokens else glob
-        return glob.mean(1), context, self.encode_text(texts, images.device)
+        side = size // self.dinov2.config.patch_size
+        start_grid = local[:, -1].transpose(1, 2).reshape(b, self.config.dim, side, side)
+        return glob.mean(1), context, self.encode_text(texts, images.device), start_grid
 
 
 class PointEncoder(nn.Module):
@@ -135,23 +139,40 @@ class PointEncoder(nn.Module):
 
     Q = MHA(learnable query, MLP(points)) as in the paper; it is zero where a sample has no points. The
     per-point embeddings are added to the FlowDiT's tokens of the same point, so that each predicted track
-    knows which query point it belongs to.
+    knows which query point it belongs to. Two options sharpen them (both off in the ``paper`` preset):
+    Fourier features of the coordinates (``point_fourier_bands``), and the start frame's DINOv2 patch
+    features sampled bilinearly at each point (``point_image_features``): what the image shows there.
     """
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         c = config.dim
-        self.point_mlp = mlp(2, c, c)
+        self.bands = config.point_fourier_bands
+        self.point_mlp = mlp(2 * (1 + 2 * self.bands), c, c)
+        self.feature_proj = nn.Linear(c, c) if config.point_image_features else None
         self.pool = AttentionPool(c, config.heads)
 
-    def forward(self, uv: torch.Tensor, image_size: int, has_points: torch.Tensor):
-        tokens = self.point_mlp(uv / image_size * 2.0 - 1.0)
+    def forward(self, uv: torch.Tensor, image_hw: tuple[int, int], has_points: torch.Tensor,
+                feature_map: torch.Tensor | None = None):
+        """``uv`` in pixels of images of size ``image_hw``; ``feature_map`` (B, C, h, w) of the start frame."""
+        h, w = image_hw
+        grid = torch.stack([uv[..., 0] / w, uv[..., 1] / h], dim=-1) * 2.0 - 1.0  # pixel edges at +-1
+        tokens = self.point_mlp(fourier_features(grid, self.bands))
+        if self.feature_proj is not None:
+            if feature_map is None:
+                raise ValueError("point_image_features needs the start frame's feature map")
+            sampled = F.grid_sample(feature_map, grid[:, :, None], mode="bilinear", align_corners=False)
+            tokens = tokens + self.feature_proj(sampled[..., 0].transpose(1, 2))
         mask = has_points.to(tokens.dtype)
         return self.pool(tokens)[:, 0] * mask[:, None], tokens * mask[:, None, None]
 
 
 class Perceiver3D(nn.Module):
-    """Learnable 3D queries + a Perceiver Resampler over the context tokens -> T_3D (B, C), and g(c_3D)."""
+    """Learnable 3D queries + a Perceiver Resampler over the context tokens -> T_3D (B, C), and g(c_3D).
+
+    The MLP to T_3D reads the whole Resampler output (n_3D x C, flattened), so no query's information is
+    averaged away; the projector g maps the mean-pooled 3D feature c_3D to the teacher's feature space.
+    """
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -163,7 +184,8 @@ class Perceiver3D(nn.Module):
                 norm_q=nn.LayerNorm(c), norm_kv=nn.LayerNorm(c), attn=Attention(c, config.heads),
                 norm_ff=nn.LayerNorm(c), ff=mlp(c, 4 * c, c),
             )))
-        self.out = mlp(c, c, c)
+        width = config.num_3d_queries * c
+        self.out = mlp(width, width, c)
         self.align = mlp(c, c, config.teacher_dim)  # the projector g to the teacher's feature space
 
     def forward(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,5 +194,4 @@ class Perceiver3D(nn.Module):
             # Flamingo's resampler: the queries attend over [context; queries]
             q = q + blk["attn"](blk["norm_q"](q), torch.cat([blk["norm_kv"](context), blk["norm_q"](q)], 1))
             q = q + blk["ff"](blk["norm_ff"](q))
-        pooled = q.mean(1)
-        return self.out(pooled), self.align(pooled)
+        return self.out(q.flatten(1)), self.align(q.mean(1))

@@ -8,15 +8,14 @@ encoders at every step). Classifier-free guidance batches the conditional and un
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from roboflow4d.checkpoint import load_weights_strict, read_model_meta, save_model_folder
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import atomic_path
 from roboflow4d.model import diffusion
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.encoders import ObservationEncoder, Perceiver3D, PointEncoder
@@ -91,14 +90,14 @@ class RoboFlow4D(nn.Module):
                has_points: torch.Tensor | None = None) -> Condition:
         """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2)."""
         b = images.shape[0]
-        glob, context, text = self.observation(images, instructions)
+        glob, context, text, start_grid = self.observation(images, instructions)
         n = self.config.num_points
         if query_uv is None or not self.config.use_query_points:
             query_uv = torch.zeros(b, n, 2, device=images.device)
             has_points = torch.zeros(b, dtype=torch.bool, device=images.device)
         elif has_points is None:
             has_points = torch.ones(b, dtype=torch.bool, device=images.device)
-        pooled_points, point_embed = self.points(query_uv, images.shape[-1], has_points)
+        pooled_points, point_embed = self.points(query_uv, images.shape[-2:], has_points, start_grid)
         t3d, aligned = self.perceiver(context)
         return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), context, point_embed, aligned)
 
@@ -167,32 +166,20 @@ class RoboFlow4D(nn.Module):
 
     # ---- files ---------------------------------------------------------------------------------------
     def save_pretrained(self, folder: str | Path) -> None:
-        from safetensors.torch import save_file
-
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
         meta = {"model": dataclasses.asdict(self.config),
                 "transformers": {"dinov2": self.observation.dinov2.config.to_dict(),
                                  "siglip": self.observation.siglip.config.to_dict()}}
         if self.config.text_weights:
             self.observation.encode_text(["x"], "cpu")  # make sure the tokenizer is loaded
             self.observation.tokenizer.save_pretrained(folder / "tokenizer")
-        state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
-        with atomic_path(folder / WEIGHTS_NAME) as tmp:
-            save_file(state, str(tmp), metadata={"format": "pt"})
-        with atomic_path(folder / CONFIG_NAME) as tmp:
-            tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
+        save_model_folder(folder, self, meta, weights_name=WEIGHTS_NAME, config_name=CONFIG_NAME)
 
     @classmethod
     def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu") -> RoboFlow4D:
         """Rebuild a saved model exactly; a folder whose config and tensors disagree is refused."""
-        from safetensors.torch import load_file
-
         folder = Path(folder)
-        for name in (CONFIG_NAME, WEIGHTS_NAME):
-            if not (folder / name).is_file():
-                raise RoboFlow4DError(f"{folder} is not a RoboFlow4D model folder: {name} is missing")
-        meta = json.loads((folder / CONFIG_NAME).read_text())
+        meta = read_model_meta(folder, weights_name=WEIGHTS_NAME, config_name=CONFIG_NAME, what="RoboFlow4D model")
         try:
             config = ModelConfig.from_dict(meta["model"])
         except (KeyError, TypeError) as err:
@@ -203,18 +190,7 @@ class RoboFlow4D(nn.Module):
 
             tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer")
         model = cls(config, hf_configs=meta.get("transformers"), tokenizer=tokenizer)
-        state = load_file(str(folder / WEIGHTS_NAME))
-        expected = model.state_dict()
-        missing = sorted(set(expected) - set(state))
-        unexpected = sorted(set(state) - set(expected))
-        mismatched = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
-        if missing or unexpected or mismatched:
-            parts = [f"{label}: {', '.join(keys[:5])}{' ...' if len(keys) > 5 else ''}"
-                     for label, keys in (("missing", missing), ("unexpected", unexpected),
-                                         ("wrong shape", mismatched)) if keys]
-            raise RoboFlow4DError(f"{folder}: {WEIGHTS_NAME} does not match {CONFIG_NAME} ({'; '.join(parts)}); "
-                                  "save config and weights together with save_pretrained")
-        model.load_state_dict(state)
+        load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME)
         return model.to(device).eval()
 
 

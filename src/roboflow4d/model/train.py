@@ -1,78 +1,22 @@
-"""``roboflow4d train-flow``: train the world model on a flow file.
-
-AdamW with linear warm-up and cosine decay, EMA of the weights, gradient clipping, mixed precision where the
-device supports it, and ``accelerate`` so the same command runs on one CPU or many GPUs (``accelerate
-launch``). The run folder holds ``train_config.json``, ``metrics.jsonl``, ``checkpoint/`` (the resumable
-state, written atomically every ``save_every`` steps) and ``model/`` (the EMA weights as a model folder).
-Killed and re-run with the same arguments, training resumes from the checkpoint and ends where an
-uninterrupted run would: data order and noise come from seeded generators that are part of the state.
-"""
+"""``roboflow4d train-flow``: train the world model on a flow file (the loop lives in :mod:`roboflow4d.training`)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
-from tqdm import tqdm
 
-from roboflow4d.data.dataset import FlowDataset, collate_samples
+from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
-from roboflow4d.model.checkpoint import load_training_state, save_training_state
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
+from roboflow4d.training import TrainConfig, fit
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 3000
-    batch_size: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    warmup: int = 100
-    ema_decay: float = 0.999
-    grad_clip: float = 1.0
-    eval_every: int = 500
-    save_every: int = 250
-    log_every: int = 25
-    seed: int = 0
-    mixed_precision: str = "auto"  # "auto": bf16 on CUDA, none on CPU; or "no", "bf16", "fp16"
-    num_workers: int = 0
-
-    def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1:
-            raise RoboFlow4DError("--steps and --batch-size must be >= 1")
-
-
-def _batches(dataset, config: TrainConfig, start_step: int):
-    """Batches for steps start_step, start_step+1, ...; epoch e is a permutation seeded by (seed, e)."""
-    per_epoch = max(len(dataset) // config.batch_size, 1)
-    step = start_step
-    while True:
-        epoch, offset = divmod(step, per_epoch)
-        order = np.random.default_rng([config.seed, epoch]).permutation(len(dataset))
-        sampler = order[offset * config.batch_size:per_epoch * config.batch_size].tolist() or order.tolist()
-        loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=collate_samples,
-                            num_workers=config.num_workers, drop_last=len(dataset) >= config.batch_size)
-        for batch in loader:
-            yield batch
-            step += 1
-
-
-def _lr_lambda(config: TrainConfig):
-    def factor(step: int) -> float:
-        if step < config.warmup:
-            return (step + 1) / config.warmup
-        progress = (step - config.warmup) / max(config.steps - config.warmup, 1)
-        return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
-    return factor
+__all__ = ["TrainConfig", "teacher_statistics", "train_flow"]
 
 
 def teacher_statistics(dataset: FlowDataset) -> tuple[torch.Tensor, torch.Tensor]:
@@ -85,28 +29,9 @@ def teacher_statistics(dataset: FlowDataset) -> tuple[torch.Tensor, torch.Tensor
     return torch.from_numpy(feats.mean(0)), torch.from_numpy(feats.std(0))
 
 
-def validate(model: RoboFlow4D, dataset: FlowDataset, *, batches: int = 4, batch_size: int = 32,
-             seed: int = 0) -> dict[str, float]:
-    """Validation loss on fixed noise: comparable between evaluations."""
-    model.eval()
-    g = torch.Generator().manual_seed(seed)
-    totals: dict[str, float] = {}
-    loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
-    with torch.no_grad():
-        for i, batch in enumerate(loader):
-            if i == batches:
-                break
-            for k, v in model.loss(batch, generator=g).items():
-                totals[k] = totals.get(k, 0.0) + v.item()
-    model.train()
-    return {f"val_{k}": v / min(batches, len(loader)) for k, v in totals.items()}
-
-
 def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig, config: TrainConfig,
                *, progress: bool = True, stop_after: int | None = None) -> Path:
     """Train (or resume) into ``out``; returns the model folder. ``stop_after`` ends early (for tests)."""
-    from accelerate import Accelerator
-
     out = Path(out)
     train_set, val_set = FlowDataset(flow_file, "train"), FlowDataset(flow_file, "val")
     # The data decides N, K, n and the teacher's width; the preset decides everything else.
@@ -118,66 +43,9 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     if saved.exists() and json.loads(saved.read_text())["model"] != run["model"]:
         raise RoboFlow4DError(f"{out} holds a run with another model config: use another --out")
     write_json(saved, run)
-
-    precision = config.mixed_precision
-    if precision == "auto":
-        precision = "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "no"
-    accelerator = Accelerator(mixed_precision=precision)
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)
     stats = train_set.stats
     model.set_statistics(stats["position_mean"], stats["position_std"], *teacher_statistics(train_set))
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config))
-    ema = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
-    generator = torch.Generator().manual_seed(config.seed + 1)
-    step = 0
-    checkpoint = out / "checkpoint"
-    if (checkpoint / "state.json").exists():
-        step = load_training_state(checkpoint, model=model, ema=ema, optimizer=optimizer,
-                                   lr_scheduler=lr_scheduler, generator=generator)["step"]
-    model, optimizer = accelerator.prepare(model, optimizer)
-    raw = accelerator.unwrap_model(model)
-    log = out / "metrics.jsonl"
-    if log.exists():  # drop what was logged after the checkpoint we resume from
-        kept = [line for line in log.read_text().splitlines() if json.loads(line)["step"] <= step]
-        log.write_text("".join(line + "\n" for line in kept))
-    bar = tqdm(total=config.steps, initial=step, desc="train-flow", disable=not progress)
-    started = time.perf_counter()
-    batches = _batches(train_set, config, step)
-    while step < config.steps and (stop_after is None or step < stop_after):
-        batch = next(batches)
-        batch = {k: v.to(accelerator.device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        losses = raw.loss(batch, generator=generator)
-        optimizer.zero_grad(set_to_none=True)
-        accelerator.backward(losses["total"])
-        grad_norm = accelerator.clip_grad_norm_(params, config.grad_clip)
-        optimizer.step()
-        lr_scheduler.step()
-        step += 1
-        decay = min(config.ema_decay, (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
-        with torch.no_grad():
-            for k, v in raw.state_dict().items():
-                if v.dtype.is_floating_point:
-                    ema[k].mul_(decay).add_(v.float(), alpha=1 - decay)
-                else:
-                    ema[k].copy_(v)
-        bar.update(1)
-        if step % config.log_every == 0 or step == config.steps:
-            record = {"step": step, "lr": lr_scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
-                      "seconds": round(time.perf_counter() - started, 2),
-                      **{k: round(v.item(), 6) for k, v in losses.items()}}
-            if step % config.eval_every == 0 or step == config.steps:
-                record.update(validate(raw, val_set, seed=config.seed))
-            with log.open("a") as f:
-                f.write(json.dumps(record) + "\n")
-            bar.set_postfix(loss=f"{record['total']:.4f}")
-        if step % config.save_every == 0 or step == config.steps:
-            save_training_state(checkpoint, model=raw, ema=ema, optimizer=optimizer, lr_scheduler=lr_scheduler,
-                                step=step, generator=generator, extra={"data_seed": config.seed})
-    bar.close()
-    final = RoboFlow4D(model_config)
-    final.load_state_dict({k: v.to(final.state_dict()[k].dtype) for k, v in ema.items()})
-    final.save_pretrained(out / "model")
-    return out / "model"
+    return fit(model, train_set, val_set, out, config, desc="train-flow", progress=progress,
+               stop_after=stop_after)

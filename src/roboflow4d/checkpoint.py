@@ -1,4 +1,9 @@
-"""Resumable training state in safetensors + JSON (no pickle): optimizer, scheduler, EMA, RNG, step."""
+"""Weights and resumable training state in safetensors + JSON (no pickle).
+
+- :func:`load_weights_strict`: a model folder's tensors must match the model its config builds, key for key
+  and shape for shape, or the folder is refused with a message naming the differences;
+- :func:`save_training_state` / :func:`load_training_state`: optimizer, scheduler, EMA, RNG and step.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,48 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import atomic_path
+
+
+def save_model_folder(folder: str | Path, model: torch.nn.Module, meta: dict, *, weights_name: str,
+                      config_name: str) -> None:
+    """A model folder: its tensors (safetensors) and ``meta`` (JSON: the config that rebuilds it), atomically."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    with atomic_path(folder / weights_name) as tmp:
+        save_file(state, str(tmp), metadata={"format": "pt"})
+    with atomic_path(folder / config_name) as tmp:
+        tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
+
+
+def read_model_meta(folder: str | Path, *, weights_name: str, config_name: str, what: str) -> dict:
+    """The JSON of a model folder written by :func:`save_model_folder`; a clear error when it is not one."""
+    folder = Path(folder)
+    for name in (config_name, weights_name):
+        if not (folder / name).is_file():
+            raise RoboFlow4DError(f"{folder} is not a {what} folder: {name} is missing")
+    try:
+        return json.loads((folder / config_name).read_text())
+    except json.JSONDecodeError as err:
+        raise RoboFlow4DError(f"{folder / config_name} is not valid JSON ({err}); save the {what} again") from err
+
+
+def load_weights_strict(model: torch.nn.Module, weights: Path, config_name: str = "config.json") -> None:
+    """Load ``weights`` into ``model``; refuse, naming the keys, when they do not match the model exactly."""
+    state = load_file(str(weights))
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    mismatched = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+    if missing or unexpected or mismatched:
+        parts = [f"{label}: {', '.join(keys[:5])}{' ...' if len(keys) > 5 else ''}"
+                 for label, keys in (("missing", missing), ("unexpected", unexpected),
+                                     ("wrong shape", mismatched)) if keys]
+        raise RoboFlow4DError(f"{weights.parent}: {weights.name} does not match {config_name} "
+                              f"({'; '.join(parts)}); save config and weights together with save_pretrained")
+    model.load_state_dict(state)
 
 
 def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict]:

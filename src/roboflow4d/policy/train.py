@@ -1,0 +1,125 @@
+"""``roboflow4d train-policy`` and ``eval-policy``: train a policy on demonstrations; held-out action error.
+
+Flow sources (``--flow``): ``none`` (the base policy), ``oracle`` (ground-truth flows of the flow file) or
+``model:DIR`` (plans of the frozen RoboFlow4D in DIR, computed once into ``OUT/plans.h5``). The training
+loop is the world model's (:func:`roboflow4d.training.fit`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from roboflow4d.data.dataset import collate_samples
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import write_json
+from roboflow4d.policy.config import PolicyConfig
+from roboflow4d.policy.data import PolicyDataset
+from roboflow4d.policy.plans import cached_plans
+from roboflow4d.policy.policy import FlowPolicy
+from roboflow4d.training import TrainConfig, fit
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowSource:
+    kind: str  # "none", "oracle" or "model"
+    model_dir: Path | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> FlowSource:
+        if text in ("none", "oracle"):
+            return cls(text)
+        if text.startswith("model:") and len(text) > len("model:"):
+            return cls("model", Path(text[len("model:"):]))
+        raise RoboFlow4DError(f"--flow must be none, oracle or model:DIR, got {text!r}")
+
+    def __str__(self) -> str:
+        return f"model:{self.model_dir}" if self.kind == "model" else self.kind
+
+
+def _plans(source: FlowSource, flows: Path | None, out: Path, progress: bool):
+    if source.kind == "model":
+        return cached_plans(source.model_dir, flows, out / "plans.h5", progress=progress)
+    return None
+
+
+def policy_datasets(demos: Path, config: PolicyConfig, source: FlowSource, flows: Path | None, out: Path, *,
+                    max_plan_age: int, seed: int, splits=("train", "val"), progress: bool = True):
+    """The datasets of ``splits`` (a tuple), with the plans of ``source``."""
+    if source.kind != "none" and flows is None:
+        raise RoboFlow4DError(f"--flow {source} needs --flows FILE.h5 (the flow file of these demos)")
+    plans = _plans(source, flows, out, progress)
+    kwargs = dict(flows=flows if source.kind != "none" else None, plans=plans, max_plan_age=max_plan_age,
+                  seed=seed, progress=progress)
+    return tuple(PolicyDataset(demos, split, config, **kwargs) for split in splits)
+
+
+def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train: TrainConfig, *,
+                 flow: str = "none", flows: str | Path | None = None, max_plan_age: int = 8,
+                 progress: bool = True, stop_after: int | None = None) -> Path:
+    source = FlowSource.parse(flow)
+    out, demos = Path(out), Path(demos)
+    flows = Path(flows) if flows else None
+    config = config.replace(use_flow=source.kind != "none")
+    train_set, val_set = policy_datasets(demos, config, source, flows, out, max_plan_age=max_plan_age,
+                                         seed=train.seed, progress=progress)
+    if config.use_flow:
+        n, k = train_set.plans.shape[1:3]
+        config = config.replace(num_points=int(n), num_keyframes=int(k))
+    run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
+           "demos": str(demos), "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
+    saved = out / "train_config.json"
+    if saved.exists() and json.loads(saved.read_text())["policy"] != run["policy"]:
+        raise RoboFlow4DError(f"{out} holds a run with another policy config: use another --out")
+    write_json(saved, run)
+    torch.manual_seed(train.seed)
+    policy = FlowPolicy(config)
+    policy.set_statistics(train_set.action_range(), train_set.state_range(),
+                          *((train_set.flow_mean, train_set.flow_std) if config.use_flow else ()))
+    return fit(policy, train_set, val_set, out, train, desc="train-policy", progress=progress,
+               stop_after=stop_after)
+
+
+def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_samples: int | None = None,
+                    seed: int = 0, batch_size: int = 64) -> dict:
+    """Held-out action error of a trained policy run folder (the one ``train-policy --out`` wrote).
+
+    ``mse``: mean squared error of the executed part of each predicted chunk against the demonstration, in the
+    normalised action space ([-1, 1] per dimension), so that joints and gripper weigh alike; ``mse_full``
+    the same over the whole predicted horizon. The validation samples and their plans are those of training.
+    """
+    from tqdm import tqdm
+
+    run_dir = Path(policy_dir)
+    run = json.loads((run_dir / "train_config.json").read_text())
+    policy = FlowPolicy.from_pretrained(run_dir / "model")
+    source = FlowSource.parse(run["flow"])
+    flows = Path(run["flows"]) if run["flows"] else None
+    (val_set,) = policy_datasets(Path(run["demos"]), policy.config, source, flows, run_dir, splits=("val",),
+                                 max_plan_age=run["max_plan_age"], seed=run["train"]["seed"], progress=progress)
+    loader = DataLoader(val_set, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
+    g = torch.Generator().manual_seed(seed)
+    h = policy.config.action_horizon
+    sums, count = {"mse": 0.0, "mse_full": 0.0}, 0
+    for batch in tqdm(loader, desc="eval-policy", disable=not progress):
+        if max_samples is not None:
+            if count >= max_samples:
+                break
+            batch = {k: v[: max_samples - count] for k, v in batch.items()}
+        plan = batch.get("plan")
+        has_plan = batch.get("has_plan")
+        if plan is not None:  # steps without a plan use the no-plan token, as the loop's fallback does
+            plan = torch.where(has_plan[:, None, None, None], plan, torch.zeros_like(plan))
+        with torch.inference_mode():
+            cond = policy.condition(batch["images"], batch["state"], batch["instruction"], plan, has_plan)
+        pred = policy.predict_from_condition(cond, generator=g)
+        err = (policy.actions.normalise(pred) - policy.actions.normalise(batch["actions"])) ** 2
+        sums["mse"] += err[:, :h].mean((1, 2)).sum().item()
+        sums["mse_full"] += err.mean((1, 2)).sum().item()
+        count += len(pred)
+    return {**{k: v / count for k, v in sums.items()}, "samples": count, "flow": str(source),
+            "policy": policy.config.denoiser, "seed": seed}

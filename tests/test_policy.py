@@ -1,0 +1,137 @@
+"""The action policies on tiny sizes: shapes, the flow encoder, plan handling, normalisation and files."""
+
+import pytest
+import torch
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.policy.config import ActionDiffusionConfig, PolicyConfig
+from roboflow4d.policy.encoders import FlowEncoder
+from roboflow4d.policy.policy import FlowPolicy, RangeNormaliser
+
+TINY = PolicyConfig(obs_horizon=2, pred_horizon=8, action_horizon=4, action_dim=3, state_dim=5, image_size=32,
+                    vision_dim=16, num_points=6, num_keyframes=4, flow_dim=16, unet_dims=(16, 32),
+                    unet_groups=4, dit_dim=32, dit_depth=2, dit_heads=2,
+                    diffusion=ActionDiffusionConfig(train_timesteps=50, sample_steps=5))
+
+
+def _obs(b=2, config=TINY, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"images": torch.rand(b, config.obs_horizon, 3, 40, 40, generator=g),
+            "state": torch.randn(b, config.obs_horizon, config.state_dim, generator=g)}
+
+
+def _plan(b=2, config=TINY, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, config.num_points, config.num_keyframes, 3, generator=g) * 0.1
+
+
+def _policy(denoiser, use_flow, seed=0):
+    torch.manual_seed(seed)
+    return FlowPolicy(TINY.replace(denoiser=denoiser, use_flow=use_flow)).eval()
+
+
+@pytest.mark.parametrize("denoiser", ["dp", "dit"])
+@pytest.mark.parametrize("use_flow", [False, True])
+def test_both_denoisers_give_chunks_of_the_configured_shape(denoiser, use_flow):
+    policy = _policy(denoiser, use_flow)
+    plan = _plan() if use_flow else None
+    chunk = policy.predict(**{"images": _obs()["images"], "state": _obs()["state"]}, plan=plan,
+                           generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (2, 8, 3) and torch.isfinite(chunk).all()
+    executed = policy.act(_obs(), plan, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(executed, chunk[:, :4])
+
+
+def test_the_flow_encoder_does_not_depend_on_the_order_of_the_points():
+    torch.manual_seed(0)
+    encoder = FlowEncoder(TINY)
+    plan, has = _plan(), torch.ones(2, dtype=torch.bool)
+    shuffled = plan[:, torch.randperm(TINY.num_points)]
+    torch.testing.assert_close(encoder(plan, has), encoder(shuffled, has), atol=1e-6, rtol=1e-5)
+    keyframes_reversed = plan.flip(2)  # keyframe order is information: it must change the feature
+    assert not torch.allclose(encoder(plan, has), encoder(keyframes_reversed, has), atol=1e-4)
+    no_plan = encoder(plan, torch.zeros(2, dtype=torch.bool))
+    torch.testing.assert_close(no_plan, encoder.no_plan.expand(2, -1))
+
+
+def test_a_base_policy_refuses_a_plan_and_a_flow_policy_needs_one_unless_told_to_fall_back():
+    base, flow = _policy("dp", False), _policy("dp", True)
+    with pytest.raises(RoboFlow4DError, match="trained without flow plans"):
+        base.act(_obs(), _plan())
+    with pytest.raises(RoboFlow4DError, match="allow_no_plan=True"):
+        flow.act(_obs())
+    fallback = flow.act(_obs(), allow_no_plan=True, generator=torch.Generator().manual_seed(0))
+    planned = flow.act(_obs(), _plan(), generator=torch.Generator().manual_seed(0))
+    assert fallback.shape == planned.shape == (2, 4, 3)
+
+
+def test_range_normalisation_round_trips_and_maps_the_range_onto_minus_one_one():
+    norm = RangeNormaliser(3)
+    low, high = torch.tensor([-2.0, 0.0, 5.0]), torch.tensor([2.0, 1.0, 5.0])  # the last one is constant
+    norm.fit(low, high)
+    x = torch.tensor([[-2.0, 0.0, 5.0], [2.0, 1.0, 5.0], [0.5, 0.25, 5.0]])
+    y = norm.normalise(x)
+    torch.testing.assert_close(y[0, :2], torch.tensor([-1.0, -1.0]))
+    torch.testing.assert_close(y[1, :2], torch.tensor([1.0, 1.0]))
+    assert y[:, 2].abs().max() == 0
+    torch.testing.assert_close(norm.denormalise(y), x)
+
+
+@pytest.mark.parametrize("denoiser", ["dp", "dit"])
+def test_save_and_load_give_the_same_actions_bit_for_bit(denoiser, tmp_path):
+    policy = _policy(denoiser, True)
+    policy.set_statistics((torch.full((3,), -2.0), torch.full((3,), 3.0)),
+                          (torch.full((5,), -1.0), torch.full((5,), 1.0)), torch.ones(3), torch.full((3,), 2.0))
+    policy.save_pretrained(tmp_path)
+    loaded = FlowPolicy.from_pretrained(tmp_path)
+    assert loaded.config == policy.config
+    a = policy.act(_obs(), _plan(), generator=torch.Generator().manual_seed(3))
+    b = loaded.act(_obs(), _plan(), generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)
+
+
+def test_a_folder_with_weights_of_another_config_is_refused(tmp_path):
+    _policy("dp", False).save_pretrained(tmp_path)
+    _policy("dit", False).save_pretrained(tmp_path / "other")
+    (tmp_path / "policy.safetensors").write_bytes((tmp_path / "other/policy.safetensors").read_bytes())
+    with pytest.raises(RoboFlow4DError, match="does not match policy_config.json"):
+        FlowPolicy.from_pretrained(tmp_path)
+
+
+@pytest.mark.parametrize("denoiser", ["dp", "dit"])
+def test_training_overfits_a_few_chunks(denoiser):
+    torch.manual_seed(0)
+    policy = FlowPolicy(TINY.replace(denoiser=denoiser, use_flow=True, plan_drop_prob=0.0))
+    g = torch.Generator().manual_seed(0)
+    batch = {**_obs(4), "actions": torch.rand(4, 8, 3, generator=g) * 2 - 1, "plan": _plan(4),
+             "has_plan": torch.ones(4, dtype=torch.bool)}
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    fixed = torch.Generator().manual_seed(1)
+
+    def loss_at(seed):
+        return policy.loss(batch, generator=fixed.manual_seed(seed))["total"]
+
+    before = loss_at(0).item()
+    for step in range(300):
+        opt.zero_grad()
+        loss_at(step % 8).backward()
+        opt.step()
+    assert loss_at(0).item() < 0.1 * before
+
+
+def test_resnet18_views_load_local_pretrained_weights_with_groupnorm(tmp_path):
+    from transformers import ResNetConfig, ResNetModel
+
+    torch.manual_seed(0)
+    tiny = ResNetModel(ResNetConfig(embedding_size=8, hidden_sizes=[8, 16], depths=[1, 1], layer_type="basic"))
+    tiny.save_pretrained(tmp_path / "resnet")
+    policy = FlowPolicy(TINY.replace(vision="resnet18", vision_weights=str(tmp_path / "resnet")))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in policy.modules())
+    conv = policy.image.backbone.embedder.embedder.convolution.weight
+    torch.testing.assert_close(conv, tiny.embedder.embedder.convolution.weight)  # the saved weights, not random
+    a = policy.eval().predict(**_obs(), generator=torch.Generator().manual_seed(0))
+    assert a.shape == (2, 8, 3)
+    policy.save_pretrained(tmp_path / "policy")
+    (tmp_path / "resnet/model.safetensors").unlink()  # a saved policy needs nothing but its own folder
+    b = FlowPolicy.from_pretrained(tmp_path / "policy").predict(**_obs(), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, b)

@@ -1,0 +1,85 @@
+"""Policies on real ManiSkill3 demonstrations: the samples, the plan sources, train-policy and eval-policy."""
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from test_policy import TINY as TINY_POLICY
+
+from roboflow4d.cli import main
+from roboflow4d.data.collect import episode_files
+from roboflow4d.data.episodes import read_episode
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.policy.data import PolicyDataset
+from roboflow4d.policy.train import evaluate_policy, train_policy
+from roboflow4d.training import TrainConfig
+
+pytestmark = pytest.mark.sim
+
+CONFIG = TINY_POLICY.replace(action_dim=8, state_dim=16, num_points=32, num_keyframes=10)
+
+
+def test_samples_hold_the_observed_history_the_padded_chunk_and_a_recent_plan(push_demos, push_flows):
+    data = PolicyDataset(push_demos, "all", CONFIG.replace(use_flow=True), flows=push_flows, max_plan_age=4)
+    episodes = [read_episode(p) for p in episode_files(push_demos)]
+    assert len(data) == sum(e.num_steps for e in episodes)
+    first = data[0]
+    assert first["images"].shape == (2, 3, 32, 32) and first["state"].shape == (2, 16)
+    torch.testing.assert_close(first["images"][0], first["images"][1])  # frame 0 repeated before the start
+    last = data[episodes[0].num_steps - 1]
+    true_last = torch.from_numpy(episodes[0].actions[-1])
+    assert torch.equal(last["actions"], true_last.expand(8, -1))  # the last action repeated past the end
+    with h5py.File(push_flows) as f:
+        start, end = f["start_t"][()], f["keyframe_t"][:, -1]
+        for j, (e, t) in enumerate(data.samples):
+            i = data.plan_index[j]
+            if i >= 0:
+                assert f["episode"][i] == e and t - 4 <= start[i] <= t <= end[i]
+                assert torch.equal(data[j]["plan"], torch.from_numpy(f["flow"][i]))
+    assert (data.plan_index >= 0).mean() > 0.8
+
+
+def test_the_split_follows_the_flow_file(push_demos, push_flows):
+    with h5py.File(push_flows) as f:
+        val_names = [f[f"episodes/{i}"].attrs["name"] for i in range(2) if f[f"episodes/{i}"].attrs["split"] == "val"]
+    val = PolicyDataset(push_demos, "val", CONFIG.replace(use_flow=True), flows=push_flows)
+    assert len(val_names) == 1
+    stem = val_names[0].split("/")[-1]
+    assert val.instructions and len(val) == read_episode(push_demos / f"{stem}.h5").num_steps
+
+
+def _train(**kw):
+    return TrainConfig(steps=4, batch_size=8, warmup=1, save_every=2, eval_every=2, log_every=1, **kw)
+
+
+@pytest.mark.parametrize("denoiser", ["dp", "dit"])
+def test_train_and_eval_policy_end_to_end_with_oracle_flows(push_demos, push_flows, tmp_path, denoiser):
+    folder = train_policy(push_demos, tmp_path, CONFIG.replace(denoiser=denoiser), _train(), flow="oracle",
+                          flows=push_flows, progress=False)
+    assert (folder / "policy.safetensors").is_file()
+    result = evaluate_policy(tmp_path, progress=False)
+    assert result["flow"] == "oracle" and result["samples"] > 10
+    assert np.isfinite(result["mse"]) and result["mse"] > 0
+
+
+def test_model_plans_are_cached_once_and_a_foreign_cache_is_refused(push_demos, push_flows, tmp_path):
+    from test_model import TINY as TINY_MODEL
+
+    from roboflow4d.model.train import train_flow
+
+    world = train_flow(push_flows, tmp_path / "world", TINY_MODEL, _train(), progress=False)
+    run = tmp_path / "policy"
+    train_policy(push_demos, run, CONFIG, _train(), flow=f"model:{world}", flows=push_flows, progress=False)
+    with h5py.File(run / "plans.h5") as f, h5py.File(push_flows) as g:
+        assert f["plans"].shape == g["flow"].shape
+        assert not np.allclose(f["plans"][()], g["flow"][()])  # the model's plans, not the ground truth
+    other = train_flow(push_flows, tmp_path / "world2", TINY_MODEL, _train(seed=1), progress=False)
+    with pytest.raises(RoboFlow4DError, match="plans of another model"):
+        train_policy(push_demos, run, CONFIG, _train(), flow=f"model:{other}", flows=push_flows, progress=False)
+
+
+def test_the_command_line_names_what_a_flow_policy_is_missing(push_demos, tmp_path, capsys):
+    assert main(["train-policy", "--demos", str(push_demos), "--flow", "oracle", "--out", str(tmp_path)]) == 2
+    assert "needs --flows" in capsys.readouterr().err
+    assert main(["train-policy", "--demos", str(push_demos), "--flow", "magic", "--out", str(tmp_path)]) == 2
+    assert "none, oracle or model:DIR" in capsys.readouterr().err
