@@ -1,0 +1,249 @@
+"""The closed loop with test doubles: when it plans, async safety, planner faults, determinism."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.loop.config import LoopConfig
+from roboflow4d.loop.runner import ClosedLoop, PlanSlot, plan_spread
+
+N, K = 4, 5
+
+
+class LineEnv:
+    """A point 'gripper' that moves by the action's first three numbers; success when x >= goal."""
+
+    def __init__(self, goal=1.0):
+        self.goal = goal
+
+    def reset(self, seed):
+        self.pos = np.zeros(3)
+        self.t = 0
+        return {"pos": self.pos.copy(), "t": 0}
+
+    def step(self, action):
+        self.pos = self.pos + action[:3]
+        self.t += 1
+        return {"pos": self.pos.copy(), "t": self.t}, bool(self.pos[0] >= self.goal)
+
+    def tcp_position(self, obs):
+        return obs["pos"]
+
+
+def line_plan(start, length):
+    """N points moving from ``start`` by ``length`` along x over K keyframes."""
+    k = np.linspace(0, 1, K)[None, :, None]
+    return np.broadcast_to(start + np.array([length, 0, 0]) * k, (N, K, 3)).copy()
+
+
+class RecordingPlanner:
+    history = 1
+
+    def __init__(self, length=0.5, delay=0.0):
+        self.length, self.delay = length, delay
+        self.calls = []  # the step (obs["t"]) each call was made at
+
+    def plan(self, history):
+        self.calls.append(history[-1]["t"])
+        if self.delay:
+            time.sleep(self.delay)
+        return line_plan(history[-1]["pos"], self.length)[None]
+
+
+class StepExecutor:
+    """Moves 0.1 along x per step, gripper open (+1); records the plan it was given for each chunk."""
+
+    obs_horizon = 2
+
+    def __init__(self, chunk=4, gripper=None):
+        self.chunk, self.gripper = chunk, gripper or (lambda t: 1.0)
+        self.seen = []
+
+    def act(self, history, plan):
+        self.seen.append(None if plan is None else plan.copy())
+        t = history[-1]["t"]
+        return np.array([[0.1, 0, 0, self.gripper(t + i)] for i in range(self.chunk)])
+
+
+def run(config, planner=None, executor=None, env=None, seed=0):
+    executor = executor or StepExecutor()
+    loop = ClosedLoop(executor, planner, config)
+    return loop.run(env or LineEnv(goal=10.0), seed), executor
+
+
+def test_every_r_steps_the_loop_plans_exactly_every_r_steps():
+    for r in (1, 2, 4):
+        planner = RecordingPlanner()
+        result, _ = run(LoopConfig(replan="every", replan_every=r, max_steps=12), planner)
+        assert planner.calls == list(range(0, 12, r)), r
+        assert result.planner_calls == len(planner.calls) and result.steps == 12
+
+
+def test_atomic_replans_when_the_gripper_command_changes_and_at_the_cap():
+    planner = RecordingPlanner(length=5.0)  # a far goal: never reached in this test
+    executor = StepExecutor(gripper=lambda t: 1.0 if t < 6 else -1.0)  # closes at step 6
+    result, _ = run(LoopConfig(replan="atomic", max_steps_per_plan=10, max_steps=20), planner, executor)
+    # the action of step 6 (the 7th) closes the gripper -> a plan at t=7; then the cap 10 steps later
+    assert planner.calls == [0, 7, 17]
+    assert result.replans == {"start": 1, "gripper": 1, "cap": 1}
+
+
+def test_atomic_replans_when_the_gripper_reaches_the_plans_goal():
+    planner = RecordingPlanner(length=0.5)  # the goal is 0.5 ahead: five steps of 0.1
+    result, _ = run(LoopConfig(replan="atomic", goal_tolerance=0.05, max_steps=12), planner)
+    assert planner.calls == [0, 5, 10]
+    assert result.replans == {"start": 1, "goal": 2}
+
+
+def test_a_new_plan_replaces_the_rest_of_the_chunk_at_once():
+    planner = RecordingPlanner()
+    executor = StepExecutor(chunk=8)
+    result, _ = run(LoopConfig(replan="every", replan_every=3, max_steps=9), planner, executor)
+    assert len(executor.seen) == 3  # steps 0, 3, 6: each new plan asks for a new chunk
+    assert result.plan_steps == [3, 6]
+
+
+def test_without_a_planner_the_executor_acts_alone():
+    result, executor = run(LoopConfig(max_steps=6))
+    assert result.planner_calls == 0 and all(p is None for p in executor.seen)
+
+
+def test_success_ends_the_episode_and_is_timed():
+    result, _ = run(LoopConfig(max_steps=50), RecordingPlanner(), env=LineEnv(goal=0.95))
+    assert result.success and result.steps_to_success == 10 and result.steps == 10
+    assert result.seconds_to_success is not None and result.seconds_to_success <= result.seconds
+
+
+class FaultyPlanner(RecordingPlanner):
+    def __init__(self, faults, hang=0.5):
+        super().__init__()
+        self.faults, self.hang = faults, hang
+
+    def plan(self, history):
+        n = len(self.calls)
+        good = super().plan(history)
+        fault = self.faults.get(n)
+        if fault == "raise":
+            raise RuntimeError("planner crashed")
+        if fault == "hang":
+            time.sleep(self.hang)
+        if fault == "nan":
+            good[0, 0, 0, 0] = np.nan
+        if fault == "spread":
+            good = np.concatenate([good, good + 1.0])
+        return good
+
+
+@pytest.mark.parametrize("fault,counted", [("raise", "error"), ("hang", "timeout"), ("nan", "invalid"),
+                                           ("spread", "uncertain")])
+@pytest.mark.parametrize("fallback", ["last_plan", "no_plan"])
+def test_each_planner_fault_leads_to_the_fallback_and_the_episode_goes_on(fault, counted, fallback):
+    planner = FaultyPlanner({1: fault})
+    config = LoopConfig(replan="every", replan_every=3, max_steps=9, planner_timeout=0.2, fallback=fallback,
+                        max_plan_spread=0.1)
+    result, executor = run(config, planner)
+    assert result.steps == 9  # the episode went on
+    assert result.faults[counted] == 1 and sum(result.faults.values()) == 1
+    assert result.fallbacks[fallback] == 1
+    chunk_after_fault = executor.seen[1]
+    if fallback == "last_plan":
+        np.testing.assert_array_equal(chunk_after_fault, executor.seen[0])  # the first plan, kept
+    else:
+        assert chunk_after_fault is None
+    assert executor.seen[-1] is not None  # the next good plan is used again
+
+
+def test_a_fault_on_the_first_plan_falls_back_to_no_plan():
+    result, executor = run(LoopConfig(replan="every", replan_every=4, max_steps=4), FaultyPlanner({0: "raise"}))
+    assert result.fallbacks == {"last_plan": 0, "no_plan": 1} and executor.seen[0] is None
+
+
+def test_async_mode_acts_on_the_previous_plan_while_the_next_is_computed():
+    planner = RecordingPlanner(delay=0.05)
+
+    class SlowEnv(LineEnv):
+        def step(self, action):
+            time.sleep(0.02)
+            return super().step(action)
+
+    config = LoopConfig(mode="async", replan="every", replan_every=2, max_steps=12)
+    result, executor = run(config, planner, env=SlowEnv(goal=10.0))
+    assert result.steps == 12 and result.planner_calls >= 2
+    assert sum(result.faults.values()) == 0
+    assert len(planner.calls) < 6  # sync would have planned 6 times: async skips while one is in flight
+
+
+def test_async_mode_never_lets_the_policy_read_a_half_written_plan():
+    """The planner writes its answer into one buffer it reuses, slowly; every plan the executor sees must be
+    a single version, never a mix of two."""
+
+    class ScribblingPlanner:
+        history = 1
+
+        def __init__(self):
+            self.buffer = np.zeros((1, N, K, 3))
+            self.version = 0
+
+        def plan(self, history):
+            self.version += 1
+            for i in range(N):  # half-written while this loop runs
+                self.buffer[0, i] = self.version
+                time.sleep(0.002)
+            return self.buffer  # the same array every time: it will be overwritten by the next call
+
+    class SlowEnv(LineEnv):
+        def step(self, action):
+            time.sleep(0.003)
+            return super().step(action)
+
+    executor = StepExecutor(chunk=1)
+    config = LoopConfig(mode="async", replan="every", replan_every=1, max_steps=40)
+    run(config, ScribblingPlanner(), executor, env=SlowEnv(goal=100.0))
+    seen = [p for p in executor.seen if p is not None]
+    assert len({float(p[0, 0, 0]) for p in seen}) > 2  # several versions were in use
+    for plan in seen:
+        assert np.unique(plan).size == 1, "a plan mixing two versions reached the policy"
+
+
+def test_the_plan_slot_publishes_read_only_copies():
+    slot = PlanSlot()
+    source = np.ones((N, K, 3))
+    slot.publish(source)
+    source[:] = 5
+    plan, version = slot.read()
+    assert version == 1 and (plan == 1).all() and not plan.flags.writeable
+    threads = [threading.Thread(target=slot.publish, args=(np.full((N, K, 3), i),)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    plan, version = slot.read()
+    assert version == 9 and np.unique(plan).size == 1
+
+
+def test_the_loop_is_deterministic_for_a_fixed_seed_in_sync_mode():
+    config = LoopConfig(replan="every", replan_every=3, max_steps=9)
+    a, ea = run(config, RecordingPlanner())
+    b, eb = run(config, RecordingPlanner())
+    strip = {"seconds", "seconds_to_success", "planner_latency", "policy_latency"}
+    assert {k: v for k, v in a.to_dict().items() if k not in strip} == \
+        {k: v for k, v in b.to_dict().items() if k not in strip}
+    for pa, pb in zip(ea.seen, eb.seen, strict=True):
+        np.testing.assert_array_equal(pa, pb)
+
+
+def test_plan_spread_is_zero_for_one_sample_and_measures_disagreement():
+    one = line_plan(np.zeros(3), 1.0)[None]
+    assert plan_spread(one) == 0.0
+    two = np.concatenate([one, one + np.array([0.2, 0, 0])])
+    assert plan_spread(two) == pytest.approx(0.1)
+
+
+def test_bad_loop_settings_are_refused_with_the_option_named():
+    with pytest.raises(RoboFlow4DError, match="replan must be"):
+        LoopConfig(replan="sometimes")
+    with pytest.raises(RoboFlow4DError, match="replan_every must be >= 1"):
+        LoopConfig(replan_every=0)
