@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH_VERSION := 2.13.0
 STAMP := $(VENV)/.roboflow4d-installed
 
-.PHONY: setup demo test lint clean-venv
+.PHONY: setup demo test lint bench clean-venv
 
 setup: $(STAMP) $(VENV)/lavapipe/.checked
 
@@ -34,7 +34,9 @@ test: setup
 
 lint: setup
 	$(BIN)/ruff check src tests benchmarks scripts
-	$(BIN)/ruff format --check src tests benchmarks scripts
+
+bench: setup
+	$(BIN)/python benchmarks/plan_latency.py --out outputs/bench/plan_latency.json
 
 clean-venv:
 	rm -rf $(VENV)

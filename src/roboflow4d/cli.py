@@ -109,6 +109,20 @@ def _cmd_eval_policy(args: argparse.Namespace) -> None:
     print(f"saved {out}")
 
 
+def _cmd_eval(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
+    from roboflow4d.loop.config import LoopConfig
+
+    loop = LoopConfig(replan=args.replan, replan_every=args.replan_every, max_steps_per_plan=args.max_steps_per_plan,
+                      mode=args.mode, planner_timeout=args.planner_timeout, fallback=args.fallback,
+                      plan_samples=args.plan_samples, max_plan_spread=args.max_plan_spread, max_steps=args.max_steps)
+    out = args.out or Path("outputs/eval") / f"{args.env}.json"
+    evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=args.seed,
+                                   loop=loop, out=out, video_dir=args.video, video_episodes=args.video_episodes)
+    print(Path(out).with_suffix(".md").read_text())
+    print(f"results in {out}")
+
+
 def _cmd_eval_flow(args: argparse.Namespace) -> None:
     from roboflow4d.evaluate.flow_metrics import evaluate_flow
     from roboflow4d.fileio import write_json
@@ -248,6 +262,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None)
     p.set_defaults(func=_cmd_eval_policy)
+
+    p = sub.add_parser("eval", help="closed-loop episodes of a policy, with or without a RoboFlow4D planner")
+    p.add_argument("--env", default="PushCube-v1")
+    p.add_argument("--policy", required=True, type=Path, help="a train-policy run folder (or its model folder)")
+    p.add_argument("--planner", type=Path, default=None, help="a RoboFlow4D model folder (none: the base policy)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=1000, help="episode i runs on seed SEED + i")
+    p.add_argument("--max-steps", type=int, default=100, help="the step budget of an episode")
+    p.add_argument("--replan", default="atomic", choices=["atomic", "every"])
+    p.add_argument("--replan-every", type=int, default=8, help="r: executor steps per plan (--replan every)")
+    p.add_argument("--max-steps-per-plan", type=int, default=40)
+    p.add_argument("--mode", default="sync", choices=["sync", "async"])
+    p.add_argument("--planner-timeout", type=float, default=10.0, help="seconds")
+    p.add_argument("--fallback", default="last_plan", choices=["last_plan", "no_plan"])
+    p.add_argument("--plan-samples", type=int, default=1)
+    p.add_argument("--max-plan-spread", type=float, default=0.0, help="metres; 0 disables the check")
+    p.add_argument("--video", type=Path, default=None, help="folder for GIFs of the first episodes")
+    p.add_argument("--video-episodes", type=int, default=2)
+    p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
+    p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("eval-flow", help="flow errors of a model and of the static / mean-motion baselines")
     p.add_argument("--model", required=True, type=Path)

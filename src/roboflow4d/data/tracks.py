@@ -65,20 +65,44 @@ def _mesh_candidates(episode: Episode, count: int, rng: np.random.Generator) -> 
     return flat // per_link, episode.mesh_points.reshape(-1, 3)[flat]
 
 
-def _mask_candidates(episode: Episode, count: int, rng: np.random.Generator,
-                     min_pixels: int) -> tuple[np.ndarray, np.ndarray] | None:
-    seg, depth = episode.frames["segmentation"][0], episode.depth_m[0]
-    rows, cols = np.nonzero(np.isin(seg, episode.link_seg_ids) & (depth > 0))
+def gripper_pixels(segmentation: np.ndarray, depth_m: np.ndarray, link_seg_ids: np.ndarray, count: int,
+                   rng: np.random.Generator, min_pixels: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Up to ``count`` random (rows, cols) of gripper-link pixels with depth; None below ``min_pixels``."""
+    rows, cols = np.nonzero(np.isin(segmentation, link_seg_ids) & (depth_m > 0))
     if len(rows) < min_pixels:
         return None
     pick = rng.choice(len(rows), size=min(count, len(rows)), replace=False)
-    rows, cols = rows[pick], cols[pick]
+    return rows[pick], cols[pick]
+
+
+def _mask_candidates(episode: Episode, count: int, rng: np.random.Generator,
+                     min_pixels: int) -> tuple[np.ndarray, np.ndarray] | None:
+    seg, depth = episode.frames["segmentation"][0], episode.depth_m[0]
+    picked = gripper_pixels(seg, depth, episode.link_seg_ids, count, rng, min_pixels)
+    if picked is None:
+        return None
+    rows, cols = picked
     world = backproject(rows, cols, depth[rows, cols], episode.frames["intrinsic"][0],
                         episode.frames["extrinsic"][0])
     link_of_id = {int(sid): i for i, sid in enumerate(episode.link_seg_ids)}
     link_index = np.array([link_of_id[int(sid)] for sid in seg[rows, cols]])
     local = transform_each(world, invert_pose(episode.frames["link_poses"][0, link_index]))
     return link_index, local
+
+
+def query_points(segmentation: np.ndarray, depth_m: np.ndarray, intrinsic: np.ndarray, extrinsic: np.ndarray,
+                 link_seg_ids: np.ndarray, num_points: int, rng: np.random.Generator, *,
+                 num_candidates: int = 512, min_pixels: int = 20) -> np.ndarray | None:
+    """2D query points for a plan from one frame: ``num_points`` gripper pixels spread over the gripper in 3D
+    (farthest-point sampling of their back-projections), as pixel centres (N, 2); None if the gripper is not
+    seen (the planner then plans without points)."""
+    picked = gripper_pixels(segmentation, depth_m, link_seg_ids, max(num_candidates, num_points), rng, min_pixels)
+    if picked is None or len(picked[0]) < num_points:
+        return None
+    rows, cols = picked
+    world = backproject(rows, cols, depth_m[rows, cols], intrinsic, extrinsic)
+    order = farthest_point_order(world, num_points, rng)
+    return np.stack([cols[order] + 0.5, rows[order] + 0.5], axis=-1).astype(np.float32)
 
 
 def farthest_point_order(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:

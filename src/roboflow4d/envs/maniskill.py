@@ -70,7 +70,7 @@ def _solution(env_id: str):
 
 
 def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: str = "cpu",
-             control_mode: str = "pd_joint_pos", robot: str = "auto"):
+             control_mode: str = "pd_joint_pos", robot: str = "auto", max_episode_steps: int | None = None):
     """A single ManiSkill env; with ``render`` the base camera gives RGB, depth and segmentation.
 
     ``robot="auto"`` is the Panda without wrist camera also for tasks whose default is ``panda_wristcam``
@@ -83,6 +83,8 @@ def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: s
     import mani_skill.envs  # noqa: F401  (registers the tasks)
 
     kwargs: dict[str, Any] = dict(control_mode=control_mode, sim_backend=sim_backend, num_envs=1, robot_uids=robot)
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
     if render:
         kwargs.update(obs_mode="rgb+depth+segmentation",
                       sensor_configs=dict(width=resolution, height=resolution))

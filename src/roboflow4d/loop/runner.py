@@ -120,6 +120,7 @@ class EpisodeResult:
     planner_latency: list[float] = field(default_factory=list)
     policy_latency: list[float] = field(default_factory=list)
     plan_steps: list[int] = field(default_factory=list)  # the step at which each plan came into use
+    tcp_path: list[list[float]] = field(default_factory=list)  # the TCP position after each step, metres
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -165,6 +166,7 @@ class ClosedLoop:
             obs, success = env.step(action)
             history.append(obs)
             result.steps = step + 1
+            result.tcp_path.append([round(float(x), 5) for x in env.tcp_position(obs)])
             if self.on_step is not None:
                 self.on_step(step, obs, plan)
             if success:

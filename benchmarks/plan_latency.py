@@ -1,0 +1,272 @@
+"""How fast is a flow plan, a policy chunk and one closed-loop step? A printed table, also written as JSON.
+
+usage: python benchmarks/plan_latency.py [--presets cpu-tiny paper] [--device cpu|cuda] [--out FILE.json]
+                                         [--model DIR --flows FILE.h5]   # accuracy beside speed
+
+Rows, per preset, all at batch 1 on the same machine in the same run:
+- ``naive``: what the official release does: the encoders re-run inside every denoising step, and the
+  conditional and unconditional passes of classifier-free guidance one after the other, 20 DDIM steps;
+- ``encode once``: the observation encoded once per plan, then only the FlowDiT per step;
+- ``+ batched CFG``: both guidance passes in one batch (what ``RoboFlow4D.plan`` does);
+- fewer steps with DDIM and DPM-Solver++, ``torch.compile`` of the FlowDiT, and bf16 autocast on CUDA.
+Each row: median and p95 latency over warm runs, the split into encoding and denoising, FLOPs per plan
+(``torch.utils.flop_counter``) and the floor that the device's measured matmul rate implies. With
+``--model/--flows`` each sampler row also gets ``horizon_l2`` against the reference sampler (100 DDIM steps)
+on the same validation samples, so no speed-up hides an accuracy loss. Then scaling with steps, N, K,
+history and batch, and the policies. Run it on a quiet machine: other load makes every row slower.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from roboflow4d.model import diffusion
+from roboflow4d.model.config import preset
+from roboflow4d.model.roboflow4d import RoboFlow4D
+
+
+def timed(fn, repeats: int, warmup: int = 2) -> dict:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        fn()
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+    return {"median_ms": statistics.median(times) * 1e3, "p95_ms": float(np.percentile(times, 95)) * 1e3}
+
+
+def flops(fn) -> float:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return float(counter.get_total_flops())
+
+
+def matmul_rate(device: str) -> float:
+    """Measured FLOP/s of a large float32 matmul on this device (the peak a plan could hope for)."""
+    a = torch.randn(1024, 1024, device=device)
+    rate = timed(lambda: a @ a, repeats=10)
+    return 2 * 1024**3 / (rate["median_ms"] / 1e3)
+
+
+def inputs(model: RoboFlow4D, batch: int, device: str, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    c = model.config
+    images = torch.rand(batch, c.history, 3, 128, 128, generator=g).to(device)
+    uv = (torch.rand(batch, c.num_points, 2, generator=g) * 128).to(device)
+    return images, ["push the cube to the goal region"] * batch, uv
+
+
+@torch.inference_mode()
+def naive_plan(model: RoboFlow4D, images, instructions, uv, steps: int, cfg_scale: float, generator=None):
+    """The release's inference path: encoders inside every step, the two CFG passes run sequentially."""
+    c = model.config
+    shape = (images.shape[0], c.num_points, c.num_keyframes, 3)
+
+    def denoise(x_t, t):
+        cond = model.encode(images, instructions, uv)
+        v_c = model.velocity(x_t, t, cond)
+        if cfg_scale == 0:
+            return v_c
+        return diffusion.guided(v_c, model.velocity(x_t, t, model.null_condition(cond)), cfg_scale)
+
+    return diffusion.sample(denoise, shape, diffusion.sampling_scheduler(c.diffusion), steps,
+                            generator=generator, device=images.device)
+
+
+@torch.inference_mode()
+def encode_once_sequential(model, images, instructions, uv, steps, cfg_scale, generator=None):
+    c = model.config
+    cond = model.encode(images, instructions, uv)
+    null = model.null_condition(cond)
+    shape = (images.shape[0], c.num_points, c.num_keyframes, 3)
+
+    def denoise(x_t, t):
+        v_c = model.velocity(x_t, t, cond)
+        return v_c if cfg_scale == 0 else diffusion.guided(v_c, model.velocity(x_t, t, null), cfg_scale)
+
+    return diffusion.sample(denoise, shape, model._sampler, steps, generator=generator, device=images.device)
+
+
+def with_sampler(model: RoboFlow4D, sampler: str) -> RoboFlow4D:
+    cfg = model.config.diffusion
+    model._sampler = diffusion.sampling_scheduler(cfg.__class__(**{**cfg.__dict__, "sampler": sampler}))
+    return model
+
+
+def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compile_dit: bool) -> list[dict]:
+    torch.manual_seed(0)
+    model = RoboFlow4D(preset(name)).to(device).eval()
+    images, texts, uv = inputs(model, 1, device)
+    params = sum(p.numel() for p in model.parameters())
+    with torch.inference_mode():
+        encode = timed(lambda: model.encode(images, texts, uv), repeats)
+    variants = [
+        ("naive (release path)", lambda: naive_plan(model, images, texts, uv, 20, cfg_scale), 20),
+        ("encode once", lambda: encode_once_sequential(model, images, texts, uv, 20, cfg_scale), 20),
+        ("+ batched CFG", lambda: model.plan(images, texts, uv, steps=20, cfg_scale=cfg_scale), 20),
+        ("+ DDIM 10 steps", lambda: model.plan(images, texts, uv, steps=10, cfg_scale=cfg_scale), 10),
+        ("+ DDIM 5 steps", lambda: model.plan(images, texts, uv, steps=5, cfg_scale=cfg_scale), 5),
+    ]
+    rows = []
+    for label, fn, steps in variants:
+        row = {"preset": name, "variant": label, "steps": steps, "cfg_scale": cfg_scale, "parameters": params,
+               **timed(fn, repeats), "flops": flops(fn)}
+        row["encode_ms"] = encode["median_ms"] * (steps if label.startswith("naive") else 1)
+        row["denoise_ms"] = row["median_ms"] - row["encode_ms"]
+        rows.append(row)
+    dpm = with_sampler(model, "dpm")
+    fn = lambda: dpm.plan(images, texts, uv, steps=5, cfg_scale=cfg_scale)  # noqa: E731
+    rows.append({"preset": name, "variant": "+ DPM-Solver++ 5 steps", "steps": 5, "cfg_scale": cfg_scale,
+                 "parameters": params, **timed(fn, repeats), "flops": flops(fn),
+                 "encode_ms": encode["median_ms"]})
+    with_sampler(model, model.config.diffusion.sampler)
+    if compile_dit:
+        model.dit = torch.compile(model.dit)
+        fn = lambda: model.plan(images, texts, uv, steps=10, cfg_scale=cfg_scale)  # noqa: E731
+        rows.append({"preset": name, "variant": "+ torch.compile FlowDiT, DDIM 10", "steps": 10,
+                     "cfg_scale": cfg_scale, "parameters": params, **timed(fn, repeats, warmup=3),
+                     "flops": rows[3]["flops"], "encode_ms": encode["median_ms"]})
+    if device == "cuda":
+        def bf16():
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                return model.plan(images, texts, uv, steps=10, cfg_scale=cfg_scale)
+        rows.append({"preset": name, "variant": "+ bf16 autocast, DDIM 10", "steps": 10, "cfg_scale": cfg_scale,
+                     "parameters": params, **timed(bf16, repeats), "flops": rows[3]["flops"],
+                     "encode_ms": encode["median_ms"]})
+    return rows
+
+
+def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
+    """horizon_l2 of each sampler setting against the reference sampler (DDIM 100) on the same samples."""
+    from torch.utils.data import DataLoader
+
+    from roboflow4d.data.dataset import FlowDataset, collate_samples
+    from roboflow4d.evaluate.flow_metrics import flow_errors
+
+    model = RoboFlow4D.from_pretrained(model_dir)
+    batch = next(iter(DataLoader(FlowDataset(flow_file, "val"), batch_size=samples, collate_fn=collate_samples)))
+    args = (batch["images"], batch["instruction"], batch["query_uv"])
+
+    def plan(sampler, steps):
+        with_sampler(model, sampler)
+        return model.plan(*args, steps=steps, generator=torch.Generator().manual_seed(0))[:, 0]
+
+    reference = plan("ddim", 100)
+    rows = []
+    for sampler, steps in [("ddim", 100), ("ddim", 20), ("ddim", 10), ("ddim", 5), ("dpm", 10), ("dpm", 5)]:
+        pred = plan(sampler, steps)
+        rows.append({"sampler": sampler, "steps": steps,
+                     "horizon_l2": flow_errors(pred, batch["flow"])["horizon_l2"].mean().item(),
+                     "vs_reference": flow_errors(pred, reference)["horizon_l2"].mean().item()})
+    with_sampler(model, model.config.diffusion.sampler)
+    return rows
+
+
+def scaling_rows(device: str, repeats: int) -> list[dict]:
+    """cpu-tiny, DDIM 10, no guidance: latency as one size changes at a time."""
+    base = preset("cpu-tiny")
+    rows = []
+    grid = [("steps", [1, 5, 10, 20]), ("num_points", [16, 32, 64, 100]), ("num_keyframes", [5, 10, 20]),
+            ("history", [1, 2, 4]), ("batch", [1, 4, 16])]
+    for knob, values in grid:
+        for value in values:
+            config = base if knob in ("steps", "batch") else base.replace(**{knob: value})
+            torch.manual_seed(0)
+            model = RoboFlow4D(config).to(device).eval()
+            images, texts, uv = inputs(model, value if knob == "batch" else 1, device)
+            steps = value if knob == "steps" else 10
+            t = timed(lambda: model.plan(images, texts, uv, steps=steps, cfg_scale=0.0), repeats)  # noqa: B023
+            rows.append({"knob": knob, "value": value, **t})
+    return rows
+
+
+def policy_rows(device: str, repeats: int) -> list[dict]:
+    from roboflow4d.policy.config import policy_preset
+    from roboflow4d.policy.policy import FlowPolicy
+
+    rows = []
+    for denoiser in ("dp", "dit"):
+        for use_flow in (False, True):
+            torch.manual_seed(0)
+            config = policy_preset("cpu-tiny").replace(denoiser=denoiser, use_flow=use_flow)
+            policy = FlowPolicy(config).to(device).eval()
+            obs = {"images": torch.rand(1, config.obs_horizon, 3, 128, 128, device=device),
+                   "state": torch.randn(1, config.obs_horizon, config.state_dim, device=device)}
+            plan = torch.randn(1, config.num_points, config.num_keyframes, 3, device=device) if use_flow else None
+            fn = lambda policy=policy, obs=obs, plan=plan: policy.act(obs, plan)  # noqa: E731
+            rows.append({"policy": denoiser, "flow": use_flow, "steps": config.diffusion.sample_steps,
+                         "parameters": sum(p.numel() for p in policy.parameters()), **timed(fn, repeats),
+                         "flops": flops(fn)})
+    return rows
+
+
+def table(rows: list[dict], columns: list[str]) -> str:
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) >= 1e4 or abs(v) < 0.01 else f"{v:.2f}"
+        return str(v)
+    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["cpu-tiny", "paper"])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--repeats", type=int, default=20, help="timed runs per row (the paper preset: 3)")
+    parser.add_argument("--cfg-scale", type=float, default=2.0, help="guidance weight of the plan rows")
+    parser.add_argument("--compile", action="store_true", help="add a torch.compile row (slow to warm up)")
+    parser.add_argument("--model", default=None, help="a trained model folder, for the accuracy rows")
+    parser.add_argument("--flows", default=None, help="its flow file (validation samples)")
+    parser.add_argument("--samples", type=int, default=64)
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench/plan_latency.json"))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    report = {"device": args.device, "torch": torch.__version__, "threads": torch.get_num_threads(),
+              "machine": platform.processor() or platform.machine(),
+              "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
+              "matmul_flops_per_s": matmul_rate(args.device), "plans": [], "date": time.strftime("%Y-%m-%d")}
+    for name in args.presets:
+        rows = plan_rows(name, args.device, args.repeats if name != "paper" else 3, args.cfg_scale, args.compile)
+        for row in rows:
+            row["floor_ms"] = row["flops"] / report["matmul_flops_per_s"] * 1e3
+        report["plans"] += rows
+    print(f"device {args.device} ({report['gpu'] or report['machine']}), torch {report['torch']}, "
+          f"{report['threads']} threads, matmul {report['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s")
+    print(table(report["plans"], ["preset", "variant", "steps", "median_ms", "p95_ms", "encode_ms",
+                                  "flops", "floor_ms", "parameters"]))
+    if args.model and args.flows:
+        report["accuracy"] = accuracy_rows(args.model, args.flows, args.samples)
+        print(table(report["accuracy"], ["sampler", "steps", "horizon_l2", "vs_reference"]))
+    report["scaling"] = scaling_rows(args.device, max(args.repeats // 2, 3))
+    print(table(report["scaling"], ["knob", "value", "median_ms", "p95_ms"]))
+    report["policies"] = policy_rows(args.device, args.repeats)
+    print(table(report["policies"], ["policy", "flow", "steps", "median_ms", "p95_ms", "flops", "parameters"]))
+    report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if args.device == "cuda":
+        report["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2))
+    print(f"peak memory {report['peak_rss_mb']:.0f} MB (process RSS); written {args.out}")
+
+
+if __name__ == "__main__":
+    main()

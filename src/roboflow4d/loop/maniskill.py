@@ -1,0 +1,104 @@
+"""The closed loop on ManiSkill3: the environment, and adapters from trained models to planner and executor.
+
+- :class:`ManiSkillLoopEnv`: one rendered env (base camera RGB, depth, segmentation) in the demos' control
+  mode; observations are the per-frame records of :func:`roboflow4d.envs.maniskill.observe`; success is the
+  task's own criterion.
+- :class:`PolicyExecutor`: a :class:`~roboflow4d.policy.policy.FlowPolicy` acting on the last observations;
+  without a plan (the loop's fallback) a flow policy uses its learned no-plan token.
+- :class:`WorldModelPlanner`: RoboFlow4D on the last n frames and the task's instruction. Its 2D query points
+  are chosen on the newest frame as in the flow data: gripper pixels (from segmentation and depth) spread
+  over the gripper by farthest-point sampling; with the gripper out of view it plans without points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from roboflow4d.data.tracks import query_points
+from roboflow4d.envs.maniskill import INSTRUCTIONS, _np, gripper_info, make_env, observe
+from roboflow4d.policy.data import resize_frames
+
+
+def _frames(history: list[dict], count: int) -> list[dict]:
+    """The last ``count`` observations, the oldest repeated when the episode is younger (as in training)."""
+    return ([history[0]] * max(count - len(history), 0) + list(history))[-count:]
+
+
+class ManiSkillLoopEnv:
+    def __init__(self, env_id: str, *, resolution: int = 128, max_steps: int = 100, sim_backend: str = "cpu"):
+        self.env_id = env_id
+        self.env = make_env(env_id, render=True, resolution=resolution, sim_backend=sim_backend,
+                            max_episode_steps=max_steps)
+        self.instruction = INSTRUCTIONS[env_id]
+        self._gripper = None
+
+    def reset(self, seed: int) -> dict:
+        obs, _ = self.env.reset(seed=seed)
+        if self._gripper is None:
+            self._gripper = gripper_info(self.env, points_per_link=1, seed=0)
+        return observe(self.env, obs)
+
+    def step(self, action: np.ndarray) -> tuple[dict, bool]:
+        obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32)[None])
+        return observe(self.env, obs), bool(_np(info["success"]).reshape(-1)[0])
+
+    def tcp_position(self, obs: dict) -> np.ndarray:
+        return obs["tcp_pose"][:3]
+
+    @property
+    def link_seg_ids(self) -> np.ndarray:
+        return self._gripper.link_seg_ids
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class PolicyExecutor:
+    def __init__(self, policy, *, seed: int = 0):
+        self.policy = policy
+        self.obs_horizon = policy.config.obs_horizon
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def reseed(self, seed: int) -> None:
+        self.generator.manual_seed(seed)
+
+    def act(self, history: list[dict], plan: np.ndarray | None) -> np.ndarray:
+        frames = _frames(history, self.obs_horizon)
+        images = resize_frames(np.stack([f["rgb"] for f in frames]), self.policy.config.image_size)
+        state = np.stack([np.concatenate([f["qpos"], f["tcp_pose"]]) for f in frames]).astype(np.float32)
+        obs = {"images": images[None].float() / 255.0, "state": torch.from_numpy(state)[None]}
+        if self.policy.flow is None:
+            plan = None
+        tensor_plan = None if plan is None else torch.from_numpy(np.array(plan, dtype=np.float32))[None]
+        chunk = self.policy.act(obs, tensor_plan, allow_no_plan=True, generator=self.generator)
+        return chunk[0].numpy()
+
+
+class WorldModelPlanner:
+    def __init__(self, model, instruction: str, link_seg_ids: np.ndarray, *, num_samples: int = 1,
+                 steps: int | None = None, seed: int = 0):
+        self.model, self.instruction = model, instruction
+        self.link_seg_ids = link_seg_ids
+        self.history = model.config.history
+        self.num_samples, self.steps = num_samples, steps
+        self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+
+    def reseed(self, seed: int) -> None:
+        self.generator.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+
+    def query_points(self, frame: dict) -> np.ndarray | None:
+        depth = frame["depth"].astype(np.float32) * 1e-3
+        return query_points(frame["segmentation"], depth, frame["intrinsic"], frame["extrinsic"],
+                            self.link_seg_ids, self.model.config.num_points, self.rng)
+
+    def plan(self, history: list[dict]) -> np.ndarray:
+        frames = _frames(history, self.history)
+        images = torch.from_numpy(np.stack([f["rgb"] for f in frames])).permute(0, 3, 1, 2).float() / 255.0
+        uv = self.query_points(frames[-1])
+        uv = None if uv is None else torch.from_numpy(uv)[None]
+        plans = self.model.plan(images[None], [self.instruction], uv, num_samples=self.num_samples,
+                                steps=self.steps, generator=self.generator)
+        return plans[0].numpy()
