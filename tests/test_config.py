@@ -19,3 +19,18 @@ def test_nested_config_round_trips_through_a_dict():
 
     config = FlowConfig(num_points=8, tracks=TrackConfig(method="mesh", num_candidates=64))
     assert config_from_dict(FlowConfig, dataclasses.asdict(config)) == config
+
+
+def test_override_sets_nested_options_with_their_types_and_names_unknown_ones():
+    from roboflow4d.config import override
+    from roboflow4d.model.config import ModelConfig
+
+    config = override(ModelConfig(), ["vision.patch=4", "depth=6", "use_alignment=false", "vision_weights=org/x"])
+    assert (config.vision.patch, config.depth, config.use_alignment) == (4, 6, False)
+    assert config.vision_weights == "org/x" and config.siglip.patch == 8
+    with pytest.raises(RoboFlow4DError, match="no such option; options here: .*patch"):
+        override(ModelConfig(), ["vision.size=3"])
+    with pytest.raises(RoboFlow4DError, match="expects key=value"):
+        override(ModelConfig(), ["depth"])
+    with pytest.raises(RoboFlow4DError, match="must be divisible"):
+        override(ModelConfig(), ["heads=5"])  # the config's own checks still run

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from roboflow4d.config import CollectConfig, FilterConfig, FlowConfig, SegmentConfig, TrackConfig
+from roboflow4d.config import CollectConfig, FilterConfig, FlowConfig, SegmentConfig, TrackConfig, override
 from roboflow4d.errors import RoboFlow4DError
 
 
@@ -76,6 +76,7 @@ def _cmd_train_flow(args: argparse.Namespace) -> None:
         model_config = model_config.replace(image_size=args.image_size)
     if args.ablate:
         model_config = model_config.replace(**{ABLATIONS[name]: False for name in args.ablate})
+    model_config = override(model_config, args.set)
     _set_threads(args)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     print(f"model in {train_flow(args.flows, args.out, model_config, config)}")
@@ -243,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text-weights", default=None, help="SigLIP hub id or local folder (text + global image)")
     p.add_argument("--ablate", action="append", choices=sorted(ABLATIONS), default=[],
                    help="train without this module (repeatable): the paper's ablation")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a model option, e.g. --set vision.patch=4 --set depth=6 (repeatable)")
     p.set_defaults(func=_cmd_train_flow)
 
     p = sub.add_parser("train-policy", help="train a diffusion policy (dp or dit), with or without flow plans")

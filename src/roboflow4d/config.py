@@ -39,6 +39,29 @@ def config_from_dict(cls: type[T], data: dict[str, Any]) -> T:
     return cls(**kwargs)
 
 
+def override(config: T, assignments: list[str]) -> T:
+    """``config`` with ``key=value`` assignments applied (``a.b=v`` reaches nested configs); each value is
+    parsed as JSON when it can be (numbers, booleans, null, lists), else taken as a string."""
+    data = dataclasses.asdict(config)
+    for assignment in assignments:
+        key, sep, text = assignment.partition("=")
+        if not sep:
+            raise RoboFlow4DError(f"--set expects key=value, got {assignment!r}")
+        *parents, leaf = key.split(".")
+        target = data
+        for part in parents:
+            if not isinstance(target.get(part), dict):
+                raise RoboFlow4DError(f"--set {key}: {part!r} is not a group of options")
+            target = target[part]
+        if leaf not in target:
+            raise RoboFlow4DError(f"--set {key}: no such option; options here: {', '.join(sorted(target))}")
+        try:
+            target[leaf] = json.loads(text)
+        except json.JSONDecodeError:
+            target[leaf] = text
+    return config_from_dict(type(config), data)
+
+
 def config_to_json(config: Any) -> str:
     return json.dumps(dataclasses.asdict(config), sort_keys=True)
 
