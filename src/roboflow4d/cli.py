@@ -169,7 +169,7 @@ def _cmd_info(args: argparse.Namespace) -> None:
 def _cmd_demo(args: argparse.Namespace) -> None:
     from roboflow4d.demo import run_demo
 
-    run_demo(Path(args.out), num_demos=args.num_demos)
+    run_demo(Path(args.out), episodes=args.episodes)
 
 
 def _training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
@@ -317,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job on the embedded default (what `make demo` runs)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"))
-    p.add_argument("--num-demos", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=5)
     p.set_defaults(func=_cmd_demo)
     return parser
 

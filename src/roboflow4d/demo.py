@@ -1,24 +1,38 @@
-"""The main job on the embedded default: a few PushCube demos -> flow samples -> a picture of one flow."""
+"""The main job on the embedded default: closed-loop PushCube episodes with the shipped checkpoints.
+
+The shipped RoboFlow4D plans, the shipped flow-conditioned policy acts, on the CPU; it prints the success
+rate and the planner and policy latencies, writes the results (JSON and markdown), a GIF of each of the
+first episodes with the current plan drawn in, and an image strip of the first episode.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from roboflow4d.config import CollectConfig, FlowConfig
-from roboflow4d.data.collect import collect
-from roboflow4d.data.flows import make_flows
-from roboflow4d.viz.flows import draw_flow_sample
+from roboflow4d.errors import RoboFlow4DError
+
+CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
+WORLD_MODEL = CHECKPOINTS / "pushcube-cpu-tiny"
+POLICY = CHECKPOINTS / "pushcube-dp-cpu-tiny"
 
 
-def run_demo(out: Path, num_demos: int = 3, env_id: str = "PushCube-v1") -> dict[str, Path]:
-    demos = out / "demos" / env_id
-    flows = out / "flows.h5"
-    picture = out / "flows.png"
-    print(f"[1/3] collecting {num_demos} {env_id} demonstrations (motion planner + rendered replay)")
-    print("      " + collect(CollectConfig(env_id=env_id, num_demos=num_demos), demos).summary())
-    print("[2/3] tracking gripper points and cutting goal-oriented flow samples")
-    print("      " + make_flows([demos], flows, FlowConfig()).summary())
-    print("[3/3] drawing the first flow sample")
-    draw_flow_sample(flows, 0, picture)
-    print(f"\ndemos:   {demos}\nflows:   {flows}\npicture: {picture}")
-    return {"demos": demos, "flows": flows, "picture": picture}
+def run_demo(out: Path, episodes: int = 5, seed: int = 1000, env_id: str = "PushCube-v1",
+             world_model: Path = WORLD_MODEL, policy: Path = POLICY) -> dict:
+    from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
+    from roboflow4d.loop.config import LoopConfig
+    from roboflow4d.viz.rollout import gif_strip
+
+    for folder in (world_model, policy):
+        if not folder.is_dir():
+            raise RoboFlow4DError(f"{folder} is missing: the demo runs the checkpoints shipped in checkpoints/")
+    out.mkdir(parents=True, exist_ok=True)
+    results = out / "results.json"
+    results.unlink(missing_ok=True)  # the demo always runs afresh
+    print(f"{episodes} closed-loop {env_id} episodes (seeds {seed}..{seed + episodes - 1}): "
+          f"planner {world_model.name}, policy {policy.name}")
+    summary = evaluate_closed_loop(env_id, policy, world_model, episodes=episodes, seed=seed, loop=LoopConfig(),
+                                   out=results, video_dir=out / "videos", video_episodes=2)
+    strip = gif_strip(out / "videos" / f"{env_id}_seed{seed}.gif", out / "rollout.png")
+    print(results.with_suffix(".md").read_text())
+    print(f"results: {results}\nvideos:  {out / 'videos'}\nstrip:   {strip}")
+    return summary

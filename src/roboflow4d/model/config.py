@@ -74,6 +74,7 @@ class ModelConfig:
     use_alignment: bool = True
     point_fourier_bands: int = 6  # Fourier features of the query points' coordinates; 0: raw coordinates
     point_image_features: bool = True  # add the start frame's patch features sampled at each query point
+    point_stats: bool = True  # give each query point the set's centroid and spread too
     point_drop_prob: float = 0.3  # training: drop the query points so one model serves with and without
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
@@ -99,7 +100,8 @@ PRESETS = {
         text_vocab_size=32000,
         vision=EncoderSize(hidden=768, layers=12, heads=12, patch=14, mlp_ratio=4),
         siglip=EncoderSize(hidden=768, layers=12, heads=12, patch=16, mlp_ratio=4),
-        freeze_encoders=True, point_fourier_bands=0, point_image_features=False, point_drop_prob=0.3,
+        freeze_encoders=True, point_fourier_bands=0, point_image_features=False,
+        point_stats=False, point_drop_prob=0.3,
         diffusion=DiffusionConfig(sample_steps=20, cfg_scale=2.0, p_uncond=0.2),
     ),
 }

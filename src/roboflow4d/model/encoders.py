@@ -139,16 +139,21 @@ class PointEncoder(nn.Module):
 
     Q = MHA(learnable query, MLP(points)) as in the paper; it is zero where a sample has no points. The
     per-point embeddings are added to the FlowDiT's tokens of the same point, so that each predicted track
-    knows which query point it belongs to. Two options sharpen them (both off in the ``paper`` preset):
-    Fourier features of the coordinates (``point_fourier_bands``), and the start frame's DINOv2 patch
-    features sampled bilinearly at each point (``point_image_features``): what the image shows there.
+    knows which query point it belongs to. Three options sharpen them (all off in the ``paper`` preset):
+    Fourier features of the coordinates (``point_fourier_bands``); the set's statistics beside each point
+    (``point_stats``: the centroid, the spread, and the point relative to the centroid), which carry the
+    gripper's apparent size and so its depth (a quadratic regression on them alone locates the gripper's
+    3D centroid to ~5 mm on PushCube); and the start frame's DINOv2 patch features sampled bilinearly at
+    each point (``point_image_features``): what the image shows there.
     """
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         c = config.dim
         self.bands = config.point_fourier_bands
-        self.point_mlp = mlp(2 * (1 + 2 * self.bands), c, c)
+        self.stats = config.point_stats
+        width = 2 * (1 + 2 * self.bands) * (3 if self.stats else 1) + (2 if self.stats else 0)
+        self.point_mlp = mlp(width, c, c)
         self.feature_proj = nn.Linear(c, c) if config.point_image_features else None
         self.pool = AttentionPool(c, config.heads)
 
@@ -157,7 +162,14 @@ class PointEncoder(nn.Module):
         """``uv`` in pixels of images of size ``image_hw``; ``feature_map`` (B, C, h, w) of the start frame."""
         h, w = image_hw
         grid = torch.stack([uv[..., 0] / w, uv[..., 1] / h], dim=-1) * 2.0 - 1.0  # pixel edges at +-1
-        tokens = self.point_mlp(fourier_features(grid, self.bands))
+        features = [fourier_features(grid, self.bands)]
+        if self.stats:
+            centre = grid.mean(1, keepdim=True)
+            spread = grid.std(1, keepdim=True) if grid.shape[1] > 1 else torch.zeros_like(centre)
+            features += [fourier_features(centre, self.bands).expand_as(features[0]),
+                         fourier_features((grid - centre) / spread.clamp_min(1e-3), self.bands),
+                         (spread * 10).expand_as(grid)]
+        tokens = self.point_mlp(torch.cat(features, dim=-1))
         if self.feature_proj is not None:
             if feature_map is None:
                 raise ValueError("point_image_features needs the start frame's feature map")

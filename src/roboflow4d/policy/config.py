@@ -53,7 +53,7 @@ class PolicyConfig:
     flow_noise_std: float = 0.0  # metres of Gaussian noise on training plans (augmentation)
     plan_drop_prob: float = 0.1  # training: hide the plan so the no-plan fallback token is learned too
     # denoisers
-    unet_dims: tuple[int, ...] = (64, 128, 256)
+    unet_dims: tuple[int, ...] = (32, 64, 128)  # the paper preset: Diffusion Policy's (256, 512, 1024)
     unet_kernel: int = 5
     unet_groups: int = 8
     dit_dim: int = 128

@@ -47,3 +47,25 @@ def save_gif(frames: list, path: str | Path, fps: int = 10) -> Path:
     with atomic_path(path) as tmp:
         frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return path
+
+
+def gif_strip(gif: str | Path, out: str | Path, frames: int = 6) -> Path:
+    """``frames`` evenly spaced frames of a rollout GIF side by side, as one PNG."""
+    from PIL import Image
+
+    with Image.open(gif) as video:
+        count = video.n_frames
+        picks = np.linspace(0, count - 1, min(frames, count)).round().astype(int)
+        images = []
+        for i in picks:
+            video.seek(int(i))
+            images.append(video.convert("RGB"))
+    strip = Image.new("RGB", (sum(im.width for im in images), images[0].height))
+    x = 0
+    for im in images:
+        strip.paste(im, (x, 0))
+        x += im.width
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        strip.save(tmp, format="PNG")
+    return out
