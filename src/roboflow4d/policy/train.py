@@ -34,7 +34,7 @@ class FlowSource:
         if text in ("none", "oracle"):
             return cls(text)
         if text.startswith("model:") and len(text) > len("model:"):
-            return cls("model", Path(text[len("model:"):]))
+            return cls("model", Path(text[len("model:"):]).resolve())  # the real folder, for the record
         raise RoboFlow4DError(f"--flow must be none, oracle or model:DIR, got {text!r}")
 
     def __str__(self) -> str:
