@@ -10,7 +10,7 @@ Rows, per preset, all at batch 1 on the same machine in the same run:
 - ``+ batched CFG``: both guidance passes in one batch (what ``RoboFlow4D.plan`` does);
 - fewer steps with DDIM and DPM-Solver++, ``torch.compile`` of the FlowDiT, and bf16 autocast on CUDA.
 Each row: median and p95 latency over warm runs, the split into encoding and denoising, FLOPs per plan
-(``torch.utils.flop_counter``) and the floor that the device's measured matmul rate implies. With
+(the formulas of ``torch.utils.flop_counter``) and the floor that the device's measured matmul rate implies. With
 ``--model/--flows`` each sampler row also gets ``horizon_l2`` against the reference sampler (100 DDIM steps)
 on the same validation samples, so no speed-up hides an accuracy loss. Then scaling with steps, N, K,
 history and batch, and the policies. Run it on a quiet machine: other load makes every row slower.
@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 
 from roboflow4d.model import diffusion
 from roboflow4d.model.config import preset
@@ -50,10 +51,32 @@ def timed(fn, repeats: int, warmup: int = 2) -> dict:
     return {"median_ms": statistics.median(times) * 1e3, "p95_ms": float(np.percentile(times, 95)) * 1e3}
 
 
+class _FlopCount(TorchDispatchMode):
+    """Sums ``torch.utils.flop_counter``'s per-op formulas (matmuls, convolutions, attention). Unlike
+    ``FlopCounterMode`` it tracks no modules, so it also counts inside ``torch.inference_mode``."""
+
+    def __init__(self):
+        super().__init__()
+        self.total = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        packet = func._overloadpacket
+        if packet not in flop_registry:  # composite ops (matmul, linear): count what they decompose into
+            with self:
+                out = func.decompose(*args, **kwargs)
+            if out is not NotImplemented:
+                return out
+        out = func(*args, **kwargs)
+        if packet in flop_registry:
+            self.total += flop_registry[packet](*args, **kwargs, out_val=out)
+        return out
+
+
 def flops(fn) -> float:
-    with FlopCounterMode(display=False) as counter:
+    with _FlopCount() as counter:
         fn()
-    return float(counter.get_total_flops())
+    return float(counter.total)
 
 
 def matmul_rate(device: str) -> float:
@@ -236,6 +259,8 @@ def main() -> None:
     parser.add_argument("--model", default=None, help="a trained model folder, for the accuracy rows")
     parser.add_argument("--flows", default=None, help="its flow file (validation samples)")
     parser.add_argument("--samples", type=int, default=64)
+    parser.add_argument("--sections", nargs="+", default=["plans", "scaling", "policies"],
+                        choices=["plans", "scaling", "policies"], help="which tables to measure")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/plan_latency.json"))
     args = parser.parse_args()
     if args.threads:
@@ -244,22 +269,25 @@ def main() -> None:
               "machine": platform.processor() or platform.machine(),
               "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
               "matmul_flops_per_s": matmul_rate(args.device), "plans": [], "date": time.strftime("%Y-%m-%d")}
-    for name in args.presets:
+    for name in args.presets if "plans" in args.sections else []:
         rows = plan_rows(name, args.device, args.repeats if name != "paper" else 3, args.cfg_scale, args.compile)
         for row in rows:
             row["floor_ms"] = row["flops"] / report["matmul_flops_per_s"] * 1e3
         report["plans"] += rows
     print(f"device {args.device} ({report['gpu'] or report['machine']}), torch {report['torch']}, "
           f"{report['threads']} threads, matmul {report['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s")
-    print(table(report["plans"], ["preset", "variant", "steps", "median_ms", "p95_ms", "encode_ms",
-                                  "flops", "floor_ms", "parameters"]))
+    if report["plans"]:
+        print(table(report["plans"], ["preset", "variant", "steps", "median_ms", "p95_ms", "encode_ms",
+                                      "flops", "floor_ms", "parameters"]))
     if args.model and args.flows:
         report["accuracy"] = accuracy_rows(args.model, args.flows, args.samples)
         print(table(report["accuracy"], ["sampler", "steps", "horizon_l2", "vs_reference"]))
-    report["scaling"] = scaling_rows(args.device, max(args.repeats // 2, 3))
-    print(table(report["scaling"], ["knob", "value", "median_ms", "p95_ms"]))
-    report["policies"] = policy_rows(args.device, args.repeats)
-    print(table(report["policies"], ["policy", "flow", "steps", "median_ms", "p95_ms", "flops", "parameters"]))
+    if "scaling" in args.sections:
+        report["scaling"] = scaling_rows(args.device, max(args.repeats // 2, 3))
+        print(table(report["scaling"], ["knob", "value", "median_ms", "p95_ms"]))
+    if "policies" in args.sections:
+        report["policies"] = policy_rows(args.device, args.repeats)
+        print(table(report["policies"], ["policy", "flow", "steps", "median_ms", "p95_ms", "flops", "parameters"]))
     report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.device == "cuda":
         report["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20

@@ -98,3 +98,19 @@ def test_truncated_episode_file_is_named_with_the_fix(push_demos, tmp_path):
         f["success"] = data[:-5]
     with pytest.raises(RoboFlow4DError, match="inconsistent lengths in success"):
         read_episode(short)
+
+
+def test_the_pickcube_goal_marker_is_rendered_unless_asked_to_stay_hidden():
+
+    from roboflow4d.envs.maniskill import make_env, observe
+
+    green = {}
+    for show in (False, True):
+        env = make_env("PickCube-v1", render=True, show_goal=show)
+        try:
+            obs, _ = env.reset(seed=1)
+            rgb = observe(env, obs)["rgb"].astype(int)
+        finally:
+            env.close()
+        green[show] = int(((rgb[..., 1] > 150) & (rgb[..., 0] < 80) & (rgb[..., 2] < 80)).sum())
+    assert green[False] == 0 and green[True] > 10

@@ -15,6 +15,7 @@ TINY = ModelConfig(dim=32, depth=2, heads=2, num_points=6, num_keyframes=5, hist
                    num_local=4, num_3d_queries=2, resampler_blocks=1, teacher_dim=8, text_max_length=16,
                    vision=EncoderSize(hidden=32, layers=1, heads=2, patch=8),
                    siglip=EncoderSize(hidden=32, layers=1, heads=2, patch=8),
+                   point_fourier_bands=2, point_image_features=True, point_stats=True,
                    diffusion=DiffusionConfig(sample_steps=4))
 
 

@@ -16,7 +16,7 @@ def _cmd_collect(args: argparse.Namespace) -> None:
 
     config = CollectConfig(env_id=args.env, num_demos=args.num_demos, seed=args.seed,
                            max_attempts=args.max_attempts, resolution=args.resolution,
-                           sim_backend=args.sim_backend)
+                           sim_backend=args.sim_backend, show_goal=not args.hide_goal)
     report = collect(config, args.out, overwrite=args.overwrite)
     print(report.summary())
     if len(report.kept) < config.num_demos:
@@ -201,6 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-attempts", type=int, default=0, help="seeds to try at most (0: 2 * num-demos + 10)")
     p.add_argument("--resolution", type=int, default=128, help="camera width = height in pixels")
     p.add_argument("--sim-backend", default="auto", choices=["auto", "cpu", "gpu"])
+    p.add_argument("--hide-goal", action="store_true",
+                   help="keep goal markers hidden from the camera where the task hides them (PickCube)")
     p.add_argument("--overwrite", action="store_true", help="delete the folder's episodes and start afresh")
     p.add_argument("--out", required=True, type=Path)
     p.set_defaults(func=_cmd_collect)

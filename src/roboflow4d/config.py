@@ -79,6 +79,7 @@ class CollectConfig:
     control_mode: str = "pd_joint_pos"  # what the motion planner commands
     robot: str = "auto"  # "auto": the Panda without wrist camera wherever the task allows it
     mesh_points_per_link: int = 256  # link-frame surface samples stored per gripper link
+    show_goal: bool = True  # render goal markers that the task hides from cameras (PickCube's goal sphere)
 
     def __post_init__(self) -> None:
         _require(self.num_demos >= 1, f"--num-demos must be at least 1, got {self.num_demos}")

@@ -112,7 +112,8 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
     planning_env = maniskill.make_env(config.env_id, render=False, sim_backend="cpu",
                                       control_mode=config.control_mode, robot=config.robot)
     render_env = maniskill.make_env(config.env_id, render=True, resolution=config.resolution,
-                                    sim_backend=backend, control_mode=config.control_mode, robot=config.robot)
+                                    sim_backend=backend, control_mode=config.control_mode, robot=config.robot,
+                                    show_goal=config.show_goal)
     render_env.reset(seed=config.seed)
     gripper = maniskill.gripper_info(render_env, config.mesh_points_per_link, seed=0)
     start = time.perf_counter() - report.seconds

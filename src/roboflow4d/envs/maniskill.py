@@ -70,11 +70,15 @@ def _solution(env_id: str):
 
 
 def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: str = "cpu",
-             control_mode: str = "pd_joint_pos", robot: str = "auto", max_episode_steps: int | None = None):
+             control_mode: str = "pd_joint_pos", robot: str = "auto", max_episode_steps: int | None = None,
+             show_goal: bool = True):
     """A single ManiSkill env; with ``render`` the base camera gives RGB, depth and segmentation.
 
     ``robot="auto"`` is the Panda without wrist camera also for tasks whose default is ``panda_wristcam``
     (StackCube-v1): the same arm and gripper, without a camera that would double the rendering time.
+    ``show_goal``: some tasks hide their goal marker from the cameras (PickCube-v1's green goal sphere) and
+    hand its position to state-based agents instead; from RGB and text alone the goal would then be
+    unknowable, so by default the marker is rendered like any other object.
     """
     check_env_id(env_id)
     robot = default_robot(env_id) if robot == "auto" else robot
@@ -90,7 +94,25 @@ def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: s
                       sensor_configs=dict(width=resolution, height=resolution))
     else:
         kwargs.update(obs_mode="none")
-    return gym.make(env_id, **kwargs)
+    env = gym.make(env_id, **kwargs)
+    if show_goal:
+        show_goal_markers(env)
+    return env
+
+
+GOAL_MARKERS = ("goal_site",)  # names of the goal markers that tasks hide from cameras
+
+
+def show_goal_markers(env) -> list[str]:
+    """Render the task's hidden goal markers in the cameras; the names of those shown."""
+    u = env.unwrapped
+    shown = []
+    for obj in list(u._hidden_objects):
+        if getattr(obj, "name", None) in GOAL_MARKERS:
+            u._hidden_objects.remove(obj)
+            obj.show_visual()
+            shown.append(obj.name)
+    return shown
 
 
 class _ActionRecorder:

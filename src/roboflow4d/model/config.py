@@ -72,9 +72,11 @@ class ModelConfig:
     use_context_tokens: bool = True  # ablation switches
     use_query_points: bool = True
     use_alignment: bool = True
-    point_fourier_bands: int = 6  # Fourier features of the query points' coordinates; 0: raw coordinates
-    point_image_features: bool = True  # add the start frame's patch features sampled at each query point
-    point_stats: bool = True  # give each query point the set's centroid and spread too
+    # Options added after the first release default to off, so that a saved config without them rebuilds
+    # the model it was saved from; the presets turn them on.
+    point_fourier_bands: int = 0  # Fourier features of the query points' coordinates; 0: raw coordinates
+    point_image_features: bool = False  # add the start frame's patch features sampled at each query point
+    point_stats: bool = False  # give each query point the set's centroid and spread too
     point_drop_prob: float = 0.3  # training: drop the query points so one model serves with and without
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
@@ -93,15 +95,14 @@ class ModelConfig:
 
 
 PRESETS = {
-    "cpu-tiny": ModelConfig(),
+    "cpu-tiny": ModelConfig(point_fourier_bands=6, point_image_features=True, point_stats=True),
     "paper": ModelConfig(
         dim=768, depth=10, heads=12, num_points=100, num_keyframes=20, history=4, image_size=224,
         num_local=16, num_3d_queries=8, resampler_blocks=3, teacher_dim=2048, text_max_length=64,
         text_vocab_size=32000,
         vision=EncoderSize(hidden=768, layers=12, heads=12, patch=14, mlp_ratio=4),
         siglip=EncoderSize(hidden=768, layers=12, heads=12, patch=16, mlp_ratio=4),
-        freeze_encoders=True, point_fourier_bands=0, point_image_features=False,
-        point_stats=False, point_drop_prob=0.3,
+        freeze_encoders=True, point_drop_prob=0.3,
         diffusion=DiffusionConfig(sample_steps=20, cfg_scale=2.0, p_uncond=0.2),
     ),
 }
