@@ -33,6 +33,9 @@ class DiffusionConfig:
     beta_end: float = 0.1
     sampler: str = "ddim"  # "ddim" or "dpm" (DPM-Solver++)
     sample_steps: int = 10
+    # "trailing": the first sampling step starts at the last training timestep (pure noise), which few-step
+    # sampling needs; "leading" (diffusers' old default) starts lower and is much worse at 1-2 steps
+    timestep_spacing: str = "trailing"
     cfg_scale: float = 0.0  # w in (1 + w) v_c - w v_uncond; 0 disables guidance
     p_uncond: float = 0.1  # condition dropout in training
     lambda_smooth: float = 1e-3
@@ -40,6 +43,9 @@ class DiffusionConfig:
     charbonnier_eps: float = 1e-3
 
     def __post_init__(self) -> None:
+        if self.timestep_spacing not in ("leading", "trailing", "linspace"):
+            raise RoboFlow4DError("timestep_spacing must be leading, trailing or linspace, "
+                                  f"got {self.timestep_spacing!r}")
         if self.sampler not in ("ddim", "dpm"):
             raise RoboFlow4DError(f"sampler must be 'ddim' or 'dpm', got {self.sampler!r}")
         if not 1 <= self.sample_steps <= self.train_timesteps:
@@ -95,7 +101,10 @@ class ModelConfig:
 
 
 PRESETS = {
-    "cpu-tiny": ModelConfig(point_fourier_bands=6, point_image_features=True, point_stats=True),
+    # one sampling step (from pure noise, trailing spacing) is both the fastest and, for these small models,
+    # the most accurate plan: see docs/results/flow_model.md
+    "cpu-tiny": ModelConfig(point_fourier_bands=6, point_image_features=True, point_stats=True,
+                            diffusion=DiffusionConfig(sample_steps=1)),
     "paper": ModelConfig(
         dim=768, depth=10, heads=12, num_points=100, num_keyframes=20, history=4, image_size=224,
         num_local=16, num_3d_queries=8, resampler_blocks=3, teacher_dim=2048, text_max_length=64,

@@ -25,13 +25,16 @@ def training_scheduler(config: DiffusionConfig):
 
 
 def sampling_scheduler(config: DiffusionConfig):
+    spacing = config.timestep_spacing
     if config.sampler == "dpm":
         from diffusers import DPMSolverMultistepScheduler
 
-        return DPMSolverMultistepScheduler(**_scheduler_kwargs(config), algorithm_type="dpmsolver++")
+        return DPMSolverMultistepScheduler(**_scheduler_kwargs(config), algorithm_type="dpmsolver++",
+                                           timestep_spacing=spacing)
     from diffusers import DDIMScheduler
 
-    return DDIMScheduler(**_scheduler_kwargs(config), clip_sample=False, set_alpha_to_one=True)
+    return DDIMScheduler(**_scheduler_kwargs(config), clip_sample=False, set_alpha_to_one=True,
+                         timestep_spacing=spacing)
 
 
 def predicted_x0(x_t: torch.Tensor, v: torch.Tensor, alphas_cumprod: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
