@@ -83,3 +83,17 @@ def test_the_command_line_names_what_a_flow_policy_is_missing(push_demos, tmp_pa
     assert "needs --flows" in capsys.readouterr().err
     assert main(["train-policy", "--demos", str(push_demos), "--flow", "magic", "--out", str(tmp_path)]) == 2
     assert "none, oracle or model:DIR" in capsys.readouterr().err
+
+
+def test_killed_and_resumed_policy_training_ends_where_an_uninterrupted_run_does(push_demos, push_flows, tmp_path):
+    from safetensors.torch import load_file
+
+    config = CONFIG.replace(denoiser="dp")  # its UNet widths are a tuple: the saved JSON holds a list
+    straight = train_policy(push_demos, tmp_path / "a", config, _train(), flow="oracle", flows=push_flows,
+                            progress=False)
+    train_policy(push_demos, tmp_path / "b", config, _train(), flow="oracle", flows=push_flows, progress=False,
+                 stop_after=2)
+    resumed = train_policy(push_demos, tmp_path / "b", config, _train(), flow="oracle", flows=push_flows,
+                           progress=False)
+    a, b = load_file(str(straight / "policy.safetensors")), load_file(str(resumed / "policy.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -11,7 +11,7 @@ import torch
 
 from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import write_json
+from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.training import TrainConfig, fit
@@ -40,7 +40,7 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     saved = out / "train_config.json"
     run = {"model": dataclasses.asdict(model_config), "train": dataclasses.asdict(config),
            "flows": str(flow_file)}
-    if saved.exists() and json.loads(saved.read_text())["model"] != run["model"]:
+    if saved.exists() and json.loads(saved.read_text())["model"] != to_jsonable(run["model"]):
         raise RoboFlow4DError(f"{out} holds a run with another model config: use another --out")
     write_json(saved, run)
     torch.manual_seed(config.seed)

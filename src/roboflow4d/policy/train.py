@@ -16,7 +16,7 @@ from torch.utils.data import DataLoader
 
 from roboflow4d.data.dataset import collate_samples
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import write_json
+from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.policy.config import PolicyConfig
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.plans import cached_plans
@@ -73,7 +73,7 @@ def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train
     run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
            "demos": str(demos), "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
     saved = out / "train_config.json"
-    if saved.exists() and json.loads(saved.read_text())["policy"] != run["policy"]:
+    if saved.exists() and json.loads(saved.read_text())["policy"] != to_jsonable(run["policy"]):
         raise RoboFlow4DError(f"{out} holds a run with another policy config: use another --out")
     write_json(saved, run)
     torch.manual_seed(train.seed)
