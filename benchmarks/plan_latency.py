@@ -144,6 +144,7 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compile_di
         ("+ batched CFG", lambda: model.plan(images, texts, uv, steps=20, cfg_scale=cfg_scale), 20),
         ("+ DDIM 10 steps", lambda: model.plan(images, texts, uv, steps=10, cfg_scale=cfg_scale), 10),
         ("+ DDIM 5 steps", lambda: model.plan(images, texts, uv, steps=5, cfg_scale=cfg_scale), 5),
+        ("+ DDIM 1 step", lambda: model.plan(images, texts, uv, steps=1, cfg_scale=cfg_scale), 1),
     ]
     rows = []
     for label, fn, steps in variants:
@@ -191,7 +192,8 @@ def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
 
     reference = plan("ddim", 100)
     rows = []
-    for sampler, steps in [("ddim", 100), ("ddim", 20), ("ddim", 10), ("ddim", 5), ("dpm", 10), ("dpm", 5)]:
+    for sampler, steps in [("ddim", 100), ("ddim", 20), ("ddim", 10), ("ddim", 5), ("ddim", 2), ("ddim", 1),
+                           ("dpm", 10), ("dpm", 5)]:
         pred = plan(sampler, steps)
         rows.append({"sampler": sampler, "steps": steps,
                      "horizon_l2": flow_errors(pred, batch["flow"])["horizon_l2"].mean().item(),
@@ -241,7 +243,7 @@ def policy_rows(device: str, repeats: int) -> list[dict]:
 def table(rows: list[dict], columns: list[str]) -> str:
     def fmt(v):
         if isinstance(v, float):
-            return f"{v:.3g}" if abs(v) >= 1e4 or abs(v) < 0.01 else f"{v:.2f}"
+            return f"{v:.3g}" if abs(v) >= 1e4 else f"{v:.2f}" if abs(v) >= 10 else f"{v:.4g}"
         return str(v)
     lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
     lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
