@@ -142,7 +142,7 @@ class ClosedLoop:
         self._result, self._slot, self._env = result, PlanSlot(), env
         self._pending: _PlannerCall | None = None
         self._steps_since_plan, self._plan_gripper = 0, None
-        self._plan_origin = self._request_origin = None
+        self._plan_origin = self._request_origin = self._plan_displacement = None
         history: deque = deque(maxlen=max(self.executor.obs_horizon, getattr(self.planner, "history", 1)))
         obs = env.reset(seed)
         history.append(obs)
@@ -192,9 +192,8 @@ class ClosedLoop:
             return "every" if self._steps_since_plan >= cfg.replan_every else None
         if gripper != 0 and gripper != self._plan_gripper:
             return "gripper"
-        plan, _ = self._slot.read()
-        if plan is not None and self._plan_origin is not None:
-            moved = predicted_displacement(plan)  # a plan that stays put has no goal to reach: the cap decides
+        moved = self._plan_displacement  # a plan that stays put has no goal to reach: the cap decides
+        if moved is not None and self._plan_origin is not None:
             goal = self._plan_origin + moved
             if (np.linalg.norm(moved) > cfg.goal_tolerance
                     and np.linalg.norm(self._env.tcp_position(obs) - goal) < cfg.goal_tolerance):
@@ -235,6 +234,7 @@ class ClosedLoop:
         if self.config.max_plan_spread > 0 and plan_spread(plans) > self.config.max_plan_spread:
             return self._fault("uncertain")
         self._plan_origin = self._request_origin
+        self._plan_displacement = predicted_displacement(plans[0])  # once per plan, not once per step
         self._slot.publish(plans[0])
 
     def _fault(self, kind: str) -> None:
@@ -246,3 +246,4 @@ class ClosedLoop:
             self._result.fallbacks["no_plan"] += 1
             if current is not None:
                 self._slot.publish(None)
+                self._plan_displacement = None

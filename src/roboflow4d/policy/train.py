@@ -110,12 +110,9 @@ def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_sample
             if count >= max_samples:
                 break
             batch = {k: v[: max_samples - count] for k, v in batch.items()}
-        plan = batch.get("plan")
-        has_plan = batch.get("has_plan")
-        if plan is not None:  # steps without a plan use the no-plan token, as the loop's fallback does
-            plan = torch.where(has_plan[:, None, None, None], plan, torch.zeros_like(plan))
-        with torch.inference_mode():
-            cond = policy.condition(batch["images"], batch["state"], batch["instruction"], plan, has_plan)
+        with torch.inference_mode():  # steps without a plan get the no-plan token, as the loop's fallback does
+            cond = policy.condition(batch["images"], batch["state"], batch["instruction"], batch.get("plan"),
+                                    batch.get("has_plan"))
         pred = policy.predict_from_condition(cond, generator=g)
         err = (policy.actions.normalise(pred) - policy.actions.normalise(batch["actions"])) ** 2
         sums["mse"] += err[:, :h].mean((1, 2)).sum().item()
