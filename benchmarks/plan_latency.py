@@ -8,12 +8,14 @@ Rows, per preset, all at batch 1 on the same machine in the same run:
   conditional and unconditional passes of classifier-free guidance one after the other, 20 DDIM steps;
 - ``encode once``: the observation encoded once per plan, then only the FlowDiT per step;
 - ``+ batched CFG``: both guidance passes in one batch (what ``RoboFlow4D.plan`` does);
-- fewer steps with DDIM and DPM-Solver++, ``torch.compile`` of the FlowDiT, and bf16 autocast on CUDA.
+- fewer steps with DDIM and DPM-Solver++; the fast path of ``roboflow4d.model.fast`` (text features cached,
+  encoder and FlowDiT compiled with frozen weights); bf16 autocast on CUDA.
 Each row: median and p95 latency over warm runs, the split into encoding and denoising, FLOPs per plan
 (the formulas of ``torch.utils.flop_counter``) and the floor that the device's measured matmul rate implies. With
 ``--model/--flows`` each sampler row also gets ``horizon_l2`` against the reference sampler (100 DDIM steps)
 on the same validation samples, so no speed-up hides an accuracy loss. Then scaling with steps, N, K,
-history and batch, and the policies. Run it on a quiet machine: other load makes every row slower.
+history and batch; the policies per action chunk (eager, and compiled with fewer steps); and one full
+closed-loop control step with the shipped checkpoints. Run it on a quiet machine: other load makes every row slower.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from torch.utils.flop_counter import flop_registry
 
 from roboflow4d.model import diffusion
 from roboflow4d.model.config import preset
+from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
@@ -131,7 +134,7 @@ def with_sampler(model: RoboFlow4D, sampler: str) -> RoboFlow4D:
     return model
 
 
-def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compile_dit: bool) -> list[dict]:
+def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: bool) -> list[dict]:
     torch.manual_seed(0)
     model = RoboFlow4D(preset(name)).to(device).eval()
     images, texts, uv = inputs(model, 1, device)
@@ -159,12 +162,6 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compile_di
                  "parameters": params, **timed(fn, repeats), "flops": flops(fn),
                  "encode_ms": encode["median_ms"]})
     with_sampler(model, model.config.diffusion.sampler)
-    if compile_dit:
-        model.dit = torch.compile(model.dit)
-        fn = lambda: model.plan(images, texts, uv, steps=10, cfg_scale=cfg_scale)  # noqa: E731
-        rows.append({"preset": name, "variant": "+ torch.compile FlowDiT, DDIM 10", "steps": 10,
-                     "cfg_scale": cfg_scale, "parameters": params, **timed(fn, repeats, warmup=3),
-                     "flops": rows[3]["flops"], "encode_ms": encode["median_ms"]})
     if device == "cuda":
         def bf16():
             with torch.autocast("cuda", dtype=torch.bfloat16):
@@ -172,6 +169,13 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compile_di
         rows.append({"preset": name, "variant": "+ bf16 autocast, DDIM 10", "steps": 10, "cfg_scale": cfg_scale,
                      "parameters": params, **timed(bf16, repeats), "flops": rows[3]["flops"],
                      "encode_ms": encode["median_ms"]})
+    if compiled:
+        optimise_for_planning(model)  # the fast path: text features cached, encoder and FlowDiT compiled
+        for steps, ref in ((1, 5), (10, 3)):
+            fn = lambda steps=steps: model.plan(images, texts, uv, steps=steps, cfg_scale=cfg_scale)  # noqa: E731
+            rows.append({"preset": name, "variant": f"+ compiled, text cached, DDIM {steps}", "steps": steps,
+                         "cfg_scale": cfg_scale, "parameters": params, **timed(fn, repeats, warmup=3),
+                         "flops": rows[ref]["flops"], "encode_ms": None})
     return rows
 
 
@@ -195,7 +199,7 @@ def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
     for sampler, steps in [("ddim", 100), ("ddim", 20), ("ddim", 10), ("ddim", 5), ("ddim", 2), ("ddim", 1),
                            ("dpm", 10), ("dpm", 5)]:
         pred = plan(sampler, steps)
-        rows.append({"sampler": sampler, "steps": steps,
+        rows.append({"sampler": sampler, "steps": steps, "cfg_scale": model.config.diffusion.cfg_scale,
                      "horizon_l2": flow_errors(pred, batch["flow"])["horizon_l2"].mean().item(),
                      "vs_reference": flow_errors(pred, reference)["horizon_l2"].mean().item()})
     with_sampler(model, model.config.diffusion.sampler)
@@ -220,7 +224,9 @@ def scaling_rows(device: str, repeats: int) -> list[dict]:
     return rows
 
 
-def policy_rows(device: str, repeats: int) -> list[dict]:
+def policy_rows(device: str, repeats: int, compiled: bool, fast_steps: tuple[int, ...] = (3, 1)) -> list[dict]:
+    """Each denoiser, with and without a plan, eager at its configured steps; the plan-conditioned ones also
+    compiled (:func:`optimise_for_acting`) at those steps and at ``fast_steps``."""
     from roboflow4d.policy.config import policy_preset
     from roboflow4d.policy.policy import FlowPolicy
 
@@ -230,13 +236,46 @@ def policy_rows(device: str, repeats: int) -> list[dict]:
             torch.manual_seed(0)
             config = policy_preset("cpu-tiny").replace(denoiser=denoiser, use_flow=use_flow)
             policy = FlowPolicy(config).to(device).eval()
-            obs = {"images": torch.rand(1, config.obs_horizon, 3, 128, 128, device=device),
+            size = config.image_size  # the loop's executor resizes the camera frames before the policy
+            obs = {"images": torch.rand(1, config.obs_horizon, 3, size, size, device=device),
                    "state": torch.randn(1, config.obs_horizon, config.state_dim, device=device)}
             plan = torch.randn(1, config.num_points, config.num_keyframes, 3, device=device) if use_flow else None
-            fn = lambda policy=policy, obs=obs, plan=plan: policy.act(obs, plan)  # noqa: E731
-            rows.append({"policy": denoiser, "flow": use_flow, "steps": config.diffusion.sample_steps,
-                         "parameters": sum(p.numel() for p in policy.parameters()), **timed(fn, repeats),
-                         "flops": flops(fn)})
+            params = sum(p.numel() for p in policy.parameters())
+            settings = [("eager", config.diffusion.sample_steps)]
+            if compiled and use_flow:
+                settings += [("compiled", steps) for steps in (config.diffusion.sample_steps, *fast_steps)]
+            for i, (mode, steps) in enumerate(settings):
+                if mode == "compiled" and settings[i - 1][0] == "eager":
+                    optimise_for_acting(policy)
+
+                def fn(policy=policy, obs=obs, plan=plan, steps=steps):
+                    return policy.act(obs, plan, steps=steps)
+
+                rows.append({"policy": denoiser, "flow": use_flow, "mode": mode, "steps": steps,
+                             "parameters": params, **timed(fn, repeats, warmup=3 if mode == "compiled" else 2),
+                             "flops": flops(fn) if mode == "eager" else None})
+    return rows
+
+
+def loop_rows(episodes: int, compiled: bool) -> list[dict]:
+    """One full closed-loop control step on PushCube-v1 with the shipped checkpoints: simulation and rendering,
+    the policy's chunks and the planner's plans together, per executed step (sync mode, 1 thread, as ``eval``)."""
+    import tempfile
+
+    from roboflow4d.demo import POLICY, WORLD_MODEL
+    from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
+    from roboflow4d.loop.config import LoopConfig
+
+    rows = []
+    for mode in ("eager", "compiled") if compiled else ("eager",):
+        with tempfile.TemporaryDirectory() as tmp:
+            s = evaluate_closed_loop("PushCube-v1", POLICY, WORLD_MODEL, episodes=episodes, seed=1000,
+                                     loop=LoopConfig(), out=Path(tmp) / "r.json", progress=False,
+                                     compile=mode == "compiled")
+        rows.append({"mode": mode, "episodes": episodes, "control_step_ms": s["control_step_s"] * 1e3,
+                     "planner_ms": s["planner_latency_s"]["median"] * 1e3,
+                     "policy_chunk_ms": s["policy_latency_s"]["median"] * 1e3,
+                     "plans_per_episode": s["planner_calls_per_episode"]})
     return rows
 
 
@@ -257,12 +296,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--repeats", type=int, default=20, help="timed runs per row (the paper preset: 3)")
     parser.add_argument("--cfg-scale", type=float, default=2.0, help="guidance weight of the plan rows")
-    parser.add_argument("--compile", action="store_true", help="add a torch.compile row (slow to warm up)")
+    parser.add_argument("--no-compile", action="store_true",
+                        help="skip the compiled rows (each compilation takes about a minute here)")
+    parser.add_argument("--episodes", type=int, default=2, help="closed-loop episodes of the loop section")
     parser.add_argument("--model", default=None, help="a trained model folder, for the accuracy rows")
     parser.add_argument("--flows", default=None, help="its flow file (validation samples)")
     parser.add_argument("--samples", type=int, default=64)
-    parser.add_argument("--sections", nargs="+", default=["plans", "scaling", "policies"],
-                        choices=["plans", "scaling", "policies"], help="which tables to measure")
+    parser.add_argument("--sections", nargs="+", default=["plans", "scaling", "policies", "loop"],
+                        choices=["plans", "scaling", "policies", "loop"], help="which tables to measure")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/plan_latency.json"))
     args = parser.parse_args()
     if args.threads:
@@ -272,7 +313,8 @@ def main() -> None:
               "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
               "matmul_flops_per_s": matmul_rate(args.device), "plans": [], "date": time.strftime("%Y-%m-%d")}
     for name in args.presets if "plans" in args.sections else []:
-        rows = plan_rows(name, args.device, args.repeats if name != "paper" else 3, args.cfg_scale, args.compile)
+        rows = plan_rows(name, args.device, args.repeats if name != "paper" else 3, args.cfg_scale,
+                          not args.no_compile)
         for row in rows:
             row["floor_ms"] = row["flops"] / report["matmul_flops_per_s"] * 1e3
         report["plans"] += rows
@@ -283,13 +325,18 @@ def main() -> None:
                                       "flops", "floor_ms", "parameters"]))
     if args.model and args.flows:
         report["accuracy"] = accuracy_rows(args.model, args.flows, args.samples)
-        print(table(report["accuracy"], ["sampler", "steps", "horizon_l2", "vs_reference"]))
+        print(table(report["accuracy"], ["sampler", "steps", "cfg_scale", "horizon_l2", "vs_reference"]))
     if "scaling" in args.sections:
         report["scaling"] = scaling_rows(args.device, max(args.repeats // 2, 3))
         print(table(report["scaling"], ["knob", "value", "median_ms", "p95_ms"]))
     if "policies" in args.sections:
-        report["policies"] = policy_rows(args.device, args.repeats)
-        print(table(report["policies"], ["policy", "flow", "steps", "median_ms", "p95_ms", "flops", "parameters"]))
+        report["policies"] = policy_rows(args.device, args.repeats, not args.no_compile)
+        print(table(report["policies"], ["policy", "flow", "mode", "steps", "median_ms", "p95_ms", "flops",
+                                         "parameters"]))
+    if "loop" in args.sections:
+        report["loop"] = loop_rows(args.episodes, not args.no_compile)
+        print(table(report["loop"], ["mode", "episodes", "control_step_ms", "planner_ms", "policy_chunk_ms",
+                                     "plans_per_episode"]))
     report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.device == "cuda":
         report["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20

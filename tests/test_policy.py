@@ -151,3 +151,18 @@ def test_the_shipped_pushcube_policy_loads_and_acts_on_a_plan():
     chunk = policy.act(obs, plan, generator=g)
     assert chunk.shape == (1, 8, 8) and torch.isfinite(chunk).all()
     assert (chunk >= policy.actions.low - 1e-4).all() and (chunk <= policy.actions.high + 1e-4).all()
+
+
+def test_set_sampling_moves_the_steps_and_rejects_an_unknown_spacing():
+    policy = _policy("dp", False)
+    policy.set_sampling(steps=2, spacing="trailing")
+    policy._sampler.set_timesteps(policy.config.diffusion.sample_steps)
+    t = TINY.diffusion.train_timesteps
+    assert policy._sampler.timesteps.tolist() == [t - 1, t // 2 - 1]  # trailing: step one starts from pure noise
+    policy.set_sampling(spacing="leading")
+    policy._sampler.set_timesteps(policy.config.diffusion.sample_steps)
+    assert policy._sampler.timesteps.tolist() == [t // 2, 0]
+    with pytest.raises(RoboFlow4DError, match="timestep_spacing must be leading or trailing"):
+        policy.set_sampling(spacing="middle")
+    chunk = policy.act(_obs(), generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (2, TINY.action_horizon, TINY.action_dim) and torch.isfinite(chunk).all()

@@ -93,6 +93,7 @@ def _cmd_train_policy(args: argparse.Namespace) -> None:
         config = config.replace(vision="resnet18", vision_weights=args.vision_weights)
     if args.flow_noise is not None:
         config = config.replace(flow_noise_std=args.flow_noise)
+    config = override(config, args.set)
     train = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     folder = train_policy(args.demos, args.out, config, train, flow=args.flow, flows=args.flows,
                           max_plan_age=args.max_plan_age)
@@ -103,7 +104,8 @@ def _cmd_eval_policy(args: argparse.Namespace) -> None:
     from roboflow4d.fileio import write_json
     from roboflow4d.policy.train import evaluate_policy
 
-    result = evaluate_policy(args.run, max_samples=args.max_samples, seed=args.seed)
+    result = evaluate_policy(args.run, max_samples=args.max_samples, seed=args.seed, steps=args.steps,
+                             spacing=args.spacing)
     print(json.dumps(result, indent=2))
     out = args.out or Path(args.run) / "eval_val.json"
     write_json(out, result)
@@ -119,7 +121,8 @@ def _cmd_eval(args: argparse.Namespace) -> None:
                       plan_samples=args.plan_samples, max_plan_spread=args.max_plan_spread, max_steps=args.max_steps)
     out = args.out or Path("outputs/eval") / f"{args.env}.json"
     evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=args.seed,
-                                   loop=loop, out=out, video_dir=args.video, video_episodes=args.video_episodes)
+                                   loop=loop, out=out, video_dir=args.video, video_episodes=args.video_episodes,
+                                   compile=args.compile)
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 
@@ -169,7 +172,7 @@ def _cmd_info(args: argparse.Namespace) -> None:
 def _cmd_demo(args: argparse.Namespace) -> None:
     from roboflow4d.demo import run_demo
 
-    run_demo(Path(args.out), episodes=args.episodes)
+    run_demo(Path(args.out), episodes=args.episodes, compile=args.compile)
 
 
 def _training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
@@ -181,6 +184,9 @@ def _training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a model option, e.g. --set depth=6 or --set diffusion.prediction_type=sample "
+                        "(repeatable; the saved config records it)")
 
 
 def _set_threads(args: argparse.Namespace) -> None:
@@ -246,8 +252,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text-weights", default=None, help="SigLIP hub id or local folder (text + global image)")
     p.add_argument("--ablate", action="append", choices=sorted(ABLATIONS), default=[],
                    help="train without this module (repeatable): the paper's ablation")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a model option, e.g. --set vision.patch=4 --set depth=6 (repeatable)")
     p.set_defaults(func=_cmd_train_flow)
 
     p = sub.add_parser("train-policy", help="train a diffusion policy (dp or dit), with or without flow plans")
@@ -265,7 +269,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", required=True, type=Path, help="the --out folder of train-policy")
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--steps", type=int, default=None, help="DDIM steps (default: the policy's own)")
+    p.add_argument("--spacing", default=None, choices=["leading", "trailing"],
+                   help="where the steps sit (default: the policy's own)")
+    p.add_argument("--out", type=Path, default=None, help="default: RUN/eval_val.json")
     p.set_defaults(func=_cmd_eval_policy)
 
     p = sub.add_parser("eval", help="closed-loop episodes of a policy, with or without a RoboFlow4D planner")
@@ -285,6 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-plan-spread", type=float, default=0.0, help="metres; 0 disables the check")
     p.add_argument("--video", type=Path, default=None, help="folder for GIFs of the first episodes")
     p.add_argument("--video-episodes", type=int, default=2)
+    p.add_argument("--compile", action="store_true",
+                   help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
     p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
     p.set_defaults(func=_cmd_eval)
 
@@ -320,6 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job on the embedded default (what `make demo` runs)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"))
     p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--compile", action="store_true",
+                   help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
     p.set_defaults(func=_cmd_demo)
     return parser
 

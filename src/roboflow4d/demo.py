@@ -17,7 +17,7 @@ POLICY = CHECKPOINTS / "pushcube-dp-cpu-tiny"
 
 
 def run_demo(out: Path, episodes: int = 5, seed: int = 1000, env_id: str = "PushCube-v1",
-             world_model: Path = WORLD_MODEL, policy: Path = POLICY) -> dict:
+             world_model: Path = WORLD_MODEL, policy: Path = POLICY, compile: bool = False) -> dict:
     from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
     from roboflow4d.loop.config import LoopConfig
     from roboflow4d.viz.rollout import gif_strip
@@ -31,7 +31,7 @@ def run_demo(out: Path, episodes: int = 5, seed: int = 1000, env_id: str = "Push
     print(f"{episodes} closed-loop {env_id} episodes (seeds {seed}..{seed + episodes - 1}): "
           f"planner {world_model.name}, policy {policy.name}")
     summary = evaluate_closed_loop(env_id, policy, world_model, episodes=episodes, seed=seed, loop=LoopConfig(),
-                                   out=results, video_dir=out / "videos", video_episodes=2)
+                                   out=results, video_dir=out / "videos", video_episodes=2, compile=compile)
     strip = gif_strip(out / "videos" / f"{env_id}_seed{seed}.gif", out / "rollout.png")
     print(results.with_suffix(".md").read_text())
     print(f"results: {results}\nvideos:  {out / 'videos'}\nstrip:   {strip}")

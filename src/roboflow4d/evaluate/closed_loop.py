@@ -49,6 +49,8 @@ def summarise(episodes: list[dict]) -> dict:
         "planner_latency_s": _quantiles([x for e in episodes for x in e["planner_latency"]]),
         "policy_latency_s": _quantiles([x for e in episodes for x in e["policy_latency"]]),
         "planner_calls_per_episode": statistics.mean(e["planner_calls"] for e in episodes) if n else 0.0,
+        # wall time per executed step: simulation, rendering, policy chunks and plans together
+        "control_step_s": sum(e["seconds"] for e in episodes) / max(sum(e["steps"] for e in episodes), 1),
         "faults": faults, "fallbacks": fallbacks,
     }
 
@@ -76,16 +78,20 @@ def markdown_summary(meta: dict, summary: dict) -> str:
 
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
-                         video_episodes: int = 2, progress: bool = True) -> dict:
+                         video_episodes: int = 2, progress: bool = True, compile: bool = False) -> dict:
+    """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
+    inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
+    rounding, a minute or two of compilation before the first episode)."""
     import torch
 
     from roboflow4d.loop.maniskill import ManiSkillLoopEnv, PolicyExecutor, WorldModelPlanner
+    from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
     from roboflow4d.model.roboflow4d import RoboFlow4D
     from roboflow4d.policy.policy import FlowPolicy
 
     out = Path(out)
     meta = {"env": env_id, "policy": str(policy), "planner": str(planner) if planner else None, "seed": seed,
-            "loop": dataclasses.asdict(loop)}
+            "loop": dataclasses.asdict(loop), "compiled": compile}
     done: list[dict] = []
     if out.exists():
         previous = json.loads(out.read_text())
@@ -95,15 +101,21 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         done = previous["episodes"]
     torch.set_num_threads(1)  # single-sample inference and a CPU simulator: threads only contend
     fl_policy = FlowPolicy.from_pretrained(_policy_folder(Path(policy)))
+    if compile:
+        fl_policy = optimise_for_acting(fl_policy)
     if fl_policy.flow is not None and planner is None:
         print("note: a flow policy without --planner acts on its no-plan token throughout")
     env = ManiSkillLoopEnv(env_id, max_steps=loop.max_steps)
     executor = PolicyExecutor(fl_policy)
     world = None
+    first = env.reset(seed)  # the gripper's segmentation ids are known after the first reset
     if planner:
-        env.reset(seed)  # the gripper's segmentation ids are known after the first reset
-        world = WorldModelPlanner(RoboFlow4D.from_pretrained(planner), env.instruction, env.link_seg_ids,
-                                  num_samples=loop.plan_samples)
+        model = RoboFlow4D.from_pretrained(planner)
+        world = WorldModelPlanner(optimise_for_planning(model) if compile else model, env.instruction,
+                                  env.link_seg_ids, num_samples=loop.plan_samples)
+    if compile:  # compile now: a first plan that takes a minute would count as a planner timeout
+        plan = world.plan([first])[0] if world is not None else None
+        executor.act([first], plan)
     try:
         for i in tqdm(range(len(done), episodes), desc="eval", disable=not progress, initial=len(done),
                       total=episodes):

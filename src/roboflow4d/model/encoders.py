@@ -117,9 +117,8 @@ class ObservationEncoder(nn.Module):
     def encode_text(self, texts: list[str], device) -> torch.Tensor:
         return self.text_proj(_features(self.siglip.get_text_features(**self._tokenize(texts, device))))
 
-    def forward(self, images: torch.Tensor, texts: list[str]
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> G (B, C), context (B, M, C), text (B, C), and the start frame's patch grid (B, C, h, w)."""
+    def encode_images(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> G (B, C), context (B, M, C), and the start frame's patch grid (B, C, h, w)."""
         b, n = images.shape[:2]
         flat = images.flatten(0, 1)
         size = self.config.image_size
@@ -131,7 +130,13 @@ class ObservationEncoder(nn.Module):
         context = self.context(local.flatten(1, 2)) if self.config.use_context_tokens else glob
         side = size // self.dinov2.config.patch_size
         start_grid = local[:, -1].transpose(1, 2).reshape(b, self.config.dim, side, side)
-        return glob.mean(1), context, self.encode_text(texts, images.device), start_grid
+        return glob.mean(1), context, start_grid
+
+    def forward(self, images: torch.Tensor, texts: list[str]
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> G (B, C), context (B, M, C), text (B, C), and the start frame's patch grid (B, C, h, w)."""
+        glob, context, start_grid = self.encode_images(images)
+        return glob, context, self.encode_text(texts, images.device), start_grid
 
 
 class PointEncoder(nn.Module):

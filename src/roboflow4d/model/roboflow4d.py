@@ -70,6 +70,7 @@ class RoboFlow4D(nn.Module):
         self._noise_scheduler = diffusion.training_scheduler(config.diffusion)
         self._alphas_cumprod = self._noise_scheduler.alphas_cumprod
         self._sampler = diffusion.sampling_scheduler(config.diffusion)  # built once, not per plan
+        self._text_cache: dict[str, torch.Tensor] | None = None  # see cache_text
 
     # ---- normalisation -------------------------------------------------------------------------------
     def set_statistics(self, position_mean, position_std, teacher_mean=None, teacher_std=None) -> None:
@@ -90,16 +91,38 @@ class RoboFlow4D(nn.Module):
                has_points: torch.Tensor | None = None) -> Condition:
         """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2)."""
         b = images.shape[0]
-        glob, context, text, start_grid = self.observation(images, instructions)
-        n = self.config.num_points
         if query_uv is None or not self.config.use_query_points:
-            query_uv = torch.zeros(b, n, 2, device=images.device)
+            query_uv = torch.zeros(b, self.config.num_points, 2, device=images.device)
             has_points = torch.zeros(b, dtype=torch.bool, device=images.device)
         elif has_points is None:
             has_points = torch.ones(b, dtype=torch.bool, device=images.device)
+        glob, t3d, pooled_points, context, point_embed, aligned = self.encode_visual(images, query_uv, has_points)
+        text = self.encode_text(instructions, images.device)
+        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), context, point_embed, aligned)
+
+    def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor
+                      ) -> tuple[torch.Tensor, ...]:
+        """The tensor-only part of :meth:`encode` (images and points, no text), so it can be compiled whole:
+        -> G, T_3D, Q, context tokens, per-point embeddings, g(c_3D)."""
+        glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, images.shape[-2:], has_points, start_grid)
         t3d, aligned = self.perceiver(context)
-        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), context, point_embed, aligned)
+        return glob, t3d, pooled_points, context, point_embed, aligned
+
+    def encode_text(self, instructions: list[str], device) -> torch.Tensor:
+        """T_text (B, C); with :meth:`cache_text` on, each instruction's features are computed once."""
+        if self._text_cache is None or torch.is_grad_enabled() or self.training:
+            return self.observation.encode_text(instructions, device)
+        missing = sorted({t for t in instructions if t not in self._text_cache})
+        if missing:
+            for text, feature in zip(missing, self.observation.encode_text(missing, device), strict=True):
+                self._text_cache[text] = feature.clone()
+        return torch.stack([self._text_cache[t] for t in instructions]).to(device)
+
+    def cache_text(self, enabled: bool = True) -> None:
+        """Keep each instruction's text features while planning (an episode repeats one instruction). Only
+        used outside training and autograd; turn it off (which empties it) before changing the weights."""
+        self._text_cache = {} if enabled else None
 
     def null_condition(self, like: Condition) -> Condition:
         b = like.cond.shape[0]

@@ -22,10 +22,15 @@ class ActionDiffusionConfig:
     beta_schedule: str = "squaredcos_cap_v2"  # Diffusion Policy's choice
     prediction_type: str = "epsilon"
     sample_steps: int = 10  # DDIM steps at inference
+    # where those steps sit: "leading" (diffusers' default: 10 steps start at t=90, 1 step at t=0) or
+    # "trailing" (they end at t=T-1, so even one step starts from pure noise); see docs/results/speed.md
+    timestep_spacing: str = "leading"
 
     def __post_init__(self) -> None:
         if not 1 <= self.sample_steps <= self.train_timesteps:
             raise RoboFlow4DError(f"sample_steps must be in [1, {self.train_timesteps}], got {self.sample_steps}")
+        if self.timestep_spacing not in ("leading", "trailing"):
+            raise RoboFlow4DError(f"timestep_spacing must be leading or trailing, got {self.timestep_spacing!r}")
         if self.prediction_type not in ("epsilon", "sample", "v_prediction"):
             raise RoboFlow4DError(f"prediction_type must be epsilon, sample or v_prediction, "
                                   f"got {self.prediction_type!r}")

@@ -32,7 +32,8 @@ def _schedulers(config: PolicyConfig):
     cfg = config.diffusion
     kwargs = dict(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.beta_schedule,
                   prediction_type=cfg.prediction_type, clip_sample=True)
-    return DDPMScheduler(**kwargs), DDIMScheduler(**kwargs, set_alpha_to_one=True)
+    return DDPMScheduler(**kwargs), DDIMScheduler(**kwargs, set_alpha_to_one=True,
+                                                  timestep_spacing=cfg.timestep_spacing)
 
 
 class RangeNormaliser(nn.Module):
@@ -149,6 +150,14 @@ class FlowPolicy(nn.Module):
                              steps or self.config.diffusion.sample_steps, generator=generator,
                              device=cond.device)
         return self.actions.denormalise(x.clamp(-1, 1))
+
+    def set_sampling(self, steps: int | None = None, spacing: str | None = None) -> None:
+        """Change how chunks are sampled (inference only: the weights do not depend on it)."""
+        diff = self.config.diffusion
+        diff = dataclasses.replace(diff, sample_steps=steps or diff.sample_steps,
+                                   timestep_spacing=spacing or diff.timestep_spacing)
+        self.config = self.config.replace(diffusion=diff)
+        self._sampler = _schedulers(self.config)[1]
 
     def act(self, obs: dict, plan: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
         """obs: ``images`` (B, To, 3, H, W) in [0, 1], ``state`` (B, To, S), optional ``instruction``;

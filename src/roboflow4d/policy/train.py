@@ -85,18 +85,21 @@ def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train
 
 
 def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_samples: int | None = None,
-                    seed: int = 0, batch_size: int = 64) -> dict:
+                    seed: int = 0, batch_size: int = 64, steps: int | None = None,
+                    spacing: str | None = None) -> dict:
     """Held-out action error of a trained policy run folder (the one ``train-policy --out`` wrote).
 
     ``mse``: mean squared error of the executed part of each predicted chunk against the demonstration, in the
     normalised action space ([-1, 1] per dimension), so that joints and gripper weigh alike; ``mse_full``
     the same over the whole predicted horizon. The validation samples and their plans are those of training.
+    ``steps`` and ``spacing`` override the policy's sampler settings.
     """
     from tqdm import tqdm
 
     run_dir = Path(policy_dir)
     run = json.loads((run_dir / "train_config.json").read_text())
     policy = FlowPolicy.from_pretrained(run_dir / "model")
+    policy.set_sampling(steps, spacing)
     source = FlowSource.parse(run["flow"])
     flows = Path(run["flows"]) if run["flows"] else None
     (val_set,) = policy_datasets(Path(run["demos"]), policy.config, source, flows, run_dir, splits=("val",),
@@ -119,4 +122,5 @@ def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_sample
         sums["mse_full"] += err.mean((1, 2)).sum().item()
         count += len(pred)
     return {**{k: v / count for k, v in sums.items()}, "samples": count, "flow": str(source),
-            "policy": policy.config.denoiser, "seed": seed}
+            "policy": policy.config.denoiser, "seed": seed, "sample_steps": policy.config.diffusion.sample_steps,
+            "timestep_spacing": policy.config.diffusion.timestep_spacing}
