@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH_VERSION := 2.13.0
 STAMP := $(VENV)/.roboflow4d-installed
 
-.PHONY: setup demo test lint bench clean-venv
+.PHONY: setup demo test lint bench reproduce-maniskill clean-venv
 
 setup: $(STAMP) $(VENV)/lavapipe/.checked
 
@@ -37,6 +37,12 @@ lint: setup
 
 bench: setup
 	$(BIN)/python benchmarks/plan_latency.py --out outputs/bench/plan_latency.json
+
+# The paper's ManiSkill3 table, stage by stage: re-run to continue; finished stages are recorded (small JSON)
+# in docs/results/maniskill/ and skipped, on this machine or another. ARGS passes options, e.g.
+# make reproduce-maniskill ARGS="--tasks PushCube-v1"
+reproduce-maniskill: setup
+	$(BIN)/roboflow4d reproduce --work runs/reproduce --results docs/results/maniskill $(ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

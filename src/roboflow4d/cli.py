@@ -175,6 +175,18 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     run_demo(Path(args.out), episodes=args.episodes, compile=args.compile)
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> None:
+    from roboflow4d.reproduce import ReproduceConfig, reproduce, write_report
+
+    config = ReproduceConfig(tasks=tuple(args.tasks), episodes=args.episodes, policy_steps=args.policy_steps,
+                             world_steps=args.world_steps, threads=args.threads)
+    work = Path(args.work).resolve()
+    if args.report:
+        print(f"report in {write_report(config, work, args.results)}")
+        return
+    print(f"report in {reproduce(config, work, args.results, only=args.only, dry_run=args.dry_run)}")
+
+
 def _training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
     """The options every training command shares."""
     p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny (default) or paper")
@@ -325,6 +337,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("envs", help="list the supported ManiSkill3 tasks and their instructions")
     p.set_defaults(func=_cmd_envs)
+
+    from roboflow4d.reproduce import ReproduceConfig
+
+    r = ReproduceConfig()
+    p = sub.add_parser("reproduce", help="the paper's ManiSkill3 table, stage by stage (resumable)")
+    p.add_argument("--work", type=Path, default=Path("runs/reproduce"), help="demos, flows and checkpoints")
+    p.add_argument("--results", type=Path, default=Path("docs/results/maniskill"),
+                   help="the stage records (small JSON, meant to be committed)")
+    p.add_argument("--tasks", nargs="+", default=list(r.tasks))
+    p.add_argument("--episodes", type=int, default=r.episodes, help="closed-loop episodes per arm")
+    p.add_argument("--policy-steps", type=int, default=r.policy_steps)
+    p.add_argument("--world-steps", type=int, default=r.world_steps)
+    p.add_argument("--threads", type=int, default=r.threads, help="torch threads of each training")
+    p.add_argument("--only", nargs="+", default=None, help="stage names (e.g. eval-dp-model), TASK/STAGE or tasks")
+    p.add_argument("--dry-run", action="store_true", help="print the commands that would run")
+    p.add_argument("--report", action="store_true", help="only rewrite docs/results/maniskill.md from the records")
+    p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("demo", help="the main job on the embedded default (what `make demo` runs)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"))

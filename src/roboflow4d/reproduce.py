@@ -1,0 +1,280 @@
+"""``roboflow4d reproduce``: the paper's ManiSkill3 table, trained and evaluated here, stage by stage.
+
+For each task the stages are, in order (each one a ``roboflow4d`` command, run as a subprocess):
+
+    collect -> flows -> world (train-flow, eval-flow) -> policy-P-F (train-policy, eval-policy) -> eval-P-F
+
+for every policy P in {dp, dit} and flow source F in {none, model} (``model``: plans of the task's own
+world model, at training time from the cached flow samples and in the loop from the planner). A finished
+stage writes a small JSON record into the results folder (``docs/results/maniskill/TASK/STAGE.json``,
+committed with the project): the exact commands, the settings, the result summary, wall time, machine
+and date. Re-run the command and recorded stages are skipped, so the reproduction continues where it
+stopped, on this machine or another. A stage whose settings changed (or those of a stage it depends on)
+runs again. The large artifacts (demos, flow files, checkpoints) live in the work folder; when a stage
+must run and the artifacts of a recorded stage it depends on are missing (a fresh machine), that stage
+runs again first, with the same seed.
+
+``roboflow4d reproduce --report`` (and every run, at its end) writes ``docs/results/maniskill.md`` from
+the records: success per arm with Wilson intervals, and each flow arm against its base policy on the same
+seeds (exact McNemar test).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import write_json
+
+# the step budget of an episode: ManiSkill's baselines give 100 steps to end-effector-delta policies; our
+# demonstrations use joint-position control and take up to 80 / 99 / 131 steps, so Pick and Stack get more
+STEP_BUDGETS = {"PushCube-v1": 100, "PickCube-v1": 150, "StackCube-v1": 200}
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    tasks: tuple[str, ...] = ("PushCube-v1", "PickCube-v1", "StackCube-v1")
+    policies: tuple[str, ...] = ("dp", "dit")
+    flows: tuple[str, ...] = ("none", "model")
+    demos: int = 100
+    world_steps: int = 3000
+    policy_steps: int = 1500
+    episodes: int = 50
+    eval_seed: int = 1000  # episode i runs on seed eval_seed + i, the same for every arm
+    seed: int = 0
+    threads: int = 2
+
+
+@dataclass
+class Stage:
+    task: str
+    name: str
+    commands: list[list[str]]
+    artifact: Path  # exists when the stage's outputs are on this machine
+    result_file: Path  # the JSON summary the record keeps
+    needs: list[Stage] = dataclasses.field(default_factory=list)
+
+    def settings(self, work: Path) -> dict:
+        """What the stage depends on: its commands (with the work folder abstracted) and its inputs'."""
+        commands = [[a.replace(str(work), "WORK") for a in _without_threads(c)] for c in self.commands]
+        return {"commands": commands, "needs": {s.name: s.settings(work) for s in self.needs}}
+
+
+def _without_threads(command: list[str]) -> list[str]:
+    """The thread count changes speed, not results: another machine's count must not re-run a stage."""
+    if "--threads" not in command:
+        return command
+    i = command.index("--threads")
+    return command[:i] + command[i + 2:]
+
+
+def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
+    """Every stage of one task, dependencies first."""
+    root = work / task
+    demos, flows, world = root / "demos", root / "flows.h5", root / "world"
+    threads = ["--threads", str(config.threads)]
+    collect = Stage(task, "collect", [["collect", "--env", task, "--num-demos", str(config.demos),
+                                       "--seed", str(config.seed), "--out", str(demos)]],
+                    demos / "collect.json", demos / "collect.json")
+    make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows)]],
+                       flows, root / "flows_summary.json", [collect])
+    train_world = Stage(task, "world", [
+        ["train-flow", "--flows", str(flows), "--out", str(world), "--steps", str(config.world_steps),
+         "--seed", str(config.seed), *threads],
+        ["eval-flow", "--model", str(world / "model"), "--flows", str(flows), "--out", str(world / "eval_val.json")],
+    ], world / "model" / "model.safetensors", world / "eval_val.json", [make_flows])
+    stages = [collect, make_flows, train_world]
+    for policy in config.policies:
+        for flow in config.flows:
+            arm = f"{policy}-{flow}"
+            run = root / "policy" / arm
+            source = "none" if flow == "none" else f"model:{world / 'model'}"
+            train = Stage(task, f"policy-{arm}", [
+                ["train-policy", "--demos", str(demos), "--flows", str(flows), "--policy", policy, "--flow", source,
+                 "--steps", str(config.policy_steps), "--batch-size", "64", "--seed", str(config.seed),
+                 "--out", str(run), *threads],
+                ["eval-policy", "--run", str(run)],
+            ], run / "model" / "policy.safetensors", run / "eval_val.json",
+                [make_flows] + ([train_world] if flow == "model" else []))
+            out = root / "eval" / f"{arm}.json"
+            planner = [] if flow == "none" else ["--planner", str(world / "model")]
+            evaluate = Stage(task, f"eval-{arm}", [
+                ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
+                 "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out)],
+            ], out, out, [train] + ([train_world] if flow == "model" else []))
+            stages += [train, evaluate]
+    return stages
+
+
+def _record_path(results: Path, stage: Stage) -> Path:
+    return results / stage.task / f"{stage.name}.json"
+
+
+def _recorded(results: Path, stage: Stage, work: Path) -> dict | None:
+    path = _record_path(results, stage)
+    if not path.exists():
+        return None
+    record = json.loads(path.read_text())
+    return record if record.get("settings") == stage.settings(work) else None
+
+
+def _small(result: dict) -> dict:
+    """What a record keeps of a result file: per-episode results without their TCP paths."""
+    if "episodes" in result and isinstance(result["episodes"], list):
+        episodes = [{k: v for k, v in e.items() if k != "tcp_path"} for e in result["episodes"]]
+        return {**result, "episodes": episodes}
+    if "kept" in result:  # collect.json
+        return {k: result[k] for k in ("env_id", "kept", "failed_plan", "failed_replay") if k in result}
+    return result
+
+
+def _flows_summary(flows: Path, out: Path) -> None:
+    import h5py
+    import numpy as np
+
+    with h5py.File(flows, "r") as f:
+        split = np.asarray(f["split"]).astype(str) if f["split"].dtype.kind in "SO" else np.asarray(f["split"])
+        values, counts = np.unique(split, return_counts=True)
+        write_json(out, {"samples": int(len(split)), "episodes": int(len(f["episode_names"])),
+                         "split": {str(v): int(c) for v, c in zip(values, counts, strict=True)}})
+
+
+def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False, log=print) -> None:
+    log(f"[{stage.task}] {stage.name}: " + " ; ".join("roboflow4d " + " ".join(c) for c in stage.commands))
+    if dry_run:
+        return
+    start = time.time()
+    for command in stage.commands:
+        done = subprocess.run([sys.executable, "-m", "roboflow4d.cli", *command])
+        if done.returncode != 0:
+            raise RoboFlow4DError(f"stage {stage.task}/{stage.name} failed (exit {done.returncode}): "
+                                  f"roboflow4d {' '.join(command)}; fix it and re-run, finished stages are kept")
+    if stage.name == "flows":
+        _flows_summary(stage.artifact, stage.result_file)
+    record = {"task": stage.task, "stage": stage.name, "settings": stage.settings(work),
+              "result": _small(json.loads(stage.result_file.read_text())), "seconds": time.time() - start,
+              "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
+              "date": time.strftime("%Y-%m-%d")}
+    write_json(_record_path(results, stage), record)
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def ensure(stage: Stage, results: Path, work: Path, *, need_artifact: bool, dry_run: bool, ran: set[str],
+           log=print) -> None:
+    """Make ``stage`` recorded (and, when ``need_artifact``, its outputs present), running what is missing;
+    ``ran`` holds the stages run (or, in a dry run, listed) by this invocation."""
+    key = f"{stage.task}/{stage.name}"
+    recorded = _recorded(results, stage, work) is not None
+    if key in ran or recorded and (not need_artifact or stage.artifact.exists()):
+        return
+    for dep in stage.needs:
+        ensure(dep, results, work, need_artifact=True, dry_run=dry_run, ran=ran, log=log)
+    run_stage(stage, results, work, dry_run=dry_run, log=log)
+    ran.add(key)
+
+
+def reproduce(config: ReproduceConfig, work: Path, results: Path, *, only: list[str] | None = None,
+              dry_run: bool = False, log=print) -> Path:
+    """Run every missing stage (``only``: stage names or TASK/STAGE to restrict to), then the report."""
+    work, results = Path(work).resolve(), Path(results)
+    ran: set[str] = set()
+    for task in config.tasks:
+        for stage in plan_stages(config, task, work):
+            if only and stage.name not in only and f"{task}/{stage.name}" not in only and task not in only:
+                continue
+            ensure(stage, results, work, need_artifact=False, dry_run=dry_run, ran=ran, log=log)
+    return write_report(config, work, results)
+
+
+# ---- the report -----------------------------------------------------------------------------------------
+PAPER = {  # the paper's ManiSkill3 table, success %
+    ("dp", "none"): {"PushCube-v1": 31, "PickCube-v1": 3, "StackCube-v1": 3},
+    ("dp", "model"): {"PushCube-v1": 41, "PickCube-v1": 13, "StackCube-v1": 12},
+    ("dit", "none"): {"PushCube-v1": 32, "PickCube-v1": 4, "StackCube-v1": 2},
+    ("dit", "model"): {"PushCube-v1": 45, "PickCube-v1": 14, "StackCube-v1": 12},
+}
+
+
+def _successes(record: dict) -> dict[int, bool]:
+    return {e["seed"]: bool(e["success"]) for e in record["result"]["episodes"]}
+
+
+def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    from roboflow4d.evaluate.stats import paired_comparison, wilson_interval
+
+    rows = []
+    for task in config.tasks:
+        stages = {s.name: s for s in plan_stages(config, task, work)}
+        for policy in config.policies:
+            base = _recorded(results, stages[f"eval-{policy}-none"], work)
+            for flow in config.flows:
+                record = _recorded(results, stages[f"eval-{policy}-{flow}"], work)
+                row = {"task": task, "policy": policy, "flow": flow, "paper": PAPER.get((policy, flow), {}).get(task)}
+                if record is not None:
+                    wins = _successes(record)
+                    k, n = sum(wins.values()), len(wins)
+                    summary = record["result"]["summary"]
+                    row.update(successes=k, episodes=n, rate=k / n, wilson=wilson_interval(k, n),
+                               planner_ms=summary["planner_latency_s"]["median"],
+                               policy_ms=summary["policy_latency_s"]["median"], hours=record["seconds"] / 3600)
+                    train = _recorded(results, stages[f"policy-{policy}-{flow}"], work)
+                    if train is not None:
+                        row.update(val_mse=train["result"]["mse"], train_hours=train["seconds"] / 3600)
+                    if flow != "none" and base is not None:
+                        row["paired"] = paired_comparison(_successes(base), wins)
+                rows.append(row)
+    return rows
+
+
+def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
+    from roboflow4d.fileio import atomic_path
+
+    rows = report_rows(config, work, results)
+    lines = [
+        "# ManiSkill3: base policies against policies with RoboFlow4D plans",
+        "",
+        "Written by `roboflow4d reproduce --report` from the stage records in `maniskill/` (commands, settings,",
+        "machine, date and wall time of every stage are in those records). Settings:",
+        f"{config.demos} motion-planned demos per task, world model {config.world_steps} steps, policies "
+        f"{config.policy_steps} steps x 64, preset cpu-tiny, training seed {config.seed};",
+        f"{config.episodes} closed-loop episodes per arm on seeds {config.eval_seed}.."
+        f"{config.eval_seed + config.episodes - 1} (the same for every arm), step budgets "
+        + ", ".join(f"{t} {STEP_BUDGETS.get(t, 100)}" for t in config.tasks) + ";",
+        "sync loop, a new plan per atomic task. Paper: the published success rates (their budgets and models).",
+        "",
+        "| task | policy | flow | success | 95% Wilson | vs base, same seeds (McNemar p) | paper | held-out MSE |"
+        " planner / policy ms | train + eval h |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        paper = "-" if r["paper"] is None else f"{r['paper']}%"
+        if "successes" not in r:
+            lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | not yet run | | | {paper} | | | |")
+            continue
+        lo, hi = r["wilson"]
+        paired = "-"
+        if "paired" in r:
+            p = r["paired"]
+            paired = f"+{p['only_b']} / -{p['only_a']} (p = {p['p_value']:.2f})"
+        mse = f"{r['val_mse']:.4f}" if "val_mse" in r else "-"
+        ms = "-" if r["planner_ms"] is None else f"{r['planner_ms'] * 1e3:.0f}"
+        hours = r.get("train_hours", 0.0) + r["hours"]
+        lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | {r['successes']}/{r['episodes']} = "
+                     f"{r['rate']:.0%} | {lo:.0%}-{hi:.0%} | {paired} | {paper} | {mse} | "
+                     f"{ms} / {r['policy_ms'] * 1e3:.0f} | {hours:.2f} |")
+    out = results.parent / "maniskill.md"
+    with atomic_path(out) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return out

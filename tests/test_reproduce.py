@@ -1,0 +1,138 @@
+"""The reproduction driver: stage order, resuming from records, re-running what changed, and the report.
+
+The stages' commands are replaced by a fake that writes what each real command would write, so these
+tests check the driver's bookkeeping; the commands themselves have their own tests."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import h5py
+import numpy as np
+import pytest
+
+from roboflow4d import reproduce as rp
+from roboflow4d.errors import RoboFlow4DError
+
+CONFIG = rp.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4)
+
+
+def _arg(command: list[str], name: str) -> Path:
+    return Path(command[command.index(name) + 1])
+
+
+class FakeCommands:
+    """Stands in for ``subprocess.run``: records each command and writes its outputs."""
+
+    def __init__(self, fail: str | None = None):
+        self.calls: list[str] = []
+        self.fail = fail
+
+    def __call__(self, argv, **kwargs):
+        command = argv[3:]  # after python -m roboflow4d.cli
+        name = command[0]
+        self.calls.append(name)
+        if name == self.fail:
+            return SimpleNamespace(returncode=1)
+        if name == "collect":
+            out = _arg(command, "--out")
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "collect.json").write_text(json.dumps({"env_id": "PushCube-v1", "kept": [0, 1], "failed_plan": [],
+                                                          "failed_replay": [], "config": {"big": 1}}))
+        elif name == "make-flows":
+            with h5py.File(_arg(command, "--out"), "w") as f:
+                f["split"] = np.array([b"train", b"train", b"val"])
+                f["episode_names"] = np.array([b"a", b"b"])
+        elif name == "train-flow":
+            (_arg(command, "--out") / "model").mkdir(parents=True, exist_ok=True)
+            (_arg(command, "--out") / "model" / "model.safetensors").write_bytes(b"x")
+        elif name == "eval-flow":
+            _arg(command, "--out").write_text(json.dumps({"horizon_l2": 0.02}))
+        elif name == "train-policy":
+            (_arg(command, "--out") / "model").mkdir(parents=True, exist_ok=True)
+            (_arg(command, "--out") / "model" / "policy.safetensors").write_bytes(b"x")
+        elif name == "eval-policy":
+            (_arg(command, "--run") / "eval_val.json").write_text(json.dumps({"mse": 0.01}))
+        elif name == "eval":
+            with_planner = "--planner" in command
+            wins = [True, True, True, False] if with_planner else [True, False, False, False]
+            episodes = [{"seed": 1000 + i, "success": w, "tcp_path": [[0.0, 0.0, 0.0]] * 50}
+                        for i, w in enumerate(wins)]
+            summary = {"planner_latency_s": {"median": 0.01 if with_planner else None},
+                       "policy_latency_s": {"median": 0.02}}
+            out = _arg(command, "--out")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps({"episodes": episodes, "summary": summary}))
+        return SimpleNamespace(returncode=0)
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    commands = FakeCommands()
+    monkeypatch.setattr(rp.subprocess, "run", commands)
+    return commands
+
+
+def _run(tmp_path: Path, config=CONFIG, **kwargs) -> Path:
+    return rp.reproduce(config, tmp_path / "work", tmp_path / "results" / "maniskill", log=lambda _: None, **kwargs)
+
+
+def test_dry_run_lists_every_stage_once_dependencies_first(tmp_path, fake):
+    lines = []
+    rp.reproduce(CONFIG, tmp_path / "work", tmp_path / "results", dry_run=True, log=lines.append)
+    stages = [line.split("]")[1].split(":")[0].strip() for line in lines]
+    assert stages == ["collect", "flows", "world", "policy-dp-none", "eval-dp-none", "policy-dp-model",
+                      "eval-dp-model"]
+    assert fake.calls == []
+
+
+def test_records_make_a_second_run_and_a_fresh_machine_run_nothing(tmp_path, fake):
+    _run(tmp_path)
+    assert fake.calls == ["collect", "make-flows", "train-flow", "eval-flow", "train-policy", "eval-policy", "eval",
+                          "train-policy", "eval-policy", "eval"]
+    record = json.loads((tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json").read_text())
+    assert "tcp_path" not in record["result"]["episodes"][0] and record["settings"]["commands"][0][0] == "eval"
+    assert "WORK" in " ".join(record["settings"]["commands"][0])  # no machine path in a committed record
+    collect = json.loads((tmp_path / "results/maniskill/PushCube-v1/collect.json").read_text())
+    assert collect["result"] == {"env_id": "PushCube-v1", "kept": [0, 1], "failed_plan": [], "failed_replay": []}
+    fake.calls.clear()
+    _run(tmp_path)
+    shutil.rmtree(tmp_path / "work")  # another machine: the records alone
+    _run(tmp_path)
+    assert fake.calls == []
+
+
+def test_changed_settings_rerun_the_stage_and_rebuild_missing_inputs(tmp_path, fake):
+    _run(tmp_path)
+    shutil.rmtree(tmp_path / "work")
+    fake.calls.clear()
+    _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "episodes": 6}))
+    # the evaluations changed; their policies and world model are rebuilt first (their records still hold)
+    assert fake.calls.count("eval") == 2 and fake.calls.count("train-policy") == 2
+    assert fake.calls.count("train-flow") == 1 and fake.calls.count("collect") == 1
+
+
+def test_a_failing_stage_stops_with_the_command_and_keeps_finished_stages(tmp_path, monkeypatch):
+    monkeypatch.setattr(rp.subprocess, "run", FakeCommands(fail="train-flow"))
+    with pytest.raises(RoboFlow4DError, match="stage PushCube-v1/world failed .*roboflow4d train-flow"):
+        _run(tmp_path)
+    assert (tmp_path / "results/maniskill/PushCube-v1/flows.json").exists()
+    assert not (tmp_path / "results/maniskill/PushCube-v1/world.json").exists()
+
+
+def test_report_pairs_each_flow_arm_with_its_base_on_the_same_seeds(tmp_path, fake):
+    report = _run(tmp_path).read_text()
+    row = next(line for line in report.splitlines() if "| dp | model |" in line)
+    assert "3/4 = 75%" in row and "+2 / -0 (p = 0.50)" in row and "| 41% |" in row
+    base = next(line for line in report.splitlines() if "| dp | none |" in line)
+    assert "1/4 = 25%" in base and "| 31% |" in base
+
+
+def test_another_thread_count_reruns_nothing(tmp_path, fake):
+    _run(tmp_path)
+    fake.calls.clear()
+    _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "threads": 16}))
+    assert fake.calls == []
