@@ -224,9 +224,11 @@ def scaling_rows(device: str, repeats: int) -> list[dict]:
     return rows
 
 
-def policy_rows(device: str, repeats: int, compiled: bool, fast_steps: tuple[int, ...] = (3, 1)) -> list[dict]:
-    """Each denoiser, with and without a plan, eager at its configured steps; the plan-conditioned ones also
-    compiled (:func:`optimise_for_acting`) at those steps and at ``fast_steps``."""
+def policy_rows(device: str, repeats: int, compiled: bool, baseline_steps: int = 10,
+                fast_steps: tuple[int, ...] = (1,)) -> list[dict]:
+    """Each denoiser, with and without a plan, eager at Diffusion Policy's usual 10 DDIM steps and at the
+    preset's own; the plan-conditioned ones also compiled (:func:`optimise_for_acting`) at the preset's
+    steps and at ``fast_steps``. (Latency does not depend on the weights, so these are untrained.)"""
     from roboflow4d.policy.config import policy_preset
     from roboflow4d.policy.policy import FlowPolicy
 
@@ -241,9 +243,10 @@ def policy_rows(device: str, repeats: int, compiled: bool, fast_steps: tuple[int
                    "state": torch.randn(1, config.obs_horizon, config.state_dim, device=device)}
             plan = torch.randn(1, config.num_points, config.num_keyframes, 3, device=device) if use_flow else None
             params = sum(p.numel() for p in policy.parameters())
-            settings = [("eager", config.diffusion.sample_steps)]
+            configured = config.diffusion.sample_steps
+            settings = [("eager", steps) for steps in dict.fromkeys((baseline_steps, configured))]
             if compiled and use_flow:
-                settings += [("compiled", steps) for steps in (config.diffusion.sample_steps, *fast_steps)]
+                settings += [("compiled", steps) for steps in dict.fromkeys((configured, *fast_steps))]
             for i, (mode, steps) in enumerate(settings):
                 if mode == "compiled" and settings[i - 1][0] == "eager":
                     optimise_for_acting(policy)

@@ -61,9 +61,17 @@ def _siglip(config: ModelConfig, hf_config: dict | None = None):
     ))
 
 
+def resize_images(images: torch.Tensor, size: int) -> torch.Tensor:
+    """(..., 3, H, W) -> (..., 3, size, size), antialiased bilinear; unchanged when already that size."""
+    if images.shape[-1] == size and images.shape[-2] == size:
+        return images
+    flat = images.reshape(-1, *images.shape[-3:])
+    flat = F.interpolate(flat, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return flat.view(*images.shape[:-2], size, size)
+
+
 def _normalise(images: torch.Tensor, size: int, mean, std) -> torch.Tensor:
-    if images.shape[-1] != size or images.shape[-2] != size:
-        images = F.interpolate(images, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    images = resize_images(images, size)
     mean = torch.tensor(mean, device=images.device).view(1, 3, 1, 1)
     std = torch.tensor(std, device=images.device).view(1, 3, 1, 1)
     return (images - mean) / std

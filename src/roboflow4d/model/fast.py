@@ -32,10 +32,9 @@ def optimise_for_planning(model: RoboFlow4D, *, compile: bool = True, cache_text
     model.cache_text(cache_text)
     if compile:
         options = compile_options(next(model.parameters()).device)
-        # cpp_wrapper code for the encoder graph fails from its second call on (torch 2.13: "Expected
-        # IntList but got GenericList"), so the encoder keeps inductor's Python wrapper
-        visual = {k: v for k, v in options.items() if k != "cpp_wrapper"}
-        model.encode_visual = torch.compile(model.encode_visual, dynamic=False, options=visual)
+        # (the resize to the model's input size stays outside, in eager mode: cpp_wrapper code with the
+        # antialiased interpolation fails from its second call on in torch 2.13)
+        model.encode_visual = torch.compile(model.encode_visual, dynamic=False, options=options)
         model.dit.compile(dynamic=False, options=options)
     return model
 

@@ -18,7 +18,7 @@ from roboflow4d.checkpoint import load_weights_strict, read_model_meta, save_mod
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion
 from roboflow4d.model.config import ModelConfig
-from roboflow4d.model.encoders import ObservationEncoder, Perceiver3D, PointEncoder
+from roboflow4d.model.encoders import ObservationEncoder, Perceiver3D, PointEncoder, resize_images
 from roboflow4d.model.flow_dit import FlowDiT
 from roboflow4d.model.layers import timestep_embedding
 
@@ -96,16 +96,19 @@ class RoboFlow4D(nn.Module):
             has_points = torch.zeros(b, dtype=torch.bool, device=images.device)
         elif has_points is None:
             has_points = torch.ones(b, dtype=torch.bool, device=images.device)
-        glob, t3d, pooled_points, context, point_embed, aligned = self.encode_visual(images, query_uv, has_points)
+        image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
+        images = resize_images(images, self.config.image_size)
+        glob, t3d, pooled_points, context, point_embed, aligned = self.encode_visual(images, query_uv, has_points,
+                                                                                     image_hw)
         text = self.encode_text(instructions, images.device)
         return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), context, point_embed, aligned)
 
-    def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor
-                      ) -> tuple[torch.Tensor, ...]:
-        """The tensor-only part of :meth:`encode` (images and points, no text), so it can be compiled whole:
-        -> G, T_3D, Q, context tokens, per-point embeddings, g(c_3D)."""
+    def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
+                      image_hw: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+        """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
+        ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, context, point embeddings, g(c_3D)."""
         glob, context, start_grid = self.observation.encode_images(images)
-        pooled_points, point_embed = self.points(query_uv, images.shape[-2:], has_points, start_grid)
+        pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid)
         t3d, aligned = self.perceiver(context)
         return glob, t3d, pooled_points, context, point_embed, aligned
 

@@ -89,7 +89,10 @@ class PolicyConfig:
 
 
 PRESETS = {
-    "cpu-tiny": PolicyConfig(),
+    # predicting the clean chunk ("sample") instead of the noise: at this training budget its held-out error is
+    # 1/12 of epsilon prediction's, and it stays there down to one sampling step (docs/results/speed.md)
+    "cpu-tiny": PolicyConfig(diffusion=ActionDiffusionConfig(prediction_type="sample", sample_steps=2,
+                                                             timestep_spacing="trailing")),
     # the sizes of the published baselines: ResNet-18 views, DP's UNet widths, a DiT of width 256
     "paper": PolicyConfig(image_size=128, vision="resnet18", vision_dim=512, unet_dims=(256, 512, 1024),
                           flow_dim=256, dit_dim=256, dit_depth=8, dit_heads=8, pred_horizon=16),
