@@ -134,7 +134,8 @@ def with_sampler(model: RoboFlow4D, sampler: str) -> RoboFlow4D:
     return model
 
 
-def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: bool) -> list[dict]:
+def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: bool,
+              max_steps: int = 100) -> list[dict]:
     torch.manual_seed(0)
     model = RoboFlow4D(preset(name)).to(device).eval()
     images, texts, uv = inputs(model, 1, device)
@@ -151,31 +152,38 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: 
     ]
     rows = []
     for label, fn, steps in variants:
+        if steps > max_steps:  # a big preset on a CPU: 20 steps of the paper's FlowDiT take minutes
+            continue
         row = {"preset": name, "variant": label, "steps": steps, "cfg_scale": cfg_scale, "parameters": params,
                **timed(fn, repeats), "flops": flops(fn)}
         row["encode_ms"] = encode["median_ms"] * (steps if label.startswith("naive") else 1)
         row["denoise_ms"] = row["median_ms"] - row["encode_ms"]
         rows.append(row)
-    dpm = with_sampler(model, "dpm")
-    fn = lambda: dpm.plan(images, texts, uv, steps=5, cfg_scale=cfg_scale)  # noqa: E731
-    rows.append({"preset": name, "variant": "+ DPM-Solver++ 5 steps", "steps": 5, "cfg_scale": cfg_scale,
-                 "parameters": params, **timed(fn, repeats), "flops": flops(fn),
-                 "encode_ms": encode["median_ms"]})
-    with_sampler(model, model.config.diffusion.sampler)
+    if max_steps >= 5:
+        dpm = with_sampler(model, "dpm")
+        fn = lambda: dpm.plan(images, texts, uv, steps=5, cfg_scale=cfg_scale)  # noqa: E731
+        rows.append({"preset": name, "variant": "+ DPM-Solver++ 5 steps", "steps": 5, "cfg_scale": cfg_scale,
+                     "parameters": params, **timed(fn, repeats), "flops": flops(fn),
+                     "encode_ms": encode["median_ms"]})
+        with_sampler(model, model.config.diffusion.sampler)
+    plan_flops = {r["steps"]: r["flops"] for r in rows if not r["variant"].startswith(("naive", "encode once"))}
+    fast_steps = [steps for steps in (1, 10) if steps <= max_steps]
     if device == "cuda":
+        steps = fast_steps[-1]
+
         def bf16():
             with torch.autocast("cuda", dtype=torch.bfloat16):
-                return model.plan(images, texts, uv, steps=10, cfg_scale=cfg_scale)
-        rows.append({"preset": name, "variant": "+ bf16 autocast, DDIM 10", "steps": 10, "cfg_scale": cfg_scale,
-                     "parameters": params, **timed(bf16, repeats), "flops": rows[3]["flops"],
-                     "encode_ms": encode["median_ms"]})
+                return model.plan(images, texts, uv, steps=steps, cfg_scale=cfg_scale)
+        rows.append({"preset": name, "variant": f"+ bf16 autocast, DDIM {steps}", "steps": steps,
+                     "cfg_scale": cfg_scale, "parameters": params, **timed(bf16, repeats),
+                     "flops": plan_flops.get(steps), "encode_ms": encode["median_ms"]})
     if compiled:
         optimise_for_planning(model)  # the fast path: text features cached, encoder and FlowDiT compiled
-        for steps, ref in ((1, 5), (10, 3)):
+        for steps in fast_steps:
             fn = lambda steps=steps: model.plan(images, texts, uv, steps=steps, cfg_scale=cfg_scale)  # noqa: E731
             rows.append({"preset": name, "variant": f"+ compiled, text cached, DDIM {steps}", "steps": steps,
                          "cfg_scale": cfg_scale, "parameters": params, **timed(fn, repeats, warmup=3),
-                         "flops": rows[ref]["flops"], "encode_ms": None})
+                         "flops": plan_flops.get(steps), "encode_ms": None})
     return rows
 
 
@@ -302,6 +310,8 @@ def main() -> None:
     parser.add_argument("--no-compile", action="store_true",
                         help="skip the compiled rows (each compilation takes about a minute here)")
     parser.add_argument("--episodes", type=int, default=2, help="closed-loop episodes of the loop section")
+    parser.add_argument("--max-steps", type=int, default=100,
+                        help="skip plan rows with more denoising steps (the paper preset on a CPU: 1)")
     parser.add_argument("--model", default=None, help="a trained model folder, for the accuracy rows")
     parser.add_argument("--flows", default=None, help="its flow file (validation samples)")
     parser.add_argument("--samples", type=int, default=64)
@@ -317,9 +327,9 @@ def main() -> None:
               "matmul_flops_per_s": matmul_rate(args.device), "plans": [], "date": time.strftime("%Y-%m-%d")}
     for name in args.presets if "plans" in args.sections else []:
         rows = plan_rows(name, args.device, args.repeats if name != "paper" else 3, args.cfg_scale,
-                          not args.no_compile)
+                          not args.no_compile, args.max_steps)
         for row in rows:
-            row["floor_ms"] = row["flops"] / report["matmul_flops_per_s"] * 1e3
+            row["floor_ms"] = row["flops"] / report["matmul_flops_per_s"] * 1e3 if row["flops"] else None
         report["plans"] += rows
     print(f"device {args.device} ({report['gpu'] or report['machine']}), torch {report['torch']}, "
           f"{report['threads']} threads, matmul {report['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s")
