@@ -17,7 +17,8 @@ import pytest
 from roboflow4d import reproduce as rp
 from roboflow4d.errors import RoboFlow4DError
 
-CONFIG = rp.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4)
+CONFIG = rp.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4,
+                            ratios=(2, 1))
 
 
 def _arg(command: list[str], name: str) -> Path:
@@ -59,10 +60,12 @@ class FakeCommands:
         elif name == "eval":
             with_planner = "--planner" in command
             wins = [True, True, True, False] if with_planner else [True, False, False, False]
+            if "--replan-every" in command:  # the r ablation: r = 1 solves everything, r = 2 nothing
+                wins = [_arg(command, "--replan-every") == Path("1")] * 4
             episodes = [{"seed": 1000 + i, "success": w, "tcp_path": [[0.0, 0.0, 0.0]] * 50}
                         for i, w in enumerate(wins)]
             summary = {"planner_latency_s": {"median": 0.01 if with_planner else None},
-                       "policy_latency_s": {"median": 0.02}}
+                       "policy_latency_s": {"median": 0.02}, "planner_calls_per_episode": 3.0}
             out = _arg(command, "--out")
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps({"episodes": episodes, "summary": summary}))
@@ -85,14 +88,14 @@ def test_dry_run_lists_every_stage_once_dependencies_first(tmp_path, fake):
     rp.reproduce(CONFIG, tmp_path / "work", tmp_path / "results", dry_run=True, log=lines.append)
     stages = [line.split("]")[1].split(":")[0].strip() for line in lines]
     assert stages == ["collect", "flows", "world", "policy-dp-none", "eval-dp-none", "policy-dp-model",
-                      "eval-dp-model"]
+                      "eval-dp-model", "eval-dp-model-r2", "eval-dp-model-r1"]
     assert fake.calls == []
 
 
 def test_records_make_a_second_run_and_a_fresh_machine_run_nothing(tmp_path, fake):
     _run(tmp_path)
     assert fake.calls == ["collect", "make-flows", "train-flow", "eval-flow", "train-policy", "eval-policy", "eval",
-                          "train-policy", "eval-policy", "eval"]
+                          "train-policy", "eval-policy", "eval", "eval", "eval"]
     record = json.loads((tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json").read_text())
     assert "tcp_path" not in record["result"]["episodes"][0] and record["settings"]["commands"][0][0] == "eval"
     assert "WORK" in " ".join(record["settings"]["commands"][0])  # no machine path in a committed record
@@ -111,7 +114,7 @@ def test_changed_settings_rerun_the_stage_and_rebuild_missing_inputs(tmp_path, f
     fake.calls.clear()
     _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "episodes": 6}))
     # the evaluations changed; their policies and world model are rebuilt first (their records still hold)
-    assert fake.calls.count("eval") == 2 and fake.calls.count("train-policy") == 2
+    assert fake.calls.count("eval") == 4 and fake.calls.count("train-policy") == 2
     assert fake.calls.count("train-flow") == 1 and fake.calls.count("collect") == 1
 
 
@@ -136,3 +139,14 @@ def test_another_thread_count_reruns_nothing(tmp_path, fake):
     fake.calls.clear()
     _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "threads": 16}))
     assert fake.calls == []
+
+
+def test_ratio_ablation_is_paired_against_the_atomic_rule(tmp_path, fake):
+    report = _run(tmp_path).read_text()
+    table = report.split("## The fast/slow ratio r")[1].splitlines()
+    atomic = next(line for line in table if line.startswith("| atomic |"))
+    r1 = next(line for line in table if line.startswith("| 1 |"))
+    r2 = next(line for line in table if line.startswith("| 2 |"))
+    assert "3/4 = 75%" in atomic
+    assert "4/4 = 100%" in r1 and "+1 / -0 (p = 1.00)" in r1
+    assert "0/4 = 0%" in r2 and "+0 / -3 (p = 0.25)" in r2

@@ -50,6 +50,8 @@ class ReproduceConfig:
     eval_seed: int = 1000  # episode i runs on seed eval_seed + i, the same for every arm
     seed: int = 0
     threads: int = 2
+    ablation_task: str = "PushCube-v1"  # the fast/slow ratio r ablation runs here, with dp and model plans
+    ratios: tuple[int, ...] = (4, 2, 1)  # r: executor steps per plan (the per-atomic-task rule is eval-dp-model)
 
 
 @dataclass
@@ -110,6 +112,13 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                  "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out)],
             ], out, out, [train] + ([train_world] if flow == "model" else []))
             stages += [train, evaluate]
+            if task == config.ablation_task and arm == "dp-model":
+                for r in config.ratios:
+                    out_r = root / "eval" / f"{arm}-r{r}.json"
+                    command = [c if c != str(out) else str(out_r) for c in evaluate.commands[0]]
+                    stages.append(Stage(task, f"eval-{arm}-r{r}", [[*command, "--replan", "every",
+                                                                     "--replan-every", str(r)]],
+                                        out_r, out_r, evaluate.needs))
     return stages
 
 
@@ -238,6 +247,29 @@ def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
     return rows
 
 
+def ratio_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    """The r ablation: one row per ratio, and the per-atomic-task rule, paired against the latter."""
+    from roboflow4d.evaluate.stats import paired_comparison, wilson_interval
+
+    if config.ablation_task not in config.tasks or "dp" not in config.policies or "model" not in config.flows:
+        return []
+    stages = {s.name: s for s in plan_stages(config, config.ablation_task, work)}
+    atomic = _recorded(results, stages["eval-dp-model"], work)
+    rows = []
+    for r, name in [("atomic", "eval-dp-model"), *((str(r), f"eval-dp-model-r{r}") for r in config.ratios)]:
+        record = _recorded(results, stages[name], work)
+        row: dict = {"r": r}
+        if record is not None:
+            wins = _successes(record)
+            k, n = sum(wins.values()), len(wins)
+            row.update(successes=k, episodes=n, rate=k / n, wilson=wilson_interval(k, n),
+                       plans=record["result"]["summary"]["planner_calls_per_episode"])
+            if r != "atomic" and atomic is not None:
+                row["paired"] = paired_comparison(_successes(atomic), wins)
+        rows.append(row)
+    return rows
+
+
 def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     from roboflow4d.fileio import atomic_path
 
@@ -274,6 +306,22 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | {r['successes']}/{r['episodes']} = "
                      f"{r['rate']:.0%} | {lo:.0%}-{hi:.0%} | {paired} | {paper} | {mse} | "
                      f"{ms} / {r['policy_ms'] * 1e3:.0f} | {hours:.2f} |")
+    ablation = ratio_rows(config, work, results)
+    if ablation:
+        lines += ["", f"## The fast/slow ratio r ({config.ablation_task}, dp with RoboFlow4D plans)", "",
+                  "r: executor steps per plan; \"atomic\": a new plan when the atomic task completes "
+                  "(the rule of the table above).",
+                  "", "| r | success | 95% Wilson | plans per episode | vs atomic, same seeds (McNemar p) |",
+                  "| --- | --- | --- | --- | --- |"]
+        for r in ablation:
+            if "successes" not in r:
+                lines.append(f"| {r['r']} | not yet run | | | |")
+                continue
+            lo, hi = r["wilson"]
+            paired = "-" if "paired" not in r else (f"+{r['paired']['only_b']} / -{r['paired']['only_a']} "
+                                                    f"(p = {r['paired']['p_value']:.2f})")
+            lines.append(f"| {r['r']} | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | {lo:.0%}-{hi:.0%} | "
+                         f"{r['plans']:.1f} | {paired} |")
     out = results.parent / "maniskill.md"
     with atomic_path(out) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
