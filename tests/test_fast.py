@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import torch
+from test_model import TINY, _batch
+from test_policy import TINY as TINY_POLICY
+from test_policy import _obs, _plan
 
 from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.policy.policy import FlowPolicy
-from tests.test_model import TINY, _batch
-from tests.test_policy import TINY as TINY_POLICY
-from tests.test_policy import _obs, _plan
 
 
 def _model(seed: int = 0) -> RoboFlow4D:

@@ -77,3 +77,45 @@ def test_eval_runs_episodes_deterministically_and_resumes(trained, tmp_path):
     with pytest.raises(RoboFlow4DError, match="other settings"):
         evaluate_closed_loop("PushCube-v1", policy.parent, None, episodes=2, seed=5, loop=loop, out=a,
                              progress=False)
+
+
+def test_oracle_plan_starts_at_the_gripper_and_follows_the_expert():
+    from roboflow4d.loop.maniskill import ManiSkillLoopEnv
+    from roboflow4d.loop.oracle import OraclePlanner
+
+    env = ManiSkillLoopEnv("PushCube-v1", max_steps=5)
+    oracle = None
+    try:
+        obs = env.reset(0)
+        oracle = OraclePlanner("PushCube-v1", env.link_seg_ids, num_points=16, num_keyframes=6)
+        oracle.reseed(0)
+        plan = oracle.plan([obs])
+        assert plan.shape == (1, 16, 6, 3) and np.isfinite(plan).all()
+        # at reset the robot is where the expert starts: the plan's first keyframe is the points themselves
+        from roboflow4d.data.geometry import project
+
+        uv, z = project(plan[0, :, 0], obs["intrinsic"], obs["extrinsic"])
+        cols, rows = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        assert np.isin(obs["segmentation"][rows, cols], env.link_seg_ids).all()  # they project onto the gripper
+        depth = obs["depth"].astype(np.float32) * 1e-3
+        np.testing.assert_allclose(z, depth[rows, cols], atol=0.005)  # at the depth the camera sees there
+        assert np.linalg.norm(plan[0, :, 0].mean(0) - obs["tcp_pose"][:3]) < 0.08
+        moved = np.linalg.norm(plan[0, :, -1] - plan[0, :, 0], axis=-1)
+        assert moved.min() > 0.03  # the reach moves every point several centimetres
+        spread = np.linalg.norm(plan[0, :, -1] - plan[0, :, -1].mean(0), axis=-1)
+        assert spread.max() < 0.15  # rigidly attached points stay together
+        oracle.expert = None
+        with pytest.raises(RoboFlow4DError, match="motion planner did not solve it"):
+            oracle.plan([obs])
+    finally:
+        env.close()
+        if oracle is not None:
+            oracle.close()
+
+
+def test_eval_with_the_oracle_planner(trained, tmp_path):
+    _, policy = trained
+    summary = evaluate_closed_loop("PushCube-v1", policy, "oracle", episodes=1, seed=0,
+                                   loop=LoopConfig(max_steps=6), out=tmp_path / "r.json", progress=False)
+    assert summary["planner_calls_per_episode"] >= 1 and summary["faults"]["error"] == 0
+    assert json.loads((tmp_path / "r.json").read_text())["meta"]["planner"] == "oracle"

@@ -290,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="closed-loop episodes of a policy, with or without a RoboFlow4D planner")
     p.add_argument("--env", default="PushCube-v1")
     p.add_argument("--policy", required=True, type=Path, help="a train-policy run folder (or its model folder)")
-    p.add_argument("--planner", type=Path, default=None, help="a RoboFlow4D model folder (none: the base policy)")
+    p.add_argument("--planner", type=Path, default=None,
+                   help="a RoboFlow4D model folder, or 'oracle' for the expert's own flow (none: the base policy)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=1000, help="episode i runs on seed SEED + i")
     p.add_argument("--max-steps", type=int, default=100, help="the step budget of an episode")

@@ -4,8 +4,11 @@ For each task the stages are, in order (each one a ``roboflow4d`` command, run a
 
     collect -> flows -> world (train-flow, eval-flow) -> policy-P-F (train-policy, eval-policy) -> eval-P-F
 
-for every policy P in {dp, dit} and flow source F in {none, model} (``model``: plans of the task's own
-world model, at training time from the cached flow samples and in the loop from the planner). A finished
+for every policy P in {dp, dit} and flow source F in {none, model, oracle}. ``model``: plans of the task's
+own world model, at training time from the cached flow samples and in the loop from the planner.
+``oracle``: the ground-truth flows at training time, and in the loop the expert's own future flow from a
+privileged motion-planning rollout of the same seed (:mod:`roboflow4d.loop.oracle`), the upper bound.
+On PushCube the fast/slow ratio r is also ablated (dp with model plans, r = 4, 2, 1). A finished
 stage writes a small JSON record into the results folder (``docs/results/maniskill/TASK/STAGE.json``,
 committed with the project): the exact commands, the settings, the result summary, wall time, machine
 and date. Re-run the command and recorded stages are skipped, so the reproduction continues where it
@@ -42,7 +45,7 @@ STEP_BUDGETS = {"PushCube-v1": 100, "PickCube-v1": 150, "StackCube-v1": 200}
 class ReproduceConfig:
     tasks: tuple[str, ...] = ("PushCube-v1", "PickCube-v1", "StackCube-v1")
     policies: tuple[str, ...] = ("dp", "dit")
-    flows: tuple[str, ...] = ("none", "model")
+    flows: tuple[str, ...] = ("none", "model", "oracle")
     demos: int = 100
     world_steps: int = 3000
     policy_steps: int = 1500
@@ -97,7 +100,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
         for flow in config.flows:
             arm = f"{policy}-{flow}"
             run = root / "policy" / arm
-            source = "none" if flow == "none" else f"model:{world / 'model'}"
+            source = {"none": "none", "oracle": "oracle"}.get(flow, f"model:{world / 'model'}")
             train = Stage(task, f"policy-{arm}", [
                 ["train-policy", "--demos", str(demos), "--flows", str(flows), "--policy", policy, "--flow", source,
                  "--steps", str(config.policy_steps), "--batch-size", "64", "--seed", str(config.seed),
@@ -106,7 +109,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
             ], run / "model" / "policy.safetensors", run / "eval_val.json",
                 [make_flows] + ([train_world] if flow == "model" else []))
             out = root / "eval" / f"{arm}.json"
-            planner = [] if flow == "none" else ["--planner", str(world / "model")]
+            planner = {"none": [], "oracle": ["--planner", "oracle"]}.get(flow, ["--planner", str(world / "model")])
             evaluate = Stage(task, f"eval-{arm}", [
                 ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
                  "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out)],

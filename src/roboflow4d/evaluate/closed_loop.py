@@ -76,6 +76,9 @@ def markdown_summary(meta: dict, summary: dict) -> str:
     return "| | |\n| --- | --- |\n" + "".join(f"| {k} | {v} |\n" for k, v in rows)
 
 
+ORACLE = "oracle"  # --planner oracle: the expert's own future flow (roboflow4d.loop.oracle)
+
+
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False) -> dict:
@@ -109,7 +112,13 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     executor = PolicyExecutor(fl_policy)
     world = None
     first = env.reset(seed)  # the gripper's segmentation ids are known after the first reset
-    if planner:
+    if planner is not None and str(planner) == ORACLE:
+        from roboflow4d.loop.oracle import OraclePlanner
+
+        world = OraclePlanner(env_id, env.link_seg_ids, num_points=fl_policy.config.num_points,
+                              num_keyframes=fl_policy.config.num_keyframes)
+        world.reseed(seed)
+    elif planner:
         model = RoboFlow4D.from_pretrained(planner)
         world = WorldModelPlanner(optimise_for_planning(model) if compile else model, env.instruction,
                                   env.link_seg_ids, num_samples=loop.plan_samples)
@@ -140,6 +149,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
             write_json(out, {"meta": meta, "episodes": done, "summary": summarise(done)})
     finally:
         env.close()
+        if hasattr(world, "close"):
+            world.close()
     summary = summarise(done)
     write_json(out, {"meta": meta, "episodes": done, "summary": summary})
     with atomic_path(out.with_suffix(".md")) as tmp:

@@ -1,0 +1,119 @@
+"""The oracle planner: the expert's own future gripper flow, for the upper-bound arm of the closed loop.
+
+A policy trained with ``--flow oracle`` learned from the ground-truth flows of the demonstrations. In the
+loop there is no ground truth, so this planner makes one. At each episode's reset it runs ManiSkill's
+motion-planning solution for the same seed, in a state-only copy of the task (privileged: the simulator
+state, not the camera). It replays that solution and keeps the gripper links' poses, the TCP position,
+the finger opening and the atomic segments (cut at gripper command changes, as the flow data is).
+
+A plan for the current observation:
+
+1. The query points are picked on the newest frame as :class:`~roboflow4d.loop.maniskill.WorldModelPlanner`
+   picks them, then back-projected to 3D and attached to the gripper link under each one.
+2. The expert frame that matches the robot's current state best is found: the nearest TCP position, plus
+   the difference in finger opening, both in metres.
+3. The plan is where those link-attached points go in the expert's replay, from that frame to the end of
+   its atomic segment, at the flow data's keyframe times.
+
+So the oracle tells the policy where the expert's gripper goes next, from wherever the policy has got to.
+A seed the motion planner cannot solve, or a frame without the gripper in view, is a planner fault: the
+loop falls back and counts it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from roboflow4d.config import FlowConfig
+from roboflow4d.data.geometry import backproject, invert_pose, transform_each
+from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times
+from roboflow4d.data.tracks import query_points
+from roboflow4d.envs.maniskill import GRIPPER_LINKS, TCP_LINK, _np, make_env, plan_demo
+from roboflow4d.errors import RoboFlow4DError
+
+
+class ExpertReplay:
+    """The motion-planned solution of one seed, replayed without rendering."""
+
+    def __init__(self, link_poses: np.ndarray, tcp: np.ndarray, opening: np.ndarray,
+                 segments: list[tuple[int, int]]):
+        self.link_poses = link_poses  # (T+1, L, 4, 4) world poses of GRIPPER_LINKS
+        self.tcp = tcp  # (T+1, 3)
+        self.opening = opening  # (T+1,) finger opening, metres
+        self.segments = segments  # inclusive frame ranges of the atomic tasks
+
+    @classmethod
+    def solve(cls, env, seed: int, segment_config) -> ExpertReplay | None:
+        actions = plan_demo(env, seed)
+        if actions is None:
+            return None
+        env.reset(seed=seed)
+        robot = env.unwrapped.agent.robot
+
+        def record():
+            poses = np.stack([_np(robot.links_map[n].pose.to_transformation_matrix())[0] for n in GRIPPER_LINKS])
+            tcp = _np(robot.links_map[TCP_LINK].pose.p)[0]
+            return poses, tcp, float(_np(robot.get_qpos())[0, -2:].sum())
+
+        frames = [record()]
+        for action in actions:
+            env.step(action[None])
+            frames.append(record())
+        poses, tcp, opening = (np.asarray(x, dtype=np.float32) for x in zip(*frames, strict=True))
+        segments = atomic_segments(gripper_signal(actions[:, -1]), segment_config)
+        return cls(poses, tcp, opening, segments)
+
+    def match(self, tcp: np.ndarray, opening: float) -> int:
+        """The expert frame nearest to a robot state (TCP position and finger opening, metres)."""
+        cost = np.linalg.norm(self.tcp - tcp, axis=-1) + np.abs(self.opening - opening)
+        return int(np.argmin(cost))
+
+    def remaining_segment(self, frame: int) -> tuple[int, int]:
+        """From ``frame`` to the end of its atomic segment (the next segment's start when at its goal)."""
+        for i, (s, e) in enumerate(self.segments):
+            if s <= frame <= e:
+                if frame == e and i + 1 < len(self.segments):
+                    return self.segments[i + 1]
+                return frame, e
+        last = self.segments[-1][1]
+        return min(frame, last), last
+
+
+class OraclePlanner:
+    def __init__(self, env_id: str, link_seg_ids: np.ndarray, *, num_points: int, num_keyframes: int,
+                 flow: FlowConfig | None = None, seed: int = 0):
+        self.env = make_env(env_id, render=False, sim_backend="cpu")
+        self.link_seg_ids = np.asarray(link_seg_ids)
+        self.num_points, self.num_keyframes = num_points, num_keyframes
+        self.flow = flow or FlowConfig()
+        self.expert: ExpertReplay | None = None
+        self.rng = np.random.default_rng(seed)
+
+    def reseed(self, seed: int) -> None:
+        """A new episode on ``seed``: solve it with the motion planner."""
+        self.rng = np.random.default_rng(seed)
+        self.expert = ExpertReplay.solve(self.env, seed, self.flow.segments)
+        self._seed = seed
+
+    def plan(self, history: list[dict]) -> np.ndarray:
+        if self.expert is None:
+            raise RoboFlow4DError(f"no expert plan for seed {self._seed}: the motion planner did not solve it")
+        frame = history[-1]
+        depth = frame["depth"].astype(np.float32) * 1e-3
+        uv = query_points(frame["segmentation"], depth, frame["intrinsic"], frame["extrinsic"], self.link_seg_ids,
+                          self.num_points, self.rng)
+        if uv is None:
+            raise RoboFlow4DError("the gripper is not in view: no query points for the oracle plan")
+        cols, rows = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        world = backproject(rows, cols, depth[rows, cols], frame["intrinsic"], frame["extrinsic"])
+        seg = frame["segmentation"][rows, cols]
+        link = np.array([int(np.flatnonzero(self.link_seg_ids == s)[0]) for s in seg])
+        local = transform_each(world, invert_pose(frame["link_poses"][link]))  # each point in its link's frame
+        start = self.expert.match(frame["tcp_pose"][:3], float(frame["finger_opening"]))
+        s, e = self.expert.remaining_segment(start)
+        times = keyframe_times(s, e, self.num_keyframes, self.flow.gamma, self.flow.keyframe_warp)
+        points = transform_each(local, self.expert.link_poses[times][:, link])  # (K, N, 3)
+        return points.transpose(1, 0, 2)[None].astype(np.float32)
+
+    def close(self) -> None:
+        self.env.close()
