@@ -247,3 +247,15 @@ def test_bad_loop_settings_are_refused_with_the_option_named():
         LoopConfig(replan="sometimes")
     with pytest.raises(RoboFlow4DError, match="replan_every must be >= 1"):
         LoopConfig(replan_every=0)
+
+
+def test_oracle_remaining_segment_moves_on_near_a_segment_goal():
+    from roboflow4d.loop.oracle import ExpertReplay
+
+    n = 31
+    expert = ExpertReplay(np.zeros((n, 3, 4, 4)), np.zeros((n, 3)), np.zeros(n), [(0, 10), (10, 30)])
+    assert expert.remaining_segment(4) == (4, 10)
+    assert expert.remaining_segment(8) == (10, 30)  # 2 frames left of the reach: plan the next task
+    assert expert.remaining_segment(29) == (29, 30)  # the last task has no next one
+    expert.tcp = np.linspace([0, 0, 0], [0.3, 0, 0], n)
+    assert expert.match(np.array([0.101, 0, 0]), 0.0) == 10

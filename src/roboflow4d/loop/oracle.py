@@ -68,11 +68,12 @@ class ExpertReplay:
         cost = np.linalg.norm(self.tcp - tcp, axis=-1) + np.abs(self.opening - opening)
         return int(np.argmin(cost))
 
-    def remaining_segment(self, frame: int) -> tuple[int, int]:
-        """From ``frame`` to the end of its atomic segment (the next segment's start when at its goal)."""
+    def remaining_segment(self, frame: int, min_frames: int = 3) -> tuple[int, int]:
+        """From ``frame`` to the end of its atomic segment; the next segment when fewer than ``min_frames``
+        remain (a plan that ends where the gripper already is would only trigger another replan)."""
         for i, (s, e) in enumerate(self.segments):
             if s <= frame <= e:
-                if frame == e and i + 1 < len(self.segments):
+                if e - frame < min_frames and i + 1 < len(self.segments):
                     return self.segments[i + 1]
                 return frame, e
         last = self.segments[-1][1]
