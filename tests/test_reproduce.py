@@ -45,7 +45,7 @@ class FakeCommands:
                                                           "failed_replay": [], "config": {"big": 1}}))
         elif name == "make-flows":
             with h5py.File(_arg(command, "--out"), "w") as f:
-                f["split"] = np.array([b"train", b"train", b"val"])
+                f["split"] = np.array([0, 0, 1], np.uint8)
                 f["episode_names"] = np.array([b"a", b"b"])
         elif name == "train-flow":
             (_arg(command, "--out") / "model").mkdir(parents=True, exist_ok=True)
@@ -99,6 +99,8 @@ def test_records_make_a_second_run_and_a_fresh_machine_run_nothing(tmp_path, fak
     record = json.loads((tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json").read_text())
     assert "tcp_path" not in record["result"]["episodes"][0] and record["settings"]["commands"][0][0] == "eval"
     assert "WORK" in " ".join(record["settings"]["commands"][0])  # no machine path in a committed record
+    flows = json.loads((tmp_path / "results/maniskill/PushCube-v1/flows.json").read_text())
+    assert flows["result"] == {"samples": 3, "episodes": 2, "split": {"train": 2, "val": 1}}
     collect = json.loads((tmp_path / "results/maniskill/PushCube-v1/collect.json").read_text())
     assert collect["result"] == {"env_id": "PushCube-v1", "kept": [0, 1], "failed_plan": [], "failed_replay": []}
     fake.calls.clear()

@@ -152,10 +152,9 @@ def _flows_summary(flows: Path, out: Path) -> None:
     import numpy as np
 
     with h5py.File(flows, "r") as f:
-        split = np.asarray(f["split"]).astype(str) if f["split"].dtype.kind in "SO" else np.asarray(f["split"])
-        values, counts = np.unique(split, return_counts=True)
-        write_json(out, {"samples": int(len(split)), "episodes": int(len(f["episode_names"])),
-                         "split": {str(v): int(c) for v, c in zip(values, counts, strict=True)}})
+        is_val = np.asarray(f["split"]).astype(bool)  # 1: a validation sample
+        write_json(out, {"samples": int(len(is_val)), "episodes": int(len(f["episode_names"])),
+                         "split": {"train": int((~is_val).sum()), "val": int(is_val.sum())}})
 
 
 def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False, log=print) -> None:
