@@ -310,8 +310,9 @@ def main() -> None:
     parser.add_argument("--no-compile", action="store_true",
                         help="skip the compiled rows (each compilation takes about a minute here)")
     parser.add_argument("--episodes", type=int, default=2, help="closed-loop episodes of the loop section")
-    parser.add_argument("--max-steps", type=int, default=100,
-                        help="skip plan rows with more denoising steps (the paper preset on a CPU: 1)")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="skip plan rows with more denoising steps (default 100; the paper preset on a CPU: 1, "
+                             "and no compiled rows there)")
     parser.add_argument("--model", default=None, help="a trained model folder, for the accuracy rows")
     parser.add_argument("--flows", default=None, help="its flow file (validation samples)")
     parser.add_argument("--samples", type=int, default=64)
@@ -326,8 +327,9 @@ def main() -> None:
               "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
               "matmul_flops_per_s": matmul_rate(args.device), "plans": [], "date": time.strftime("%Y-%m-%d")}
     for name in args.presets if "plans" in args.sections else []:
+        big_on_cpu = name == "paper" and args.device == "cpu"  # minutes per 20-step plan, and per compilation
         rows = plan_rows(name, args.device, args.repeats if name != "paper" else 3, args.cfg_scale,
-                          not args.no_compile, args.max_steps)
+                         not args.no_compile and not big_on_cpu, args.max_steps or (1 if big_on_cpu else 100))
         for row in rows:
             row["floor_ms"] = row["flops"] / report["matmul_flops_per_s"] * 1e3 if row["flops"] else None
         report["plans"] += rows
