@@ -51,7 +51,7 @@ class FakeCommands:
             (_arg(command, "--out") / "model").mkdir(parents=True, exist_ok=True)
             (_arg(command, "--out") / "model" / "model.safetensors").write_bytes(b"x")
         elif name == "eval-flow":
-            _arg(command, "--out").write_text(json.dumps({"horizon_l2": 0.02}))
+            _arg(command, "--out").write_text(json.dumps({"horizon_l2": 0.02, "model": str(_arg(command, "--model"))}))
         elif name == "train-policy":
             (_arg(command, "--out") / "model").mkdir(parents=True, exist_ok=True)
             (_arg(command, "--out") / "model" / "policy.safetensors").write_bytes(b"x")
@@ -101,6 +101,8 @@ def test_records_make_a_second_run_and_a_fresh_machine_run_nothing(tmp_path, fak
     assert "WORK" in " ".join(record["settings"]["commands"][0])  # no machine path in a committed record
     flows = json.loads((tmp_path / "results/maniskill/PushCube-v1/flows.json").read_text())
     assert flows["result"] == {"samples": 3, "episodes": 2, "split": {"train": 2, "val": 1}}
+    world = json.loads((tmp_path / "results/maniskill/PushCube-v1/world.json").read_text())
+    assert world["result"]["model"] == "WORK/PushCube-v1/world/model"  # results hold no machine path either
     collect = json.loads((tmp_path / "results/maniskill/PushCube-v1/collect.json").read_text())
     assert collect["result"] == {"env_id": "PushCube-v1", "kept": [0, 1], "failed_plan": [], "failed_replay": []}
     fake.calls.clear()

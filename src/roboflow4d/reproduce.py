@@ -137,6 +137,17 @@ def _recorded(results: Path, stage: Stage, work: Path) -> dict | None:
     return record if record.get("settings") == stage.settings(work) else None
 
 
+def _portable(value, work: Path):
+    """``value`` with the work folder's path written as ``WORK`` in every string: records hold no machine path."""
+    if isinstance(value, str):
+        return value.replace(str(work), "WORK")
+    if isinstance(value, dict):
+        return {k: _portable(v, work) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_portable(v, work) for v in value]
+    return value
+
+
 def _small(result: dict) -> dict:
     """What a record keeps of a result file: per-episode results without their TCP paths."""
     if "episodes" in result and isinstance(result["episodes"], list):
@@ -170,7 +181,8 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
     if stage.name == "flows":
         _flows_summary(stage.artifact, stage.result_file)
     record = {"task": stage.task, "stage": stage.name, "settings": stage.settings(work),
-              "result": _small(json.loads(stage.result_file.read_text())), "seconds": time.time() - start,
+              "result": _portable(_small(json.loads(stage.result_file.read_text())), work),
+              "seconds": time.time() - start,
               "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
               "date": time.strftime("%Y-%m-%d")}
     write_json(_record_path(results, stage), record)
