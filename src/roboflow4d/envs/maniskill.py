@@ -191,6 +191,13 @@ def gripper_info(env, points_per_link: int, seed: int) -> GripperInfo:
     return GripperInfo(GRIPPER_LINKS, seg_ids(GRIPPER_LINKS), seg_ids(GRIPPER_SEG_LINKS), np.stack(points))
 
 
+def link_poses(env) -> np.ndarray:
+    """World poses (L+1, 4, 4) of the tracked gripper links, then the TCP link."""
+    robot = env.unwrapped.agent.robot
+    return np.stack([_np(robot.links_map[n].pose.to_transformation_matrix())[0]
+                     for n in (*GRIPPER_LINKS, TCP_LINK)]).astype(np.float32)
+
+
 def observe(env, obs) -> dict[str, np.ndarray]:
     """Everything recorded per observation frame, batch dimension removed."""
     u = env.unwrapped
@@ -198,7 +205,6 @@ def observe(env, obs) -> dict[str, np.ndarray]:
     param = obs["sensor_param"][CAMERA]
     robot = u.agent.robot
     qpos = _np(robot.get_qpos())[0]
-    links = [_np(robot.links_map[n].pose.to_transformation_matrix())[0] for n in (*GRIPPER_LINKS, TCP_LINK)]
     return {
         "rgb": _np(cam["rgb"])[0].astype(np.uint8),
         "depth": _np(cam["depth"])[0, ..., 0].astype(np.int16),
@@ -208,7 +214,7 @@ def observe(env, obs) -> dict[str, np.ndarray]:
         "qpos": qpos.astype(np.float32),
         "qvel": _np(robot.get_qvel())[0].astype(np.float32),
         "tcp_pose": _np(u.agent.tcp_pose.raw_pose)[0].astype(np.float32),
-        "link_poses": np.stack(links).astype(np.float32),
+        "link_poses": link_poses(env),
         "finger_opening": np.float32(qpos[-2:].sum()),
     }
 

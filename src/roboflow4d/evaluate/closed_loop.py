@@ -116,14 +116,13 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         from roboflow4d.loop.oracle import OraclePlanner
 
         world = OraclePlanner(env_id, env.link_seg_ids, num_points=fl_policy.config.num_points,
-                              num_keyframes=fl_policy.config.num_keyframes)
-        world.reseed(seed)
+                              num_keyframes=fl_policy.config.num_keyframes)  # each episode reseeds it
     elif planner:
         model = RoboFlow4D.from_pretrained(planner)
         world = WorldModelPlanner(optimise_for_planning(model) if compile else model, env.instruction,
                                   env.link_seg_ids, num_samples=loop.plan_samples)
     if compile:  # compile now: a first plan that takes a minute would count as a planner timeout
-        plan = world.plan([first])[0] if world is not None else None
+        plan = world.plan([first])[0] if isinstance(world, WorldModelPlanner) else None  # the oracle compiles nothing
         executor.act([first], plan)
     try:
         for i in tqdm(range(len(done), episodes), desc="eval", disable=not progress, initial=len(done),

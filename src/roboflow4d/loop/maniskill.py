@@ -25,6 +25,14 @@ def _frames(history: list[dict], count: int) -> list[dict]:
     return ([history[0]] * max(count - len(history), 0) + list(history))[-count:]
 
 
+def frame_query_points(frame: dict, link_seg_ids: np.ndarray, num_points: int,
+                       rng: np.random.Generator) -> np.ndarray | None:
+    """The planner's 2D query points (N, 2) on one observation, as in the flow data; None without gripper."""
+    depth = frame["depth"].astype(np.float32) * 1e-3
+    return query_points(frame["segmentation"], depth, frame["intrinsic"], frame["extrinsic"], link_seg_ids,
+                        num_points, rng)
+
+
 class ManiSkillLoopEnv:
     def __init__(self, env_id: str, *, resolution: int = 128, max_steps: int = 100, sim_backend: str = "cpu"):
         self.env_id = env_id
@@ -90,9 +98,7 @@ class WorldModelPlanner:
         self.rng = np.random.default_rng(seed)
 
     def query_points(self, frame: dict) -> np.ndarray | None:
-        depth = frame["depth"].astype(np.float32) * 1e-3
-        return query_points(frame["segmentation"], depth, frame["intrinsic"], frame["extrinsic"],
-                            self.link_seg_ids, self.model.config.num_points, self.rng)
+        return frame_query_points(frame, self.link_seg_ids, self.model.config.num_points, self.rng)
 
     def plan(self, history: list[dict]) -> np.ndarray:
         frames = _frames(history, self.history)

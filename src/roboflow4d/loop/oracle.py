@@ -27,9 +27,9 @@ import numpy as np
 from roboflow4d.config import FlowConfig
 from roboflow4d.data.geometry import backproject, invert_pose, transform_each
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times
-from roboflow4d.data.tracks import query_points
-from roboflow4d.envs.maniskill import GRIPPER_LINKS, TCP_LINK, _np, make_env, plan_demo
+from roboflow4d.envs.maniskill import _np, link_poses, make_env, plan_demo
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.loop.maniskill import frame_query_points
 
 
 class ExpertReplay:
@@ -51,9 +51,8 @@ class ExpertReplay:
         robot = env.unwrapped.agent.robot
 
         def record():
-            poses = np.stack([_np(robot.links_map[n].pose.to_transformation_matrix())[0] for n in GRIPPER_LINKS])
-            tcp = _np(robot.links_map[TCP_LINK].pose.p)[0]
-            return poses, tcp, float(_np(robot.get_qpos())[0, -2:].sum())
+            poses = link_poses(env)  # the gripper links, then the TCP
+            return poses[:-1], poses[-1, :3, 3], float(_np(robot.get_qpos())[0, -2:].sum())
 
         frames = [record()]
         for action in actions:
@@ -100,13 +99,12 @@ class OraclePlanner:
         if self.expert is None:
             raise RoboFlow4DError(f"no expert plan for seed {self._seed}: the motion planner did not solve it")
         frame = history[-1]
-        depth = frame["depth"].astype(np.float32) * 1e-3
-        uv = query_points(frame["segmentation"], depth, frame["intrinsic"], frame["extrinsic"], self.link_seg_ids,
-                          self.num_points, self.rng)
+        uv = frame_query_points(frame, self.link_seg_ids, self.num_points, self.rng)
         if uv is None:
             raise RoboFlow4DError("the gripper is not in view: no query points for the oracle plan")
         cols, rows = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-        world = backproject(rows, cols, depth[rows, cols], frame["intrinsic"], frame["extrinsic"])
+        depth = frame["depth"][rows, cols].astype(np.float32) * 1e-3
+        world = backproject(rows, cols, depth, frame["intrinsic"], frame["extrinsic"])
         seg = frame["segmentation"][rows, cols]
         link = np.array([int(np.flatnonzero(self.link_seg_ids == s)[0]) for s in seg])
         local = transform_each(world, invert_pose(frame["link_poses"][link]))  # each point in its link's frame
