@@ -53,10 +53,25 @@ def _cmd_show_flows(args: argparse.Namespace) -> None:
 
 
 def _cmd_envs(args: argparse.Namespace) -> None:
+    from roboflow4d.envs import libero
     from roboflow4d.envs.maniskill import INSTRUCTIONS
 
     for env_id, instruction in sorted(INSTRUCTIONS.items()):
         print(f"{env_id:22s} {instruction}")
+    try:
+        for suite in libero.SUITES:
+            for index in range(libero.suite_size(suite)):
+                task = libero.get_task(f"{suite}/{index}")
+                print(f"{task.env_id:22s} {task.instruction}")
+    except RoboFlow4DError as err:
+        print(f"(LIBERO suites {', '.join(libero.SUITES)}: {err})")
+
+
+def _cmd_import_libero(args: argparse.Namespace) -> None:
+    from roboflow4d.data.collect_libero import import_libero_file
+
+    written = import_libero_file(args.file, args.env, args.out, resolution=args.resolution)
+    print(f"{len(written)} episodes in {args.out}")
 
 
 ABLATIONS = {  # --ablate NAME -> the ModelConfig switch it turns off
@@ -112,19 +127,48 @@ def _cmd_eval_policy(args: argparse.Namespace) -> None:
     print(f"saved {out}")
 
 
-def _cmd_eval(args: argparse.Namespace) -> None:
-    from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
+def _loop_config(args: argparse.Namespace, env_id: str):
+    from roboflow4d.evaluate.closed_loop import default_max_steps
     from roboflow4d.loop.config import LoopConfig
 
-    loop = LoopConfig(replan=args.replan, replan_every=args.replan_every, max_steps_per_plan=args.max_steps_per_plan,
+    return LoopConfig(replan=args.replan, replan_every=args.replan_every, max_steps_per_plan=args.max_steps_per_plan,
                       mode=args.mode, planner_timeout=args.planner_timeout, fallback=args.fallback,
-                      plan_samples=args.plan_samples, max_plan_spread=args.max_plan_spread, max_steps=args.max_steps)
-    out = args.out or Path("outputs/eval") / f"{args.env}.json"
-    evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=args.seed,
-                                   loop=loop, out=out, video_dir=args.video, video_episodes=args.video_episodes,
-                                   compile=args.compile)
+                      plan_samples=args.plan_samples, max_plan_spread=args.max_plan_spread,
+                      max_steps=args.max_steps or default_max_steps(env_id))
+
+
+def _loop_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="the step budget of an episode (default 100; LIBERO: the suite's standard budget)")
+    p.add_argument("--replan", default="atomic", choices=["atomic", "every"])
+    p.add_argument("--replan-every", type=int, default=8, help="r: executor steps per plan (--replan every)")
+    p.add_argument("--max-steps-per-plan", type=int, default=40)
+    p.add_argument("--mode", default="sync", choices=["sync", "async"])
+    p.add_argument("--planner-timeout", type=float, default=10.0, help="seconds")
+    p.add_argument("--fallback", default="last_plan", choices=["last_plan", "no_plan"])
+    p.add_argument("--plan-samples", type=int, default=1)
+    p.add_argument("--max-plan-spread", type=float, default=0.0, help="metres; 0 disables the check")
+
+
+def _cmd_eval(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.closed_loop import default_seed, evaluate_closed_loop
+
+    out = args.out or Path("outputs/eval") / f"{args.env.replace('/', '_')}.json"
+    seed = default_seed(args.env) if args.seed is None else args.seed
+    evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=seed,
+                         loop=_loop_config(args, args.env), out=out, video_dir=args.video,
+                         video_episodes=args.video_episodes, compile=args.compile)
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
+
+
+def _cmd_eval_suite(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.suite import evaluate_suite
+
+    table = evaluate_suite(args.suite, str(args.policy), None if args.planner is None else str(args.planner),
+                           tasks=args.tasks, episodes=args.episodes, loop_for=lambda env: _loop_config(args, env),
+                           out_dir=args.out, compile=args.compile)
+    print(table)
 
 
 def _cmd_eval_flow(args: argparse.Namespace) -> None:
@@ -212,8 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="roboflow4d", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("collect", help="motion-planned demonstrations, rendered, one HDF5 file per episode")
-    p.add_argument("--env", required=True, help="ManiSkill3 task id, e.g. PushCube-v1 (`roboflow4d envs` lists)")
+    p = sub.add_parser("collect", help="expert demonstrations, rendered, one HDF5 file per episode")
+    p.add_argument("--env", required=True,
+                   help="ManiSkill3 task id, e.g. PushCube-v1, or LIBERO suite/task, e.g. libero_object/0 "
+                        "(`roboflow4d envs` lists them)")
     p.add_argument("--num-demos", type=int, default=10, help="successful demos to keep")
     p.add_argument("--seed", type=int, default=0, help="first seed; seeds are tried in order")
     p.add_argument("--max-attempts", type=int, default=0, help="seeds to try at most (0: 2 * num-demos + 10)")
@@ -224,6 +270,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="delete the folder's episodes and start afresh")
     p.add_argument("--out", required=True, type=Path)
     p.set_defaults(func=_cmd_collect)
+
+    p = sub.add_parser("import-libero", help="episodes from a LIBERO demonstration file (official schema)")
+    p.add_argument("file", type=Path, help="a *_demo.hdf5 file")
+    p.add_argument("--env", required=True, help="its task, e.g. libero_object/0")
+    p.add_argument("--resolution", type=int, default=128)
+    p.add_argument("--out", required=True, type=Path)
+    p.set_defaults(func=_cmd_import_libero)
 
     d = FlowConfig()
     p = sub.add_parser("make-flows", help="tracked demos -> goal-oriented 3D gripper flow samples (HDF5)")
@@ -293,22 +346,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", type=Path, default=None,
                    help="a RoboFlow4D model folder, or 'oracle' for the expert's own flow (none: the base policy)")
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=1000, help="episode i runs on seed SEED + i")
-    p.add_argument("--max-steps", type=int, default=100, help="the step budget of an episode")
-    p.add_argument("--replan", default="atomic", choices=["atomic", "every"])
-    p.add_argument("--replan-every", type=int, default=8, help="r: executor steps per plan (--replan every)")
-    p.add_argument("--max-steps-per-plan", type=int, default=40)
-    p.add_argument("--mode", default="sync", choices=["sync", "async"])
-    p.add_argument("--planner-timeout", type=float, default=10.0, help="seconds")
-    p.add_argument("--fallback", default="last_plan", choices=["last_plan", "no_plan"])
-    p.add_argument("--plan-samples", type=int, default=1)
-    p.add_argument("--max-plan-spread", type=float, default=0.0, help="metres; 0 disables the check")
+    p.add_argument("--seed", type=int, default=None,
+                   help="episode i runs on seed SEED + i (default 1000; LIBERO: initial state SEED + i, default 0)")
+    _loop_options(p)
     p.add_argument("--video", type=Path, default=None, help="folder for GIFs of the first episodes")
     p.add_argument("--video-episodes", type=int, default=2)
     p.add_argument("--compile", action="store_true",
                    help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
     p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("eval-suite", help="closed-loop evaluation over a LIBERO suite, in the paper's table layout")
+    p.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal, libero_10 or libero_90")
+    p.add_argument("--policy", required=True,
+                   help="a policy folder, or a pattern with {task} (the task index), e.g. runs/lo{task}/policy")
+    p.add_argument("--planner", default=None, help="a RoboFlow4D model folder or a pattern with {task}")
+    p.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: all)")
+    p.add_argument("--episodes", type=int, default=50, help="initial states per task, from 0")
+    _loop_options(p)
+    p.add_argument("--compile", action="store_true")
+    p.add_argument("--out", type=Path, required=True, help="folder for the per-task results and the table")
+    p.set_defaults(func=_cmd_eval_suite)
 
     p = sub.add_parser("eval-flow", help="flow errors of a model and of the static / mean-motion baselines")
     p.add_argument("--model", required=True, type=Path)

@@ -1,4 +1,7 @@
-"""``roboflow4d collect``: motion-planned demonstrations, replayed with the camera, one file per episode.
+"""``roboflow4d collect``: expert demonstrations, rendered, one file per episode.
+
+The expert is ManiSkill's motion planner (its actions replayed with the camera), or on LIBERO the scripted
+pick-and-place of :mod:`roboflow4d.envs.libero_expert` (its states rendered; :mod:`.collect_libero`).
 
 Resumable: each seed's episode is written atomically as ``episode_<seed>.h5``, and ``collect.json`` records
 which seeds were kept and which failed, so a re-run skips both and continues with the next seed.
@@ -61,7 +64,7 @@ def _load_manifest(out_dir: Path, config: CollectConfig, overwrite: bool) -> Col
     manifest = out_dir / MANIFEST
     if overwrite:
         for p in [*out_dir.glob("episode_*.h5"), manifest]:
-            p.unlink()
+            p.unlink(missing_ok=True)
         return CollectReport(config.env_id)
     if not manifest.exists():
         if any(out_dir.glob("episode_*.h5")):
@@ -86,12 +89,70 @@ def _save_manifest(out_dir: Path, config: CollectConfig, report: CollectReport) 
     write_json(out_dir / MANIFEST, {"config": dataclasses.asdict(config), **dataclasses.asdict(report)})
 
 
+class ManiSkillSource:
+    """Demonstrations from ManiSkill's motion planner, replayed with the camera."""
+
+    def __init__(self, config: CollectConfig):
+        from roboflow4d.envs import maniskill
+
+        self.config, self._ms = config, maniskill
+        self.sim_backend = maniskill.resolve_sim_backend(config.sim_backend)
+        self.planning_env = maniskill.make_env(config.env_id, render=False, sim_backend="cpu",
+                                               control_mode=config.control_mode, robot=config.robot)
+        self.render_env = maniskill.make_env(config.env_id, render=True, resolution=config.resolution,
+                                             sim_backend=self.sim_backend, control_mode=config.control_mode,
+                                             robot=config.robot, show_goal=config.show_goal)
+        self.render_env.reset(seed=config.seed)
+        self.gripper = maniskill.gripper_info(self.render_env, config.mesh_points_per_link, seed=0)
+
+    def episode(self, seed: int) -> Episode | str:
+        """The demo of one seed, or why there is none: "plan" or "replay"."""
+        actions = self._ms.plan_demo(self.planning_env, seed)
+        if actions is None:
+            return "plan"
+        frames, success = self._ms.replay(self.render_env, seed, actions)
+        if not success[-1]:
+            return "replay"
+        config, gripper = self.config, self.gripper
+        return Episode(
+            env_id=config.env_id, seed=seed, instruction=self._ms.INSTRUCTIONS[config.env_id],
+            control_mode=config.control_mode, sim_backend=self.sim_backend, links=gripper.links,
+            link_seg_ids=gripper.link_seg_ids, gripper_seg_ids=gripper.gripper_seg_ids,
+            frames=stack_frames(frames), mesh_points=gripper.mesh_points, actions=actions,
+            success=success, config_json=json.dumps(dataclasses.asdict(config)),
+        )
+
+    def finish(self, out_dir: Path, report: CollectReport) -> None:
+        pass
+
+    def close(self) -> None:
+        self.planning_env.close()
+        self.render_env.close()
+
+
+def _source(config: CollectConfig):
+    from roboflow4d.envs.libero import is_libero
+
+    if is_libero(config.env_id):
+        from roboflow4d.data.collect_libero import LiberoSource
+
+        return LiberoSource(config)
+    return ManiSkillSource(config)
+
+
+def check_collect_env(env_id: str) -> None:
+    from roboflow4d.envs import libero, maniskill
+
+    if libero.is_libero(env_id):
+        libero.parse_env_id(env_id)
+    else:
+        maniskill.check_env_id(env_id)
+
+
 def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = False,
             progress: bool = True) -> CollectReport:
     """Collect ``config.num_demos`` successful demos, trying seeds from ``config.seed`` upwards."""
-    from roboflow4d.envs import maniskill
-
-    maniskill.check_env_id(config.env_id)
+    check_collect_env(config.env_id)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob("*" + TMP_SUFFIX):  # left by an interrupted run
@@ -102,20 +163,12 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
     if len(report.kept) >= config.num_demos or not todo:
         return report
 
-    backend = maniskill.resolve_sim_backend(config.sim_backend)
-    report.sim_backend = backend
     import torch
 
     threads = torch.get_num_threads()
-    if backend == "cpu":
-        torch.set_num_threads(1)  # the CPU simulator's tensors are tiny: threads only contend
-    planning_env = maniskill.make_env(config.env_id, render=False, sim_backend="cpu",
-                                      control_mode=config.control_mode, robot=config.robot)
-    render_env = maniskill.make_env(config.env_id, render=True, resolution=config.resolution,
-                                    sim_backend=backend, control_mode=config.control_mode, robot=config.robot,
-                                    show_goal=config.show_goal)
-    render_env.reset(seed=config.seed)
-    gripper = maniskill.gripper_info(render_env, config.mesh_points_per_link, seed=0)
+    torch.set_num_threads(1)  # the simulators' tensors are tiny: threads only contend
+    source = _source(config)
+    report.sim_backend = source.sim_backend
     start = time.perf_counter() - report.seconds
     bar = tqdm(total=config.num_demos, initial=len(report.kept), desc=f"collect {config.env_id}",
                disable=not progress, unit="demo")
@@ -123,28 +176,20 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
         for seed in todo:
             if len(report.kept) >= config.num_demos:
                 break
-            actions = maniskill.plan_demo(planning_env, seed)
-            if actions is None:
+            episode = source.episode(seed)
+            if episode == "plan":
                 report.failed_plan.append(seed)
+            elif episode == "replay":
+                report.failed_replay.append(seed)
             else:
-                frames, success = maniskill.replay(render_env, seed, actions)
-                if not success[-1]:
-                    report.failed_replay.append(seed)
-                else:
-                    write_episode(episode_path(out_dir, seed), Episode(
-                        env_id=config.env_id, seed=seed, instruction=maniskill.INSTRUCTIONS[config.env_id],
-                        control_mode=config.control_mode, sim_backend=backend, links=gripper.links,
-                        link_seg_ids=gripper.link_seg_ids, gripper_seg_ids=gripper.gripper_seg_ids,
-                        frames=stack_frames(frames), mesh_points=gripper.mesh_points, actions=actions,
-                        success=success, config_json=json.dumps(dataclasses.asdict(config)),
-                    ))
-                    report.kept.append(seed)
-                    bar.update(1)
+                write_episode(episode_path(out_dir, seed), episode)
+                report.kept.append(seed)
+                bar.update(1)
             report.seconds = time.perf_counter() - start
             _save_manifest(out_dir, config, report)
+        source.finish(out_dir, report)
     finally:
         bar.close()
-        planning_env.close()
-        render_env.close()
+        source.close()
         torch.set_num_threads(threads)
     return report

@@ -17,13 +17,16 @@ dataset                      shape, dtype           meaning
 ``gripper/link_poses``       (T+1, L+1, 4, 4) f32   world poses of ``links`` then the TCP link
 ``gripper/mesh_points``      (L, M, 3) float32      points on each link's visual mesh, link frame
 ``actions``                  (T, A) float32         commanded actions (``control_mode``)
-``gripper_command``          (T,) float32           last action dimension: > 0 open, < 0 close
+``gripper_command``          (T,) float32           ``gripper_sign`` x last action dimension: > 0 open, < 0 close
 ``success``                  (T,) bool              the task's own success after each step
+``sim/states``               (T+1, S) float64       optional: flattened simulator states (LIBERO / MuJoCo)
 ===========================  =====================  ==========================================================
 
 Attributes: ``schema_version``, ``env_id``, ``seed``, ``instruction``, ``control_mode``, ``sim_backend``,
-``camera``, ``links`` (names), ``link_seg_ids`` (L,), ``gripper_seg_ids``, ``config`` (collect config JSON).
-The world frame is the robot base frame in these tasks (the Panda base sits at the origin).
+``camera``, ``links`` (names), ``link_seg_ids`` (L,), ``gripper_seg_ids``, ``config`` (collect config JSON),
+``gripper_sign`` (+1 where a positive last action dimension opens the gripper, as in ManiSkill; -1 where it
+closes it, as in LIBERO / robosuite; absent means +1). The world frame is the simulator's: the robot base
+frame in the ManiSkill tasks (the Panda base sits at the origin), MuJoCo's world in LIBERO.
 """
 
 from __future__ import annotations
@@ -72,6 +75,9 @@ class Episode:
     actions: np.ndarray
     success: np.ndarray
     config_json: str = "{}"
+    gripper_sign: float = 1.0
+    sim_states: np.ndarray | None = None
+    camera: str = "base_camera"
 
     @property
     def num_steps(self) -> int:
@@ -79,7 +85,8 @@ class Episode:
 
     @property
     def gripper_command(self) -> np.ndarray:
-        return self.actions[:, -1]
+        """(T,) > 0 open, < 0 close, whatever the simulator's convention."""
+        return self.gripper_sign * self.actions[:, -1]
 
     @property
     def depth_m(self) -> np.ndarray:
@@ -103,10 +110,12 @@ def write_episode(path: str | Path, episode: Episode) -> None:
         f.attrs.update(
             schema_version=SCHEMA_VERSION, env_id=episode.env_id, seed=episode.seed,
             instruction=episode.instruction, control_mode=episode.control_mode,
-            sim_backend=episode.sim_backend, camera="base_camera", links=list(episode.links),
+            sim_backend=episode.sim_backend, camera=episode.camera, links=list(episode.links),
             link_seg_ids=episode.link_seg_ids, gripper_seg_ids=episode.gripper_seg_ids,
-            config=episode.config_json,
+            config=episode.config_json, gripper_sign=float(episode.gripper_sign),
         )
+        if episode.sim_states is not None:
+            f["sim/states"] = episode.sim_states
         for key, short in _FRAME_KEYS.items():
             data = episode.frames[short]
             if key in _IMAGE_KEYS:
@@ -141,6 +150,9 @@ def read_episode(path: str | Path, *, images: bool = True) -> Episode:
                 gripper_seg_ids=np.asarray(f.attrs["gripper_seg_ids"]),
                 frames=frames, mesh_points=f["gripper/mesh_points"][()], actions=f["actions"][()],
                 success=f["success"][()], config_json=str(f.attrs.get("config", "{}")),
+                gripper_sign=float(f.attrs.get("gripper_sign", 1.0)),
+                sim_states=f["sim/states"][()] if "sim/states" in f else None,
+                camera=str(f.attrs.get("camera", "base_camera")),
             )
     except RoboFlow4DError:
         raise
@@ -159,6 +171,8 @@ def _validate(ep: Episode, path: Path, fix: str) -> None:
         bad.append("link_poses")
     if ep.mesh_points.shape[0] != len(ep.links):
         bad.append("mesh_points")
+    if ep.sim_states is not None and len(ep.sim_states) != t1:
+        bad.append("sim/states")
     if bad:
         raise RoboFlow4DError(f"{path}: inconsistent lengths in {', '.join(bad)} (truncated?); {fix}")
     if not np.isfinite(ep.frames["link_poses"]).all():

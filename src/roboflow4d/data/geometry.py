@@ -56,3 +56,15 @@ def pixel_index(uv: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np
     rows = np.floor(uv[..., 1]).astype(np.int64)
     inside = finite & (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
     return np.clip(rows, 0, height - 1), np.clip(cols, 0, width - 1), inside
+
+
+def surface_samples(mesh, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` points (count, 3) drawn uniformly by area on a triangle mesh (anything with ``area_faces``
+    and ``triangles``, e.g. a trimesh.Trimesh), from the given generator so that they are reproducible."""
+    areas = mesh.area_faces / mesh.area_faces.sum()
+    faces = rng.choice(len(areas), size=count, p=areas)
+    uv = rng.random((count, 2))
+    flip = uv.sum(1) > 1
+    uv[flip] = 1 - uv[flip]
+    tri = mesh.triangles[faces]
+    return (tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])).astype(np.float32)

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from roboflow4d.data.geometry import surface_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.rendering import configure_vulkan
 
@@ -174,16 +175,7 @@ def gripper_info(env, points_per_link: int, seed: int) -> GripperInfo:
     for name in GRIPPER_LINKS:
         body = robot.links_map[name]._objs[0].entity.find_component_by_type(sapien.render.RenderBodyComponent)
         meshes = [m for shape in body.render_shapes for m in get_render_shape_meshes(shape)]
-        mesh = trimesh.util.concatenate(meshes)
-        # Area-weighted surface samples, drawn from our own generator so that they are reproducible.
-        areas = mesh.area_faces / mesh.area_faces.sum()
-        faces = rng.choice(len(areas), size=points_per_link, p=areas)
-        uv = rng.random((points_per_link, 2))
-        flip = uv.sum(1) > 1
-        uv[flip] = 1 - uv[flip]
-        tri = mesh.triangles[faces]
-        pts = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
-        points.append(pts.astype(np.float32))
+        points.append(surface_samples(trimesh.util.concatenate(meshes), points_per_link, rng))
     def seg_ids(names):
         return np.array([int(_np(robot.links_map[n].per_scene_id).reshape(-1)[0]) for n in names
                          if n in robot.links_map])  # some task variants of the Panda have no finger pads

@@ -1,10 +1,11 @@
-"""``roboflow4d eval``: closed-loop episodes of a policy (with or without a RoboFlow4D planner) on ManiSkill3.
+"""``roboflow4d eval``: closed-loop episodes of a policy (with or without a RoboFlow4D planner) on ManiSkill3
+or LIBERO.
 
-Episode i runs on seed ``seed + i``; the planner's and the policy's random generators are reseeded from the
-episode seed, so each episode is reproducible on its own (in ``sync`` mode; ``async`` depends on timing).
-The results file (JSON, written atomically after every episode) is also the resume point: re-run the same
-command and finished episodes are kept; a file written with other settings is refused. A markdown summary
-is written beside it.
+Episode i runs on seed ``seed + i`` (on LIBERO: the benchmark's initial state ``seed + i`` of the task); the
+planner's and the policy's random generators are reseeded from the episode seed, so each episode is
+reproducible on its own (in ``sync`` mode; ``async`` depends on timing). The results file (JSON, written
+atomically after every episode) is also the resume point: re-run the same command and finished episodes are
+kept; a file written with other settings is refused. A markdown summary is written beside it.
 """
 
 from __future__ import annotations
@@ -79,6 +80,39 @@ def markdown_summary(meta: dict, summary: dict) -> str:
 ORACLE = "oracle"  # --planner oracle: the expert's own future flow (roboflow4d.loop.oracle)
 
 
+def default_seed(env_id: str) -> int:
+    """Where evaluation seeds start: the benchmark's first initial state on LIBERO, 1000 on ManiSkill (clear of
+    the demonstration seeds, which start at 0)."""
+    from roboflow4d.envs.libero import is_libero
+
+    return 0 if is_libero(env_id) else 1000
+
+
+def default_max_steps(env_id: str) -> int:
+    from roboflow4d.envs.libero import STEP_BUDGETS, is_libero, parse_env_id
+
+    return STEP_BUDGETS[parse_env_id(env_id)[0]] if is_libero(env_id) else 100
+
+
+def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: int):
+    """The loop environment of a ManiSkill or LIBERO env id, after checking what it can run."""
+    from roboflow4d.envs.libero import NUM_INIT_STATES, is_libero, parse_env_id
+
+    if not is_libero(env_id):
+        from roboflow4d.loop.maniskill import ManiSkillLoopEnv
+
+        return ManiSkillLoopEnv(env_id, max_steps=max_steps)
+    parse_env_id(env_id)
+    if seed < 0 or seed + episodes > NUM_INIT_STATES:
+        raise RoboFlow4DError(f"{env_id}: episodes run on the benchmark's initial states 0..{NUM_INIT_STATES - 1}; "
+                              f"--seed {seed} --episodes {episodes} goes past them")
+    if planner is not None and str(planner) == ORACLE:
+        raise RoboFlow4DError("--planner oracle needs ManiSkill's motion planner; on LIBERO use a RoboFlow4D model")
+    from roboflow4d.loop.libero import LiberoLoopEnv
+
+    return LiberoLoopEnv(env_id)
+
+
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False) -> dict:
@@ -87,7 +121,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     rounding, a minute or two of compilation before the first episode)."""
     import torch
 
-    from roboflow4d.loop.maniskill import ManiSkillLoopEnv, PolicyExecutor, WorldModelPlanner
+    from roboflow4d.loop.maniskill import PolicyExecutor, WorldModelPlanner
     from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
     from roboflow4d.model.roboflow4d import RoboFlow4D
     from roboflow4d.policy.policy import FlowPolicy
@@ -108,7 +142,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         fl_policy = optimise_for_acting(fl_policy)
     if fl_policy.flow is not None and planner is None:
         print("note: a flow policy without --planner acts on its no-plan token throughout")
-    env = ManiSkillLoopEnv(env_id, max_steps=loop.max_steps)
+    env = make_loop_env(env_id, episodes=episodes, seed=seed, planner=planner, max_steps=loop.max_steps)
     executor = PolicyExecutor(fl_policy)
     world = None
     first = env.reset(seed)  # the gripper's segmentation ids are known after the first reset

@@ -1,0 +1,69 @@
+"""Success rate of the scripted LIBERO expert per task, from random initial placements (no rendering).
+
+    python scripts/libero_expert_success.py --suite libero_object --tasks 0 1 2 --seeds 10 --out FILE.json
+
+Seed s draws the task's initial placement as ``roboflow4d collect`` does for demo seed s; each seed tries the
+grasp variants in turn, as a collection does. The JSON has, per task, the seeds that succeeded, the variant
+that did, and the steps taken; a markdown table is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from datetime import date
+
+from roboflow4d.envs.libero import LiberoScene, get_task, suite_size
+from roboflow4d.envs.libero_expert import GRASP_VARIANTS, run_expert
+from roboflow4d.fileio import write_json
+
+
+def task_rate(env_id: str, seeds: range) -> dict:
+    scene = LiberoScene(env_id)
+    runs = []
+    start = time.perf_counter()
+    try:
+        for seed in seeds:
+            outcome = {"seed": seed, "variant": None, "steps": None}
+            for v, variant in enumerate(GRASP_VARIANTS):
+                scene.reset_random(seed)
+                rollout = run_expert(scene, max_steps=scene.task.max_steps, config=variant)
+                if rollout.succeeded:
+                    outcome.update(variant=v, steps=len(rollout.actions))
+                    break
+            runs.append(outcome)
+    finally:
+        scene.close()
+    wins = [r for r in runs if r["variant"] is not None]
+    return {"env": env_id, "instruction": scene.task.instruction, "successes": len(wins), "tried": len(runs),
+            "first_variant": sum(r["variant"] == 0 for r in wins), "runs": runs,
+            "seconds": time.perf_counter() - start}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--suite", required=True)
+    parser.add_argument("--tasks", type=int, nargs="*", default=None)
+    parser.add_argument("--seeds", type=int, default=10, help="placements per task (seeds 0..N-1)")
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args()
+    tasks = args.tasks if args.tasks is not None else list(range(suite_size(args.suite)))
+    results = []
+    for index in tasks:
+        env_id = f"{args.suite}/{index}"
+        get_task(env_id)
+        results.append(task_rate(env_id, range(args.seeds)))
+        r = results[-1]
+        print(f"{env_id}: {r['successes']}/{r['tried']} ({r['seconds']:.0f} s)", flush=True)
+        write_json(args.out, {"command": "python scripts/libero_expert_success.py " + " ".join(
+            ["--suite", args.suite, "--tasks", *map(str, tasks), "--seeds", str(args.seeds), "--out", args.out]),
+            "date": date.today().isoformat(), "machine": f"{platform.machine()}, {platform.python_version()}",
+            "tasks": results})
+    print("\n| task | instruction | expert success | first grasp |\n| --- | --- | --- | --- |")
+    for r in results:
+        print(f"| {r['env']} | {r['instruction']} | {r['successes']}/{r['tried']} | {r['first_variant']} |")
+
+
+if __name__ == "__main__":
+    main()

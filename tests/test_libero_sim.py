@@ -1,0 +1,164 @@
+"""The LIBERO adapter on the real benchmark (libero_object/0): initial states, cameras, gripper ground truth,
+the scripted expert, the official demonstration schema, and the closed-loop environment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero", reason="LIBERO is an extra: make setup-libero")
+
+from roboflow4d.data.geometry import project, transform_each  # noqa: E402
+from roboflow4d.errors import RoboFlow4DError  # noqa: E402
+
+pytestmark = pytest.mark.sim
+ENV = "libero_object/0"
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from roboflow4d.envs.libero import LiberoScene
+
+    s = LiberoScene(ENV)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def rollout(scene):
+    """The expert's first 6 steps from placement seed 0."""
+    from roboflow4d.envs.libero_expert import run_expert
+
+    scene.reset_random(0)
+    return run_expert(scene, max_steps=6)
+
+
+def test_task_comes_from_the_benchmark_with_its_instruction_budget_and_50_initial_states():
+    from roboflow4d.envs.libero import get_task
+
+    task = get_task(ENV)
+    assert task.instruction == "pick up the alphabet soup and place it in the basket"
+    assert task.max_steps == 280
+    assert task.init_states().shape == (50, 110)
+    with pytest.raises(RoboFlow4DError, match="libero_object has tasks 0..9"):
+        get_task("libero_object/10")
+    with pytest.raises(RoboFlow4DError, match="e.g. libero_object/0"):
+        get_task("libero_objects/1")
+
+
+def test_reset_to_an_initial_state_is_deterministic_whatever_ran_before(scene):
+    scene.reset(3)
+    first = scene.get_state()
+    scene.reset(0)
+    for _ in range(15):
+        scene.step(np.array([0.8, 0.2, -0.5, 0, 0, 0.3, 1.0]))
+    scene.reset(3)
+    np.testing.assert_array_equal(scene.get_state(), first)
+    scene.reset(4)
+    assert np.abs(scene.get_state() - first).max() > 1e-3  # another initial state is another scene
+
+
+def test_projected_gripper_points_land_on_the_gripper_in_the_agentview(scene):
+    scene.reset(0)
+    frame = scene.observe(lazy=False)
+    assert frame["rgb"].shape == (128, 128, 3) and frame["rgb"].dtype == np.uint8
+    mesh = scene.gripper_mesh_points(200, seed=0)  # (L, M, 3) link frame
+    world = np.concatenate([transform_each(mesh[i], np.repeat(frame["link_poses"][None, i], len(mesh[i]), 0))
+                            for i in range(len(mesh))])
+    uv, z = project(world[None], frame["intrinsic"][None], frame["extrinsic"][None])
+    cols, rows = uv[0, :, 0].astype(int), uv[0, :, 1].astype(int)
+    inside = (rows >= 0) & (rows < 128) & (cols >= 0) & (cols < 128)
+    assert inside.mean() > 0.95  # the gripper is in view at the start
+    depth = frame["depth"][rows[inside], cols[inside]] * 1e-3
+    seen = np.abs(depth - z[0, inside]) < 0.01  # the camera sees this point (not hidden behind another)
+    labels = frame["segmentation"][rows[inside], cols[inside]][seen]
+    assert seen.sum() > 100
+    assert np.isin(labels, scene.link_seg_ids).mean() > 0.9
+    # and the gripper pixels of the image are where the points project
+    mask = np.isin(frame["segmentation"], scene.link_seg_ids)
+    assert mask.sum() > 100
+    centre = np.argwhere(mask).mean(0)
+    assert np.linalg.norm(centre - np.array([rows[inside].mean(), cols[inside].mean()])) < 6
+
+
+def test_lazy_frames_render_the_image_of_their_own_moment(scene):
+    scene.reset(1)
+    early = scene.observe()  # not rendered yet
+    scene.step(np.array([1.0, 0, 0, 0, 0, 0, -1.0]))
+    scene.step(np.array([1.0, 0, 0, 0, 0, 0, -1.0]))
+    late = scene.observe(lazy=False)
+    state_now = scene.get_state()
+    early_rgb = early["rgb"]  # rendered now, from the earlier state
+    np.testing.assert_array_equal(scene.get_state(), state_now)  # rendering put the simulator back
+    scene.reset(1)
+    np.testing.assert_array_equal(scene.observe(lazy=False)["rgb"], early_rgb)
+    assert np.abs(early_rgb.astype(int) - late["rgb"]).mean() > 0.1  # the arm moved in between
+
+
+def test_the_scripted_expert_solves_the_task_from_a_random_placement(scene):
+    from roboflow4d.envs.libero_expert import run_expert
+
+    scene.reset_random(0)
+    result = run_expert(scene, max_steps=scene.task.max_steps)
+    assert result.succeeded and result.success[-1]
+    assert result.actions.shape == (len(result.success), 7)
+    assert len(result.states) == len(result.actions) + 1
+    closes = result.actions[:, -1] > 0
+    assert closes.any() and not closes[0] and not closes[-1]  # opens, grasps, releases
+
+
+def test_the_official_schema_file_round_trips_and_imports_to_the_same_frames(scene, rollout, tmp_path):
+    from roboflow4d.config import CollectConfig
+    from roboflow4d.data.collect_libero import _episode, import_libero_file, official_demo, write_official_file
+    from roboflow4d.data.episodes import read_episode, write_episode
+    from roboflow4d.data.libero_hdf5 import read_demos, read_info
+
+    mesh = scene.gripper_mesh_points(16, seed=0)
+    episode = _episode(scene, CollectConfig(env_id=ENV, mesh_points_per_link=16), 0, rollout.actions,
+                       rollout.states, rollout.success, mesh)
+    write_episode(tmp_path / "episode_000000.h5", episode)
+    again = read_episode(tmp_path / "episode_000000.h5")
+    assert again.gripper_sign == -1.0 and again.camera == "agentview"
+    np.testing.assert_array_equal(again.sim_states, rollout.states)
+    np.testing.assert_array_equal(again.gripper_command, -rollout.actions[:, -1])
+
+    path = write_official_file(tmp_path, scene.task, [tmp_path / "episode_000000.h5"])
+    info, demos = read_demos(path)
+    assert read_info(path).instruction == scene.task.instruction
+    expected = official_demo(episode)
+    np.testing.assert_array_equal(demos[0].states, rollout.states[:-1])
+    np.testing.assert_array_equal(demos[0].actions, rollout.actions.astype(np.float64))
+    np.testing.assert_allclose(demos[0].obs["ee_pos"], expected.obs["ee_pos"])
+    np.testing.assert_allclose(demos[0].robot_states[:, :2], episode.frames["qpos"][:-1, 7:9])
+
+    imported = import_libero_file(path, ENV, tmp_path / "imported", mesh_points_per_link=16, progress=False)
+    back = read_episode(imported[0])
+    np.testing.assert_array_equal(back.frames["rgb"][:-1], episode.frames["rgb"][:-1])
+    np.testing.assert_allclose(back.frames["link_poses"][:-1], episode.frames["link_poses"][:-1], atol=1e-5)
+    np.testing.assert_array_equal(back.actions, episode.actions)  # (the last frame is simulated again)
+    with pytest.raises(RoboFlow4DError, match="pass the matching --env"):
+        import_libero_file(path, "libero_object/1", tmp_path / "wrong", progress=False)
+
+
+def test_flows_are_made_from_libero_episodes_like_any_other(scene, rollout, tmp_path):
+    from roboflow4d.config import CollectConfig, FlowConfig
+    from roboflow4d.data.collect_libero import _episode
+    from roboflow4d.data.episodes import write_episode
+    from roboflow4d.data.flows import make_flows
+
+    episode = _episode(scene, CollectConfig(env_id=ENV), 0, rollout.actions, rollout.states, rollout.success,
+                       scene.gripper_mesh_points(64, seed=0))
+    write_episode(tmp_path / "demos" / "episode_000000.h5", episode)
+    report = make_flows([tmp_path / "demos"], tmp_path / "flows.h5", FlowConfig(num_points=16, num_keyframes=4),
+                        progress=False)
+    assert report.samples > 0 and report.track_sources == {"mask": 1}
+
+
+def test_loop_env_starts_episodes_from_initial_states_and_refuses_what_it_cannot_run(scene):
+    from roboflow4d.evaluate.closed_loop import default_max_steps, default_seed, make_loop_env
+
+    assert default_seed(ENV) == 0 and default_max_steps(ENV) == 280 and default_max_steps("PushCube-v1") == 100
+    with pytest.raises(RoboFlow4DError, match="initial states 0..49"):
+        make_loop_env(ENV, episodes=10, seed=45, planner=None, max_steps=280)
+    with pytest.raises(RoboFlow4DError, match="on LIBERO use a RoboFlow4D model"):
+        make_loop_env(ENV, episodes=1, seed=0, planner="oracle", max_steps=280)
