@@ -259,3 +259,38 @@ def test_oracle_remaining_segment_moves_on_near_a_segment_goal():
     assert expert.remaining_segment(29) == (29, 30)  # the last task has no next one
     expert.tcp = np.linspace([0, 0, 0], [0.3, 0, 0], n)
     assert expert.match(np.array([0.101, 0, 0]), 0.0) == 10
+
+
+class LazyObs(dict):
+    """A frame whose image only exists once it is materialised, recording on which thread that happened."""
+
+    def materialise(self):
+        self["image"] = threading.current_thread().name
+        return dict(self)
+
+
+class LazyLineEnv(LineEnv):
+    def reset(self, seed):
+        return LazyObs(super().reset(seed))
+
+    def step(self, action):
+        obs, success = super().step(action)
+        return LazyObs(obs), success
+
+
+class ImageReadingPlanner(RecordingPlanner):
+    history = 2
+
+    def plan(self, history):
+        self.rendered_on = [frame["image"] for frame in history[-self.history:]]  # KeyError if not rendered
+        return super().plan(history)
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_lazy_frames_are_rendered_on_the_loop_thread_before_the_planner_reads_them(mode):
+    planner = ImageReadingPlanner()
+    result = ClosedLoop(StepExecutor(), planner, LoopConfig(replan="every", replan_every=3, mode=mode,
+                                                            max_steps=9)).run(LazyLineEnv(goal=100), seed=0)
+    assert result.faults["error"] == 0, result.errors
+    assert set(planner.rendered_on) == {threading.main_thread().name}
+    assert result.planner_calls >= (3 if mode == "sync" else 2)  # async skips requests while one is running

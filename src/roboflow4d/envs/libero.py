@@ -22,6 +22,7 @@ frames it would otherwise, and the frames nobody looks at cost nothing.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import io
 import os
@@ -184,6 +185,8 @@ class LiberoScene:
                 # and gripper state from the episode before, which changes the next one.
                 hard_reset=True,
             )
+        self._closed = False
+        atexit.register(self.close)  # free the EGL context while EGL is still up (else noise at exit)
         self._init_states = self.task.init_states()
         self.env.reset()
         model = self.sim.model
@@ -347,5 +350,9 @@ class LiberoScene:
         return np.stack(points)
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        atexit.unregister(self.close)
         with contextlib.suppress(Exception):
             self.env.close()

@@ -40,6 +40,7 @@ class ExpertConfig:
     max_waypoint_steps: int = 80
     settle_after_success: int = 0  # extra no-op steps recorded after the task's success
     yaw_offset: float = 0.0  # radians added to the grasp's turn (pi/2: close across the wide side instead)
+    grasp_shift: float = 0.0  # metres along the closing direction (room for the hand beside a neighbour)
 
 
 def _axis_angle(rot: np.ndarray) -> np.ndarray:
@@ -126,6 +127,7 @@ class PickPlaceExpert:
         turn = narrow_yaw + self.config.yaw_offset - np.arctan2(closing[1], closing[0])
         turn = (turn + np.pi / 2) % np.pi - np.pi / 2
         self._grasp_rot = _rot_z(turn) @ rot
+        grasp = grasp + self.config.grasp_shift * self._grasp_rot[:, 0] * np.array([1.0, 1.0, 0.0])
         self._rot = self._grasp_rot
         cfg = self.config
         place = self._place_point()
@@ -159,7 +161,8 @@ class PickPlaceExpert:
         return None
 
 
-GRASP_VARIANTS = (ExpertConfig(), ExpertConfig(yaw_offset=np.pi / 2))
+GRASP_VARIANTS = (ExpertConfig(), ExpertConfig(grasp_shift=0.015), ExpertConfig(grasp_shift=-0.015),
+                  ExpertConfig(yaw_offset=np.pi / 2))
 
 
 @dataclass

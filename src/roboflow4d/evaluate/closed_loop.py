@@ -30,6 +30,11 @@ def _policy_folder(path: Path) -> Path:
     return path / "model" if (path / "model" / "policy_config.json").is_file() else path
 
 
+def _planner_folder(path: Path) -> Path:
+    """A train-flow run folder or the model folder inside it."""
+    return path / "model" if (path / "model" / "config.json").is_file() else path
+
+
 def _quantiles(values: list[float]) -> dict:
     if not values:
         return {"median": None, "p95": None, "count": 0}
@@ -142,6 +147,9 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         fl_policy = optimise_for_acting(fl_policy)
     if fl_policy.flow is not None and planner is None:
         print("note: a flow policy without --planner acts on its no-plan token throughout")
+    model = None  # loaded before the simulator starts: a bad folder is refused at once
+    if planner is not None and str(planner) != ORACLE:
+        model = RoboFlow4D.from_pretrained(_planner_folder(Path(planner)))
     env = make_loop_env(env_id, episodes=episodes, seed=seed, planner=planner, max_steps=loop.max_steps)
     executor = PolicyExecutor(fl_policy)
     world = None
@@ -151,8 +159,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
 
         world = OraclePlanner(env_id, env.link_seg_ids, num_points=fl_policy.config.num_points,
                               num_keyframes=fl_policy.config.num_keyframes)  # each episode reseeds it
-    elif planner:
-        model = RoboFlow4D.from_pretrained(planner)
+    elif model is not None:
         world = WorldModelPlanner(optimise_for_planning(model) if compile else model, env.instruction,
                                   env.link_seg_ids, num_samples=loop.plan_samples)
     if compile:  # compile now: a first plan that takes a minute would count as a planner timeout

@@ -120,6 +120,7 @@ class EpisodeResult:
     planner_latency: list[float] = field(default_factory=list)
     policy_latency: list[float] = field(default_factory=list)
     plan_steps: list[int] = field(default_factory=list)  # the step at which each plan came into use
+    errors: list[str] = field(default_factory=list)  # the first planner exceptions, "Type: message"
     tcp_path: list[list[float]] = field(default_factory=list)  # the TCP position after each step, metres
 
     def to_dict(self) -> dict:
@@ -210,7 +211,11 @@ class ClosedLoop:
         self._result.replans[reason] = self._result.replans.get(reason, 0) + 1
         self._result.planner_calls += 1
         self._request_origin = np.asarray(self._env.tcp_position(obs), dtype=np.float64)
-        self._pending = _PlannerCall(self.planner, list(history), self.clock)
+        frames = list(history)
+        for frame in frames[-getattr(self.planner, "history", len(frames)):]:
+            if hasattr(frame, "materialise"):  # lazily rendered frames: render here, on the loop's thread,
+                frame.materialise()  # which owns the renderer's GL context; the planner's thread could not
+        self._pending = _PlannerCall(self.planner, frames, self.clock)
         if wait:
             self._collect(wait=True)
 
@@ -226,6 +231,8 @@ class ClosedLoop:
         plans, error = call.result
         self._result.planner_latency.append(call.seconds)
         if error is not None:
+            if len(self._result.errors) < 3:
+                self._result.errors.append(f"{type(error).__name__}: {error}"[:300])
             return self._fault("error")
         if plans.ndim == 3:
             plans = plans[None]

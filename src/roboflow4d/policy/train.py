@@ -58,13 +58,21 @@ def policy_datasets(demos: Path, config: PolicyConfig, source: FlowSource, flows
     return tuple(PolicyDataset(demos, split, config, **kwargs) for split in splits)
 
 
+def _demo_action_dim(demos: Path) -> int:
+    from roboflow4d.data.collect import episode_files
+    from roboflow4d.data.episodes import read_episode
+
+    return int(read_episode(episode_files(demos)[0], images=False).actions.shape[1])
+
+
 def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train: TrainConfig, *,
                  flow: str = "none", flows: str | Path | None = None, max_plan_age: int = 8,
                  progress: bool = True, stop_after: int | None = None) -> Path:
     source = FlowSource.parse(flow)
     out, demos = Path(out), Path(demos)
     flows = Path(flows) if flows else None
-    config = config.replace(use_flow=source.kind != "none")
+    # the action space is the demos' (ManiSkill joint targets: 8; LIBERO end-effector deltas: 7)
+    config = config.replace(use_flow=source.kind != "none", action_dim=_demo_action_dim(demos))
     train_set, val_set = policy_datasets(demos, config, source, flows, out, max_plan_age=max_plan_age,
                                          seed=train.seed, progress=progress)
     if config.use_flow:
