@@ -22,6 +22,7 @@ from roboflow4d.envs.libero import LiberoScene
 from roboflow4d.errors import RoboFlow4DError
 
 OPEN, CLOSE = -1.0, 1.0
+MAX_GRASP_WIDTH = 0.07  # metres: wider objects are held by the rim (the Panda opens to 0.08)
 POS_SCALE = 0.05  # metres per unit action (OSC_POSE output_max)
 ROT_SCALE = 0.5  # radians per unit action
 
@@ -41,6 +42,8 @@ class ExpertConfig:
     settle_after_success: int = 0  # extra no-op steps recorded after the task's success
     yaw_offset: float = 0.0  # radians added to the grasp's turn (pi/2: close across the wide side instead)
     grasp_shift: float = 0.0  # metres along the closing direction (room for the hand beside a neighbour)
+    rim_inset: float = 0.012  # metres inside the rim that a rim grasp closes on (the wall's middle)
+    rim_depth: float = 0.02  # metres below the rim's top that a rim grasp holds it
 
 
 def _axis_angle(rot: np.ndarray) -> np.ndarray:
@@ -88,8 +91,11 @@ class PickPlaceExpert:
         corners = []
         signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
         for g in np.flatnonzero(np.isin(mj.geom_bodyid, list(bodies))):
-            centre, half = mj.geom_aabb[g, :3], mj.geom_aabb[g, 3:]
-            local = centre + signs * half
+            if mj.geom_type[g] == 7 and mj.geom_dataid[g] >= 0:  # a mesh: its own vertices, exact
+                m = mj.geom_dataid[g]
+                local = mj.mesh_vert[mj.mesh_vertadr[m]: mj.mesh_vertadr[m] + mj.mesh_vertnum[m]]
+            else:  # a primitive: the corners of its bounding box
+                local = mj.geom_aabb[g, :3] + signs * mj.geom_aabb[g, 3:]
             rot = data.geom_xmat[g].reshape(3, 3)
             corners.append(local @ rot.T + data.geom_xpos[g])
         if not corners:
@@ -97,15 +103,23 @@ class PickPlaceExpert:
         return np.concatenate(corners)
 
     def _grasp_plan(self) -> tuple[np.ndarray, float]:
-        """Grasp position of the grip site and the yaw that closes across the object's narrow side."""
+        """Grasp position of the grip site and the yaw of the closing direction: across the object's narrow
+        side; or, for an object wider than the open gripper (a bowl), across its rim on the side facing the
+        robot."""
         pts = self._points(self.object_name)
         top, bottom = pts[:, 2].max(), pts[:, 2].min()
         centre_xy = (pts[:, :2].max(0) + pts[:, :2].min(0)) / 2
-        z = max(top - self.config.grasp_depth, (top + bottom) / 2, bottom + self.config.min_grasp_height)
-        # narrow horizontal direction: the principal axis of least spread of the footprint
-        xy = pts[:, :2] - pts[:, :2].mean(0)
+        xy = pts[:, :2] - centre_xy
         _, vecs = np.linalg.eigh(xy.T @ xy)
-        narrow = vecs[:, 0]
+        narrow = vecs[:, 0]  # the footprint's principal axis of least spread
+        width = np.ptp(xy @ narrow)
+        if width > MAX_GRASP_WIDTH:
+            base = self.scene.sim.data.body_xpos[self.scene.sim.model.body_name2id("robot0_base")][:2]
+            towards = (base - centre_xy) / np.linalg.norm(base - centre_xy)
+            rim = np.max(xy @ towards)  # the rim's distance from the centre on the robot's side
+            point = centre_xy + towards * (rim - self.config.rim_inset)
+            return np.array([point[0], point[1], top - self.config.rim_depth]), float(np.arctan2(*towards[::-1]))
+        z = max(top - self.config.grasp_depth, (top + bottom) / 2, bottom + self.config.min_grasp_height)
         return np.array([centre_xy[0], centre_xy[1], z]), float(np.arctan2(narrow[1], narrow[0]))
 
     def _place_point(self) -> np.ndarray:
@@ -130,7 +144,9 @@ class PickPlaceExpert:
         grasp = grasp + self.config.grasp_shift * self._grasp_rot[:, 0] * np.array([1.0, 1.0, 0.0])
         self._rot = self._grasp_rot
         cfg = self.config
-        place = self._place_point()
+        pts = self._points(self.object_name)
+        held_offset = grasp[:2] - (pts[:, :2].max(0) + pts[:, :2].min(0)) / 2  # the object's centre under the target
+        place = self._place_point() + np.array([*held_offset, 0.0])
         carry_z = max(grasp[2] + cfg.lift, place[2] + cfg.place_height + 0.08)
         self._waypoints = [
             ("move", grasp + [0, 0, cfg.hover], OPEN),
