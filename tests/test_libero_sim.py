@@ -162,3 +162,22 @@ def test_loop_env_starts_episodes_from_initial_states_and_refuses_what_it_cannot
         make_loop_env(ENV, episodes=10, seed=45, planner=None, max_steps=280)
     with pytest.raises(RoboFlow4DError, match="on LIBERO use a RoboFlow4D model"):
         make_loop_env(ENV, episodes=1, seed=0, planner="oracle", max_steps=280)
+
+
+def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
+    from roboflow4d.envs.libero import LiberoScene
+    from roboflow4d.envs.libero_expert import MAX_GRASP_WIDTH, PickPlaceExpert, run_expert
+
+    scene = LiberoScene("libero_spatial/0")  # "pick up the black bowl between the plate and the ramekin ..."
+    try:
+        scene.reset_random(0)
+        expert = PickPlaceExpert(scene)
+        grasp, _ = expert._grasp_plan()
+        bowl = expert._points(expert.object_name)
+        centre = (bowl[:, :2].max(0) + bowl[:, :2].min(0)) / 2
+        assert np.ptp(bowl[:, 0]) > MAX_GRASP_WIDTH  # too wide for the fingers: a rim grasp
+        assert np.linalg.norm(grasp[:2] - centre) > 0.03  # at the rim, not the centre
+        result = run_expert(scene, max_steps=scene.task.max_steps)
+        assert result.succeeded
+    finally:
+        scene.close()
