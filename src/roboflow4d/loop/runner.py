@@ -93,6 +93,13 @@ class _PlannerCall:
         threading.Thread(target=run, daemon=True, name="roboflow4d-planner").start()
 
 
+def _materialise(frames: list) -> None:
+    """Render the frames that render on demand (LIBERO's), so that what reads them next does not."""
+    for frame in frames:
+        if hasattr(frame, "materialise"):
+            frame.materialise()
+
+
 def plan_spread(plans: np.ndarray) -> float:
     """Mean over points of the samples' standard deviation (as a 3D distance) at the last keyframe."""
     if plans.shape[0] < 2:
@@ -159,6 +166,7 @@ class ClosedLoop:
             if not chunk or version != chunk_version:
                 if version != chunk_version and step > 0:
                     result.plan_steps.append(step)
+                _materialise(list(history)[-self.executor.obs_horizon:])  # rendering is not policy latency
                 t0 = self.clock()
                 chunk = list(self.executor.act(list(history), plan))
                 result.policy_latency.append(self.clock() - t0)
@@ -212,9 +220,8 @@ class ClosedLoop:
         self._result.planner_calls += 1
         self._request_origin = np.asarray(self._env.tcp_position(obs), dtype=np.float64)
         frames = list(history)
-        for frame in frames[-getattr(self.planner, "history", len(frames)):]:
-            if hasattr(frame, "materialise"):  # lazily rendered frames: render here, on the loop's thread,
-                frame.materialise()  # which owns the renderer's GL context; the planner's thread could not
+        # lazily rendered frames are rendered here, on the loop's thread, which owns the renderer's GL context
+        _materialise(frames[-getattr(self.planner, "history", len(frames)):])
         self._pending = _PlannerCall(self.planner, frames, self.clock)
         if wait:
             self._collect(wait=True)
