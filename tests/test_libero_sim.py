@@ -93,6 +93,12 @@ def test_lazy_frames_render_the_image_of_their_own_moment(scene):
     scene.reset(1)
     np.testing.assert_array_equal(scene.observe(lazy=False)["rgb"], early_rgb)
     assert np.abs(early_rgb.astype(int) - late["rgb"]).mean() > 0.1  # the arm moved in between
+    scene.wrist = True
+    try:
+        wrist = scene.observe()["wrist_rgb"]
+    finally:
+        scene.wrist = False
+    assert wrist.shape == (128, 128, 3) and np.abs(wrist.astype(int) - late["rgb"]).mean() > 10  # another view
 
 
 def test_the_scripted_expert_solves_the_task_from_a_random_placement(scene):

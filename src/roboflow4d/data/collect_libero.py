@@ -95,18 +95,40 @@ def official_demo(episode: Episode) -> LiberoDemo:
     """One episode in the official schema (T steps: the states and observations before each action)."""
     if episode.sim_states is None:
         raise RoboFlow4DError(f"episode {episode.seed} has no simulator states: not a LIBERO episode")
-    f = episode.frames
-    steps = episode.num_steps
-    qpos, tcp = f["qpos"][:steps], f["tcp_pose"][:steps]
+    return _official(episode.frames["qpos"], episode.frames["tcp_pose"], episode.actions, episode.sim_states)
+
+
+def rollout_demo(scene, actions: np.ndarray, states: np.ndarray) -> LiberoDemo:
+    """An expert rollout in the official schema, without rendering anything (proprioception only)."""
+    proprio = []
+    for state in states:
+        scene.set_state(state)
+        proprio.append(scene.proprio())
+    frames = stack_frames(proprio)
+    return _official(frames["qpos"], frames["tcp_pose"], actions, states)
+
+
+def _official(qpos: np.ndarray, tcp: np.ndarray, actions: np.ndarray, states: np.ndarray) -> LiberoDemo:
+    steps = len(actions)
+    qpos, tcp = qpos[:steps], tcp[:steps]
     ee_ori = _axis_angle_from_wxyz(tcp[:, 3:])
     quat_xyzw = np.concatenate([tcp[:, 4:], tcp[:, 3:4]], axis=1)
     obs = {"gripper_states": qpos[:, 7:9], "joint_states": qpos[:, :7], "ee_pos": tcp[:, :3], "ee_ori": ee_ori,
            "ee_states": np.concatenate([tcp[:, :3], ee_ori], axis=1)}
     done = np.zeros(steps, np.uint8)
     done[-1] = 1
-    return LiberoDemo(actions=episode.actions.astype(np.float64), states=episode.sim_states[:steps], obs=obs,
+    return LiberoDemo(actions=np.asarray(actions, np.float64), states=states[:steps], obs=obs,
                       robot_states=np.concatenate([qpos[:, 7:9], tcp[:, :3], quat_xyzw], axis=1),
                       rewards=done, dones=done)
+
+
+def official_info(task) -> LiberoFileInfo:
+    return LiberoFileInfo(
+        env_name="", problem_info={"problem_name": task.name, "language_instruction": task.instruction,
+                                   "domain_name": task.suite},
+        bddl_file_name=str(Path(task.suite) / task.bddl_file.name), bddl_file_content=task.bddl_file.read_text(),
+        env_args={"env_name": task.name, "type": 1, "env_kwargs": {"controller": "OSC_POSE"}},
+    )
 
 
 def write_official_file(out_dir: Path, task, episode_paths: list[Path]) -> Path | None:
@@ -114,14 +136,8 @@ def write_official_file(out_dir: Path, task, episode_paths: list[Path]) -> Path 
     if not episode_paths:
         return None
     demos = [official_demo(read_episode(p, images=False)) for p in episode_paths]
-    info = LiberoFileInfo(
-        env_name="", problem_info={"problem_name": task.name, "language_instruction": task.instruction,
-                                   "domain_name": task.suite},
-        bddl_file_name=str(Path(task.suite) / task.bddl_file.name), bddl_file_content=task.bddl_file.read_text(),
-        env_args={"env_name": task.name, "type": 1, "env_kwargs": {"controller": "OSC_POSE"}},
-    )
     path = out_dir / f"{task.name}_demo.hdf5"
-    write_demos(path, info, demos)
+    write_demos(path, official_info(task), demos)
     return path
 
 

@@ -35,8 +35,8 @@ from roboflow4d.data.geometry import surface_samples
 from roboflow4d.errors import RoboFlow4DError
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
-# Step budgets of the standard protocol (the longest training demonstration of each suite, rounded up), as used
-# by the published LIBERO evaluations of OpenVLA and its successors; LIBERO-90 is not in them, 400 is common.
+# Step budgets of the standard protocol, as in the published LIBERO evaluation scripts (OpenVLA and its
+# successors): the longest training demonstration of each suite (193, 254, 270, 505, 373 steps) plus a margin.
 STEP_BUDGETS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 NUM_INIT_STATES = 50
 SETTLE_STEPS = 10
@@ -146,7 +146,7 @@ def _quat_wxyz(rot: np.ndarray) -> np.ndarray:
 class LazyFrame(dict):
     """A frame record whose images are rendered when first read, from the simulator state it was taken in."""
 
-    IMAGE_KEYS = ("rgb", "depth", "segmentation")
+    IMAGE_KEYS = ("rgb", "depth", "segmentation", "wrist_rgb")
 
     def __init__(self, values: dict, state: np.ndarray, scene: LiberoScene):
         super().__init__(values)
@@ -172,8 +172,11 @@ class LazyFrame(dict):
 class LiberoScene:
     """One LIBERO task's simulation: reset to a benchmark initial state, step, render, observe."""
 
-    def __init__(self, env_id: str, *, resolution: int = 128, horizon: int | None = None):
+    def __init__(self, env_id: str, *, resolution: int = 128, horizon: int | None = None, wrist: bool = False):
+        """``wrist``: frames also carry ``wrist_rgb``, the eye-in-hand camera (upright); off by default, since
+        the agentview is all the models here use and every image costs 0.1-0.3 s on a CPU."""
         self.task = get_task(env_id)
+        self.wrist = wrist
         from libero.libero.envs import OffScreenRenderEnv
 
         self.resolution = resolution
@@ -317,16 +320,22 @@ class LiberoScene:
         now = self.get_state()
         self.set_state(state)
         try:
-            return self.render()
+            return self._frame_images()
         finally:
             self.set_state(now)
+
+    def _frame_images(self) -> dict:
+        images = self.render()
+        if self.wrist:
+            images["wrist_rgb"] = self.render(WRIST_CAMERA, depth=False, segmentation=False)["rgb"]
+        return images
 
     def observe(self, *, lazy: bool = True) -> dict:
         """This moment's frame record; with ``lazy`` the images are rendered only if read."""
         intrinsic, extrinsic = self.camera()
         values = {**self.proprio(), "intrinsic": intrinsic, "extrinsic": extrinsic}
         if not lazy:
-            return {**values, **self.render()}
+            return {**values, **self._frame_images()}
         return LazyFrame(values, self.get_state(), self)
 
     def gripper_mesh_points(self, points_per_link: int, seed: int) -> np.ndarray:
