@@ -178,8 +178,8 @@ def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
     try:
         scene.reset_random(0)
         expert = PickPlaceExpert(scene)
-        grasp, _ = expert._grasp_plan()
         bowl = expert._points(expert.object_name)
+        grasp, _ = expert._grasp_plan(bowl)
         centre = (bowl[:, :2].max(0) + bowl[:, :2].min(0)) / 2
         assert np.ptp(bowl[:, 0]) > MAX_GRASP_WIDTH  # too wide for the fingers: a rim grasp
         assert np.linalg.norm(grasp[:2] - centre) > 0.03  # at the rim, not the centre

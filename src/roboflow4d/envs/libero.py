@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import io
 import os
 from dataclasses import dataclass
@@ -101,7 +102,8 @@ class LiberoTask:
         return load_initial_states(self.init_states_path)
 
 
-def _suite(suite: str):
+@functools.cache
+def _suite(suite: str):  # built once per process: `roboflow4d envs` asks for every task of every suite
     _require_libero()
     from libero.libero import benchmark
 
@@ -161,7 +163,8 @@ class LazyFrame(dict):
         return dict.__getitem__(self, key)
 
     def __contains__(self, key):
-        return key in self.IMAGE_KEYS or dict.__contains__(self, key)
+        rendered_later = key in self.IMAGE_KEYS and (key != "wrist_rgb" or self._scene.wrist)
+        return rendered_later or dict.__contains__(self, key)
 
     def materialise(self) -> dict:
         """A plain dict with the images rendered."""

@@ -56,6 +56,11 @@ def _axis_angle(rot: np.ndarray) -> np.ndarray:
     return axis * angle
 
 
+def _footprint_centre(points: np.ndarray) -> np.ndarray:
+    """Centre of the horizontal bounding box of a point set, (2,)."""
+    return (points[:, :2].max(0) + points[:, :2].min(0)) / 2
+
+
 def _rot_z(theta: float) -> np.ndarray:
     c, s = np.cos(theta), np.sin(theta)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
@@ -102,13 +107,12 @@ class PickPlaceExpert:
             raise RoboFlow4DError(f"{name} has no geoms to locate")
         return np.concatenate(corners)
 
-    def _grasp_plan(self) -> tuple[np.ndarray, float]:
+    def _grasp_plan(self, pts: np.ndarray) -> tuple[np.ndarray, float]:
         """Grasp position of the grip site and the yaw of the closing direction: across the object's narrow
         side; or, for an object wider than the open gripper (a bowl), across its rim on the side facing the
-        robot."""
-        pts = self._points(self.object_name)
+        robot. ``pts``: the object's points (:meth:`_points`)."""
         top, bottom = pts[:, 2].max(), pts[:, 2].min()
-        centre_xy = (pts[:, :2].max(0) + pts[:, :2].min(0)) / 2
+        centre_xy = _footprint_centre(pts)
         xy = pts[:, :2] - centre_xy
         _, vecs = np.linalg.eigh(xy.T @ xy)
         narrow = vecs[:, 0]  # the footprint's principal axis of least spread
@@ -124,7 +128,7 @@ class PickPlaceExpert:
 
     def _place_point(self) -> np.ndarray:
         pts = self._points(self.target_name)
-        centre_xy = (pts[:, :2].max(0) + pts[:, :2].min(0)) / 2
+        centre_xy = _footprint_centre(pts)
         return np.array([centre_xy[0], centre_xy[1], pts[:, 2].max()])
 
     # ---- control -----------------------------------------------------------------------------------
@@ -134,7 +138,8 @@ class PickPlaceExpert:
 
     def reset(self) -> None:
         _, rot = self._tcp()
-        grasp, narrow_yaw = self._grasp_plan()
+        pts = self._points(self.object_name)
+        grasp, narrow_yaw = self._grasp_plan(pts)
         # Fingers close along the grip site's x axis: turn about the vertical so that it lies along the narrow
         # side, by the smaller of the two equivalent turns.
         closing = rot[:, 0]
@@ -144,8 +149,7 @@ class PickPlaceExpert:
         grasp = grasp + self.config.grasp_shift * self._grasp_rot[:, 0] * np.array([1.0, 1.0, 0.0])
         self._rot = self._grasp_rot
         cfg = self.config
-        pts = self._points(self.object_name)
-        held_offset = grasp[:2] - (pts[:, :2].max(0) + pts[:, :2].min(0)) / 2  # the object's centre under the target
+        held_offset = grasp[:2] - _footprint_centre(pts)  # the object's centre goes over the target
         place = self._place_point() + np.array([*held_offset, 0.0])
         carry_z = max(grasp[2] + cfg.lift, place[2] + cfg.place_height + 0.08)
         self._waypoints = [

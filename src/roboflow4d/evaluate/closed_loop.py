@@ -25,14 +25,9 @@ from roboflow4d.loop.config import LoopConfig
 from roboflow4d.loop.runner import ClosedLoop
 
 
-def _policy_folder(path: Path) -> Path:
-    """A train-policy run folder or the model folder inside it."""
-    return path / "model" if (path / "model" / "policy_config.json").is_file() else path
-
-
-def _planner_folder(path: Path) -> Path:
-    """A train-flow run folder or the model folder inside it."""
-    return path / "model" if (path / "model" / "config.json").is_file() else path
+def _model_folder(path: Path, config_name: str) -> Path:
+    """A training run folder (train-policy, train-flow) or the model folder inside it."""
+    return path / "model" if (path / "model" / config_name).is_file() else path
 
 
 def _quantiles(values: list[float]) -> dict:
@@ -142,14 +137,14 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
                                   "use another --out")
         done = previous["episodes"]
     torch.set_num_threads(1)  # single-sample inference and a CPU simulator: threads only contend
-    fl_policy = FlowPolicy.from_pretrained(_policy_folder(Path(policy)))
+    fl_policy = FlowPolicy.from_pretrained(_model_folder(Path(policy), "policy_config.json"))
     if compile:
         fl_policy = optimise_for_acting(fl_policy)
     if fl_policy.flow is not None and planner is None:
         print("note: a flow policy without --planner acts on its no-plan token throughout")
     model = None  # loaded before the simulator starts: a bad folder is refused at once
     if planner is not None and str(planner) != ORACLE:
-        model = RoboFlow4D.from_pretrained(_planner_folder(Path(planner)))
+        model = RoboFlow4D.from_pretrained(_model_folder(Path(planner), "config.json"))
     env = make_loop_env(env_id, episodes=episodes, seed=seed, planner=planner, max_steps=loop.max_steps)
     executor = PolicyExecutor(fl_policy)
     world = None

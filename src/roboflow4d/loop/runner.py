@@ -166,9 +166,10 @@ class ClosedLoop:
             if not chunk or version != chunk_version:
                 if version != chunk_version and step > 0:
                     result.plan_steps.append(step)
-                _materialise(list(history)[-self.executor.obs_horizon:])  # rendering is not policy latency
+                recent = list(history)
+                _materialise(recent[-self.executor.obs_horizon:])  # rendering is not policy latency
                 t0 = self.clock()
-                chunk = list(self.executor.act(list(history), plan))
+                chunk = list(self.executor.act(recent, plan))
                 result.policy_latency.append(self.clock() - t0)
                 chunk_version = version
             action = np.asarray(chunk.pop(0))
