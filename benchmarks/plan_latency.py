@@ -21,6 +21,7 @@ closed-loop control step with the shipped checkpoints. Run it on a quiet machine
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import resource
@@ -37,6 +38,13 @@ from roboflow4d.model import diffusion
 from roboflow4d.model.config import preset
 from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
 from roboflow4d.model.roboflow4d import RoboFlow4D
+
+
+def timing_preset(name: str):
+    """A preset with every timestep trained, so that any step count may be timed (speed does not depend on
+    which timesteps a model was trained on; ``cpu-tiny`` trains on the high-noise end only)."""
+    config = preset(name)
+    return config.replace(diffusion=dataclasses.replace(config.diffusion, train_t_min=0.0))
 
 
 def timed(fn, repeats: int, warmup: int = 2) -> dict:
@@ -137,7 +145,7 @@ def with_sampler(model: RoboFlow4D, sampler: str) -> RoboFlow4D:
 def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: bool,
               max_steps: int = 100) -> list[dict]:
     torch.manual_seed(0)
-    model = RoboFlow4D(preset(name)).to(device).eval()
+    model = RoboFlow4D(timing_preset(name)).to(device).eval()
     images, texts, uv = inputs(model, 1, device)
     params = sum(p.numel() for p in model.parameters())
     with torch.inference_mode():
@@ -216,7 +224,7 @@ def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
 
 def scaling_rows(device: str, repeats: int) -> list[dict]:
     """cpu-tiny, DDIM 10, no guidance: latency as one size changes at a time."""
-    base = preset("cpu-tiny")
+    base = timing_preset("cpu-tiny")
     rows = []
     grid = [("steps", [1, 5, 10, 20]), ("num_points", [16, 32, 64, 100]), ("num_keyframes", [5, 10, 20]),
             ("history", [1, 2, 4]), ("batch", [1, 4, 16])]

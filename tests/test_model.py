@@ -187,3 +187,23 @@ def test_the_shipped_pushcube_checkpoint_loads_and_plans():
     assert plan.shape == (1, 1, 32, 10, 3) and torch.isfinite(plan).all()
     # plans live in the robot's workspace (metres, base frame), not in normalised units
     assert plan.abs().max() < 1.0 and plan[..., 2].min() > -0.05
+
+
+def test_training_timesteps_start_at_train_t_min(model, monkeypatch):
+    config = TINY.replace(diffusion=DiffusionConfig(train_t_min=0.9))
+    high = RoboFlow4D(config)
+    drawn = []
+    for m in (model, high):
+        add_noise = m._noise_scheduler.add_noise
+        monkeypatch.setattr(m._noise_scheduler, "add_noise",
+                            lambda x0, noise, t, add_noise=add_noise: drawn.append(t) or add_noise(x0, noise, t))
+        for seed in range(20):
+            m.loss(_batch(b=8), generator=torch.Generator().manual_seed(seed))
+    uniform, skewed = torch.cat(drawn[:20]), torch.cat(drawn[20:])
+    assert uniform.min() < 90 and skewed.min() >= 90 and skewed.max() <= 99
+    with pytest.raises(RoboFlow4DError, match=r"train_t_min must be in \[0, 1\)"):
+        DiffusionConfig(train_t_min=1.0)
+    batch = _batch(b=1)  # sampling must stay where the model was trained: 1 trailing step starts at t = 99
+    assert high.eval().plan(batch["images"], batch["instruction"], steps=1).shape == (1, 1, 6, 5, 3)
+    with pytest.raises(RoboFlow4DError, match="trained on timesteps >= 90 only.*use --steps 1"):
+        high.plan(batch["images"], batch["instruction"], steps=4)

@@ -154,3 +154,16 @@ def test_ratio_ablation_is_paired_against_the_atomic_rule(tmp_path, fake):
     assert "3/4 = 75%" in atomic
     assert "4/4 = 100%" in r1 and "+1 / -0 (p = 1.00)" in r1
     assert "0/4 = 0%" in r2 and "+0 / -3 (p = 0.25)" in r2
+
+
+def test_a_changed_world_model_preset_reruns_the_model_arm_and_not_the_base(tmp_path, fake, monkeypatch):
+    _run(tmp_path)
+    fake.calls.clear()
+    from roboflow4d.model import config as model_config
+
+    changed = {**model_config.PRESETS, "cpu-tiny": model_config.PRESETS["cpu-tiny"].replace(depth=5)}
+    monkeypatch.setattr(model_config, "PRESETS", changed)
+    _run(tmp_path)
+    # the world model and the policy trained on its plans, and their evaluation; the base arm's records hold
+    assert fake.calls.count("train-flow") == 1 and fake.calls.count("train-policy") == 1
+    assert fake.calls.count("eval") == 1 + len(CONFIG.ratios) and fake.calls.count("collect") == 0  # + r ablation

@@ -34,7 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import write_json
+from roboflow4d.fileio import to_jsonable, write_json
+from roboflow4d.model.config import preset
 
 # the step budget of an episode: ManiSkill's baselines give 100 steps to end-effector-delta policies; our
 # demonstrations use joint-position control and take up to 80 / 99 / 131 steps, so Pick and Stack get more
@@ -65,11 +66,15 @@ class Stage:
     artifact: Path  # exists when the stage's outputs are on this machine
     result_file: Path  # the JSON summary the record keeps
     needs: list[Stage] = dataclasses.field(default_factory=list)
+    # what else decides the result beyond the command line (the world model's preset): a change re-runs it
+    defaults: dict = dataclasses.field(default_factory=dict)
 
     def settings(self, work: Path) -> dict:
-        """What the stage depends on: its commands (with the work folder abstracted) and its inputs'."""
+        """What the stage depends on: its commands (with the work folder abstracted), its defaults, and its
+        inputs' settings."""
         commands = [[a.replace(str(work), "WORK") for a in _without_threads(c)] for c in self.commands]
-        return {"commands": commands, "needs": {s.name: s.settings(work) for s in self.needs}}
+        settings = {"commands": commands, "needs": {s.name: s.settings(work) for s in self.needs}}
+        return {**settings, "defaults": self.defaults} if self.defaults else settings
 
 
 def _without_threads(command: list[str]) -> list[str]:
@@ -94,7 +99,8 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
         ["train-flow", "--flows", str(flows), "--out", str(world), "--steps", str(config.world_steps),
          "--seed", str(config.seed), *threads],
         ["eval-flow", "--model", str(world / "model"), "--flows", str(flows), "--out", str(world / "eval_val.json")],
-    ], world / "model" / "model.safetensors", world / "eval_val.json", [make_flows])
+    ], world / "model" / "model.safetensors", world / "eval_val.json", [make_flows],
+        defaults={"preset": to_jsonable(dataclasses.asdict(preset("cpu-tiny")))})
     stages = [collect, make_flows, train_world]
     for policy in config.policies:
         for flow in config.flows:

@@ -100,11 +100,18 @@ class WorldModelPlanner:
     def query_points(self, frame: dict) -> np.ndarray | None:
         return frame_query_points(frame, self.link_seg_ids, self.model.config.num_points, self.rng)
 
+    def camera(self, frame: dict) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The start frame's camera for a camera-space model (None: the model's training camera)."""
+        if self.model.config.flow_space != "camera" or "intrinsic" not in frame:
+            return None
+        return (torch.from_numpy(np.asarray(frame["intrinsic"], np.float32))[None],
+                torch.from_numpy(np.asarray(frame["extrinsic"], np.float32))[None])
+
     def plan(self, history: list[dict]) -> np.ndarray:
         frames = _frames(history, self.history)
         images = torch.from_numpy(np.stack([f["rgb"] for f in frames])).permute(0, 3, 1, 2).float() / 255.0
         uv = self.query_points(frames[-1])
         uv = None if uv is None else torch.from_numpy(uv)[None]
         plans = self.model.plan(images[None], [self.instruction], uv, num_samples=self.num_samples,
-                                steps=self.steps, generator=self.generator)
+                                steps=self.steps, generator=self.generator, camera=self.camera(frames[-1]))
         return plans[0].numpy()

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from roboflow4d.config import config_from_dict
 from roboflow4d.errors import RoboFlow4DError
 
+FLOW_SPACES = ("world", "camera")  # what the FlowDiT denoises: see model/flow_space.py
+
 
 @dataclass(frozen=True)
 class EncoderSize:
@@ -36,6 +38,9 @@ class DiffusionConfig:
     # "trailing": the first sampling step starts at the last training timestep (pure noise), which few-step
     # sampling needs; "leading" (diffusers' old default) starts lower and is much worse at 1-2 steps
     timestep_spacing: str = "trailing"
+    # training timesteps are drawn uniformly from [train_t_min * train_timesteps, train_timesteps): a sampler
+    # of few steps only ever evaluates the network at high noise, where the condition decides the flow
+    train_t_min: float = 0.0
     cfg_scale: float = 0.0  # w in (1 + w) v_c - w v_uncond; 0 disables guidance
     p_uncond: float = 0.1  # condition dropout in training
     lambda_smooth: float = 1e-3
@@ -50,6 +55,8 @@ class DiffusionConfig:
             raise RoboFlow4DError(f"sampler must be 'ddim' or 'dpm', got {self.sampler!r}")
         if not 1 <= self.sample_steps <= self.train_timesteps:
             raise RoboFlow4DError(f"sample_steps must be in [1, {self.train_timesteps}], got {self.sample_steps}")
+        if not 0.0 <= self.train_t_min < 1.0:
+            raise RoboFlow4DError(f"train_t_min must be in [0, 1), got {self.train_t_min}")
         if not 0.0 <= self.p_uncond < 1.0:
             raise RoboFlow4DError(f"p_uncond must be in [0, 1), got {self.p_uncond}")
 
@@ -84,6 +91,11 @@ class ModelConfig:
     point_image_features: bool = False  # add the start frame's patch features sampled at each query point
     point_stats: bool = False  # give each query point the set's centroid and spread too
     point_drop_prob: float = 0.3  # training: drop the query points so one model serves with and without
+    # "world": the network denoises 3D positions (the paper); "camera": (pixel offset from the query point,
+    # log depth) in the start camera, mapped back to the world for the plan (see model/flow_space.py)
+    flow_space: str = "world"
+    # the FlowDiT also cross-attends to the start frame's patch tokens with their image positions
+    patch_memory: bool = False
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
@@ -91,6 +103,8 @@ class ModelConfig:
             raise RoboFlow4DError(f"dim {self.dim} must be divisible by heads {self.heads}")
         if self.image_size % self.vision.patch or self.image_size % self.siglip.patch:
             raise RoboFlow4DError(f"image_size {self.image_size} must be a multiple of the encoder patch sizes")
+        if self.flow_space not in FLOW_SPACES:
+            raise RoboFlow4DError(f"flow_space must be one of {', '.join(FLOW_SPACES)}, got {self.flow_space!r}")
 
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)
@@ -104,7 +118,8 @@ PRESETS = {
     # one sampling step (from pure noise, trailing spacing) is both the fastest and, for these small models,
     # the most accurate plan: see docs/results/flow_model.md
     "cpu-tiny": ModelConfig(point_fourier_bands=6, point_image_features=True, point_stats=True,
-                            diffusion=DiffusionConfig(sample_steps=1)),
+                            flow_space="camera", patch_memory=True,
+                            diffusion=DiffusionConfig(sample_steps=1, train_t_min=0.9)),
     "paper": ModelConfig(
         dim=768, depth=10, heads=12, num_points=100, num_keyframes=20, history=4, image_size=224,
         num_local=16, num_3d_queries=8, resampler_blocks=3, teacher_dim=2048, text_max_length=64,

@@ -192,6 +192,24 @@ class PointEncoder(nn.Module):
         return self.pool(tokens)[:, 0] * mask[:, None], tokens * mask[:, None, None]
 
 
+class PatchMemory(nn.Module):
+    """The start frame's patch grid (B, C, h, w) -> tokens (B, h w, C) that carry where they are: each patch
+    token plus a projection of its centre's Fourier features, in the same [-1, 1] image coordinates as the
+    query points. Given to the FlowDiT's cross-attention beside the context tokens (``patch_memory``), a
+    track can read off *where* in the image something is, which a camera-space flow needs."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.bands = max(config.point_fourier_bands, 1)
+        self.position = nn.Linear(2 * (1 + 2 * self.bands), config.dim)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = grid.shape
+        ys, xs = ((torch.arange(n, device=grid.device, dtype=grid.dtype) + 0.5) / n * 2 - 1 for n in (h, w))
+        centres = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), dim=-1).reshape(h * w, 2)
+        return grid.flatten(2).transpose(1, 2) + self.position(fourier_features(centres, self.bands))
+
+
 class Perceiver3D(nn.Module):
     """Learnable 3D queries + a Perceiver Resampler over the context tokens -> T_3D (B, C), and g(c_3D).
 

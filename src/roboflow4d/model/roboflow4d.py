@@ -1,5 +1,8 @@
 """The RoboFlow4D world model: observation -> 3D gripper flow plan (B, N, K, 3), metres, world frame.
 
+The FlowDiT denoises normalised flows in the world frame or in the start camera's image plane
+(``flow_space``, see :mod:`roboflow4d.model.flow_space`); plans always come out in metres, world frame.
+
 The observation (images, instruction, optional query points) is encoded ONCE per plan into a
 :class:`Condition`; only the FlowDiT runs inside the denoising loop (the official release re-runs the
 encoders at every step). Classifier-free guidance batches the conditional and unconditional passes.
@@ -16,9 +19,9 @@ from torch import nn
 
 from roboflow4d.checkpoint import load_weights_strict, read_model_meta, save_model_folder
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.model import diffusion
+from roboflow4d.model import diffusion, flow_space
 from roboflow4d.model.config import ModelConfig
-from roboflow4d.model.encoders import ObservationEncoder, Perceiver3D, PointEncoder, resize_images
+from roboflow4d.model.encoders import ObservationEncoder, PatchMemory, Perceiver3D, PointEncoder, resize_images
 from roboflow4d.model.flow_dit import FlowDiT
 from roboflow4d.model.layers import timestep_embedding
 
@@ -60,13 +63,20 @@ class RoboFlow4D(nn.Module):
         self.points = PointEncoder(config)
         self.perceiver = Perceiver3D(config)
         self.dit = FlowDiT(config)
+        self.patch_memory = PatchMemory(config) if config.patch_memory else None
         num_memory = config.num_local if config.use_context_tokens else config.history
+        if config.patch_memory:
+            num_memory += (config.image_size // self.observation.dinov2.config.patch_size) ** 2
         self.null_cond = nn.Parameter(torch.zeros(1, 4 * c))
         self.null_memory = nn.Parameter(torch.randn(1, num_memory, c) * 0.02)
         self.register_buffer("position_mean", torch.zeros(3))
         self.register_buffer("position_std", torch.ones(3))
         self.register_buffer("teacher_mean", torch.zeros(config.teacher_dim))
         self.register_buffer("teacher_std", torch.ones(config.teacher_dim))
+        if config.flow_space == "camera":  # the training camera, used when a plan is given none
+            self.register_buffer("camera_intrinsic", torch.eye(3))  # normalised (image fractions)
+            self.register_buffer("camera_extrinsic", torch.eye(3, 4))  # world -> camera
+            self.register_buffer("reference_uv", torch.full((2,), 0.5))  # mean start pixel, for no points
         self._noise_scheduler = diffusion.training_scheduler(config.diffusion)
         self._alphas_cumprod = self._noise_scheduler.alphas_cumprod
         self._sampler = diffusion.sampling_scheduler(config.diffusion)  # built once, not per plan
@@ -80,37 +90,77 @@ class RoboFlow4D(nn.Module):
             self.teacher_mean.copy_(torch.as_tensor(teacher_mean))
             self.teacher_std.copy_(torch.as_tensor(teacher_std).clamp_min(1e-6))
 
-    def normalise(self, flow: torch.Tensor) -> torch.Tensor:
+    def set_camera(self, intrinsic, extrinsic, reference_uv) -> None:
+        """The training camera (normalised intrinsics, world -> camera extrinsics) and the mean start pixel
+        (image fractions) of a ``camera``-space model."""
+        if self.config.flow_space != "camera":
+            raise RoboFlow4DError("set_camera is for models with flow_space 'camera'")
+        self.camera_intrinsic.copy_(torch.as_tensor(intrinsic))
+        self.camera_extrinsic.copy_(torch.as_tensor(extrinsic))
+        self.reference_uv.copy_(torch.as_tensor(reference_uv))
+
+    def flow_frame(self, query_uv: torch.Tensor, has_points: torch.Tensor, image_hw: tuple[int, int],
+                   camera: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple | None:
+        """What maps flows between the world and the network's space: None in world space; in camera
+        space (reference pixels (B, N, 2) in image fractions, normalised intrinsics (B, 3, 3), extrinsics
+        (B, 3, 4)). ``camera``: pixel intrinsics of ``image_hw`` images and extrinsics, per sample;
+        None: the training camera."""
+        if self.config.flow_space == "world":
+            return None
+        b = query_uv.shape[0]
+        scale = query_uv.new_tensor([1.0 / image_hw[1], 1.0 / image_hw[0]])
+        reference = torch.where(has_points[:, None, None], query_uv * scale, self.reference_uv)
+        if camera is None:
+            return reference, self.camera_intrinsic.expand(b, 3, 3), self.camera_extrinsic.expand(b, 3, 4)
+        intrinsic, extrinsic = (torch.as_tensor(c, dtype=query_uv.dtype, device=query_uv.device) for c in camera)
+        if intrinsic.shape != (b, 3, 3) or extrinsic.shape != (b, 3, 4):
+            raise RoboFlow4DError(f"camera must be intrinsics ({b}, 3, 3) and extrinsics ({b}, 3, 4), got "
+                                  f"{tuple(intrinsic.shape)} and {tuple(extrinsic.shape)}")
+        return reference, flow_space.normalised_intrinsic(intrinsic, image_hw), extrinsic
+
+    def normalise(self, flow: torch.Tensor, frame: tuple | None = None) -> torch.Tensor:
+        """World flows (B, N, K, 3) -> the network's normalised space (``frame`` from :meth:`flow_frame`)."""
+        if frame is not None:
+            flow = flow_space.world_to_camera_space(flow, *frame)
         return (flow - self.position_mean) / self.position_std
 
-    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.position_std + self.position_mean
+    def denormalise(self, x: torch.Tensor, frame: tuple | None = None) -> torch.Tensor:
+        x = x * self.position_std + self.position_mean
+        return x if frame is None else flow_space.camera_space_to_world(x, *frame)
+
+    def _query_points(self, query_uv: torch.Tensor | None, has_points: torch.Tensor | None, b: int,
+                      device) -> tuple[torch.Tensor, torch.Tensor]:
+        """The query points and which samples have them, as the model uses them (none when it is built
+        without query points)."""
+        if query_uv is None or not self.config.use_query_points:
+            return (torch.zeros(b, self.config.num_points, 2, device=device),
+                    torch.zeros(b, dtype=torch.bool, device=device))
+        if has_points is None:
+            has_points = torch.ones(b, dtype=torch.bool, device=device)
+        return query_uv, has_points
 
     # ---- the network ---------------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
                has_points: torch.Tensor | None = None) -> Condition:
         """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2)."""
-        b = images.shape[0]
-        if query_uv is None or not self.config.use_query_points:
-            query_uv = torch.zeros(b, self.config.num_points, 2, device=images.device)
-            has_points = torch.zeros(b, dtype=torch.bool, device=images.device)
-        elif has_points is None:
-            has_points = torch.ones(b, dtype=torch.bool, device=images.device)
+        query_uv, has_points = self._query_points(query_uv, has_points, images.shape[0], images.device)
         image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
         images = resize_images(images, self.config.image_size)
-        glob, t3d, pooled_points, context, point_embed, aligned = self.encode_visual(images, query_uv, has_points,
-                                                                                     image_hw)
+        glob, t3d, pooled_points, memory, point_embed, aligned = self.encode_visual(images, query_uv, has_points,
+                                                                                    image_hw)
         text = self.encode_text(instructions, images.device)
-        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), context, point_embed, aligned)
+        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned)
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int]) -> tuple[torch.Tensor, ...]:
         """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
-        ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, context, point embeddings, g(c_3D)."""
+        ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
+        tokens, and with ``patch_memory`` the start frame's patch tokens), point embeddings, g(c_3D)."""
         glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid)
         t3d, aligned = self.perceiver(context)
-        return glob, t3d, pooled_points, context, point_embed, aligned
+        memory = context if self.patch_memory is None else torch.cat([context, self.patch_memory(start_grid)], 1)
+        return glob, t3d, pooled_points, memory, point_embed, aligned
 
     def encode_text(self, instructions: list[str], device) -> torch.Tensor:
         """T_text (B, C); with :meth:`cache_text` on, each instruction's features are computed once."""
@@ -146,12 +196,14 @@ class RoboFlow4D(nn.Module):
         def bernoulli(p):
             return torch.rand(b, generator=generator, device=device) < p
 
-        has_points = ~bernoulli(self.config.point_drop_prob)
-        condition = self.encode(images, batch["instruction"], batch["query_uv"], has_points)
+        query_uv, has_points = self._query_points(batch["query_uv"], ~bernoulli(self.config.point_drop_prob), b,
+                                                  device)
+        condition = self.encode(images, batch["instruction"], query_uv, has_points)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
-        x0 = self.normalise(flow)
+        x0 = self.normalise(flow, self.flow_frame(query_uv, has_points, tuple(images.shape[-2:])))
         noise = torch.randn(x0.shape, generator=generator, device=device)
-        t = torch.randint(0, cfg.train_timesteps, (b,), generator=generator, device=device)
+        t = torch.randint(int(cfg.train_t_min * cfg.train_timesteps), cfg.train_timesteps, (b,), generator=generator,
+                          device=device)
         x_t = self._noise_scheduler.add_noise(x0, noise, t)
         v_target = self._noise_scheduler.get_velocity(x0, noise, t)
         v_pred = self.velocity(x_t, t, condition)
@@ -170,12 +222,17 @@ class RoboFlow4D(nn.Module):
     @torch.inference_mode()
     def plan(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None, *,
              num_samples: int = 1, steps: int | None = None, cfg_scale: float | None = None,
-             generator: torch.Generator | None = None) -> torch.Tensor:
-        """Flow plans (B, S, N, K, 3) in metres; the observation is encoded once, then only the DiT runs."""
+             generator: torch.Generator | None = None,
+             camera: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """Flow plans (B, S, N, K, 3) in metres, world frame; the observation is encoded once, then only
+        the DiT runs. ``camera`` (a camera-space model only): the start frame's pixel intrinsics (B, 3, 3)
+        and world -> camera extrinsics (B, 3, 4); None: the camera the model was trained with."""
         cfg = self.config.diffusion
         w = cfg.cfg_scale if cfg_scale is None else cfg_scale
         b = images.shape[0]
-        condition = self.encode(images, instructions, query_uv).repeat(num_samples)
+        query_uv, has_points = self._query_points(query_uv, None, b, images.device)
+        frame = self.flow_frame(query_uv, has_points, tuple(images.shape[-2:]), camera)
+        condition = self.encode(images, instructions, query_uv, has_points).repeat(num_samples)
         if w != 0:
             condition = condition.cat(self.null_condition(condition))
         shape = (b * num_samples, self.config.num_points, self.config.num_keyframes, 3)
@@ -186,9 +243,26 @@ class RoboFlow4D(nn.Module):
             v = self.velocity(torch.cat([x_t, x_t]), torch.cat([t, t]), condition)  # one batched pass
             return diffusion.guided(*v.chunk(2), w)
 
-        x0 = diffusion.sample(denoise, shape, self._sampler, steps or cfg.sample_steps, generator=generator,
-                              device=images.device)
-        return self.denormalise(x0).view(b, num_samples, *shape[1:])
+        steps = steps or cfg.sample_steps
+        self._check_trained_timesteps(steps)
+        x0 = diffusion.sample(denoise, shape, self._sampler, steps, generator=generator, device=images.device)
+        if frame is not None:
+            frame = tuple(f.repeat_interleave(num_samples, 0) for f in frame)
+        return self.denormalise(x0, frame).view(b, num_samples, *shape[1:])
+
+    def _check_trained_timesteps(self, steps: int) -> None:
+        """Refuse a step count whose timesteps reach below the range the model was trained on."""
+        cfg = self.config.diffusion
+        lowest_trained = int(cfg.train_t_min * cfg.train_timesteps)
+        if lowest_trained == 0:
+            return
+        self._sampler.set_timesteps(steps)
+        if int(self._sampler.timesteps.min()) < lowest_trained:
+            allowed = [s for s in range(1, 11) if (self._sampler.set_timesteps(s) or
+                                                   int(self._sampler.timesteps.min()) >= lowest_trained)]
+            raise RoboFlow4DError(f"this model was trained on timesteps >= {lowest_trained} only "
+                                  f"(train_t_min {cfg.train_t_min}); {steps} sampling steps would reach below: "
+                                  f"use --steps {' or '.join(map(str, allowed)) or 1}")
 
     # ---- files ---------------------------------------------------------------------------------------
     def save_pretrained(self, folder: str | Path) -> None:
@@ -241,4 +315,6 @@ def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
          - count_parameters(model.dit.out_modulation)),
         ("null condition", model.null_cond.numel() + model.null_memory.numel()),
     ]
+    if model.patch_memory is not None:
+        rows.insert(4, ("patch memory (positions)", count_parameters(model.patch_memory)))
     return rows

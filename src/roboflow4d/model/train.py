@@ -16,7 +16,7 @@ from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.training import TrainConfig, fit
 
-__all__ = ["TrainConfig", "teacher_statistics", "train_flow"]
+__all__ = ["TrainConfig", "camera_space_statistics", "teacher_statistics", "train_flow"]
 
 
 def teacher_statistics(dataset: FlowDataset) -> tuple[torch.Tensor, torch.Tensor]:
@@ -27,6 +27,44 @@ def teacher_statistics(dataset: FlowDataset) -> tuple[torch.Tensor, torch.Tensor
         episodes = np.unique(f["episode"][()][dataset.indices])
         feats = np.concatenate([f[f"episodes/{e}/teacher"][()] for e in episodes])
     return torch.from_numpy(feats.mean(0)), torch.from_numpy(feats.std(0))
+
+
+def training_camera(dataset: FlowDataset) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """The one camera of the training split's episodes: pixel intrinsics, extrinsics and image size.
+    Camera-space training needs a fixed camera; a file with several is refused."""
+    import h5py
+
+    with h5py.File(dataset.path) as f:
+        episodes = np.unique(f["episode"][()][dataset.indices])
+        intrinsic = np.concatenate([f[f"episodes/{e}/intrinsic"][()] for e in episodes])
+        extrinsic = np.concatenate([f[f"episodes/{e}/extrinsic"][()] for e in episodes])
+        image_hw = tuple(f[f"episodes/{episodes[0]}/rgb"].shape[1:3])
+    spread = max(np.ptp(intrinsic, 0).max() / max(abs(intrinsic[0, 0, 0]), 1e-9), np.ptp(extrinsic, 0).max())
+    if spread > 1e-4:
+        raise RoboFlow4DError(f"{dataset.path}: the camera moves between frames (relative spread {spread:.2g}); "
+                              "flow_space 'camera' needs one fixed camera: train with `--set flow_space=world`")
+    return intrinsic[0], extrinsic[0], image_hw
+
+
+def camera_space_statistics(dataset: FlowDataset) -> dict[str, torch.Tensor]:
+    """Normalisation of a ``camera``-space model, from the training split: the training camera
+    (normalised intrinsics, extrinsics), the mean start pixel (image fractions), and the mean and std of
+    (u - u_q, v - v_q, log z) over all points and keyframes."""
+    import h5py
+
+    from roboflow4d.model.flow_space import normalised_intrinsic, world_to_camera_space
+
+    intrinsic, extrinsic, image_hw = training_camera(dataset)
+    with h5py.File(dataset.path) as f:
+        flow = torch.from_numpy(f["flow"][()][dataset.indices])
+        query_uv = torch.from_numpy(f["query_uv"][()][dataset.indices])
+    k = normalised_intrinsic(torch.from_numpy(intrinsic), image_hw)
+    reference = query_uv * query_uv.new_tensor([1.0 / image_hw[1], 1.0 / image_hw[0]])
+    b = len(flow)
+    x = world_to_camera_space(flow, reference, k.expand(b, 3, 3), torch.from_numpy(extrinsic).expand(b, 3, 4))
+    x = x.reshape(-1, 3)
+    return {"intrinsic": k, "extrinsic": torch.from_numpy(extrinsic), "reference_uv": reference.reshape(-1, 2).mean(0),
+            "mean": x.mean(0), "std": x.std(0).clamp_min(1e-6)}
 
 
 def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig, config: TrainConfig,
@@ -46,6 +84,11 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)
     stats = train_set.stats
-    model.set_statistics(stats["position_mean"], stats["position_std"], *teacher_statistics(train_set))
+    mean, std = stats["position_mean"], stats["position_std"]
+    if model_config.flow_space == "camera":
+        camera = camera_space_statistics(train_set)
+        model.set_camera(camera["intrinsic"], camera["extrinsic"], camera["reference_uv"])
+        mean, std = camera["mean"], camera["std"]
+    model.set_statistics(mean, std, *teacher_statistics(train_set))
     return fit(model, train_set, val_set, out, config, desc="train-flow", progress=progress,
                stop_after=stop_after)
