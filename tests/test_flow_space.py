@@ -19,7 +19,7 @@ from roboflow4d.model.train import camera_space_statistics, training_camera
 INTRINSIC = np.array([[64.0, 0, 64], [0, 60, 50], [0, 0, 1]], np.float32)  # a 128 x 96 image
 EXTRINSIC = np.array([[0, 1, 0, 0], [0.78086877, 0, -0.62469506, 0.14055645],
                       [-0.62469506, 0, -0.78086877, 0.6559298]], np.float32)
-CAMERA_TINY = TINY.replace(flow_space="camera", patch_memory=True)  # as in cpu-tiny
+CAMERA_TINY = TINY.replace(flow_space="camera", patch_memory=True)
 
 
 def _flows(b=2, n=5, k=4, seed=0):
@@ -55,7 +55,8 @@ def test_a_zero_pixel_offset_puts_the_point_on_its_reference_ray():
 def test_flow_space_is_checked():
     with pytest.raises(RoboFlow4DError, match="flow_space must be one of world, camera"):
         ModelConfig(flow_space="image")
-    assert preset("cpu-tiny").flow_space == "camera" and preset("paper").flow_space == "world"
+    tiny, paper = preset("cpu-tiny"), preset("paper")
+    assert tiny.flow_space == paper.flow_space == "world" and tiny.patch_memory and not paper.patch_memory
 
 
 def test_a_camera_space_model_maps_flows_both_ways_and_takes_an_explicit_camera(tmp_path):
@@ -139,3 +140,13 @@ def test_patch_memory_tokens_carry_their_patch_centres_row_major():
     torch.testing.assert_close(tokens[0, row * 3 + col], expected)
     grid[0, :, row, col] = 1.0  # the patch feature itself is added to the same token
     torch.testing.assert_close(memory(grid)[0, row * 3 + col], expected + 1.0)
+
+
+def test_the_loop_planner_gives_a_camera_space_model_its_frame_camera():
+    from roboflow4d.loop.maniskill import WorldModelPlanner
+
+    frame = {"intrinsic": INTRINSIC, "extrinsic": EXTRINSIC}
+    camera = WorldModelPlanner(RoboFlow4D(CAMERA_TINY), "push", np.array([1])).camera(frame)
+    assert camera[0].shape == (1, 3, 3) and camera[1].shape == (1, 3, 4)
+    np.testing.assert_array_equal(camera[1][0].numpy(), EXTRINSIC)
+    assert WorldModelPlanner(RoboFlow4D(TINY), "push", np.array([1])).camera(frame) is None  # world space

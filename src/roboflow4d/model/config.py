@@ -118,7 +118,7 @@ PRESETS = {
     # one sampling step (from pure noise, trailing spacing) is both the fastest and, for these small models,
     # the most accurate plan: see docs/results/flow_model.md
     "cpu-tiny": ModelConfig(point_fourier_bands=6, point_image_features=True, point_stats=True,
-                            flow_space="camera", patch_memory=True,
+                            patch_memory=True,
                             diffusion=DiffusionConfig(sample_steps=1, train_t_min=0.9)),
     "paper": ModelConfig(
         dim=768, depth=10, heads=12, num_points=100, num_keyframes=20, history=4, image_size=224,

@@ -1,0 +1,68 @@
+"""Where a world model's flow error is: at the start keyframe (locating the gripper) or at the goal, per
+atomic-task segment, on one split of a flow file.
+
+usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
+
+Prints a markdown table and, with --out, writes it as JSON. Sampling uses the model's own settings, seed 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from roboflow4d.data.dataset import FlowDataset, collate_samples
+from roboflow4d.fileio import write_json
+from roboflow4d.model.roboflow4d import RoboFlow4D
+
+
+def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: int = 0) -> list[dict]:
+    model = RoboFlow4D.from_pretrained(model_dir)
+    dataset = FlowDataset(flows, split)
+    chosen = np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
+    with h5py.File(flows) as f:
+        segments = f["segment"][()][dataset.indices[chosen]]
+    generator = torch.Generator().manual_seed(seed)
+    starts, goals, displacements = [], [], []
+    for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
+        pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
+        true = batch["flow"]
+        dist = torch.linalg.norm(pred - true, dim=-1)  # (B, N, K)
+        starts.append(dist[..., 0].mean(-1))
+        goals.append(dist[..., -1].mean(-1))
+        moved = (pred[:, :, -1] - pred[:, :, 0]) - (true[:, :, -1] - true[:, :, 0])
+        displacements.append(torch.linalg.norm(moved, dim=-1).mean(-1))
+    start, goal, displacement = (torch.cat(x).numpy() for x in (starts, goals, displacements))
+    rows = []
+    for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [
+            (f"segment {s}", segments == s) for s in np.unique(segments)]:
+        rows.append({"samples": name, "count": int(keep.sum()), "start_m": float(start[keep].mean()),
+                     "horizon_l2_m": float(goal[keep].mean()),
+                     "displacement_error_m": float(displacement[keep].mean())})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True)
+    parser.add_argument("--flows", required=True)
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--max-samples", type=int, default=400)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    rows = breakdown(args.model, args.flows, args.split, args.max_samples)
+    print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['samples']} | {r['count']} | {r['start_m']:.4f} | {r['horizon_l2_m']:.4f} | "
+              f"{r['displacement_error_m']:.4f} |")
+    if args.out:
+        write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
+
+
+if __name__ == "__main__":
+    main()
