@@ -163,6 +163,12 @@ def test_a_changed_world_model_preset_reruns_the_model_arm_and_not_the_base(tmp_
 
     changed = {**model_config.PRESETS, "cpu-tiny": model_config.PRESETS["cpu-tiny"].replace(depth=5)}
     monkeypatch.setattr(model_config, "PRESETS", changed)
+    report = rp.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
+    row = next(line for line in report.splitlines() if "| dp | model |" in line)
+    assert "not yet run" in row and "| dp | none | 1/4 = 25%" in report  # the base arm's record still holds
+    stale = report.split("## Records from earlier settings")[1]
+    assert "- PushCube-v1 world, recorded" in stale and "PushCube-v1 eval-dp-model, recorded" in stale
+    assert "3/4 successes" in stale and "eval-dp-none" not in stale
     _run(tmp_path)
     # the world model and the policy trained on its plans, and their evaluation; the base arm's records hold
     assert fake.calls.count("train-flow") == 1 and fake.calls.count("train-policy") == 1

@@ -290,6 +290,24 @@ def ratio_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]
     return rows
 
 
+def stale_records(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
+    """One line per stage whose record exists but no longer matches its settings (an evaluation's line has
+    the success it recorded)."""
+    lines = []
+    for task in config.tasks:
+        for stage in plan_stages(config, task, work):
+            path = _record_path(results, stage)
+            if not path.is_file() or _recorded(results, stage, work) is not None:
+                continue
+            record = json.loads(path.read_text())
+            line = f"{task} {stage.name}, recorded {record.get('date', '?')}"
+            if stage.name.startswith("eval-"):
+                wins = _successes(record)
+                line += f": {sum(wins.values())}/{len(wins)} successes"
+            lines.append(line)
+    return lines
+
+
 def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     from roboflow4d.fileio import atomic_path
 
@@ -342,6 +360,12 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
                                                     f"(p = {r['paired']['p_value']:.2f})")
             lines.append(f"| {r['r']} | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | {lo:.0%}-{hi:.0%} | "
                          f"{r['plans']:.1f} | {paired} |")
+    stale = stale_records(config, work, results)
+    if stale:
+        lines += ["", "## Records from earlier settings", "",
+                  "Kept, but not in the tables: each was made with another command line or world-model preset "
+                  "than the current one, and the next run re-runs it.", ""]
+        lines += [f"- {line}" for line in stale]
     out = results.parent / "maniskill.md"
     with atomic_path(out) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
