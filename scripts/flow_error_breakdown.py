@@ -1,5 +1,5 @@
 """Where a world model's flow error is: at the start keyframe (locating the gripper) or at the goal, per
-atomic-task segment, on one split of a flow file.
+atomic-task segment, on one split of a flow file, beside the static baseline's horizon error.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
 
@@ -27,7 +27,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     with h5py.File(flows) as f:
         segments = f["segment"][()][dataset.indices[chosen]]
     generator = torch.Generator().manual_seed(seed)
-    starts, goals, displacements = [], [], []
+    starts, goals, displacements, statics = [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
@@ -36,13 +36,15 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         goals.append(dist[..., -1].mean(-1))
         moved = (pred[:, :, -1] - pred[:, :, 0]) - (true[:, :, -1] - true[:, :, 0])
         displacements.append(torch.linalg.norm(moved, dim=-1).mean(-1))
-    start, goal, displacement = (torch.cat(x).numpy() for x in (starts, goals, displacements))
+        statics.append(torch.linalg.norm(true[:, :, -1] - true[:, :, 0], dim=-1).mean(-1))
+    start, goal, displacement, static = (torch.cat(x).numpy() for x in (starts, goals, displacements, statics))
     rows = []
     for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [
             (f"segment {s}", segments == s) for s in np.unique(segments)]:
         rows.append({"samples": name, "count": int(keep.sum()), "start_m": float(start[keep].mean()),
                      "horizon_l2_m": float(goal[keep].mean()),
-                     "displacement_error_m": float(displacement[keep].mean())})
+                     "displacement_error_m": float(displacement[keep].mean()),
+                     "static_horizon_l2_m": float(static[keep].mean())})
     return rows
 
 
@@ -55,11 +57,11 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     rows = breakdown(args.model, args.flows, args.split, args.max_samples)
-    print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) | static (m) |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['samples']} | {r['count']} | {r['start_m']:.4f} | {r['horizon_l2_m']:.4f} | "
-              f"{r['displacement_error_m']:.4f} |")
+              f"{r['displacement_error_m']:.4f} | {r['static_horizon_l2_m']:.4f} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
 
