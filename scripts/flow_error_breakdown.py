@@ -16,6 +16,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from roboflow4d.data.dataset import FlowDataset, collate_samples
+from roboflow4d.evaluate.flow_metrics import flow_errors
 from roboflow4d.fileio import write_json
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
@@ -31,12 +32,11 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
-        dist = torch.linalg.norm(pred - true, dim=-1)  # (B, N, K)
-        starts.append(dist[..., 0].mean(-1))
-        goals.append(dist[..., -1].mean(-1))
+        starts.append(torch.linalg.norm(pred[:, :, 0] - true[:, :, 0], dim=-1).mean(-1))
+        goals.append(flow_errors(pred, true)["horizon_l2"])
+        statics.append(flow_errors(true[:, :, :1].expand_as(true), true)["horizon_l2"])
         moved = (pred[:, :, -1] - pred[:, :, 0]) - (true[:, :, -1] - true[:, :, 0])
         displacements.append(torch.linalg.norm(moved, dim=-1).mean(-1))
-        statics.append(torch.linalg.norm(true[:, :, -1] - true[:, :, 0], dim=-1).mean(-1))
     start, goal, displacement, static = (torch.cat(x).numpy() for x in (starts, goals, displacements, statics))
     rows = []
     for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [

@@ -21,6 +21,11 @@ import torch
 MIN_DEPTH = 1e-3  # metres; points behind or on the camera are clamped here before the log
 
 
+def image_fractions(uv: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+    """Pixel coordinates (..., 2) in an ``image_hw`` image -> fractions of its width and height."""
+    return uv * uv.new_tensor([1.0 / image_hw[1], 1.0 / image_hw[0]])
+
+
 def normalised_intrinsic(intrinsic: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
     """Pixel intrinsics (..., 3, 3) of an ``image_hw`` image -> intrinsics in fractions of the image size."""
     scale = torch.tensor([1.0 / image_hw[1], 1.0 / image_hw[0], 1.0], dtype=intrinsic.dtype,

@@ -80,6 +80,7 @@ class RoboFlow4D(nn.Module):
         self._noise_scheduler = diffusion.training_scheduler(config.diffusion)
         self._alphas_cumprod = self._noise_scheduler.alphas_cumprod
         self._sampler = diffusion.sampling_scheduler(config.diffusion)  # built once, not per plan
+        self._checked_steps: set[int] = set()  # step counts known to stay in the trained timestep range
         self._text_cache: dict[str, torch.Tensor] | None = None  # see cache_text
 
     # ---- normalisation -------------------------------------------------------------------------------
@@ -108,8 +109,8 @@ class RoboFlow4D(nn.Module):
         if self.config.flow_space == "world":
             return None
         b = query_uv.shape[0]
-        scale = query_uv.new_tensor([1.0 / image_hw[1], 1.0 / image_hw[0]])
-        reference = torch.where(has_points[:, None, None], query_uv * scale, self.reference_uv)
+        reference = torch.where(has_points[:, None, None], flow_space.image_fractions(query_uv, image_hw),
+                                self.reference_uv)
         if camera is None:
             return reference, self.camera_intrinsic.expand(b, 3, 3), self.camera_extrinsic.expand(b, 3, 4)
         intrinsic, extrinsic = (torch.as_tensor(c, dtype=query_uv.dtype, device=query_uv.device) for c in camera)
@@ -251,15 +252,21 @@ class RoboFlow4D(nn.Module):
         return self.denormalise(x0, frame).view(b, num_samples, *shape[1:])
 
     def _check_trained_timesteps(self, steps: int) -> None:
-        """Refuse a step count whose timesteps reach below the range the model was trained on."""
+        """Refuse a step count whose timesteps reach below the range the model was trained on (checked
+        once per step count, not per plan)."""
         cfg = self.config.diffusion
         lowest_trained = int(cfg.train_t_min * cfg.train_timesteps)
-        if lowest_trained == 0:
+        if lowest_trained == 0 or steps in self._checked_steps:
             return
-        self._sampler.set_timesteps(steps)
-        if int(self._sampler.timesteps.min()) < lowest_trained:
-            allowed = [s for s in range(1, 11) if (self._sampler.set_timesteps(s) or
-                                                   int(self._sampler.timesteps.min()) >= lowest_trained)]
+
+        def lowest(count: int) -> int:
+            self._sampler.set_timesteps(count)
+            return int(self._sampler.timesteps.min())
+
+        if lowest(steps) >= lowest_trained:
+            self._checked_steps.add(steps)
+        else:
+            allowed = [s for s in range(1, 11) if lowest(s) >= lowest_trained]
             raise RoboFlow4DError(f"this model was trained on timesteps >= {lowest_trained} only "
                                   f"(train_t_min {cfg.train_t_min}); {steps} sampling steps would reach below: "
                                   f"use --steps {' or '.join(map(str, allowed)) or 1}")

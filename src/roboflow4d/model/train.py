@@ -52,14 +52,14 @@ def camera_space_statistics(dataset: FlowDataset) -> dict[str, torch.Tensor]:
     (u - u_q, v - v_q, log z) over all points and keyframes."""
     import h5py
 
-    from roboflow4d.model.flow_space import normalised_intrinsic, world_to_camera_space
+    from roboflow4d.model.flow_space import image_fractions, normalised_intrinsic, world_to_camera_space
 
     intrinsic, extrinsic, image_hw = training_camera(dataset)
     with h5py.File(dataset.path) as f:
         flow = torch.from_numpy(f["flow"][()][dataset.indices])
         query_uv = torch.from_numpy(f["query_uv"][()][dataset.indices])
     k = normalised_intrinsic(torch.from_numpy(intrinsic), image_hw)
-    reference = query_uv * query_uv.new_tensor([1.0 / image_hw[1], 1.0 / image_hw[0]])
+    reference = image_fractions(query_uv, image_hw)
     b = len(flow)
     x = world_to_camera_space(flow, reference, k.expand(b, 3, 3), torch.from_numpy(extrinsic).expand(b, 3, 4))
     x = x.reshape(-1, 3)
