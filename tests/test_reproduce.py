@@ -173,3 +173,29 @@ def test_a_changed_world_model_preset_reruns_the_model_arm_and_not_the_base(tmp_
     # the world model and the policy trained on its plans, and their evaluation; the base arm's records hold
     assert fake.calls.count("train-flow") == 1 and fake.calls.count("train-policy") == 1
     assert fake.calls.count("eval") == 1 + len(CONFIG.ratios) and fake.calls.count("collect") == 0  # + r ablation
+
+
+def test_a_rerun_moves_outputs_of_other_settings_aside_and_keeps_an_interrupted_run(tmp_path, fake, monkeypatch):
+    _run(tmp_path)
+    work = (tmp_path / "work").resolve()
+    world = work / "PushCube-v1" / "world"
+    (world / "old-run.txt").write_text("made with the earlier preset")
+    from roboflow4d.model import config as model_config
+
+    changed = {**model_config.PRESETS, "cpu-tiny": model_config.PRESETS["cpu-tiny"].replace(depth=5)}
+    monkeypatch.setattr(model_config, "PRESETS", changed)
+    _run(tmp_path)
+    moved = sorted(world.parent.glob("world.earlier-*"))
+    assert len(moved) == 1 and (moved[0] / "old-run.txt").read_text() == "made with the earlier preset"
+    assert not (world / "old-run.txt").exists() and (world / "model" / "model.safetensors").exists()
+    assert sorted(p.name for p in (work / "PushCube-v1" / "policy").glob("dp-model.earlier-*"))  # its policy too
+    assert not list((work / "PushCube-v1" / "policy").glob("dp-none.earlier-*"))  # the base arm is untouched
+
+    # an interrupted run with the current settings: its partial outputs stay, so the command can resume
+    stage = next(s for s in rp.plan_stages(CONFIG, "PushCube-v1", work) if s.name == "world")
+    (tmp_path / "results" / "maniskill" / "PushCube-v1" / "world.json").unlink()
+    (world / "training_state.partial").write_text("step 1500")
+    _run(tmp_path)
+    assert (world / "training_state.partial").read_text() == "step 1500"
+    assert json.loads(rp._marker(stage.output).read_text()) == stage.settings(work)
+    assert len(list(world.parent.glob("world.earlier-*"))) == 1

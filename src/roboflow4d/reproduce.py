@@ -68,6 +68,8 @@ class Stage:
     needs: list[Stage] = dataclasses.field(default_factory=list)
     # what else decides the result beyond the command line (the world model's preset): a change re-runs it
     defaults: dict = dataclasses.field(default_factory=dict)
+    # the file or folder the stage writes: kept for a resumed run with the same settings, moved aside otherwise
+    output: Path | None = None
 
     def settings(self, work: Path) -> dict:
         """What the stage depends on: its commands (with the work folder abstracted), its defaults, and its
@@ -92,15 +94,15 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     threads = ["--threads", str(config.threads)]
     collect = Stage(task, "collect", [["collect", "--env", task, "--num-demos", str(config.demos),
                                        "--seed", str(config.seed), "--out", str(demos)]],
-                    demos / "collect.json", demos / "collect.json")
+                    demos / "collect.json", demos / "collect.json", output=demos)
     make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows)]],
-                       flows, root / "flows_summary.json", [collect])
+                       flows, root / "flows_summary.json", [collect], output=flows)
     train_world = Stage(task, "world", [
         ["train-flow", "--flows", str(flows), "--out", str(world), "--steps", str(config.world_steps),
          "--seed", str(config.seed), *threads],
         ["eval-flow", "--model", str(world / "model"), "--flows", str(flows), "--out", str(world / "eval_val.json")],
     ], world / "model" / "model.safetensors", world / "eval_val.json", [make_flows],
-        defaults={"preset": to_jsonable(dataclasses.asdict(preset("cpu-tiny")))})
+        defaults={"preset": to_jsonable(dataclasses.asdict(preset("cpu-tiny")))}, output=world)
     stages = [collect, make_flows, train_world]
     for policy in config.policies:
         for flow in config.flows:
@@ -113,13 +115,13 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                  "--out", str(run), *threads],
                 ["eval-policy", "--run", str(run)],
             ], run / "model" / "policy.safetensors", run / "eval_val.json",
-                [make_flows] + ([train_world] if flow == "model" else []))
+                [make_flows] + ([train_world] if flow == "model" else []), output=run)
             out = root / "eval" / f"{arm}.json"
             planner = {"none": [], "oracle": ["--planner", "oracle"]}.get(flow, ["--planner", str(world / "model")])
             evaluate = Stage(task, f"eval-{arm}", [
                 ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
                  "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out)],
-            ], out, out, [train] + ([train_world] if flow == "model" else []))
+            ], out, out, [train] + ([train_world] if flow == "model" else []), output=out)
             stages += [train, evaluate]
             if task == config.ablation_task and arm == "dp-model":
                 for r in config.ratios:
@@ -127,7 +129,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                     command = [c if c != str(out) else str(out_r) for c in evaluate.commands[0]]
                     stages.append(Stage(task, f"eval-{arm}-r{r}", [[*command, "--replan", "every",
                                                                      "--replan-every", str(r)]],
-                                        out_r, out_r, evaluate.needs))
+                                        out_r, out_r, evaluate.needs, output=out_r))
     return stages
 
 
@@ -174,10 +176,35 @@ def _flows_summary(flows: Path, out: Path) -> None:
                          "split": {"train": int((~is_val).sum()), "val": int(is_val.sum())}})
 
 
+def _marker(output: Path) -> Path:
+    """Beside a stage's output: the settings it was started with."""
+    return output.with_name(output.name + ".stage.json")
+
+
+def claim_output(stage: Stage, work: Path, log=print) -> None:
+    """Make ``stage.output`` safe to (re)start into. Outputs of an interrupted run with the same settings stay,
+    so the command resumes; outputs made with other settings (or by hand) are moved aside, never deleted, so
+    the new run neither refuses them nor resumes from them."""
+    output = stage.output
+    if output is None:
+        return
+    marker = _marker(output)
+    settings = stage.settings(work)
+    if output.exists():
+        same = marker.is_file() and json.loads(marker.read_text()) == settings
+        if same:
+            return
+        aside = output.with_name(f"{output.name}.earlier-{time.strftime('%Y%m%d-%H%M%S')}")
+        output.rename(aside)
+        log(f"[{stage.task}] {stage.name}: {output.name} was made with other settings, moved to {aside.name}")
+    write_json(marker, settings)
+
+
 def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False, log=print) -> None:
     log(f"[{stage.task}] {stage.name}: " + " ; ".join("roboflow4d " + " ".join(c) for c in stage.commands))
     if dry_run:
         return
+    claim_output(stage, work, log)
     start = time.time()
     for command in stage.commands:
         done = subprocess.run([sys.executable, "-m", "roboflow4d.cli", *command])
