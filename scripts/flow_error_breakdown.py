@@ -1,5 +1,7 @@
 """Where a world model's flow error is: at the start keyframe (locating the gripper) or at the goal, per
-atomic-task segment, on one split of a flow file, beside the static baseline's horizon error.
+atomic-task segment, on one split of a flow file, beside the static baseline's horizon error. The centroid
+error (the mean of the points, predicted against true, at the goal) tells where the gripper goes apart from
+which point is which.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
 
@@ -28,7 +30,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     with h5py.File(flows) as f:
         segments = f["segment"][()][dataset.indices[chosen]]
     generator = torch.Generator().manual_seed(seed)
-    starts, goals, displacements, statics = [], [], [], []
+    starts, goals, displacements, statics, centroids = [], [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
@@ -37,13 +39,16 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         statics.append(flow_errors(true[:, :, :1].expand_as(true), true)["horizon_l2"])
         moved = (pred[:, :, -1] - pred[:, :, 0]) - (true[:, :, -1] - true[:, :, 0])
         displacements.append(torch.linalg.norm(moved, dim=-1).mean(-1))
-    start, goal, displacement, static = (torch.cat(x).numpy() for x in (starts, goals, displacements, statics))
+        centroids.append(torch.linalg.norm(pred[:, :, -1].mean(1) - true[:, :, -1].mean(1), dim=-1))
+    start, goal, displacement, static, centroid = (torch.cat(x).numpy()
+                                                   for x in (starts, goals, displacements, statics, centroids))
     rows = []
     for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [
             (f"segment {s}", segments == s) for s in np.unique(segments)]:
         rows.append({"samples": name, "count": int(keep.sum()), "start_m": float(start[keep].mean()),
                      "horizon_l2_m": float(goal[keep].mean()),
                      "displacement_error_m": float(displacement[keep].mean()),
+                     "centroid_error_m": float(centroid[keep].mean()),
                      "static_horizon_l2_m": float(static[keep].mean())})
     return rows
 
@@ -57,11 +62,12 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     rows = breakdown(args.model, args.flows, args.split, args.max_samples)
-    print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) | static (m) |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) "
+          "| centroid error at the goal (m) | static (m) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['samples']} | {r['count']} | {r['start_m']:.4f} | {r['horizon_l2_m']:.4f} | "
-              f"{r['displacement_error_m']:.4f} | {r['static_horizon_l2_m']:.4f} |")
+              f"{r['displacement_error_m']:.4f} | {r['centroid_error_m']:.4f} | {r['static_horizon_l2_m']:.4f} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
 
