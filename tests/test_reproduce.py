@@ -199,3 +199,15 @@ def test_a_rerun_moves_outputs_of_other_settings_aside_and_keeps_an_interrupted_
     assert (world / "training_state.partial").read_text() == "step 1500"
     assert json.loads(rp._marker(stage.output).read_text()) == stage.settings(work)
     assert len(list(world.parent.glob("world.earlier-*"))) == 1
+
+
+def test_a_note_in_a_current_record_reaches_the_report(tmp_path, fake):
+    _run(tmp_path)
+    record_path = tmp_path / "results" / "maniskill" / "PushCube-v1" / "policy-dp-model.json"
+    record = json.loads(record_path.read_text())
+    record["note"] = "shared the cores with two other trainings"
+    record_path.write_text(json.dumps(record))
+    report = rp.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
+    notes = report.split("## Notes on the records")[1]
+    assert "- PushCube-v1 policy-dp-model: shared the cores with two other trainings" in notes
+    assert "eval-dp-none" not in notes  # records without a note add no line

@@ -335,6 +335,19 @@ def stale_records(config: ReproduceConfig, work: Path, results: Path) -> list[st
     return lines
 
 
+def record_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
+    """One line per current record that carries a ``note``: what its numbers need to be read right (a stage
+    resumed from an identical finished run, a wall time inflated by other jobs). Notes are written by hand
+    into the record; the driver never writes one."""
+    lines = []
+    for task in config.tasks:
+        for stage in plan_stages(config, task, work):
+            record = _recorded(results, stage, work)
+            if record is not None and record.get("note"):
+                lines.append(f"{task} {stage.name}: {record['note']}")
+    return lines
+
+
 def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     from roboflow4d.fileio import atomic_path
 
@@ -387,6 +400,9 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
                                                     f"(p = {r['paired']['p_value']:.2f})")
             lines.append(f"| {r['r']} | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | {lo:.0%}-{hi:.0%} | "
                          f"{r['plans']:.1f} | {paired} |")
+    notes = record_notes(config, work, results)
+    if notes:
+        lines += ["", "## Notes on the records", ""] + [f"- {line}" for line in notes]
     stale = stale_records(config, work, results)
     if stale:
         lines += ["", "## Records from earlier settings", "",
