@@ -317,21 +317,29 @@ def ratio_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]
     return rows
 
 
+def _stored_records(config: ReproduceConfig, work: Path, results: Path):
+    """(task, stage, record, current) for every stage with a record file; ``current``: made with the stage's
+    settings of now. Each file is read once."""
+    for task in config.tasks:
+        for stage in plan_stages(config, task, work):
+            path = _record_path(results, stage)
+            if path.is_file():
+                record = json.loads(path.read_text())
+                yield task, stage, record, record.get("settings") == stage.settings(work)
+
+
 def stale_records(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
     """One line per stage whose record exists but no longer matches its settings (an evaluation's line has
     the success it recorded)."""
     lines = []
-    for task in config.tasks:
-        for stage in plan_stages(config, task, work):
-            path = _record_path(results, stage)
-            if not path.is_file() or _recorded(results, stage, work) is not None:
-                continue
-            record = json.loads(path.read_text())
-            line = f"{task} {stage.name}, recorded {record.get('date', '?')}"
-            if stage.name.startswith("eval-"):
-                wins = _successes(record)
-                line += f": {sum(wins.values())}/{len(wins)} successes"
-            lines.append(line)
+    for task, stage, record, current in _stored_records(config, work, results):
+        if current:
+            continue
+        line = f"{task} {stage.name}, recorded {record.get('date', '?')}"
+        if stage.name.startswith("eval-"):
+            wins = _successes(record)
+            line += f": {sum(wins.values())}/{len(wins)} successes"
+        lines.append(line)
     return lines
 
 
@@ -339,13 +347,9 @@ def record_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str
     """One line per current record that carries a ``note``: what its numbers need to be read right (a stage
     resumed from an identical finished run, a wall time inflated by other jobs). Notes are written by hand
     into the record; the driver never writes one."""
-    lines = []
-    for task in config.tasks:
-        for stage in plan_stages(config, task, work):
-            record = _recorded(results, stage, work)
-            if record is not None and record.get("note"):
-                lines.append(f"{task} {stage.name}: {record['note']}")
-    return lines
+    return [f"{task} {stage.name}: {record['note']}"
+            for task, stage, record, current in _stored_records(config, work, results)
+            if current and record.get("note")]
 
 
 def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
