@@ -106,6 +106,22 @@ def test_a_new_plan_replaces_the_rest_of_the_chunk_at_once():
     assert result.plan_steps == [3, 6]
 
 
+def test_counting_r_in_chunks_plans_only_when_a_chunk_is_used_up():
+    for r, chunk in ((1, 4), (2, 4), (1, 3)):
+        planner = RecordingPlanner()
+        executor = StepExecutor(chunk=chunk)
+        result, _ = run(LoopConfig(replan="every", replan_every=r, replan_unit="chunk", max_steps=12), planner,
+                        executor)
+        assert planner.calls == list(range(0, 12, r * chunk)), (r, chunk)
+        # every chunk is executed whole: one policy call per chunk, none cut short by a new plan
+        assert len(executor.seen) == 12 // chunk, (r, chunk)
+
+
+def test_replan_unit_is_validated():
+    with pytest.raises(RoboFlow4DError, match="replan_unit must be 'step' or 'chunk'"):
+        LoopConfig(replan_unit="chunks")
+
+
 def test_without_a_planner_the_executor_acts_alone():
     result, executor = run(LoopConfig(max_steps=6))
     assert result.planner_calls == 0 and all(p is None for p in executor.seen)

@@ -131,7 +131,8 @@ def _loop_config(args: argparse.Namespace, env_id: str):
     from roboflow4d.evaluate.closed_loop import default_max_steps
     from roboflow4d.loop.config import LoopConfig
 
-    return LoopConfig(replan=args.replan, replan_every=args.replan_every, max_steps_per_plan=args.max_steps_per_plan,
+    return LoopConfig(replan=args.replan, replan_every=args.replan_every, replan_unit=args.replan_unit,
+                      max_steps_per_plan=args.max_steps_per_plan,
                       mode=args.mode, planner_timeout=args.planner_timeout, fallback=args.fallback,
                       plan_samples=args.plan_samples, max_plan_spread=args.max_plan_spread,
                       max_steps=args.max_steps or default_max_steps(env_id))
@@ -141,7 +142,11 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None,
                    help="the step budget of an episode (default 100; LIBERO: the suite's standard budget)")
     p.add_argument("--replan", default="atomic", choices=["atomic", "every"])
-    p.add_argument("--replan-every", type=int, default=8, help="r: executor steps per plan (--replan every)")
+    p.add_argument("--replan-every", type=int, default=8,
+                   help="r: executor steps (or chunks) per plan, for --replan every")
+    p.add_argument("--replan-unit", default="step", choices=["step", "chunk"],
+                   help="what --replan-every counts: control steps, or whole action chunks (a new plan drops the "
+                        "rest of the current chunk, so 'chunk' never cuts one short)")
     p.add_argument("--max-steps-per-plan", type=int, default=40)
     p.add_argument("--mode", default="sync", choices=["sync", "async"])
     p.add_argument("--planner-timeout", type=float, default=10.0, help="seconds")

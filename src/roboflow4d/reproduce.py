@@ -8,14 +8,14 @@ for every policy P in {dp, dit} and flow source F in {none, model, oracle}. ``mo
 own world model, at training time from the cached flow samples and in the loop from the planner.
 ``oracle``: the ground-truth flows at training time, and in the loop the expert's own future flow from a
 privileged motion-planning rollout of the same seed (:mod:`roboflow4d.loop.oracle`), the upper bound.
-On PushCube the fast/slow ratio r is also ablated (dp with model plans, r = 4, 2, 1). A finished
-stage writes a small JSON record into the results folder (``docs/results/maniskill/TASK/STAGE.json``,
-committed with the project): the exact commands, the settings, the result summary, wall time, machine
-and date. Re-run the command and recorded stages are skipped, so the reproduction continues where it
-stopped, on this machine or another. A stage whose settings changed (or those of a stage it depends on)
-runs again. The large artifacts (demos, flow files, checkpoints) live in the work folder; when a stage
-must run and the artifacts of a recorded stage it depends on are missing (a fresh machine), that stage
-runs again first, with the same seed.
+On PushCube the fast/slow ratio r is also ablated (dp with model plans, a plan every r = 4, 2, 1 action
+chunks). A finished stage writes a small JSON record into the results folder
+(``docs/results/maniskill/TASK/STAGE.json``, committed with the project): the exact commands, the
+settings, the result summary, wall time, machine and date. Re-run the command and recorded stages are
+skipped, so the reproduction continues where it stopped, on this machine or another. A stage whose
+settings changed (or those of a stage it depends on) runs again. The large artifacts (demos, flow files,
+checkpoints) live in the work folder; when a stage must run and the artifacts of a recorded stage it
+depends on are missing (a fresh machine), that stage runs again first, with the same seed.
 
 ``roboflow4d reproduce --report`` (and every run, at its end) writes ``docs/results/maniskill.md`` from
 the records: success per arm with Wilson intervals, and each flow arm against its base policy on the same
@@ -55,7 +55,9 @@ class ReproduceConfig:
     seed: int = 0
     threads: int = 2
     ablation_task: str = "PushCube-v1"  # the fast/slow ratio r ablation runs here, with dp and model plans
-    ratios: tuple[int, ...] = (4, 2, 1)  # r: executor steps per plan (the per-atomic-task rule is eval-dp-model)
+    # r: whole action chunks executed per plan (the per-atomic-task rule is eval-dp-model); counted in control
+    # steps, r < the chunk length would cut every chunk short (docs/results/maniskill/PushCube-v1/diagnostics.md)
+    ratios: tuple[int, ...] = (4, 2, 1)
 
 
 @dataclass
@@ -128,7 +130,8 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                     out_r = root / "eval" / f"{arm}-r{r}.json"
                     command = [c if c != str(out) else str(out_r) for c in evaluate.commands[0]]
                     stages.append(Stage(task, f"eval-{arm}-r{r}", [[*command, "--replan", "every",
-                                                                     "--replan-every", str(r)]],
+                                                                     "--replan-every", str(r),
+                                                                     "--replan-unit", "chunk"]],
                                         out_r, out_r, evaluate.needs, output=out_r))
     return stages
 
@@ -391,8 +394,9 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     ablation = ratio_rows(config, work, results)
     if ablation:
         lines += ["", f"## The fast/slow ratio r ({config.ablation_task}, dp with RoboFlow4D plans)", "",
-                  "r: executor steps per plan; \"atomic\": a new plan when the atomic task completes "
-                  "(the rule of the table above).",
+                  "r: whole action chunks the executor runs per plan (8 control steps each); \"atomic\": a new "
+                  "plan when the atomic task completes (the rule of the table above). Counted in control steps "
+                  "instead, r < 8 cuts every chunk short: see PushCube-v1/diagnostics.md.",
                   "", "| r | success | 95% Wilson | plans per episode | vs atomic, same seeds (McNemar p) |",
                   "| --- | --- | --- | --- | --- |"]
         for r in ablation:

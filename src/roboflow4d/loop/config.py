@@ -15,12 +15,15 @@ class LoopConfig:
     ``replan="atomic"`` (the paper's): a new plan when the current atomic task is complete, which is the
     first of: the gripper command changes sign (grasp or release: the boundary the flow data is cut at);
     the gripper is within ``goal_tolerance`` of where the plan says it ends up; ``max_steps_per_plan``
-    executor steps have passed. ``replan="every"``: a new plan every ``replan_every`` executor steps (the
-    paper's fast/slow ratio r).
+    executor steps have passed. ``replan="every"``: a new plan every ``replan_every`` executor steps, or with
+    ``replan_unit="chunk"`` every ``replan_every`` whole action chunks (the paper's fast/slow ratio r). A
+    new plan makes the policy drop the rest of its chunk, so counting steps with r shorter than the chunk
+    cuts every chunk short; counting chunks never does.
     """
 
     replan: str = "atomic"  # "atomic" or "every"
     replan_every: int = 8  # r, for replan="every"
+    replan_unit: str = "step"  # what r counts: executor steps ("step") or whole action chunks ("chunk")
     max_steps_per_plan: int = 40
     goal_tolerance: float = 0.02  # metres
     mode: str = "sync"  # "sync": the policy waits for each plan; "async": it acts on the last plan meanwhile
@@ -33,6 +36,8 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if self.replan not in ("atomic", "every"):
             raise RoboFlow4DError(f"replan must be 'atomic' or 'every', got {self.replan!r}")
+        if self.replan_unit not in ("step", "chunk"):
+            raise RoboFlow4DError(f"replan_unit must be 'step' or 'chunk', got {self.replan_unit!r}")
         if self.mode not in ("sync", "async"):
             raise RoboFlow4DError(f"mode must be 'sync' or 'async', got {self.mode!r}")
         if self.fallback not in ("last_plan", "no_plan"):

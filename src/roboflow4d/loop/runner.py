@@ -149,7 +149,8 @@ class ClosedLoop:
         result = EpisodeResult(seed=seed)
         self._result, self._slot, self._env = result, PlanSlot(), env
         self._pending: _PlannerCall | None = None
-        self._steps_since_plan, self._plan_gripper = 0, None
+        self._steps_since_plan = self._chunks_since_plan = 0
+        self._plan_gripper = None
         self._plan_origin = self._request_origin = self._plan_displacement = None
         history: deque = deque(maxlen=max(self.executor.obs_horizon, getattr(self.planner, "history", 1)))
         obs = env.reset(seed)
@@ -185,21 +186,23 @@ class ClosedLoop:
                 result.seconds_to_success = self.clock() - start
                 break
             if self.planner is not None and step + 1 < cfg.max_steps:  # no plan that could not be used
-                reason = self._replan_reason(action, obs)
+                reason = self._replan_reason(action, obs, chunk_done=not chunk)
                 if reason:
                     self._request(history, obs, reason=reason, wait=cfg.mode == "sync")
         result.seconds = self.clock() - start
         return result
 
     # ---- when to plan --------------------------------------------------------------------------------
-    def _replan_reason(self, action: np.ndarray, obs) -> str | None:
+    def _replan_reason(self, action: np.ndarray, obs, *, chunk_done: bool) -> str | None:
         cfg = self.config
         self._steps_since_plan += 1
+        self._chunks_since_plan += chunk_done
         gripper = np.sign(action[-1])
         if self._plan_gripper is None:
             self._plan_gripper = gripper
         if cfg.replan == "every":
-            return "every" if self._steps_since_plan >= cfg.replan_every else None
+            done = self._chunks_since_plan if cfg.replan_unit == "chunk" else self._steps_since_plan
+            return "every" if done >= cfg.replan_every else None
         if gripper != 0 and gripper != self._plan_gripper:
             return "gripper"
         moved = self._plan_displacement  # a plan that stays put has no goal to reach: the cap decides
@@ -212,7 +215,8 @@ class ClosedLoop:
 
     # ---- calling the planner -------------------------------------------------------------------------
     def _request(self, history, obs, *, reason: str, wait: bool) -> None:
-        self._steps_since_plan, self._plan_gripper = 0, None
+        self._steps_since_plan = self._chunks_since_plan = 0
+        self._plan_gripper = None
         if self._pending is not None:  # one call at a time; a hung one is given up on when it times out
             self._collect(wait=False)
             if self._pending is not None:
