@@ -310,3 +310,11 @@ def test_lazy_frames_are_rendered_on_the_loop_thread_before_the_planner_reads_th
     assert result.faults["error"] == 0, result.errors
     assert set(planner.rendered_on) == {threading.main_thread().name}
     assert result.planner_calls >= (3 if mode == "sync" else 2)  # async skips requests while one is running
+
+
+def test_eval_refuses_a_worker_count_below_one(tmp_path):
+    from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
+
+    with pytest.raises(RoboFlow4DError, match="workers must be >= 1, got 0"):
+        evaluate_closed_loop("PushCube-v1", tmp_path, None, episodes=1, seed=0, loop=LoopConfig(),
+                             out=tmp_path / "r.json", workers=0)

@@ -9,6 +9,7 @@ from test_policy import TINY as TINY_POLICY
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
+from roboflow4d.fileio import write_json
 from roboflow4d.loop.config import LoopConfig
 from roboflow4d.training import TrainConfig
 
@@ -77,6 +78,29 @@ def test_eval_runs_episodes_deterministically_and_resumes(trained, tmp_path):
     with pytest.raises(RoboFlow4DError, match="other settings"):
         evaluate_closed_loop("PushCube-v1", policy.parent, None, episodes=2, seed=5, loop=loop, out=a,
                              progress=False)
+
+
+def test_eval_in_worker_processes_matches_one_process_and_resumes(trained, tmp_path):
+    world, policy = trained
+    loop = LoopConfig(replan="every", replan_every=3, max_steps=6)
+    one = tmp_path / "one.json"
+    evaluate_closed_loop("PushCube-v1", policy.parent, world, episodes=3, seed=5, loop=loop, out=one, progress=False)
+    sequential = json.loads(one.read_text())
+    # an interrupted parallel run left a part file holding the first episode
+    many = tmp_path / "many.json"
+    write_json(tmp_path / "many.part1.json", {**sequential, "episodes": sequential["episodes"][:1]})
+    summary = evaluate_closed_loop("PushCube-v1", policy.parent, world, episodes=3, seed=5, loop=loop, out=many,
+                                   progress=False, workers=2)
+    episodes = json.loads(many.read_text())["episodes"]
+    assert episodes[0] == sequential["episodes"][0]  # taken over from the part file, timings and all
+    timing = {"seconds", "seconds_to_success", "planner_latency", "policy_latency"}
+    strip = [{k: v for k, v in e.items() if k not in timing} for e in episodes]
+    assert strip == [{k: v for k, v in e.items() if k not in timing} for e in sequential["episodes"]]
+    assert summary["episodes"] == 3 and not list(tmp_path.glob("many.part*"))
+    write_json(tmp_path / "many.part0.json", {**sequential, "meta": {**sequential["meta"], "seed": 0}})
+    with pytest.raises(RoboFlow4DError, match="many.part0.json holds results of other settings"):
+        evaluate_closed_loop("PushCube-v1", policy.parent, world, episodes=4, seed=5, loop=loop, out=many,
+                             progress=False, workers=2)
 
 
 def test_oracle_plan_starts_at_the_gripper_and_follows_the_expert():

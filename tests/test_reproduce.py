@@ -138,10 +138,10 @@ def test_report_pairs_each_flow_arm_with_its_base_on_the_same_seeds(tmp_path, fa
     assert "1/4 = 25%" in base and "| 31% |" in base
 
 
-def test_another_thread_count_reruns_nothing(tmp_path, fake):
+def test_another_thread_or_worker_count_reruns_nothing(tmp_path, fake):
     _run(tmp_path)
     fake.calls.clear()
-    _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "threads": 16}))
+    _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "threads": 16, "workers": 8}))
     assert fake.calls == []
 
 

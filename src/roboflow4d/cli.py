@@ -162,7 +162,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
     seed = default_seed(args.env) if args.seed is None else args.seed
     evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=seed,
                          loop=_loop_config(args, args.env), out=out, video_dir=args.video,
-                         video_episodes=args.video_episodes, compile=args.compile)
+                         video_episodes=args.video_episodes, compile=args.compile, workers=args.workers)
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 
@@ -228,7 +228,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
     from roboflow4d.reproduce import ReproduceConfig, reproduce, write_report
 
     config = ReproduceConfig(tasks=tuple(args.tasks), episodes=args.episodes, policy_steps=args.policy_steps,
-                             world_steps=args.world_steps, threads=args.threads)
+                             world_steps=args.world_steps, threads=args.threads, workers=args.workers)
     work = Path(args.work).resolve()
     if args.report:
         print(f"report in {write_report(config, work, args.results)}")
@@ -358,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video-episodes", type=int, default=2)
     p.add_argument("--compile", action="store_true",
                    help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes, each with its own simulator and a block of the seeds (same sync-mode results)")
     p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
     p.set_defaults(func=_cmd_eval)
 
@@ -414,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-steps", type=int, default=r.policy_steps)
     p.add_argument("--world-steps", type=int, default=r.world_steps)
     p.add_argument("--threads", type=int, default=r.threads, help="torch threads of each training")
+    p.add_argument("--workers", type=int, default=r.workers,
+                   help="processes per closed-loop evaluation (eval --workers); like --threads, re-runs nothing")
     p.add_argument("--only", nargs="+", default=None, help="stage names (e.g. eval-dp-model), TASK/STAGE or tasks")
     p.add_argument("--dry-run", action="store_true", help="print the commands that would run")
     p.add_argument("--report", action="store_true", help="only rewrite docs/results/maniskill.md from the records")

@@ -54,6 +54,7 @@ class ReproduceConfig:
     eval_seed: int = 1000  # episode i runs on seed eval_seed + i, the same for every arm
     seed: int = 0
     threads: int = 2
+    workers: int = 1  # processes per closed-loop evaluation, each with its own simulator
     ablation_task: str = "PushCube-v1"  # the fast/slow ratio r ablation runs here, with dp and model plans
     # r: whole action chunks executed per plan (the per-atomic-task rule is eval-dp-model); counted in control
     # steps, r < the chunk length would cut every chunk short (docs/results/maniskill/PushCube-v1/diagnostics.md)
@@ -76,17 +77,21 @@ class Stage:
     def settings(self, work: Path) -> dict:
         """What the stage depends on: its commands (with the work folder abstracted), its defaults, and its
         inputs' settings."""
-        commands = [[a.replace(str(work), "WORK") for a in _without_threads(c)] for c in self.commands]
+        commands = [[a.replace(str(work), "WORK") for a in _without_speed_options(c)] for c in self.commands]
         settings = {"commands": commands, "needs": {s.name: s.settings(work) for s in self.needs}}
         return {**settings, "defaults": self.defaults} if self.defaults else settings
 
 
-def _without_threads(command: list[str]) -> list[str]:
-    """The thread count changes speed, not results: another machine's count must not re-run a stage."""
-    if "--threads" not in command:
-        return command
-    i = command.index("--threads")
-    return command[:i] + command[i + 2:]
+SPEED_OPTIONS = ("--threads", "--workers")  # they change how fast a stage runs, not its results
+
+
+def _without_speed_options(command: list[str]) -> list[str]:
+    """Another machine's thread or worker count must not re-run a stage."""
+    for option in SPEED_OPTIONS:
+        if option in command:
+            i = command.index(option)
+            command = command[:i] + command[i + 2:]
+    return command
 
 
 def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
@@ -122,7 +127,8 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
             planner = {"none": [], "oracle": ["--planner", "oracle"]}.get(flow, ["--planner", str(world / "model")])
             evaluate = Stage(task, f"eval-{arm}", [
                 ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
-                 "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out)],
+                 "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out),
+                 "--workers", str(config.workers)],
             ], out, out, [train] + ([train_world] if flow == "model" else []), output=out)
             stages += [train, evaluate]
             if task == config.ablation_task and arm == "dp-model":

@@ -113,12 +113,53 @@ def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: 
     return LiberoLoopEnv(env_id)
 
 
-def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
-                         seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
-                         video_episodes: int = 2, progress: bool = True, compile: bool = False) -> dict:
-    """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
-    inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
-    rounding, a minute or two of compilation before the first episode)."""
+@dataclasses.dataclass(frozen=True)
+class EvalJob:
+    """What every episode of one evaluation shares (picklable: worker processes rebuild the rest from it)."""
+
+    env_id: str
+    policy: str
+    planner: str | None
+    loop: LoopConfig
+    seed: int  # the first episode's seed
+    compile: bool = False
+    video_dir: str | None = None
+    video_episodes: int = 2
+
+    def meta(self) -> dict:
+        return {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
+                "loop": dataclasses.asdict(self.loop), "compiled": self.compile}
+
+
+def _part_file(out: Path, worker: int) -> Path:
+    return out.with_name(f"{out.stem}.part{worker}{out.suffix}")
+
+
+def _finished_episodes(out: Path, meta: dict) -> dict[int, dict]:
+    """Episodes already run with these settings, by seed: those of the results file and of the part files an
+    interrupted ``workers > 1`` run left beside it."""
+    done: dict[int, dict] = {}
+    for path in [out, *sorted(out.parent.glob(f"{out.stem}.part*{out.suffix}"))]:
+        if not path.is_file():
+            continue
+        previous = json.loads(path.read_text())
+        if previous.get("meta") != meta:
+            raise RoboFlow4DError(f"{path} holds results of other settings ({previous.get('meta')}); "
+                                  "use another --out")
+        done.update((e["seed"], e) for e in previous["episodes"])
+    return done
+
+
+def _write_results(out: Path, meta: dict, done: dict[int, dict]) -> dict:
+    episodes = [done[s] for s in sorted(done)]
+    summary = summarise(episodes)
+    write_json(out, {"meta": meta, "episodes": episodes, "summary": summary})
+    return summary
+
+
+def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dict], *, progress: bool = True,
+                  position: int = 0) -> None:
+    """Run the episodes of ``seeds``, adding each to ``done`` and rewriting ``out`` after it."""
     import torch
 
     from roboflow4d.loop.maniskill import PolicyExecutor, WorldModelPlanner
@@ -126,68 +167,112 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     from roboflow4d.model.roboflow4d import RoboFlow4D
     from roboflow4d.policy.policy import FlowPolicy
 
-    out = Path(out)
-    meta = {"env": env_id, "policy": str(policy), "planner": str(planner) if planner else None, "seed": seed,
-            "loop": dataclasses.asdict(loop), "compiled": compile}
-    done: list[dict] = []
-    if out.exists():
-        previous = json.loads(out.read_text())
-        if previous.get("meta") != meta:
-            raise RoboFlow4DError(f"{out} holds results of other settings ({previous.get('meta')}); "
-                                  "use another --out")
-        done = previous["episodes"]
     torch.set_num_threads(1)  # single-sample inference and a CPU simulator: threads only contend
-    fl_policy = FlowPolicy.from_pretrained(_model_folder(Path(policy), "policy_config.json"))
-    if compile:
+    fl_policy = FlowPolicy.from_pretrained(_model_folder(Path(job.policy), "policy_config.json"))
+    if job.compile:
         fl_policy = optimise_for_acting(fl_policy)
-    if fl_policy.flow is not None and planner is None:
+    if fl_policy.flow is not None and job.planner is None and position == 0:
         print("note: a flow policy without --planner acts on its no-plan token throughout")
     model = None  # loaded before the simulator starts: a bad folder is refused at once
-    if planner is not None and str(planner) != ORACLE:
-        model = RoboFlow4D.from_pretrained(_model_folder(Path(planner), "config.json"))
-    env = make_loop_env(env_id, episodes=episodes, seed=seed, planner=planner, max_steps=loop.max_steps)
+    if job.planner is not None and job.planner != ORACLE:
+        model = RoboFlow4D.from_pretrained(_model_folder(Path(job.planner), "config.json"))
+    env = make_loop_env(job.env_id, episodes=max(seeds) - job.seed + 1, seed=job.seed, planner=job.planner,
+                        max_steps=job.loop.max_steps)
     executor = PolicyExecutor(fl_policy)
     world = None
-    first = env.reset(seed)  # the gripper's segmentation ids are known after the first reset
-    if planner is not None and str(planner) == ORACLE:
-        from roboflow4d.loop.oracle import OraclePlanner
-
-        world = OraclePlanner(env_id, env.link_seg_ids, num_points=fl_policy.config.num_points,
-                              num_keyframes=fl_policy.config.num_keyframes)  # each episode reseeds it
-    elif model is not None:
-        world = WorldModelPlanner(optimise_for_planning(model) if compile else model, env.instruction,
-                                  env.link_seg_ids, num_samples=loop.plan_samples)
-    if compile:  # compile now: a first plan that takes a minute would count as a planner timeout
-        plan = world.plan([first])[0] if isinstance(world, WorldModelPlanner) else None  # the oracle compiles nothing
-        executor.act([first], plan)
     try:
-        for i in tqdm(range(len(done), episodes), desc="eval", disable=not progress, initial=len(done),
-                      total=episodes):
-            episode_seed = seed + i
+        first = env.reset(seeds[0])  # the gripper's segmentation ids are known after the first reset
+        if job.planner == ORACLE:
+            from roboflow4d.loop.oracle import OraclePlanner
+
+            world = OraclePlanner(job.env_id, env.link_seg_ids, num_points=fl_policy.config.num_points,
+                                  num_keyframes=fl_policy.config.num_keyframes)  # each episode reseeds it
+        elif model is not None:
+            world = WorldModelPlanner(optimise_for_planning(model) if job.compile else model, env.instruction,
+                                      env.link_seg_ids, num_samples=job.loop.plan_samples)
+        if job.compile:  # compile now: a first plan that takes a minute would count as a planner timeout
+            # (the oracle compiles nothing)
+            plan = world.plan([first])[0] if isinstance(world, WorldModelPlanner) else None
+            executor.act([first], plan)
+        label = "eval" if position == 0 else f"eval {position}"
+        for episode_seed in tqdm(seeds, desc=label, disable=not progress, position=position):
             executor.reseed(episode_seed)
             if world is not None:
                 world.reseed(episode_seed)
-            frames = [] if video_dir and i < video_episodes else None
+            frames = [] if job.video_dir and episode_seed - job.seed < job.video_episodes else None
             on_step = None
             if frames is not None:
                 from roboflow4d.viz.rollout import draw_plan
 
                 def on_step(step, obs, plan, frames=frames, episode_seed=episode_seed):
                     frames.append(draw_plan(obs["rgb"], plan, obs["intrinsic"], obs["extrinsic"],
-                                            caption=f"{env_id} seed {episode_seed} step {step + 1}"))
-            result = ClosedLoop(executor, world, loop, on_step=on_step).run(env, episode_seed)
-            done.append(result.to_dict())
+                                            caption=f"{job.env_id} seed {episode_seed} step {step + 1}"))
+            result = ClosedLoop(executor, world, job.loop, on_step=on_step).run(env, episode_seed)
+            done[episode_seed] = result.to_dict()
             if frames:
                 from roboflow4d.viz.rollout import save_gif
 
-                save_gif(frames, Path(video_dir) / f"{env_id}_seed{episode_seed}.gif")
-            write_json(out, {"meta": meta, "episodes": done, "summary": summarise(done)})
+                save_gif(frames, Path(job.video_dir) / f"{job.env_id}_seed{episode_seed}.gif")
+            _write_results(out, job.meta(), done)
     finally:
         env.close()
         if hasattr(world, "close"):
             world.close()
-    summary = summarise(done)
-    write_json(out, {"meta": meta, "episodes": done, "summary": summary})
+
+
+def _worker(job: EvalJob, seeds: list[int], part: str, position: int, progress: bool) -> None:
+    _run_episodes(job, seeds, Path(part), {}, progress=progress, position=position)
+
+
+def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, progress: bool) -> None:
+    """Split ``seeds`` into ``workers`` contiguous groups, each run by a process of its own into a part file
+    (its resume point); the caller merges the part files."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    groups = [g.tolist() for g in np.array_split(np.asarray(seeds), workers) if len(g)]
+    # spawn, not fork: the simulator's renderer and torch's thread pools do not survive a fork
+    with ProcessPoolExecutor(len(groups), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_worker, job, group, str(_part_file(out, w)), w, progress)
+                   for w, group in enumerate(groups)]
+        errors = [f.exception() for f in futures]
+    failed = [e for e in errors if e is not None]
+    if failed:
+        raise failed[0]
+
+
+def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
+                         seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
+                         video_episodes: int = 2, progress: bool = True, compile: bool = False,
+                         workers: int = 1) -> dict:
+    """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
+    inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
+    rounding, a minute or two of compilation before the first episode). ``workers`` > 1 runs the episodes
+    in that many processes, each a contiguous block of seeds with its own simulator (every episode is
+    seeded on its own, so sync-mode results do not depend on the count); each process writes a part file
+    beside ``out`` after every episode, merged into ``out`` at the end (and on a re-run after a kill)."""
+    if workers < 1:
+        raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
+    out = Path(out)
+    job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
+                  None if video_dir is None else str(video_dir), video_episodes)
+    meta = job.meta()
+    done = _finished_episodes(out, meta)
+    parts = sorted(out.parent.glob(f"{out.stem}.part*{out.suffix}"))
+    if parts:  # an interrupted parallel run: its episodes move into the results file first
+        _write_results(out, meta, done)
+        for path in parts:
+            path.unlink()
+    seeds = [seed + i for i in range(episodes) if seed + i not in done]
+    if seeds and min(workers, len(seeds)) > 1:
+        _run_in_workers(job, seeds, out, min(workers, len(seeds)), progress)
+        done = _finished_episodes(out, meta)
+        _write_results(out, meta, done)
+        for path in sorted(out.parent.glob(f"{out.stem}.part*{out.suffix}")):
+            path.unlink()
+    elif seeds:
+        _run_episodes(job, seeds, out, done, progress=progress)
+    summary = _write_results(out, meta, done)
     with atomic_path(out.with_suffix(".md")) as tmp:
         tmp.write_text(markdown_summary(meta, summary))
     return summary
