@@ -1,7 +1,9 @@
 """Where a world model's flow error is: at the start keyframe (locating the gripper) or at the goal, per
 atomic-task segment, on one split of a flow file, beside the static baseline's horizon error. The centroid
 error (the mean of the points, predicted against true, at the goal) tells where the gripper goes apart from
-which point is which.
+which point is which. On tasks of several atomic tasks, the lean toward the next goal tells imprecision
+from confusion: where the predicted goal centroid lies on the line from the true goal (0) to the goal of
+the episode's next atomic task (1), median over the samples that have one.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
 
@@ -29,8 +31,16 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     chosen = np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
     with h5py.File(flows) as f:
         segments = f["segment"][()][dataset.indices[chosen]]
+        episodes = f["episode"][()][dataset.indices]
+        every_segment = f["segment"][()][dataset.indices]
+        ends = f["flow"][()][dataset.indices][:, :, -1].mean(1)  # each sample's goal centroid, (S, 3)
+    # where each atomic task of each episode ends: every sample of it is cut at the same end
+    segment_goal = {}
+    for e, g in {(int(e), int(g)) for e, g in zip(episodes, every_segment, strict=True)}:
+        segment_goal[e, g] = ends[(episodes == e) & (every_segment == g)].mean(0)
+    next_goal = [segment_goal.get((int(episodes[i]), int(every_segment[i]) + 1)) for i in chosen]
     generator = torch.Generator().manual_seed(seed)
-    starts, goals, displacements, statics, centroids = [], [], [], [], []
+    starts, goals, displacements, statics, centroids, predicted_goals = [], [], [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
@@ -40,8 +50,15 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         moved = (pred[:, :, -1] - pred[:, :, 0]) - (true[:, :, -1] - true[:, :, 0])
         displacements.append(torch.linalg.norm(moved, dim=-1).mean(-1))
         centroids.append(torch.linalg.norm(pred[:, :, -1].mean(1) - true[:, :, -1].mean(1), dim=-1))
+        predicted_goals.append(pred[:, :, -1].mean(1))
     start, goal, displacement, static, centroid = (torch.cat(x).numpy()
                                                    for x in (starts, goals, displacements, statics, centroids))
+    lean = np.full(len(chosen), np.nan)
+    for k, (predicted, true_goal, following) in enumerate(zip(torch.cat(predicted_goals).numpy(), ends[chosen],
+                                                              next_goal, strict=True)):
+        if following is not None:
+            axis = following - true_goal
+            lean[k] = float((predicted - true_goal) @ axis / max(float(axis @ axis), 1e-12))
     rows = []
     for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [
             (f"segment {s}", segments == s) for s in np.unique(segments)]:
@@ -49,7 +66,9 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
                      "horizon_l2_m": float(goal[keep].mean()),
                      "displacement_error_m": float(displacement[keep].mean()),
                      "centroid_error_m": float(centroid[keep].mean()),
-                     "static_horizon_l2_m": float(static[keep].mean())})
+                     "static_horizon_l2_m": float(static[keep].mean()),
+                     "lean_to_next_goal": (float(np.nanmedian(lean[keep])) if np.isfinite(lean[keep]).any()
+                                           else None)})
     return rows
 
 
@@ -63,11 +82,13 @@ def main() -> None:
     args = parser.parse_args()
     rows = breakdown(args.model, args.flows, args.split, args.max_samples)
     print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) "
-          "| centroid error at the goal (m) | static (m) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+          "| centroid error at the goal (m) | static (m) | lean to the next goal |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
+        lean = "-" if r["lean_to_next_goal"] is None else f"{r['lean_to_next_goal']:.2f}"
         print(f"| {r['samples']} | {r['count']} | {r['start_m']:.4f} | {r['horizon_l2_m']:.4f} | "
-              f"{r['displacement_error_m']:.4f} | {r['centroid_error_m']:.4f} | {r['static_horizon_l2_m']:.4f} |")
+              f"{r['displacement_error_m']:.4f} | {r['centroid_error_m']:.4f} | {r['static_horizon_l2_m']:.4f} | "
+              f"{lean} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
 
