@@ -211,3 +211,14 @@ def test_a_note_in_a_current_record_reaches_the_report(tmp_path, fake):
     notes = report.split("## Notes on the records")[1]
     assert "- PushCube-v1 policy-dp-model: shared the cores with two other trainings" in notes
     assert "eval-dp-none" not in notes  # records without a note add no line
+
+
+def test_a_run_of_one_task_keeps_the_other_tasks_in_the_report(tmp_path, fake):
+    _run(tmp_path)
+    report = _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "tasks": ("PickCube-v1",)}),
+                  only=["collect"]).read_text()
+    push = [line for line in report.splitlines() if line.startswith("| PushCube-v1 | dp | model |")]
+    pick = [line for line in report.splitlines() if line.startswith("| PickCube-v1 | dp | model |")]
+    assert len(push) == 1 and "3/4 = 75%" in push[0]
+    assert len(pick) == 1 and "not yet run" in pick[0]
+    assert report.index("| PushCube-v1 |") < report.index("| PickCube-v1 |")

@@ -361,9 +361,19 @@ def record_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str
             if current and record.get("note")]
 
 
+def reported_tasks(config: ReproduceConfig, results: Path) -> tuple[str, ...]:
+    """The run's tasks and every other one with records, so that a run restricted to one task (``--tasks``)
+    rewrites the report without dropping the others' rows; the default order first."""
+    results = Path(results)
+    recorded = {p.name for p in results.iterdir() if p.is_dir()} if results.is_dir() else set()
+    tasks = [t for t in ReproduceConfig().tasks if t in recorded or t in config.tasks]
+    return tuple(tasks + [t for t in config.tasks if t not in tasks])
+
+
 def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     from roboflow4d.fileio import atomic_path
 
+    config = dataclasses.replace(config, tasks=reported_tasks(config, results))
     rows = report_rows(config, work, results)
     lines = [
         "# ManiSkill3: base policies against policies with RoboFlow4D plans",
