@@ -318,3 +318,20 @@ def test_eval_refuses_a_worker_count_below_one(tmp_path):
     with pytest.raises(RoboFlow4DError, match="workers must be >= 1, got 0"):
         evaluate_closed_loop("PushCube-v1", tmp_path, None, episodes=1, seed=0, loop=LoopConfig(),
                              out=tmp_path / "r.json", workers=0)
+
+
+def test_the_tasks_progress_flags_are_kept_per_episode_and_counted():
+    from roboflow4d.evaluate.closed_loop import summarise
+
+    class FlagEnv(LineEnv):
+        def milestones(self):
+            return {"is_grasped": bool(self.pos[0] > 0.3), "is_obj_placed": False}
+
+    result, _ = run(LoopConfig(max_steps=5), env=FlagEnv(goal=10.0))
+    assert result.milestones == {"is_grasped": True, "is_obj_placed": False}
+    short, _ = run(LoopConfig(max_steps=2), env=FlagEnv(goal=10.0))
+    plain, _ = run(LoopConfig(max_steps=2))  # an env without flags reports none
+    assert short.milestones == {"is_grasped": False, "is_obj_placed": False} and plain.milestones == {}
+    counts = summarise([result.to_dict(), short.to_dict()])["milestones"]
+    assert counts == {"is_grasped": 1, "is_obj_placed": 0}
+    assert summarise([result.to_dict(), plain.to_dict()])["milestones"] == {}

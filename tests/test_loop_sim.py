@@ -54,6 +54,24 @@ def test_query_points_for_the_planner_lie_on_the_gripper():
     assert len({(r, c) for r, c in zip(rows, cols, strict=True)}) == 16  # distinct pixels
 
 
+def test_pickcube_reports_its_progress_flags_and_forgets_them_on_reset():
+    from roboflow4d.loop.maniskill import ManiSkillLoopEnv
+
+    env = ManiSkillLoopEnv("PickCube-v1", max_steps=5)
+    try:
+        env.reset(0)
+        assert env.milestones() == {}
+        for _ in range(2):
+            env.step(np.zeros(8))
+        flags = env.milestones()
+        env.reset(1)
+        after_reset = env.milestones()
+    finally:
+        env.close()
+    # success and the "static" flags are not milestones; two steps from rest grasp and place nothing
+    assert flags == {"is_grasped": False, "is_obj_placed": False} and after_reset == {}
+
+
 def test_eval_runs_episodes_deterministically_and_resumes(trained, tmp_path):
     world, policy = trained
     loop = LoopConfig(replan="every", replan_every=3, max_steps=6)

@@ -65,7 +65,8 @@ class FakeCommands:
             episodes = [{"seed": 1000 + i, "success": w, "tcp_path": [[0.0, 0.0, 0.0]] * 50}
                         for i, w in enumerate(wins)]
             summary = {"planner_latency_s": {"median": 0.01 if with_planner else None},
-                       "policy_latency_s": {"median": 0.02}, "planner_calls_per_episode": 3.0}
+                       "policy_latency_s": {"median": 0.02}, "planner_calls_per_episode": 3.0,
+                       "milestones": {"is_grasped": 4 if with_planner else 2}}
             out = _arg(command, "--out")
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps({"episodes": episodes, "summary": summary}))
@@ -136,6 +137,8 @@ def test_report_pairs_each_flow_arm_with_its_base_on_the_same_seeds(tmp_path, fa
     assert "3/4 = 75%" in row and "+2 / -0 (p = 0.50)" in row and "| 41% |" in row
     base = next(line for line in report.splitlines() if "| dp | none |" in line)
     assert "1/4 = 25%" in base and "| 31% |" in base
+    progress = report.split("## How far the episodes got")[1]
+    assert "- PushCube-v1 dp none: is_grasped 2/4" in progress and "- PushCube-v1 dp model: is_grasped 4/4" in progress
 
 
 def test_another_thread_or_worker_count_reruns_nothing(tmp_path, fake):

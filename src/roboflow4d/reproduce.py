@@ -293,7 +293,8 @@ def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
                     summary = record["result"]["summary"]
                     row.update(successes=k, episodes=n, rate=k / n, wilson=wilson_interval(k, n),
                                planner_ms=summary["planner_latency_s"]["median"],
-                               policy_ms=summary["policy_latency_s"]["median"], hours=record["seconds"] / 3600)
+                               policy_ms=summary["policy_latency_s"]["median"], hours=record["seconds"] / 3600,
+                               milestones=summary.get("milestones") or {})
                     train = _recorded(results, stages[f"policy-{policy}-{flow}"], work)
                     if train is not None:
                         row.update(val_mse=train["result"]["mse"], train_hours=train["seconds"] / 3600)
@@ -424,6 +425,14 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
                                                     f"(p = {r['paired']['p_value']:.2f})")
             lines.append(f"| {r['r']} | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | {lo:.0%}-{hi:.0%} | "
                          f"{r['plans']:.1f} | {paired} |")
+    progress = [r for r in rows if r.get("milestones")]
+    if progress:
+        lines += ["", "## How far the episodes got", "",
+                  "Episodes in which each of the task's own progress flags held at some step (success needs more: "
+                  "PickCube the cube at the goal and the robot still, StackCube the cube on the other, released "
+                  "and still).", ""]
+        lines += [f"- {r['task']} {r['policy']} {r['flow']}: "
+                  + ", ".join(f"{k} {v}/{r['episodes']}" for k, v in r["milestones"].items()) for r in progress]
     notes = record_notes(config, work, results)
     if notes:
         lines += ["", "## Notes on the records", ""] + [f"- {line}" for line in notes]

@@ -53,7 +53,14 @@ def summarise(episodes: list[dict]) -> dict:
         # wall time per executed step: simulation, rendering, policy chunks and plans together
         "control_step_s": sum(e["seconds"] for e in episodes) / max(sum(e["steps"] for e in episodes), 1),
         "faults": faults, "fallbacks": fallbacks,
+        "milestones": _milestone_counts(episodes),
     }
+
+
+def _milestone_counts(episodes: list[dict]) -> dict[str, int]:
+    """Episodes that reached each of the task's progress flags (those every episode reports)."""
+    keys = set.intersection(*(set(e.get("milestones", {})) for e in episodes)) if episodes else set()
+    return {k: sum(bool(e["milestones"][k]) for e in episodes) for k in sorted(keys)}
 
 
 def markdown_summary(meta: dict, summary: dict) -> str:
@@ -72,6 +79,8 @@ def markdown_summary(meta: dict, summary: dict) -> str:
         ("policy latency ms per chunk (median / p95)", ms(summary["policy_latency_s"])),
         ("planner calls per episode", f"{summary['planner_calls_per_episode']:.2f}"),
         ("faults / fallbacks", f"{summary['faults']} / {summary['fallbacks']}"),
+        ("progress flags reached (episodes)", ", ".join(f"{k} {v}" for k, v in summary["milestones"].items())
+         or "-"),
         ("step budget", str(meta["loop"]["max_steps"])),
     ]
     return "| | |\n| --- | --- |\n" + "".join(f"| {k} | {v} |\n" for k, v in rows)

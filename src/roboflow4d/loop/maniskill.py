@@ -33,6 +33,12 @@ def frame_query_points(frame: dict, link_seg_ids: np.ndarray, num_points: int,
                         num_points, rng)
 
 
+def is_milestone(key: str) -> bool:
+    """The task's own boolean evaluation flags that mark progress (PickCube's ``is_grasped``, StackCube's
+    ``is_cubeA_on_cubeB``): not success or failure themselves, and not the "static" ones, true at rest."""
+    return key not in ("success", "fail") and "static" not in key
+
+
 class ManiSkillLoopEnv:
     def __init__(self, env_id: str, *, resolution: int = 128, max_steps: int = 100, sim_backend: str = "cpu"):
         self.env_id = env_id
@@ -40,16 +46,27 @@ class ManiSkillLoopEnv:
                             max_episode_steps=max_steps)
         self.instruction = INSTRUCTIONS[env_id]
         self._gripper = None
+        self._reached: dict[str, bool] = {}
 
     def reset(self, seed: int) -> dict:
         obs, _ = self.env.reset(seed=seed)
         if self._gripper is None:
             self._gripper = gripper_info(self.env, points_per_link=1, seed=0)
+        self._reached = {}
         return observe(self.env, obs)
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
         obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32)[None])
+        for key, value in info.items():
+            value = _np(value)
+            if is_milestone(key) and value.dtype == bool and value.size == 1:
+                self._reached[key] = self._reached.get(key, False) or bool(value.reshape(-1)[0])
         return observe(self.env, obs), bool(_np(info["success"]).reshape(-1)[0])
+
+    def milestones(self) -> dict[str, bool]:
+        """Each milestone flag of the task (:func:`is_milestone`): whether it was true at any step since
+        the last reset."""
+        return dict(self._reached)
 
     def tcp_position(self, obs: dict) -> np.ndarray:
         return obs["tcp_pose"][:3]

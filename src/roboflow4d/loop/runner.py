@@ -129,6 +129,8 @@ class EpisodeResult:
     plan_steps: list[int] = field(default_factory=list)  # the step at which each plan came into use
     errors: list[str] = field(default_factory=list)  # the first planner exceptions, "Type: message"
     tcp_path: list[list[float]] = field(default_factory=list)  # the TCP position after each step, metres
+    # the task's progress flags (grasped, placed, ...), each true if it held at any step: env.milestones()
+    milestones: dict[str, bool] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -190,6 +192,8 @@ class ClosedLoop:
                 if reason:
                     self._request(history, obs, reason=reason, wait=cfg.mode == "sync")
         result.seconds = self.clock() - start
+        if hasattr(env, "milestones"):
+            result.milestones = env.milestones()
         return result
 
     # ---- when to plan --------------------------------------------------------------------------------
