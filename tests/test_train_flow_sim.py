@@ -1,5 +1,6 @@
 """Training the world model on a real flow file: resume equals uninterrupted; eval and plan run end to end."""
 
+import dataclasses
 import json
 
 import pytest
@@ -8,6 +9,7 @@ from safetensors.torch import load_file
 from test_model import TINY
 
 from roboflow4d.cli import main
+from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.train import TrainConfig, train_flow
 
 pytestmark = pytest.mark.sim
@@ -21,6 +23,9 @@ def test_killed_and_resumed_training_ends_where_an_uninterrupted_run_does(push_f
     straight = train_flow(push_flows, tmp_path / "a", TINY, _config(), progress=False)
     train_flow(push_flows, tmp_path / "b", TINY, _config(), progress=False, stop_after=3)  # "killed" at step 3
     assert json.loads((tmp_path / "b/checkpoint/state.json").read_text())["step"] == 3
+    with pytest.raises(RoboFlow4DError, match=r"other settings \(batch_size 4 -> 8\)"):
+        train_flow(push_flows, tmp_path / "b", TINY, dataclasses.replace(_config(), batch_size=8), progress=False)
+    assert json.loads((tmp_path / "b/train_config.json").read_text())["train"]["batch_size"] == 4  # untouched
     resumed = train_flow(push_flows, tmp_path / "b", TINY, _config(), progress=False)
     a, b = load_file(str(straight / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
     assert a.keys() == b.keys()

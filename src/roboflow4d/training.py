@@ -14,6 +14,7 @@ A trainable model needs ``loss(batch, generator) -> {"total": ..., ...}`` and ``
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import time
@@ -49,6 +50,24 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
             raise RoboFlow4DError("--steps and --batch-size must be >= 1")
+
+
+# what only changes how often a run logs, validates, saves or loads data: a resumed run may change these
+_SCHEDULE_ONLY = ("eval_every", "save_every", "log_every", "num_workers")
+
+
+def check_resumable(out: Path, saved_train: dict, config: TrainConfig) -> None:
+    """Refuse to resume the run in ``out`` (trained with ``saved_train``, its ``train_config.json`` entry)
+    with training settings that would lead elsewhere than the uninterrupted run: a resumed run must end
+    where that one would."""
+    if not (out / "checkpoint" / "state.json").exists():
+        return
+    now = dataclasses.asdict(config)
+    changed = [f"{k} {saved_train.get(k)!r} -> {v!r}" for k, v in now.items()
+               if k not in _SCHEDULE_ONLY and saved_train.get(k) != v]
+    if changed:
+        raise RoboFlow4DError(f"{out} holds a run trained with other settings ({', '.join(changed)}): resume it "
+                              "with its own settings, or use another --out")
 
 
 def _batches(dataset: Dataset, config: TrainConfig, start_step: int):

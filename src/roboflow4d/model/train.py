@@ -14,7 +14,7 @@ from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
-from roboflow4d.training import TrainConfig, fit
+from roboflow4d.training import TrainConfig, check_resumable, fit
 
 __all__ = ["TrainConfig", "camera_space_statistics", "teacher_statistics", "train_flow"]
 
@@ -78,8 +78,11 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     saved = out / "train_config.json"
     run = {"model": dataclasses.asdict(model_config), "train": dataclasses.asdict(config),
            "flows": str(flow_file)}
-    if saved.exists() and json.loads(saved.read_text())["model"] != to_jsonable(run["model"]):
-        raise RoboFlow4DError(f"{out} holds a run with another model config: use another --out")
+    if saved.exists():
+        previous = json.loads(saved.read_text())
+        if previous["model"] != to_jsonable(run["model"]):
+            raise RoboFlow4DError(f"{out} holds a run with another model config: use another --out")
+        check_resumable(out, previous["train"], config)
     write_json(saved, run)
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)

@@ -21,7 +21,7 @@ from roboflow4d.policy.config import PolicyConfig
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.plans import cached_plans
 from roboflow4d.policy.policy import FlowPolicy
-from roboflow4d.training import TrainConfig, fit
+from roboflow4d.training import TrainConfig, check_resumable, fit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,8 +81,11 @@ def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train
     run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
            "demos": str(demos), "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
     saved = out / "train_config.json"
-    if saved.exists() and json.loads(saved.read_text())["policy"] != to_jsonable(run["policy"]):
-        raise RoboFlow4DError(f"{out} holds a run with another policy config: use another --out")
+    if saved.exists():
+        previous = json.loads(saved.read_text())
+        if previous["policy"] != to_jsonable(run["policy"]):
+            raise RoboFlow4DError(f"{out} holds a run with another policy config: use another --out")
+        check_resumable(out, previous["train"], train)
     write_json(saved, run)
     torch.manual_seed(train.seed)
     policy = FlowPolicy(config)
