@@ -30,10 +30,10 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     dataset = FlowDataset(flows, split)
     chosen = np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
     with h5py.File(flows) as f:
-        segments = f["segment"][()][dataset.indices[chosen]]
         episodes = f["episode"][()][dataset.indices]
         every_segment = f["segment"][()][dataset.indices]
         ends = f["flow"][()][dataset.indices][:, :, -1].mean(1)  # each sample's goal centroid, (S, 3)
+    segments = every_segment[chosen]
     # where each atomic task of each episode ends: every sample of it is cut at the same end
     segment_goal = {}
     for e, g in {(int(e), int(g)) for e, g in zip(episodes, every_segment, strict=True)}:

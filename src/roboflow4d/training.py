@@ -29,6 +29,7 @@ from tqdm import tqdm
 from roboflow4d.checkpoint import load_training_state, save_training_state
 from roboflow4d.data.dataset import collate_samples
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import to_jsonable, write_json
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,19 @@ def check_resumable(out: Path, saved_train: dict, config: TrainConfig) -> None:
     if changed:
         raise RoboFlow4DError(f"{out} holds a run trained with other settings ({', '.join(changed)}): resume it "
                               "with its own settings, or use another --out")
+
+
+def record_run(out: Path, run: dict, kind: str, config: TrainConfig) -> None:
+    """Write ``run`` (with ``run[kind]`` the model's config and ``run["train"]`` the training settings) as
+    ``out/train_config.json``, after refusing a folder that holds a run of another ``kind`` config, or one
+    it would resume with other training settings."""
+    saved = out / "train_config.json"
+    if saved.exists():
+        previous = json.loads(saved.read_text())
+        if previous[kind] != to_jsonable(run[kind]):
+            raise RoboFlow4DError(f"{out} holds a run with another {kind} config: use another --out")
+        check_resumable(out, previous["train"], config)
+    write_json(saved, run)
 
 
 def _batches(dataset: Dataset, config: TrainConfig, start_step: int):

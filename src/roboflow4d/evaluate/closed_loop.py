@@ -144,11 +144,15 @@ def _part_file(out: Path, worker: int) -> Path:
     return out.with_name(f"{out.stem}.part{worker}{out.suffix}")
 
 
+def _part_files(out: Path) -> list[Path]:
+    return sorted(out.parent.glob(f"{out.stem}.part*{out.suffix}"))
+
+
 def _finished_episodes(out: Path, meta: dict) -> dict[int, dict]:
     """Episodes already run with these settings, by seed: those of the results file and of the part files an
     interrupted ``workers > 1`` run left beside it."""
     done: dict[int, dict] = {}
-    for path in [out, *sorted(out.parent.glob(f"{out.stem}.part*{out.suffix}"))]:
+    for path in [out, *_part_files(out)]:
         if not path.is_file():
             continue
         previous = json.loads(path.read_text())
@@ -163,6 +167,14 @@ def _write_results(out: Path, meta: dict, done: dict[int, dict]) -> dict:
     episodes = [done[s] for s in sorted(done)]
     summary = summarise(episodes)
     write_json(out, {"meta": meta, "episodes": episodes, "summary": summary})
+    return summary
+
+
+def _settle(out: Path, meta: dict, done: dict[int, dict]) -> dict:
+    """Write every finished episode into ``out``, then drop the part files it now holds; the summary."""
+    summary = _write_results(out, meta, done)
+    for path in _part_files(out):
+        path.unlink()
     return summary
 
 
@@ -229,10 +241,6 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
             world.close()
 
 
-def _worker(job: EvalJob, seeds: list[int], part: str, position: int, progress: bool) -> None:
-    _run_episodes(job, seeds, Path(part), {}, progress=progress, position=position)
-
-
 def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, progress: bool) -> None:
     """Split ``seeds`` into ``workers`` contiguous groups, each run by a process of its own into a part file
     (its resume point); the caller merges the part files."""
@@ -242,7 +250,7 @@ def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, pro
     groups = [g.tolist() for g in np.array_split(np.asarray(seeds), workers) if len(g)]
     # spawn, not fork: the simulator's renderer and torch's thread pools do not survive a fork
     with ProcessPoolExecutor(len(groups), mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(_worker, job, group, str(_part_file(out, w)), w, progress)
+        futures = [pool.submit(_run_episodes, job, group, _part_file(out, w), {}, progress=progress, position=w)
                    for w, group in enumerate(groups)]
         errors = [f.exception() for f in futures]
     failed = [e for e in errors if e is not None]
@@ -267,21 +275,15 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
                   None if video_dir is None else str(video_dir), video_episodes)
     meta = job.meta()
     done = _finished_episodes(out, meta)
-    parts = sorted(out.parent.glob(f"{out.stem}.part*{out.suffix}"))
-    if parts:  # an interrupted parallel run: its episodes move into the results file first
-        _write_results(out, meta, done)
-        for path in parts:
-            path.unlink()
+    if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first
+        _settle(out, meta, done)
     seeds = [seed + i for i in range(episodes) if seed + i not in done]
     if seeds and min(workers, len(seeds)) > 1:
         _run_in_workers(job, seeds, out, min(workers, len(seeds)), progress)
         done = _finished_episodes(out, meta)
-        _write_results(out, meta, done)
-        for path in sorted(out.parent.glob(f"{out.stem}.part*{out.suffix}")):
-            path.unlink()
     elif seeds:
         _run_episodes(job, seeds, out, done, progress=progress)
-    summary = _write_results(out, meta, done)
+    summary = _settle(out, meta, done)
     with atomic_path(out.with_suffix(".md")) as tmp:
         tmp.write_text(markdown_summary(meta, summary))
     return summary

@@ -57,9 +57,9 @@ class ManiSkillLoopEnv:
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
         obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32)[None])
-        for key, value in info.items():
-            value = _np(value)
-            if is_milestone(key) and value.dtype == bool and value.size == 1:
+        for key in filter(is_milestone, info):
+            value = _np(info[key])
+            if value.dtype == bool and value.size == 1:
                 self._reached[key] = self._reached.get(key, False) or bool(value.reshape(-1)[0])
         return observe(self.env, obs), bool(_np(info["success"]).reshape(-1)[0])
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +10,9 @@ import torch
 
 from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
-from roboflow4d.training import TrainConfig, check_resumable, fit
+from roboflow4d.training import TrainConfig, fit, record_run
 
 __all__ = ["TrainConfig", "camera_space_statistics", "teacher_statistics", "train_flow"]
 
@@ -75,15 +73,9 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     # The data decides N, K, n and the teacher's width; the preset decides everything else.
     model_config = model_config.replace(num_points=train_set.num_points, num_keyframes=train_set.num_keyframes,
                                         history=train_set.history, teacher_dim=train_set.teacher_dim)
-    saved = out / "train_config.json"
     run = {"model": dataclasses.asdict(model_config), "train": dataclasses.asdict(config),
            "flows": str(flow_file)}
-    if saved.exists():
-        previous = json.loads(saved.read_text())
-        if previous["model"] != to_jsonable(run["model"]):
-            raise RoboFlow4DError(f"{out} holds a run with another model config: use another --out")
-        check_resumable(out, previous["train"], config)
-    write_json(saved, run)
+    record_run(out, run, "model", config)
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)
     stats = train_set.stats

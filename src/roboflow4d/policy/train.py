@@ -16,12 +16,11 @@ from torch.utils.data import DataLoader
 
 from roboflow4d.data.dataset import collate_samples
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.policy.config import PolicyConfig
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.plans import cached_plans
 from roboflow4d.policy.policy import FlowPolicy
-from roboflow4d.training import TrainConfig, check_resumable, fit
+from roboflow4d.training import TrainConfig, fit, record_run
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,13 +79,7 @@ def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train
         config = config.replace(num_points=int(n), num_keyframes=int(k))
     run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
            "demos": str(demos), "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
-    saved = out / "train_config.json"
-    if saved.exists():
-        previous = json.loads(saved.read_text())
-        if previous["policy"] != to_jsonable(run["policy"]):
-            raise RoboFlow4DError(f"{out} holds a run with another policy config: use another --out")
-        check_resumable(out, previous["train"], train)
-    write_json(saved, run)
+    record_run(out, run, "policy", train)
     torch.manual_seed(train.seed)
     policy = FlowPolicy(config)
     policy.set_statistics(train_set.action_range(), train_set.state_range(),
