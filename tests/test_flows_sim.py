@@ -135,3 +135,34 @@ def test_show_flows_draws_a_picture_and_checks_the_index(push_flows, tmp_path, c
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
     assert main(["show-flows", "--flows", str(push_flows), "--index", "99999", "--out", str(out)]) == 2
     assert "out of range" in capsys.readouterr().err
+
+
+def test_val_from_keeps_the_held_out_episodes_of_an_earlier_flow_file(push_demos, push_flows, pick_demos, tmp_path):
+    with h5py.File(push_flows) as f:
+        held_out = {int(g.attrs["seed"]) for g in f["episodes"].values() if g.attrs["split"] == "val"}
+    assert len(held_out) == 1  # val_fraction 0.5 of the two demos
+    out = tmp_path / "again.h5"
+    # a split seed that alone would choose differently must not matter
+    for seed in (0, 1):
+        make_flows([push_demos], out, FlowConfig(val_fraction=0.0, split_seed=seed), val_from=push_flows,
+                   progress=False)
+        with h5py.File(out) as f:
+            assert {int(g.attrs["seed"]) for g in f["episodes"].values() if g.attrs["split"] == "val"} == held_out
+            assert f.attrs["split_from"] == push_flows.name
+            val_episodes = {int(e) for e in f["episode"][()][f["split"][()] == 1]}
+            assert {int(f[f"episodes/{e}"].attrs["seed"]) for e in val_episodes} == held_out
+    with pytest.raises(RoboFlow4DError, match="another task"):
+        make_flows([pick_demos], tmp_path / "pick.h5", FlowConfig(), val_from=push_flows, progress=False)
+
+
+def test_val_from_refuses_demos_that_lack_its_held_out_episodes(push_demos, push_flows, tmp_path):
+    only = tmp_path / "one_demo"
+    only.mkdir()
+    with h5py.File(push_flows) as f:
+        kept = next(int(g.attrs["seed"]) for g in f["episodes"].values() if g.attrs["split"] == "train")
+    for path in episode_files(push_demos):
+        if read_episode(path, images=False).seed == kept:
+            (only / path.name).symlink_to(path)
+    with pytest.raises(RoboFlow4DError, match=r"lack 1 episode.*add their demo folder"):
+        make_flows([only], tmp_path / "out.h5", FlowConfig(), val_from=push_flows, progress=False)
+    assert not (tmp_path / "out.h5").exists()

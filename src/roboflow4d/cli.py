@@ -41,7 +41,8 @@ def _flow_config(args: argparse.Namespace) -> FlowConfig:
 def _cmd_make_flows(args: argparse.Namespace) -> None:
     from roboflow4d.data.flows import make_flows
 
-    report = make_flows(args.demos, args.out, _flow_config(args), teacher_file=args.teacher_features)
+    report = make_flows(args.demos, args.out, _flow_config(args), teacher_file=args.teacher_features,
+                        val_from=args.val_from)
     print(report.summary())
     print(f"flows in {args.out}")
 
@@ -303,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--outlier-min-distance", type=float, default=d.filters.outlier_min_distance)
     p.add_argument("--max-step", type=float, default=d.filters.max_step)
     p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="episodes held out")
+    p.add_argument("--val-from", type=Path, default=None, metavar="FLOWS.h5",
+                   help="hold out the episodes (by seed) held out in this earlier flow file, instead of "
+                        "--val-fraction: a grown dataset keeps its validation episodes")
     p.add_argument("--seed", type=int, default=0, help="seed of the point choice and the split")
     p.add_argument("--teacher-features", type=Path, default=None,
                    help="HDF5 of 3D teacher features per episode (default: the geometric teacher)")

@@ -28,7 +28,8 @@ dataset                    shape, dtype        meaning
 
 Episode groups carry attributes ``name``, ``seed``, ``instruction``, ``split``, ``track_source``,
 ``filter_counts`` (JSON) and ``segments`` (JSON list of [s, e]). The file carries ``schema_version``,
-``config`` (the FlowConfig as JSON) and ``teacher`` (which teacher made the features).
+``config`` (the FlowConfig as JSON), ``teacher`` (which teacher made the features) and ``split_from`` (the
+flow file whose held-out episodes were kept, ``--val-from``; empty for a seeded random split).
 """
 
 from __future__ import annotations
@@ -85,6 +86,36 @@ def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> np.ndar
     return is_val
 
 
+def held_out_episodes(flow_file: str | Path) -> dict[int, str]:
+    """The validation episodes of an existing flow file, as seed -> instruction."""
+    if not Path(flow_file).is_file():
+        raise RoboFlow4DError(f"flow file {flow_file} does not exist: give the flow file whose validation "
+                              "episodes to keep")
+    with h5py.File(flow_file, "r") as f:
+        return {int(g.attrs["seed"]): str(g.attrs["instruction"]) for g in f["episodes"].values()
+                if g.attrs["split"] == "val"}
+
+
+def split_like(files: list[Path], flow_file: str | Path) -> np.ndarray:
+    """Boolean (E,) mask holding out exactly the episodes (same seed, same task) held out in ``flow_file``.
+
+    Growing a dataset this way keeps its validation episodes, so errors stay comparable across sizes."""
+    wanted = held_out_episodes(flow_file)
+    if not wanted:
+        raise RoboFlow4DError(f"{flow_file} holds out no episode; give --val-fraction instead of --val-from")
+    episodes = [read_episode(path, images=False) for path in files]
+    theirs, ours = set(wanted.values()), {e.instruction for e in episodes}
+    if not theirs <= ours:
+        raise RoboFlow4DError(f"{flow_file} was made for another task ({sorted(theirs)[0]!r}; these demos: "
+                              f"{sorted(ours)[0]!r}); give a flow file of the same task")
+    is_val = np.array([wanted.get(e.seed) == e.instruction for e in episodes], dtype=bool)
+    missing = sorted(set(wanted) - {e.seed for e in episodes})
+    if missing:
+        raise RoboFlow4DError(f"the demos lack {len(missing)} episode(s) held out in {flow_file} (seeds "
+                              f"{missing[:5]}); add their demo folder to --demos")
+    return is_val
+
+
 def _episode_samples(tracks, segments, config: FlowConfig) -> dict[str, list]:
     out: dict[str, list] = {k: [] for k in ("flow", "visibility", "query_uv", "keyframe_t", "history_t",
                                             "segment", "start_t")}
@@ -102,18 +133,24 @@ def _episode_samples(tracks, segments, config: FlowConfig) -> dict[str, list]:
 
 
 def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig, *,
-               teacher_file: str | Path | None = None, progress: bool = True) -> FlowReport:
-    """Build the flow file from one or more demo folders; written atomically (all or nothing)."""
+               teacher_file: str | Path | None = None, val_from: str | Path | None = None,
+               progress: bool = True) -> FlowReport:
+    """Build the flow file from one or more demo folders; written atomically (all or nothing).
+
+    The held-out episodes are a seeded random ``config.val_fraction`` of them, or, with ``val_from``, the
+    episodes held out in that earlier flow file (:func:`split_like`)."""
     start = time.perf_counter()
     files = [f for d in demo_dirs for f in episode_files(d)]
-    is_val = split_episodes(len(files), config.val_fraction, config.split_seed)
+    is_val = (split_like(files, val_from) if val_from is not None
+              else split_episodes(len(files), config.val_fraction, config.split_seed))
     report = FlowReport(episodes=len(files))
     samples: dict[str, list] = {}
     out = Path(out)
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         f.attrs.update(schema_version=FLOW_SCHEMA_VERSION, config=json.dumps(dataclasses.asdict(config)),
                        teacher=f"imported:{Path(teacher_file).name}" if teacher_file
-                       else f"geometric-grid{config.teacher_grid}")
+                       else f"geometric-grid{config.teacher_grid}",
+                       split_from=Path(val_from).name if val_from is not None else "")
         names, instructions = [], []
         for index, path in enumerate(tqdm(files, desc="make-flows", unit="episode", disable=not progress)):
             episode = read_episode(path)
