@@ -225,3 +225,49 @@ def test_a_run_of_one_task_keeps_the_other_tasks_in_the_report(tmp_path, fake):
     assert len(push) == 1 and "3/4 = 75%" in push[0]
     assert len(pick) == 1 and "not yet run" in pick[0]
     assert report.index("| PushCube-v1 |") < report.index("| PickCube-v1 |")
+
+
+def test_two_drivers_side_by_side_run_a_shared_stage_once(tmp_path, monkeypatch):
+    import threading
+
+    class SlowFlows(FakeCommands):
+        """make-flows blocks until released, so the second driver arrives while it runs."""
+
+        def __init__(self):
+            super().__init__()
+            self.started, self.release = threading.Event(), threading.Event()
+
+        def __call__(self, argv, **kwargs):
+            if argv[3] == "make-flows":
+                self.started.set()
+                assert self.release.wait(30)
+            return super().__call__(argv, **kwargs)
+
+    commands = SlowFlows()
+    monkeypatch.setattr(rp.subprocess, "run", commands)
+    logs: list[str] = []
+    errors: list[BaseException] = []
+
+    def driver(only):
+        try:
+            rp.reproduce(CONFIG, tmp_path / "work", tmp_path / "results", only=only, log=logs.append)
+        except BaseException as err:  # surfaced below
+            errors.append(err)
+
+    first = threading.Thread(target=driver, args=(["flows"],))
+    first.start()
+    assert commands.started.wait(30)
+    second = threading.Thread(target=driver, args=(["policy-dp-none"],))
+    second.start()
+    for _ in range(300):  # the second driver needs the flows and must wait for the first one's run
+        if any("another driver is running this stage" in line for line in logs):
+            break
+        threading.Event().wait(0.05)
+    assert any("[PushCube-v1] flows: another driver" in line for line in logs)
+    commands.release.set()
+    first.join(30)
+    second.join(30)
+    assert not errors
+    assert commands.calls.count("make-flows") == 1 and commands.calls.count("collect") == 1
+    assert commands.calls.count("train-policy") == 1
+    assert (tmp_path / "results/PushCube-v1/policy-dp-none.json").exists()

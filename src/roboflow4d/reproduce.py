@@ -20,10 +20,15 @@ depends on are missing (a fresh machine), that stage runs again first, with the 
 ``roboflow4d reproduce --report`` (and every run, at its end) writes ``docs/results/maniskill.md`` from
 the records: success per arm with Wilson intervals, and each flow arm against its base policy on the same
 seeds (exact McNemar test).
+
+Several drivers may run side by side on one work folder (e.g. ``--only`` with disjoint stages, one per
+core). A stage runs under a lock file beside its output; a driver that needs a stage another one is
+running waits for it and then uses its record instead of running it again.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import platform
@@ -32,6 +37,8 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from filelock import FileLock, Timeout
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import to_jsonable, write_json
@@ -241,13 +248,40 @@ def ensure(stage: Stage, results: Path, work: Path, *, need_artifact: bool, dry_
     """Make ``stage`` recorded (and, when ``need_artifact``, its outputs present), running what is missing;
     ``ran`` holds the stages run (or, in a dry run, listed) by this invocation."""
     key = f"{stage.task}/{stage.name}"
-    recorded = _recorded(results, stage, work) is not None
-    if key in ran or recorded and (not need_artifact or stage.artifact.exists()):
+
+    def done() -> bool:
+        recorded = _recorded(results, stage, work) is not None
+        return key in ran or recorded and (not need_artifact or stage.artifact.exists())
+
+    if done():
         return
     for dep in stage.needs:
         ensure(dep, results, work, need_artifact=True, dry_run=dry_run, ran=ran, log=log)
-    run_stage(stage, results, work, dry_run=dry_run, log=log)
+    if dry_run or stage.output is None:
+        run_stage(stage, results, work, dry_run=dry_run, log=log)
+    else:
+        with _stage_lock(stage, log):
+            if done():  # another driver ran it while this one waited
+                return
+            run_stage(stage, results, work, dry_run=dry_run, log=log)
     ran.add(key)
+
+
+@contextlib.contextmanager
+def _stage_lock(stage: Stage, log=print):
+    """Held while a driver runs ``stage``: a lock file beside its output. Taking it waits, with a word, for
+    another driver running the same stage."""
+    stage.output.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(stage.output.with_name(stage.output.name + ".lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        log(f"[{stage.task}] {stage.name}: another driver is running this stage; waiting for it")
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def reproduce(config: ReproduceConfig, work: Path, results: Path, *, only: list[str] | None = None,
