@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import json
 import os
 from collections.abc import Iterator
@@ -11,15 +12,18 @@ from pathlib import Path
 from typing import Any
 
 TMP_SUFFIX = ".tmp"
+_tmp_names = itertools.count()
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block finishes."""
+    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block finishes.
+
+    The temporary name is this writer's own (process id and a counter), so two processes writing the same
+    file never write into one temporary file: the last to finish wins, and each result is whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    tmp.unlink(missing_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{next(_tmp_names)}{TMP_SUFFIX}")
     try:
         yield tmp
         os.replace(tmp, path)
