@@ -257,20 +257,20 @@ def ensure(stage: Stage, results: Path, work: Path, *, need_artifact: bool, dry_
         return
     for dep in stage.needs:
         ensure(dep, results, work, need_artifact=True, dry_run=dry_run, ran=ran, log=log)
-    if dry_run or stage.output is None:
+    with _stage_lock(stage, log, dry_run=dry_run):
+        if done():  # another driver ran it while this one waited
+            return
         run_stage(stage, results, work, dry_run=dry_run, log=log)
-    else:
-        with _stage_lock(stage, log):
-            if done():  # another driver ran it while this one waited
-                return
-            run_stage(stage, results, work, dry_run=dry_run, log=log)
     ran.add(key)
 
 
 @contextlib.contextmanager
-def _stage_lock(stage: Stage, log=print):
-    """Held while a driver runs ``stage``: a lock file beside its output. Taking it waits, with a word, for
-    another driver running the same stage."""
+def _stage_lock(stage: Stage, log=print, *, dry_run: bool = False):
+    """Held while a driver runs ``stage``: a lock file beside its output (none for a dry run or a stage
+    without output). Taking it waits, with a word, for another driver running the same stage."""
+    if dry_run or stage.output is None:
+        yield
+        return
     stage.output.parent.mkdir(parents=True, exist_ok=True)
     lock = FileLock(stage.output.with_name(stage.output.name + ".lock"))
     try:

@@ -88,10 +88,9 @@ def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> np.ndar
 
 def held_out_episodes(flow_file: str | Path) -> dict[int, str]:
     """The validation episodes of an existing flow file, as seed -> instruction."""
-    if not Path(flow_file).is_file():
-        raise RoboFlow4DError(f"flow file {flow_file} does not exist: give the flow file whose validation "
-                              "episodes to keep")
-    with h5py.File(flow_file, "r") as f:
+    from roboflow4d.data.dataset import open_flow_file  # the dataset module imports this one
+
+    with open_flow_file(flow_file) as f:
         return {int(g.attrs["seed"]): str(g.attrs["instruction"]) for g in f["episodes"].values()
                 if g.attrs["split"] == "val"}
 
