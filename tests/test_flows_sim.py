@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from roboflow4d.cli import main
-from roboflow4d.config import FlowConfig
+from roboflow4d.config import FlowConfig, TrackConfig
 from roboflow4d.data.collect import episode_files
 from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.data.episodes import read_episode
@@ -166,3 +166,25 @@ def test_val_from_refuses_demos_that_lack_its_held_out_episodes(push_demos, push
     with pytest.raises(RoboFlow4DError, match=r"lack 1 episode.*add their demo folder"):
         make_flows([only], tmp_path / "out.h5", FlowConfig(), val_from=push_flows, progress=False)
     assert not (tmp_path / "out.h5").exists()
+
+
+def test_query_frame_start_chooses_each_samples_points_among_those_seen_at_its_start(push_demos, tmp_path):
+    files = {}
+    for mode in ("first", "start"):
+        files[mode] = tmp_path / f"{mode}.h5"
+        config = FlowConfig(val_fraction=0.5, tracks=TrackConfig(query_frame=mode))
+        report = make_flows([push_demos], files[mode], config, progress=False)
+        assert report.track_sources_per == {"first": "episode", "start": "sample"}[mode]
+    with h5py.File(files["first"]) as first, h5py.File(files["start"]) as start:
+        assert json.loads(start.attrs["config"])["tracks"]["query_frame"] == "start"
+        np.testing.assert_array_equal(first["start_t"][()], start["start_t"][()])  # the same samples
+        i0 = np.flatnonzero(first["start_t"][()] == 0)
+        np.testing.assert_array_equal(first["flow"][i0], start["flow"][i0])  # at frame 0 the same points
+        seen_first, seen_start = first["visibility"][:, :, 0], start["visibility"][:, :, 0]
+        assert seen_first.mean() < 1.0  # later starts hide some of the first frame's points
+        assert seen_start.mean() == 1.0
+        i = int(np.argmin(seen_first.mean(1)))
+        e, t = int(start["episode"][i]), int(start["start_t"][i])
+        k, ext = start[f"episodes/{e}/intrinsic"][t], start[f"episodes/{e}/extrinsic"][t]
+        projected, _ = project(start["flow"][i, :, 0], k, ext)
+        np.testing.assert_allclose(projected, start["query_uv"][i], atol=1e-3)

@@ -69,3 +69,28 @@ def test_invisible_gripper_falls_back_to_mesh_points_with_zero_visibility(pick_d
     assert tracks.visibility.max() == 0.0
     exact = track_points(ep, tracks.link_index, tracks.local)
     np.testing.assert_allclose(tracks.points, exact, atol=1e-6)
+
+
+def test_points_chosen_in_a_later_frame_are_all_seen_there_and_frame_zero_is_the_default(pick_demos):
+    ep = read_episode(episode_files(pick_demos)[0])
+    config = TrackConfig(method="mask")
+    default = gripper_tracks(ep, 32, config, FilterConfig())
+    np.testing.assert_array_equal(gripper_tracks(ep, 32, config, FilterConfig(), frame=0).points, default.points)
+    seen_later = default.visibility.mean(1)
+    t = int(np.argmin(seen_later[: ep.num_steps // 2 + 1] + (np.arange(ep.num_steps // 2 + 1) == 0)))
+    assert seen_later[t] < 1.0  # the first frame's points are not all seen at frame t...
+    later = gripper_tracks(ep, 32, config, FilterConfig(), frame=t)
+    assert later.source == "mask"
+    assert later.visibility[t].mean() == 1.0  # ...points chosen at frame t are
+    np.testing.assert_allclose(later.points, track_points(ep, later.link_index, later.local), atol=1e-6)
+
+
+def test_a_frame_with_fewer_gripper_pixels_than_points_falls_back_to_the_mesh(pick_demos):
+    ep = read_episode(episode_files(pick_demos)[0])
+    seg = ep.frames["segmentation"]
+    keep = np.zeros_like(seg[0], dtype=bool)
+    rows, cols = np.nonzero(np.isin(seg[0], ep.link_seg_ids) & (ep.depth_m[0] > 0))
+    keep[rows[:25], cols[:25]] = True  # 25 gripper pixels: above min_mask_pixels (20), below 32 points
+    seg[0] = np.where(keep, seg[0], 0)
+    assert gripper_tracks(ep, 32, TrackConfig(method="mask"), FilterConfig()).source == "mesh_fallback"
+    assert gripper_tracks(ep, 16, TrackConfig(method="mask"), FilterConfig()).source == "mask"

@@ -31,7 +31,7 @@ def _flow_config(args: argparse.Namespace) -> FlowConfig:
         keyframe_warp=args.keyframe_warp, history=args.history,
         stride=args.stride, val_fraction=args.val_fraction, split_seed=args.seed,
         tracks=TrackConfig(method=args.track_method, num_candidates=max(args.candidates, args.num_points),
-                           seed=args.seed),
+                           query_frame=args.query_frame, seed=args.seed),
         filters=FilterConfig(static_max_motion=args.static_max_motion, outlier_mad_k=args.outlier_mad_k,
                              outlier_min_distance=args.outlier_min_distance, max_step=args.max_step),
         segments=SegmentConfig(debounce=args.debounce, min_length=args.l_min),
@@ -299,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--l-min", type=int, default=d.segments.min_length, help="shortest segment kept, frames")
     p.add_argument("--track-method", default=d.tracks.method, choices=["mask", "mesh"])
     p.add_argument("--candidates", type=int, default=d.tracks.num_candidates, help="points tracked before filtering")
+    p.add_argument("--query-frame", default=d.tracks.query_frame, choices=["first", "start"],
+                   help="first: one set of points per episode, chosen in its first frame (later samples may "
+                        "start with some hidden); start: each sample's points are chosen among the gripper "
+                        "pixels of its own start frame, as the planner chooses them at run time")
     p.add_argument("--static-max-motion", type=float, default=d.filters.static_max_motion)
     p.add_argument("--outlier-mad-k", type=float, default=d.filters.outlier_mad_k)
     p.add_argument("--outlier-min-distance", type=float, default=d.filters.outlier_min_distance)

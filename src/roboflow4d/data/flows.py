@@ -64,15 +64,16 @@ class FlowReport:
     train_samples: int = 0
     val_samples: int = 0
     segments_per_episode: dict[int, int] = field(default_factory=dict)  # number of segments -> episodes
-    track_sources: dict[str, int] = field(default_factory=dict)
-    filter_removed: dict[str, int] = field(default_factory=dict)
+    track_sources: dict[str, int] = field(default_factory=dict)  # how the points were chosen -> count
+    track_sources_per: str = "episode"  # what track_sources counts: "episode", or "sample" (query_frame "start")
+    filter_removed: dict[str, int] = field(default_factory=dict)  # by the filter, from each first-frame choice
     seconds: float = 0.0
     file_mb: float = 0.0
 
     def summary(self) -> str:
         return (f"{self.episodes} episodes -> {self.samples} samples ({self.train_samples} train, "
                 f"{self.val_samples} val); segments per episode {self.segments_per_episode}; "
-                f"points {self.track_sources}; filter removed {self.filter_removed}; "
+                f"points per {self.track_sources_per} {self.track_sources}; filter removed {self.filter_removed}; "
                 f"{self.file_mb:.1f} MB in {self.seconds:.0f} s")
 
 
@@ -115,11 +116,13 @@ def split_like(files: list[Path], flow_file: str | Path) -> np.ndarray:
     return is_val
 
 
-def _episode_samples(tracks, segments, config: FlowConfig) -> dict[str, list]:
+def _episode_samples(tracks_at, segments, config: FlowConfig) -> dict[str, list]:
+    """The samples of one episode; ``tracks_at(t)`` gives the tracked query points of a sample starting at t."""
     out: dict[str, list] = {k: [] for k in ("flow", "visibility", "query_uv", "keyframe_t", "history_t",
-                                            "segment", "start_t")}
+                                            "segment", "start_t", "track_source")}
     for index, segment in enumerate(segments):
         for t in start_frames(segment, config.stride):
+            tracks = tracks_at(int(t))
             times = keyframe_times(int(t), segment[1], config.num_keyframes, config.gamma, config.keyframe_warp)
             out["flow"].append(tracks.points[times].transpose(1, 0, 2))
             out["visibility"].append(tracks.visibility[times].T)
@@ -128,7 +131,20 @@ def _episode_samples(tracks, segments, config: FlowConfig) -> dict[str, list]:
             out["history_t"].append(np.maximum(np.arange(t - config.history + 1, t + 1), 0))
             out["segment"].append(index)
             out["start_t"].append(t)
+            out["track_source"].append(tracks.source)
     return out
+
+
+def _query_tracks(episode, config: FlowConfig, name: str):
+    """``tracks_at(t)`` for one episode: the first frame's points for every sample (``query_frame="first"``),
+    or points chosen afresh in each sample's start frame (``"start"``)."""
+    def at(t: int):
+        return gripper_tracks(episode, config.num_points, config.tracks, config.filters, name=name, frame=t)
+
+    if config.tracks.query_frame == "start":
+        return at
+    first = at(0)
+    return lambda t: first
 
 
 def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig, *,
@@ -142,7 +158,8 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
     files = [f for d in demo_dirs for f in episode_files(d)]
     is_val = (split_like(files, val_from) if val_from is not None
               else split_episodes(len(files), config.val_fraction, config.split_seed))
-    report = FlowReport(episodes=len(files))
+    report = FlowReport(episodes=len(files),
+                        track_sources_per="sample" if config.tracks.query_frame == "start" else "episode")
     samples: dict[str, list] = {}
     out = Path(out)
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
@@ -154,7 +171,7 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
         for index, path in enumerate(tqdm(files, desc="make-flows", unit="episode", disable=not progress)):
             episode = read_episode(path)
             name = f"{path.parent.name}/{path.stem}"
-            tracks = gripper_tracks(episode, config.num_points, config.tracks, config.filters, name=str(path))
+            tracks_at = _query_tracks(episode, config, str(path))
             segments = atomic_segments(gripper_signal(episode.gripper_command), config.segments)
             teacher = (imported_teacher(teacher_file, path.stem, episode.num_steps + 1) if teacher_file
                        else geometric_teacher(episode, config.teacher_grid))
@@ -164,10 +181,15 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
             group["intrinsic"] = episode.frames["intrinsic"]
             group["extrinsic"] = episode.frames["extrinsic"]
             group["teacher"] = teacher
+            per_episode = _episode_samples(tracks_at, segments, config)
+            first = tracks_at(0)
+            sources = per_episode.pop("track_source")
+            if config.tracks.query_frame == "first":
+                sources = [first.source]  # one choice of points for the whole episode
             group.attrs.update(name=name, seed=episode.seed, instruction=episode.instruction,
-                               split="val" if is_val[index] else "train", track_source=tracks.source,
-                               filter_counts=json.dumps(tracks.filter_counts), segments=json.dumps(segments))
-            per_episode = _episode_samples(tracks, segments, config)
+                               split="val" if is_val[index] else "train",
+                               track_source=",".join(sorted(set(sources))),
+                               filter_counts=json.dumps(first.filter_counts), segments=json.dumps(segments))
             count = len(per_episode["start_t"])
             per_episode["episode"] = [index] * count
             per_episode["split"] = [int(is_val[index])] * count
@@ -177,8 +199,9 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
             names.append(name)
             instructions.append(episode.instruction)
             report.segments_per_episode[len(segments)] = report.segments_per_episode.get(len(segments), 0) + 1
-            report.track_sources[tracks.source] = report.track_sources.get(tracks.source, 0) + 1
-            for stage, removed in tracks.filter_counts.items():
+            for source in sources:  # counts episodes, or with query_frame "start" samples
+                report.track_sources[source] = report.track_sources.get(source, 0) + 1
+            for stage, removed in first.filter_counts.items():
                 report.filter_removed[stage] = report.filter_removed.get(stage, 0) + removed
         if not samples.get("start_t"):
             raise RoboFlow4DError("no flow samples: every segment was shorter than --l-min; lower --l-min")

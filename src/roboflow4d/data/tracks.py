@@ -4,13 +4,14 @@ This stands in for the paper's Grounded-SAM2 + SpatialTrackerV2 pipeline: a poin
 link it lies on, and its world position at every frame is that link's pose times its link-frame position.
 Two ways to choose the points (``TrackConfig.method``):
 
-- ``mask`` (the paper's): pixels inside the gripper's segmentation mask in the first frame, back-projected
-  with depth and attached to the link whose segmentation id they carry;
+- ``mask`` (the paper's): pixels inside the gripper's segmentation mask in one frame (the first, or with
+  ``query_frame="start"`` each sample's start frame), back-projected with depth and attached to the link
+  whose segmentation id they carry;
 - ``mesh``: points sampled on the gripper links' visual meshes (stored with each episode).
 
 Fallback (the paper's "no visible gripper -> scene flow"): in simulation the gripper's pose is known even
-when the camera does not see it, so with ``mask`` and fewer than ``min_mask_pixels`` gripper pixels in the
-first frame the episode falls back to ``mesh`` points and is marked ``mesh_fallback``; its occluded points get
+when the camera does not see it, so with ``mask`` and fewer than ``min_mask_pixels`` gripper pixels in that
+frame the points fall back to ``mesh`` points and are marked ``mesh_fallback``; their occluded points get
 visibility 0, which the training loss ignores. Scene flow is therefore never needed for simulator data.
 """
 
@@ -75,18 +76,18 @@ def gripper_pixels(segmentation: np.ndarray, depth_m: np.ndarray, link_seg_ids: 
     return rows[pick], cols[pick]
 
 
-def _mask_candidates(episode: Episode, count: int, rng: np.random.Generator,
-                     min_pixels: int) -> tuple[np.ndarray, np.ndarray] | None:
-    seg, depth = episode.frames["segmentation"][0], episode.depth_m[0]
+def _mask_candidates(episode: Episode, count: int, rng: np.random.Generator, min_pixels: int,
+                     frame: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    seg, depth = episode.frames["segmentation"][frame], episode.depth_m[frame]
     picked = gripper_pixels(seg, depth, episode.link_seg_ids, count, rng, min_pixels)
     if picked is None:
         return None
     rows, cols = picked
-    world = backproject(rows, cols, depth[rows, cols], episode.frames["intrinsic"][0],
-                        episode.frames["extrinsic"][0])
+    world = backproject(rows, cols, depth[rows, cols], episode.frames["intrinsic"][frame],
+                        episode.frames["extrinsic"][frame])
     link_of_id = {int(sid): i for i, sid in enumerate(episode.link_seg_ids)}
     link_index = np.array([link_of_id[int(sid)] for sid in seg[rows, cols]])
-    local = transform_each(world, invert_pose(episode.frames["link_poses"][0, link_index]))
+    local = transform_each(world, invert_pose(episode.frames["link_poses"][frame, link_index]))
     return link_index, local
 
 
@@ -117,20 +118,23 @@ def farthest_point_order(points: np.ndarray, count: int, rng: np.random.Generato
 
 
 def gripper_tracks(episode: Episode, num_points: int, tracks: TrackConfig, filters: FilterConfig,
-                   *, name: str = "episode") -> GripperTracks:
-    """Choose candidate points, track them, filter the tracks, and keep ``num_points`` spread over the gripper."""
-    rng = np.random.default_rng([tracks.seed, episode.seed])
-    source = tracks.method
-    picked = None
+                   *, name: str = "episode", frame: int = 0) -> GripperTracks:
+    """Choose candidate points in ``frame``, track them through the whole episode, filter the tracks, and keep
+    ``num_points`` spread over the gripper (in 3D, at ``frame``).
+
+    With ``mask``, a frame whose gripper pixels are fewer than ``min_mask_pixels`` or leave fewer than
+    ``num_points`` tracks after filtering falls back to mesh points (``mesh_fallback``)."""
+    rng = np.random.default_rng([tracks.seed, episode.seed] + ([frame] if frame else []))
+    source, tracked = tracks.method, None
     if tracks.method == "mask":
-        picked = _mask_candidates(episode, tracks.num_candidates, rng, tracks.min_mask_pixels)
-        if picked is None:
+        picked = _mask_candidates(episode, tracks.num_candidates, rng, tracks.min_mask_pixels, frame)
+        tracked = _tracked(episode, picked, filters, num_points) if picked is not None else None
+        if tracked is None:
             source = "mesh_fallback"
-    if picked is None:
+    if tracked is None:
         picked = _mesh_candidates(episode, tracks.num_candidates, rng)
-    link_index, local = picked
-    points = track_points(episode, link_index, local)
-    keep, counts = filter_tracks(points, filters)
+        tracked = _tracked(episode, picked, filters, 0)
+    link_index, local, points, keep, counts = tracked
     if keep.sum() < num_points:
         raise RoboFlow4DError(
             f"{name}: --num-points {num_points} is more than the {int(keep.sum())} gripper points available "
@@ -138,8 +142,17 @@ def gripper_tracks(episode: Episode, num_points: int, tracks: TrackConfig, filte
             "--candidates (and, for the mesh method, mesh_points_per_link at collect time)"
         )
     survivors = np.flatnonzero(keep)
-    order = survivors[farthest_point_order(points[0, survivors], num_points, rng)]
+    order = survivors[farthest_point_order(points[frame, survivors], num_points, rng)]
     uv, vis = visibility(episode, points[:, order], tracks.depth_tolerance)
     return GripperTracks(points=points[:, order].astype(np.float32), uv=uv, visibility=vis,
                          link_index=link_index[order], local=local[order].astype(np.float32),
                          source=source, filter_counts=counts)
+
+
+def _tracked(episode: Episode, picked: tuple[np.ndarray, np.ndarray], filters: FilterConfig, need: int):
+    """Track and filter candidate points: (link_index, local, points, keep, counts), or None when fewer than
+    ``need`` survive the filters."""
+    link_index, local = picked
+    points = track_points(episode, link_index, local)
+    keep, counts = filter_tracks(points, filters)
+    return None if keep.sum() < need else (link_index, local, points, keep, counts)
