@@ -6,9 +6,13 @@ tests check the driver's bookkeeping; the commands themselves have their own tes
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -26,7 +30,7 @@ def _arg(command: list[str], name: str) -> Path:
 
 
 class FakeCommands:
-    """Stands in for ``subprocess.run``: records each command and writes its outputs."""
+    """Stands in for ``run_child``: records each command and writes its outputs."""
 
     def __init__(self, fail: str | None = None):
         self.calls: list[str] = []
@@ -37,7 +41,7 @@ class FakeCommands:
         name = command[0]
         self.calls.append(name)
         if name == self.fail:
-            return SimpleNamespace(returncode=1)
+            return 1
         if name == "collect":
             out = _arg(command, "--out")
             out.mkdir(parents=True, exist_ok=True)
@@ -70,13 +74,13 @@ class FakeCommands:
             out = _arg(command, "--out")
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps({"episodes": episodes, "summary": summary}))
-        return SimpleNamespace(returncode=0)
+        return 0
 
 
 @pytest.fixture
 def fake(monkeypatch):
     commands = FakeCommands()
-    monkeypatch.setattr(rp.subprocess, "run", commands)
+    monkeypatch.setattr(rp, "run_child", commands)
     return commands
 
 
@@ -124,7 +128,7 @@ def test_changed_settings_rerun_the_stage_and_rebuild_missing_inputs(tmp_path, f
 
 
 def test_a_failing_stage_stops_with_the_command_and_keeps_finished_stages(tmp_path, monkeypatch):
-    monkeypatch.setattr(rp.subprocess, "run", FakeCommands(fail="train-flow"))
+    monkeypatch.setattr(rp, "run_child", FakeCommands(fail="train-flow"))
     with pytest.raises(RoboFlow4DError, match="stage PushCube-v1/world failed .*roboflow4d train-flow"):
         _run(tmp_path)
     assert (tmp_path / "results/maniskill/PushCube-v1/flows.json").exists()
@@ -244,7 +248,7 @@ def test_two_drivers_side_by_side_run_a_shared_stage_once(tmp_path, monkeypatch)
             return super().__call__(argv, **kwargs)
 
     commands = SlowFlows()
-    monkeypatch.setattr(rp.subprocess, "run", commands)
+    monkeypatch.setattr(rp, "run_child", commands)
     logs: list[str] = []
     errors: list[BaseException] = []
 
@@ -271,3 +275,19 @@ def test_two_drivers_side_by_side_run_a_shared_stage_once(tmp_path, monkeypatch)
     assert commands.calls.count("make-flows") == 1 and commands.calls.count("collect") == 1
     assert commands.calls.count("train-policy") == 1
     assert (tmp_path / "results/PushCube-v1/policy-dp-none.json").exists()
+
+
+def test_a_driver_stopped_by_sigterm_stops_the_stage_it_runs(tmp_path):
+    pid_file = tmp_path / "child.pid"
+    child = f"import os, pathlib, time; pathlib.Path({str(pid_file)!r}).write_text(str(os.getpid())); time.sleep(60)"
+    driver = ("import sys; from roboflow4d import reproduce as rp\n"
+              f"with rp.sigterm_exits():\n    rp.run_child([sys.executable, '-c', {child!r}], grace_s=5)")
+    process = subprocess.Popen([sys.executable, "-c", driver])
+    deadline = time.time() + 30
+    while not pid_file.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    child_pid = int(pid_file.read_text())
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=30) == 128 + signal.SIGTERM
+    with pytest.raises(ProcessLookupError):  # the stage's process is gone with its driver
+        os.kill(child_pid, 0)

@@ -32,8 +32,10 @@ import contextlib
 import dataclasses
 import json
 import platform
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,9 +225,9 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
     claim_output(stage, work, log)
     start = time.time()
     for command in stage.commands:
-        done = subprocess.run([sys.executable, "-m", "roboflow4d.cli", *command])
-        if done.returncode != 0:
-            raise RoboFlow4DError(f"stage {stage.task}/{stage.name} failed (exit {done.returncode}): "
+        returncode = run_child([sys.executable, "-m", "roboflow4d.cli", *command])
+        if returncode != 0:
+            raise RoboFlow4DError(f"stage {stage.task}/{stage.name} failed (exit {returncode}): "
                                   f"roboflow4d {' '.join(command)}; fix it and re-run, finished stages are kept")
     if stage.name == "flows":
         _flows_summary(stage.artifact, stage.result_file)
@@ -235,6 +237,42 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
               "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
               "date": time.strftime("%Y-%m-%d")}
     write_json(_record_path(results, stage), record)
+
+
+def run_child(argv: list[str], *, grace_s: float = 30.0) -> int:
+    """Run one stage command; its exit status. If the driver is stopped meanwhile (Ctrl-C, or SIGTERM under
+    :func:`sigterm_exits`), the command is stopped too (SIGTERM, then SIGKILL after ``grace_s``) before the
+    driver goes: a stage left running would no longer hold its lock, and a second driver could start it again.
+    Every stage resumes from its last checkpoint."""
+    child = subprocess.Popen(argv)
+    try:
+        return child.wait()
+    except BaseException:
+        child.terminate()
+        try:
+            child.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+        raise
+
+
+@contextlib.contextmanager
+def sigterm_exits():
+    """While inside, SIGTERM raises SystemExit (143) in the main thread, so ``finally`` blocks and
+    :func:`run_child` clean up; elsewhere (another thread) it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _cores() -> int:
@@ -289,11 +327,12 @@ def reproduce(config: ReproduceConfig, work: Path, results: Path, *, only: list[
     """Run every missing stage (``only``: stage names or TASK/STAGE to restrict to), then the report."""
     work, results = Path(work).resolve(), Path(results)
     ran: set[str] = set()
-    for task in config.tasks:
-        for stage in plan_stages(config, task, work):
-            if only and stage.name not in only and f"{task}/{stage.name}" not in only and task not in only:
-                continue
-            ensure(stage, results, work, need_artifact=False, dry_run=dry_run, ran=ran, log=log)
+    with sigterm_exits():
+        for task in config.tasks:
+            for stage in plan_stages(config, task, work):
+                if only and stage.name not in only and f"{task}/{stage.name}" not in only and task not in only:
+                    continue
+                ensure(stage, results, work, need_artifact=False, dry_run=dry_run, ran=ran, log=log)
     return write_report(config, work, results)
 
 
