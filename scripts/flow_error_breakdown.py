@@ -1,7 +1,9 @@
 """Where a world model's flow error is: at the start keyframe (locating the gripper) or at the goal, per
 atomic-task segment, on one split of a flow file, beside the static baseline's horizon error. The centroid
 error (the mean of the points, predicted against true, at the goal) tells where the gripper goes apart from
-which point is which. On tasks of several atomic tasks, the lean toward the next goal tells imprecision
+which point is which; the shape error (each point's error about the centroid, at the goal) is the rest.
+Start and horizon errors are also split by whether the camera sees the point at the start frame. On tasks
+of several atomic tasks, the lean toward the next goal tells imprecision
 from confusion: where the predicted goal centroid lies on the line from the true goal (0) to the goal of
 the episode's next atomic task (1), median over the samples that have one.
 
@@ -41,6 +43,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     next_goal = [segment_goal.get((int(episodes[i]), int(every_segment[i]) + 1)) for i in chosen]
     generator = torch.Generator().manual_seed(seed)
     starts, goals, displacements, statics, centroids, predicted_goals = [], [], [], [], [], []
+    point_starts, point_goals, seen, shapes = [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
@@ -51,8 +54,14 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         displacements.append(torch.linalg.norm(moved, dim=-1).mean(-1))
         centroids.append(torch.linalg.norm(pred[:, :, -1].mean(1) - true[:, :, -1].mean(1), dim=-1))
         predicted_goals.append(pred[:, :, -1].mean(1))
-    start, goal, displacement, static, centroid = (torch.cat(x).numpy()
-                                                   for x in (starts, goals, displacements, statics, centroids))
+        point_starts.append(torch.linalg.norm(pred[:, :, 0] - true[:, :, 0], dim=-1))  # (B, N)
+        point_goals.append(torch.linalg.norm(pred[:, :, -1] - true[:, :, -1], dim=-1))
+        seen.append(batch["visibility"][:, :, 0] > 0.5)
+        about = [x[:, :, -1] - x[:, :, -1].mean(1, keepdim=True) for x in (pred, true)]  # about the centroid
+        shapes.append(torch.linalg.norm(about[0] - about[1], dim=-1).mean(-1))
+    start, goal, displacement, static, centroid, shape = (
+        torch.cat(x).numpy() for x in (starts, goals, displacements, statics, centroids, shapes))
+    point_start, point_goal, seen = (torch.cat(x).numpy() for x in (point_starts, point_goals, seen))
     lean = np.full(len(chosen), np.nan)
     for k, (predicted, true_goal, following) in enumerate(zip(torch.cat(predicted_goals).numpy(), ends[chosen],
                                                               next_goal, strict=True)):
@@ -66,10 +75,26 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
                      "horizon_l2_m": float(goal[keep].mean()),
                      "displacement_error_m": float(displacement[keep].mean()),
                      "centroid_error_m": float(centroid[keep].mean()),
+                     "shape_error_m": float(shape[keep].mean()),
+                     "seen_at_start": float(seen[keep].mean()),
+                     **_by_visibility(point_start[keep], point_goal[keep], seen[keep]),
                      "static_horizon_l2_m": float(static[keep].mean()),
                      "lean_to_next_goal": (float(np.nanmedian(lean[keep])) if np.isfinite(lean[keep]).any()
                                            else None)})
     return rows
+
+
+def _by_visibility(start: np.ndarray, goal: np.ndarray, seen: np.ndarray) -> dict:
+    """Mean per-point start and horizon errors of the points seen / hidden at the start frame (None if none)."""
+    def mean(values, where):
+        return float(values[where].mean()) if where.any() else None
+
+    return {"start_m_seen": mean(start, seen), "start_m_hidden": mean(start, ~seen),
+            "horizon_l2_m_seen": mean(goal, seen), "horizon_l2_m_hidden": mean(goal, ~seen)}
+
+
+def _cm(value) -> str:
+    return "-" if value is None else f"{100 * value:.2f}"
 
 
 def main() -> None:
@@ -89,6 +114,14 @@ def main() -> None:
         print(f"| {r['samples']} | {r['count']} | {r['start_m']:.4f} | {r['horizon_l2_m']:.4f} | "
               f"{r['displacement_error_m']:.4f} | {r['centroid_error_m']:.4f} | {r['static_horizon_l2_m']:.4f} | "
               f"{lean} |")
+    print()
+    print("| samples | shape error at the goal (cm) | points seen at the start | start error, seen / hidden (cm) "
+          "| horizon L2, seen / hidden (cm) |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['samples']} | {_cm(r['shape_error_m'])} | {r['seen_at_start']:.0%} | "
+              f"{_cm(r['start_m_seen'])} / {_cm(r['start_m_hidden'])} | "
+              f"{_cm(r['horizon_l2_m_seen'])} / {_cm(r['horizon_l2_m_hidden'])} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
 
