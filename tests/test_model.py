@@ -176,6 +176,35 @@ def test_point_features_are_the_patch_feature_under_each_point():
     assert torch.count_nonzero(none) == 0
 
 
+def test_point_crops_are_the_pixels_around_each_point_at_the_input_resolution():
+    from roboflow4d.model.encoders import point_crops
+
+    frame = torch.arange(3 * 6 * 8, dtype=torch.float32).reshape(1, 3, 6, 8) / 1000  # (B, 3, H=6, W=8)
+    uv = torch.tensor([[[2.5, 3.5], [0.5, 0.5]]])  # pixel centres of (row 3, col 2) and (row 0, col 0)
+    crops = point_crops(frame, uv, 3).view(1, 2, 3, 3, 3)  # (B, m, channel, dy, dx)
+    torch.testing.assert_close(crops[0, 0], frame[0, :, 2:5, 1:4] - 0.5)
+    torch.testing.assert_close(crops[0, 1, :, 1:, 1:], frame[0, :, 0:2, 0:2] - 0.5)
+    outside = torch.cat([crops[0, 1, :, 0].flatten(), crops[0, 1, :, :, 0].flatten()])  # above and left of it
+    torch.testing.assert_close(outside, torch.zeros_like(outside), rtol=0, atol=1e-6)
+
+
+def test_point_crop_feeds_the_point_tokens_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    model = RoboFlow4D(dataclasses.replace(TINY, point_crop=5)).eval()
+    batch = _batch()
+    cond = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    other = batch["images"].clone()
+    u, v = batch["query_uv"][0, 0].long().tolist()
+    other[0, -1, :, v, u] += 0.5  # one pixel under the first point of the first sample, in the start frame
+    changed = model.encode(other, batch["instruction"], batch["query_uv"]).point_embed
+    assert not torch.allclose(changed[0, 0], cond.point_embed[0, 0])
+    model.save_pretrained(tmp_path / "m")
+    again = RoboFlow4D.from_pretrained(tmp_path / "m")
+    assert again.config.point_crop == 5
+    torch.testing.assert_close(again.encode(batch["images"], batch["instruction"], batch["query_uv"]).point_embed,
+                               cond.point_embed, rtol=0, atol=0)
+
+
 def test_the_shipped_pushcube_checkpoint_loads_and_plans():
     from pathlib import Path
 

@@ -90,6 +90,9 @@ class ModelConfig:
     point_fourier_bands: int = 0  # Fourier features of the query points' coordinates; 0: raw coordinates
     point_image_features: bool = False  # add the start frame's patch features sampled at each query point
     point_stats: bool = False  # give each query point the set's centroid and spread too
+    # side, in input pixels, of the patch of the start frame's own pixels (before any resizing) that each
+    # query point also sees, centred on it; 0: none
+    point_crop: int = 0
     point_drop_prob: float = 0.3  # training: drop the query points so one model serves with and without
     # "world": the network denoises 3D positions (the paper); "camera": (pixel offset from the query point,
     # log depth) in the start camera, mapped back to the world for the plan (see model/flow_space.py)

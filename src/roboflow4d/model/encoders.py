@@ -157,7 +157,9 @@ class PointEncoder(nn.Module):
     (``point_stats``: the centroid, the spread, and the point relative to the centroid), which carry the
     gripper's apparent size and so its depth (a quadratic regression on them alone locates the gripper's
     3D centroid to ~5 mm on PushCube); and the start frame's DINOv2 patch features sampled bilinearly at
-    each point (``point_image_features``): what the image shows there.
+    each point (``point_image_features``): what the image shows there; and the start frame's own pixels in
+    a ``point_crop`` x ``point_crop`` patch around each point, at the input resolution (the encoders see a
+    resized image, 8 pixels per patch token): which part of the gripper the point is on, finely.
     """
 
     def __init__(self, config: ModelConfig):
@@ -168,11 +170,13 @@ class PointEncoder(nn.Module):
         width = 2 * (1 + 2 * self.bands) * (3 if self.stats else 1) + (2 if self.stats else 0)
         self.point_mlp = mlp(width, c, c)
         self.feature_proj = nn.Linear(c, c) if config.point_image_features else None
+        self.crop_mlp = mlp(3 * config.point_crop**2, c, c) if config.point_crop else None
         self.pool = AttentionPool(c, config.heads)
 
     def forward(self, uv: torch.Tensor, image_hw: tuple[int, int], has_points: torch.Tensor,
-                feature_map: torch.Tensor | None = None):
-        """``uv`` in pixels of images of size ``image_hw``; ``feature_map`` (B, C, h, w) of the start frame."""
+                feature_map: torch.Tensor | None = None, crops: torch.Tensor | None = None):
+        """``uv`` in pixels of images of size ``image_hw``; ``feature_map`` (B, C, h, w) of the start frame;
+        ``crops`` (B, m, 3 * point_crop**2) from :func:`point_crops`."""
         h, w = image_hw
         grid = torch.stack([uv[..., 0] / w, uv[..., 1] / h], dim=-1) * 2.0 - 1.0  # pixel edges at +-1
         features = [fourier_features(grid, self.bands)]
@@ -188,8 +192,24 @@ class PointEncoder(nn.Module):
                 raise ValueError("point_image_features needs the start frame's feature map")
             sampled = F.grid_sample(feature_map, grid[:, :, None], mode="bilinear", align_corners=False)
             tokens = tokens + self.feature_proj(sampled[..., 0].transpose(1, 2))
+        if self.crop_mlp is not None:
+            if crops is None:
+                raise ValueError("point_crop needs the crops of the start frame around the query points")
+            tokens = tokens + self.crop_mlp(crops)
         mask = has_points.to(tokens.dtype)
         return self.pool(tokens)[:, 0] * mask[:, None], tokens * mask[:, None, None]
+
+
+def point_crops(frame: torch.Tensor, uv: torch.Tensor, size: int) -> torch.Tensor:
+    """The ``size`` x ``size`` pixels of ``frame`` (B, 3, H, W) centred on each point ``uv`` (B, m, 2, in
+    pixels), sampled bilinearly (zeros outside the image), centred on 0.5 -> (B, m, 3 * size**2)."""
+    b, _, h, w = frame.shape
+    offsets = torch.arange(size, device=frame.device, dtype=frame.dtype) - (size - 1) / 2
+    dy, dx = torch.meshgrid(offsets, offsets, indexing="ij")
+    pixels = uv[:, :, None, :] + torch.stack([dx, dy], dim=-1).reshape(1, 1, -1, 2)  # (B, m, size^2, 2)
+    grid = torch.stack([pixels[..., 0] / w, pixels[..., 1] / h], dim=-1) * 2.0 - 1.0
+    sampled = F.grid_sample(frame - 0.5, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return sampled.permute(0, 2, 1, 3).reshape(b, uv.shape[1], -1)  # (B, m, 3 * size^2), channel-major
 
 
 class PatchMemory(nn.Module):

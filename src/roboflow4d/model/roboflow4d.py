@@ -21,7 +21,14 @@ from roboflow4d.checkpoint import load_weights_strict, read_model_meta, save_mod
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion, flow_space
 from roboflow4d.model.config import ModelConfig
-from roboflow4d.model.encoders import ObservationEncoder, PatchMemory, Perceiver3D, PointEncoder, resize_images
+from roboflow4d.model.encoders import (
+    ObservationEncoder,
+    PatchMemory,
+    Perceiver3D,
+    PointEncoder,
+    point_crops,
+    resize_images,
+)
 from roboflow4d.model.flow_dit import FlowDiT
 from roboflow4d.model.layers import timestep_embedding
 
@@ -146,19 +153,22 @@ class RoboFlow4D(nn.Module):
         """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2)."""
         query_uv, has_points = self._query_points(query_uv, has_points, images.shape[0], images.device)
         image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
+        crops = point_crops(images[:, -1], query_uv, self.config.point_crop) if self.config.point_crop else None
         images = resize_images(images, self.config.image_size)
         glob, t3d, pooled_points, memory, point_embed, aligned = self.encode_visual(images, query_uv, has_points,
-                                                                                    image_hw)
+                                                                                    image_hw, crops)
         text = self.encode_text(instructions, images.device)
         return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned)
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
-                      image_hw: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+                      image_hw: tuple[int, int], crops: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
-        tokens, and with ``patch_memory`` the start frame's patch tokens), point embeddings, g(c_3D)."""
+        tokens, and with ``patch_memory`` the start frame's patch tokens), point embeddings, g(c_3D).
+        ``crops``: the start frame's pixels around the query points for ``point_crop``
+        (:func:`~roboflow4d.model.encoders.point_crops`)."""
         glob, context, start_grid = self.observation.encode_images(images)
-        pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid)
+        pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid, crops)
         t3d, aligned = self.perceiver(context)
         memory = context if self.patch_memory is None else torch.cat([context, self.patch_memory(start_grid)], 1)
         return glob, t3d, pooled_points, memory, point_embed, aligned
