@@ -26,8 +26,10 @@ dataset                    shape, dtype        meaning
                                                flow[:, :, k] - flow[:, :, 0]
 =========================  ==================  ==============================================================
 
-Episode groups carry attributes ``name``, ``seed``, ``instruction``, ``split``, ``track_source``,
-``filter_counts`` (JSON) and ``segments`` (JSON list of [s, e]). The file carries ``schema_version``,
+Episode groups carry attributes ``name``, ``seed``, ``instruction``, ``split``, ``track_source`` (how
+the points were chosen: ``mask``, ``mesh`` or ``mesh_fallback``; with ``query_frame="start"`` every way used
+by its samples, comma-separated), ``filter_counts`` (JSON, of the first frame's choice) and ``segments``
+(JSON list of [s, e]). The file carries ``schema_version``,
 ``config`` (the FlowConfig as JSON), ``teacher`` (which teacher made the features) and ``split_from`` (the
 flow file whose held-out episodes were kept, ``--val-from``; empty for a seeded random split).
 """
