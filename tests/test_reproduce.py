@@ -182,6 +182,26 @@ def test_a_changed_world_model_preset_reruns_the_model_arm_and_not_the_base(tmp_
     assert fake.calls.count("eval") == 1 + len(CONFIG.ratios) and fake.calls.count("collect") == 0  # + r ablation
 
 
+def test_an_option_added_to_the_model_config_later_reruns_nothing(tmp_path, fake):
+    _run(tmp_path)
+    fake.calls.clear()
+    # records and markers as written before the preset had `point_crop` (an option added off by default)
+    rewritten = 0
+    for path in [*(tmp_path / "results").rglob("*.json"), *(tmp_path / "work").rglob("*.stage.json")]:
+        text = path.read_text()
+        if '"point_crop"' in text:
+            path.write_text(text.replace('"point_crop": 0,', ""))
+            assert '"point_crop"' not in path.read_text()
+            rewritten += 1
+    assert rewritten >= 4  # the world stage's record and marker, and those of the stages that need it
+    report = rp.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
+    assert "## Records from earlier settings" not in report and "not yet run" not in report
+    (tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json").unlink()  # one stage to run again
+    _run(tmp_path)
+    assert fake.calls == ["eval"]
+    assert not [p for p in (tmp_path / "work").rglob("*") if ".earlier-" in p.name]  # nothing moved aside
+
+
 def test_a_rerun_moves_outputs_of_other_settings_aside_and_keeps_an_interrupted_run(tmp_path, fake, monkeypatch):
     _run(tmp_path)
     work = (tmp_path / "work").resolve()

@@ -91,6 +91,26 @@ class Stage:
         return {**settings, "defaults": self.defaults} if self.defaults else settings
 
 
+def same_settings(recorded: dict | None, current: dict) -> bool:
+    """Whether settings read from a record or marker are ``current``. A world-model preset written before an
+    option existed means that option's default: options are added off, so that an older config rebuilds the
+    same model (:class:`~roboflow4d.model.config.ModelConfig`); adding one re-runs nothing."""
+    return recorded is not None and _complete_presets(recorded) == _complete_presets(current)
+
+
+def _complete_presets(settings: dict) -> dict:
+    from roboflow4d.config import config_from_dict
+    from roboflow4d.model.config import ModelConfig
+
+    out = dict(settings)
+    preset_dict = settings.get("defaults", {}).get("preset")
+    if isinstance(preset_dict, dict):
+        full = to_jsonable(dataclasses.asdict(config_from_dict(ModelConfig, preset_dict)))
+        out["defaults"] = {**settings["defaults"], "preset": full}
+    out["needs"] = {name: _complete_presets(need) for name, need in settings.get("needs", {}).items()}
+    return out
+
+
 SPEED_OPTIONS = ("--threads", "--workers")  # they change how fast a stage runs, not its results
 
 
@@ -160,7 +180,7 @@ def _recorded(results: Path, stage: Stage, work: Path) -> dict | None:
     if not path.exists():
         return None
     record = json.loads(path.read_text())
-    return record if record.get("settings") == stage.settings(work) else None
+    return record if same_settings(record.get("settings"), stage.settings(work)) else None
 
 
 def _portable(value, work: Path):
@@ -209,7 +229,7 @@ def claim_output(stage: Stage, work: Path, log=print) -> None:
     marker = _marker(output)
     settings = stage.settings(work)
     if output.exists():
-        same = marker.is_file() and json.loads(marker.read_text()) == settings
+        same = marker.is_file() and same_settings(json.loads(marker.read_text()), settings)
         if same:
             return
         aside = output.with_name(f"{output.name}.earlier-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -408,7 +428,7 @@ def _stored_records(config: ReproduceConfig, work: Path, results: Path):
             path = _record_path(results, stage)
             if path.is_file():
                 record = json.loads(path.read_text())
-                yield task, stage, record, record.get("settings") == stage.settings(work)
+                yield task, stage, record, same_settings(record.get("settings"), stage.settings(work))
 
 
 def stale_records(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
