@@ -83,6 +83,33 @@ def test_visibility_weighting_ignores_fully_occluded_points():
     assert diffusion.weighted_v_loss(pred, target, weight).item() == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("hidden_weight", [0.0, 1.0, 0.25])
+def test_hidden_points_weigh_hidden_weight_in_the_diffusion_loss(monkeypatch, hidden_weight):
+    config = dataclasses.replace(TINY, diffusion=dataclasses.replace(TINY.diffusion, hidden_weight=hidden_weight))
+    torch.manual_seed(0)
+    model = RoboFlow4D(config)
+    batch = _batch()
+    batch["visibility"][:, 0, 2:] = 0.0  # point 0 is hidden from keyframe 2 on
+    seen = {}
+
+    original = diffusion.weighted_v_loss
+
+    def spy(v_pred, v_target, weight):
+        seen["weight"] = weight
+        return original(v_pred, v_target, weight)
+
+    monkeypatch.setattr(diffusion, "weighted_v_loss", spy)
+    model.loss(batch, generator=torch.Generator().manual_seed(0))
+    expected = torch.ones_like(batch["visibility"])
+    expected[:, 0, 2:] = hidden_weight
+    torch.testing.assert_close(seen["weight"], expected)
+
+
+def test_hidden_weight_outside_0_1_is_refused():
+    with pytest.raises(RoboFlow4DError, match="hidden_weight must be in"):
+        DiffusionConfig(hidden_weight=1.5)
+
+
 def test_smoothness_loss_is_zero_on_straight_constant_velocity_tracks():
     t = torch.arange(7.0)
     straight = (torch.tensor([0.1, -0.2, 0.05]) * t[:, None] + torch.tensor([1.0, 2.0, 3.0]))[None, None]

@@ -46,8 +46,14 @@ class DiffusionConfig:
     lambda_smooth: float = 1e-3
     lambda_align: float = 0.5
     charbonnier_eps: float = 1e-3
+    # the loss weight of a point at a keyframe where the camera does not see it. 0 (the paper): a tracker's
+    # hidden points are unreliable, so they are ignored; simulator tracks are exact hidden or not, and
+    # horizon_l2 counts every point, so 1 trains on all of them
+    hidden_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.hidden_weight <= 1.0:
+            raise RoboFlow4DError(f"hidden_weight must be in [0, 1], got {self.hidden_weight}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
             raise RoboFlow4DError("timestep_spacing must be leading, trailing or linspace, "
                                   f"got {self.timestep_spacing!r}")

@@ -218,7 +218,8 @@ class RoboFlow4D(nn.Module):
         x_t = self._noise_scheduler.add_noise(x0, noise, t)
         v_target = self._noise_scheduler.get_velocity(x0, noise, t)
         v_pred = self.velocity(x_t, t, condition)
-        losses = {"diff": diffusion.weighted_v_loss(v_pred, v_target, batch["visibility"])}
+        weight = batch["visibility"] + cfg.hidden_weight * (1 - batch["visibility"])
+        losses = {"diff": diffusion.weighted_v_loss(v_pred, v_target, weight)}
         x0_pred = diffusion.predicted_x0(x_t, v_pred, self._alphas_cumprod, t)
         losses["smooth"] = diffusion.smoothness_loss(x0_pred, cfg.charbonnier_eps)
         total = losses["diff"] + cfg.lambda_smooth * losses["smooth"]
