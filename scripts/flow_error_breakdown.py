@@ -2,7 +2,8 @@
 atomic-task segment, on one split of a flow file, beside the static baseline's horizon error. The centroid
 error (the mean of the points, predicted against true, at the goal) tells where the gripper goes apart from
 which point is which; the shape error (each point's error about the centroid, at the goal) is the rest.
-Start and horizon errors are also split by whether the camera sees the point at the start frame. On tasks
+Start and horizon errors are also split by whether the camera sees the point at the start frame; the
+shares of points seen at the start and at the goal keyframe are given too. On tasks
 of several atomic tasks, the lean toward the next goal tells imprecision
 from confusion: where the predicted goal centroid lies on the line from the true goal (0) to the goal of
 the episode's next atomic task (1), median over the samples that have one.
@@ -43,7 +44,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     next_goal = [segment_goal.get((int(episodes[i]), int(every_segment[i]) + 1)) for i in chosen]
     generator = torch.Generator().manual_seed(seed)
     starts, goals, displacements, statics, centroids, predicted_goals = [], [], [], [], [], []
-    point_starts, point_goals, seen, shapes = [], [], [], []
+    point_starts, point_goals, seen, seen_goal, shapes = [], [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
@@ -57,11 +58,13 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         point_starts.append(torch.linalg.norm(pred[:, :, 0] - true[:, :, 0], dim=-1))  # (B, N)
         point_goals.append(torch.linalg.norm(pred[:, :, -1] - true[:, :, -1], dim=-1))
         seen.append(batch["visibility"][:, :, 0] > 0.5)
+        seen_goal.append(batch["visibility"][:, :, -1] > 0.5)
         about = [x[:, :, -1] - x[:, :, -1].mean(1, keepdim=True) for x in (pred, true)]  # about the centroid
         shapes.append(torch.linalg.norm(about[0] - about[1], dim=-1).mean(-1))
     start, goal, displacement, static, centroid, shape = (
         torch.cat(x).numpy() for x in (starts, goals, displacements, statics, centroids, shapes))
-    point_start, point_goal, seen = (torch.cat(x).numpy() for x in (point_starts, point_goals, seen))
+    point_start, point_goal, seen, seen_goal = (torch.cat(x).numpy()
+                                                for x in (point_starts, point_goals, seen, seen_goal))
     lean = np.full(len(chosen), np.nan)
     for k, (predicted, true_goal, following) in enumerate(zip(torch.cat(predicted_goals).numpy(), ends[chosen],
                                                               next_goal, strict=True)):
@@ -77,6 +80,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
                      "centroid_error_m": float(centroid[keep].mean()),
                      "shape_error_m": float(shape[keep].mean()),
                      "seen_at_start": float(seen[keep].mean()),
+                     "seen_at_goal": float(seen_goal[keep].mean()),
                      **_by_visibility(point_start[keep], point_goal[keep], seen[keep]),
                      "static_horizon_l2_m": float(static[keep].mean()),
                      "lean_to_next_goal": (float(np.nanmedian(lean[keep])) if np.isfinite(lean[keep]).any()
@@ -115,11 +119,11 @@ def main() -> None:
               f"{r['displacement_error_m']:.4f} | {r['centroid_error_m']:.4f} | {r['static_horizon_l2_m']:.4f} | "
               f"{lean} |")
     print()
-    print("| samples | shape error at the goal (cm) | points seen at the start | start error, seen / hidden (cm) "
-          "| horizon L2, seen / hidden (cm) |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| samples | shape error at the goal (cm) | points seen at the start | at the goal "
+          "| start error, seen / hidden (cm) | horizon L2, seen / hidden (cm) |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['samples']} | {_cm(r['shape_error_m'])} | {r['seen_at_start']:.0%} | "
+        print(f"| {r['samples']} | {_cm(r['shape_error_m'])} | {r['seen_at_start']:.0%} | {r['seen_at_goal']:.0%} | "
               f"{_cm(r['start_m_seen'])} / {_cm(r['start_m_hidden'])} | "
               f"{_cm(r['horizon_l2_m_seen'])} / {_cm(r['horizon_l2_m_hidden'])} |")
     if args.out:
