@@ -124,6 +124,7 @@ def gripper_tracks(episode: Episode, num_points: int, tracks: TrackConfig, filte
 
     With ``mask``, a frame whose gripper pixels are fewer than ``min_mask_pixels`` or leave fewer than
     ``num_points`` tracks after filtering falls back to mesh points (``mesh_fallback``)."""
+    # frame 0 keeps the seeding of files made before points could be chosen in later frames
     rng = np.random.default_rng([tracks.seed, episode.seed] + ([frame] if frame else []))
     source, tracked = tracks.method, None
     if tracks.method == "mask":
