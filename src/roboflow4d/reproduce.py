@@ -32,19 +32,15 @@ import contextlib
 import dataclasses
 import json
 import platform
-import signal
-import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from filelock import FileLock, Timeout
-
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.model.config import preset
+from roboflow4d.processes import exclusive, run_child, sigterm_exits
 
 # the step budget of an episode: ManiSkill's baselines give 100 steps to end-effector-delta policies; our
 # demonstrations use joint-position control and take up to 80 / 99 / 131 steps, so Pick and Stack get more
@@ -259,42 +255,6 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
     write_json(_record_path(results, stage), record)
 
 
-def run_child(argv: list[str], *, grace_s: float = 30.0) -> int:
-    """Run one stage command; its exit status. If the driver is stopped meanwhile (Ctrl-C, or SIGTERM under
-    :func:`sigterm_exits`), the command is stopped too (SIGTERM, then SIGKILL after ``grace_s``) before the
-    driver goes: a stage left running would no longer hold its lock, and a second driver could start it again.
-    Every stage resumes from its last checkpoint."""
-    child = subprocess.Popen(argv)
-    try:
-        return child.wait()
-    except BaseException:
-        child.terminate()
-        try:
-            child.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
-        raise
-
-
-@contextlib.contextmanager
-def sigterm_exits():
-    """While inside, SIGTERM raises SystemExit (143) in the main thread, so ``finally`` blocks and
-    :func:`run_child` clean up; elsewhere (another thread) it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def stop(signum, frame):
-        raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, stop)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _cores() -> int:
     import os
 
@@ -329,17 +289,9 @@ def _stage_lock(stage: Stage, log=print, *, dry_run: bool = False):
     if dry_run or stage.output is None:
         yield
         return
-    stage.output.parent.mkdir(parents=True, exist_ok=True)
-    lock = FileLock(stage.output.with_name(stage.output.name + ".lock"))
-    try:
-        lock.acquire(timeout=0)
-    except Timeout:
-        log(f"[{stage.task}] {stage.name}: another driver is running this stage; waiting for it")
-        lock.acquire()
-    try:
+    with exclusive(stage.output.with_name(stage.output.name + ".lock"),
+                   lambda: log(f"[{stage.task}] {stage.name}: another driver is running this stage; waiting for it")):
         yield
-    finally:
-        lock.release()
 
 
 def reproduce(config: ReproduceConfig, work: Path, results: Path, *, only: list[str] | None = None,

@@ -37,6 +37,7 @@ flow file whose held-out episodes were kept, ``--val-from``; empty for a seeded 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from dataclasses import dataclass, field
@@ -140,6 +141,7 @@ def _episode_samples(tracks_at, segments, config: FlowConfig) -> dict[str, list]
 def _query_tracks(episode, config: FlowConfig, name: str):
     """``tracks_at(t)`` for one episode: the first frame's points for every sample (``query_frame="first"``),
     or points chosen afresh in each sample's start frame (``"start"``)."""
+    @functools.cache  # the file's attributes ask for frame 0 again
     def at(t: int):
         return gripper_tracks(episode, config.num_points, config.tracks, config.filters, name=name, frame=t)
 
