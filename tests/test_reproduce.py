@@ -185,18 +185,23 @@ def test_a_changed_world_model_preset_reruns_the_model_arm_and_not_the_base(tmp_
 def test_an_option_added_to_the_model_config_later_reruns_nothing(tmp_path, fake):
     _run(tmp_path)
     fake.calls.clear()
-    # records and markers as written before the preset had `point_crop` (an option added off by default)
+    # records as written before the preset had `point_crop` (an option added off by default)
     rewritten = 0
-    for path in [*(tmp_path / "results").rglob("*.json"), *(tmp_path / "work").rglob("*.stage.json")]:
+    for path in (tmp_path / "results").rglob("*.json"):
         text = path.read_text()
         if '"point_crop"' in text:
             path.write_text(text.replace('"point_crop": 0,', ""))
             assert '"point_crop"' not in path.read_text()
             rewritten += 1
-    assert rewritten >= 4  # the world stage's record and marker, and those of the stages that need it
+    assert rewritten >= 4  # the world stage's record and those of the stages that need it
     report = rp.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
     assert "## Records from earlier settings" not in report and "not yet run" not in report
-    (tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json").unlink()  # one stage to run again
+    # one stage interrupted, its marker written before the option existed: it resumes into its output
+    record = tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json"
+    stage = next(s for s in rp.plan_stages(CONFIG, "PushCube-v1", (tmp_path / "work").resolve())
+                 if s.name == "eval-dp-model")
+    rp._marker(stage.output).write_text(json.dumps(json.loads(record.read_text())["settings"]))
+    record.unlink()
     _run(tmp_path)
     assert fake.calls == ["eval"]
     assert not [p for p in (tmp_path / "work").rglob("*") if ".earlier-" in p.name]  # nothing moved aside
@@ -222,10 +227,31 @@ def test_a_rerun_moves_outputs_of_other_settings_aside_and_keeps_an_interrupted_
     stage = next(s for s in rp.plan_stages(CONFIG, "PushCube-v1", work) if s.name == "world")
     (tmp_path / "results" / "maniskill" / "PushCube-v1" / "world.json").unlink()
     (world / "training_state.partial").write_text("step 1500")
+    rp._marker(stage.output).write_text(json.dumps(stage.settings(work)))  # as the interrupted run left it
     _run(tmp_path)
     assert (world / "training_state.partial").read_text() == "step 1500"
-    assert json.loads(rp._marker(stage.output).read_text()) == stage.settings(work)
+    assert not rp._marker(stage.output).exists()  # finished now
     assert len(list(world.parent.glob("world.earlier-*"))) == 1
+
+
+def test_a_recorded_stage_left_half_made_on_a_fresh_machine_runs_again_before_use(tmp_path, fake, monkeypatch):
+    _run(tmp_path)
+    shutil.rmtree(tmp_path / "work")  # a fresh machine: the records only
+    (tmp_path / "results/maniskill/PushCube-v1/policy-dp-none.json").unlink()  # a stage that needs the demos
+
+    def killed_collect(argv, **kwargs):  # writes its progress file, then dies, as a stopped collect does
+        fake(argv, **kwargs)
+        return 1 if argv[3] == "collect" else 0
+
+    monkeypatch.setattr(rp, "run_child", killed_collect)
+    with pytest.raises(RoboFlow4DError, match="collect failed"):
+        _run(tmp_path, only=["policy-dp-none"])
+    assert (tmp_path / "work" / "PushCube-v1" / "demos" / "collect.json").exists()
+    monkeypatch.setattr(rp, "run_child", fake)
+    fake.calls.clear()
+    _run(tmp_path, only=["policy-dp-none"])
+    assert fake.calls == ["collect", "make-flows", "train-policy", "eval-policy"]  # not flows of half the demos
+    assert not list((tmp_path / "work").rglob("*.stage.json"))
 
 
 def test_a_note_in_a_current_record_reaches_the_report(tmp_path, fake):

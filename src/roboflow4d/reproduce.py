@@ -23,7 +23,9 @@ seeds (exact McNemar test).
 
 Several drivers may run side by side on one work folder (e.g. ``--only`` with disjoint stages, one per
 core). A stage runs under a lock file beside its output; a driver that needs a stage another one is
-running waits for it and then uses its record instead of running it again.
+running waits for it and then uses its record instead of running it again. Until a stage finishes, a
+marker beside its output says so: a recorded stage whose artifacts are being remade (or were left half-made)
+is not used until its run is over.
 """
 
 from __future__ import annotations
@@ -211,14 +213,19 @@ def _flows_summary(flows: Path, out: Path) -> None:
 
 
 def _marker(output: Path) -> Path:
-    """Beside a stage's output: the settings it was started with."""
+    """Beside a stage's output, from its start until it finishes: the settings it was started with. While it
+    is there the output is incomplete (running, or interrupted), however finished its files may look."""
     return output.with_name(output.name + ".stage.json")
+
+
+def _unfinished(stage: Stage) -> bool:
+    return stage.output is not None and _marker(stage.output).exists()
 
 
 def claim_output(stage: Stage, work: Path, log=print) -> None:
     """Make ``stage.output`` safe to (re)start into. Outputs of an interrupted run with the same settings stay,
-    so the command resumes; outputs made with other settings (or by hand) are moved aside, never deleted, so
-    the new run neither refuses them nor resumes from them."""
+    so the command resumes; outputs made with other settings, by hand, or by a finished run whose record is
+    gone are moved aside, never deleted, so the new run neither refuses them nor resumes from them."""
     output = stage.output
     if output is None:
         return
@@ -253,6 +260,8 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
               "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
               "date": time.strftime("%Y-%m-%d")}
     write_json(_record_path(results, stage), record)
+    if stage.output is not None:
+        _marker(stage.output).unlink(missing_ok=True)
 
 
 def _cores() -> int:
@@ -269,7 +278,8 @@ def ensure(stage: Stage, results: Path, work: Path, *, need_artifact: bool, dry_
 
     def done() -> bool:
         recorded = _recorded(results, stage, work) is not None
-        return key in ran or recorded and (not need_artifact or stage.artifact.exists())
+        present = stage.artifact.exists() and not _unfinished(stage)  # e.g. demos still being collected
+        return key in ran or recorded and (not need_artifact or present)
 
     if done():
         return
