@@ -207,6 +207,27 @@ def test_an_option_added_to_the_model_config_later_reruns_nothing(tmp_path, fake
     assert not [p for p in (tmp_path / "work").rglob("*") if ".earlier-" in p.name]  # nothing moved aside
 
 
+def test_a_record_made_before_the_driver_wrote_out_the_query_frame_reruns_nothing(tmp_path, fake):
+    flows_stage = next(s for s in rp.plan_stages(CONFIG, "PushCube-v1", tmp_path) if s.name == "flows")
+    assert flows_stage.commands[0][-2:] == ["--query-frame", "first"]  # not make-flows' default ("start")
+    _run(tmp_path)
+    records = list((tmp_path / "results").rglob("*.json"))
+    spelled = '"make-flows", "--demos", "WORK/PushCube-v1/demos", "--out", "WORK/PushCube-v1/flows.h5", ' \
+              '"--query-frame", "first"'
+    old = '"make-flows", "--demos", "WORK/PushCube-v1/demos", "--out", "WORK/PushCube-v1/flows.h5"'
+    for path in records:  # as written when make-flows' default was the first frame and the driver left it out
+        path.write_text(json.dumps(json.loads(path.read_text())).replace(spelled, old))
+    assert sum(old + "]" in path.read_text() for path in records) == len(records) - 1  # all but collect
+    fake.calls.clear()
+    _run(tmp_path)
+    assert fake.calls == []
+    flows = tmp_path / "results/maniskill/PushCube-v1/flows.json"
+    flows.write_text(flows.read_text().replace(old + "]", old + ', "--query-frame", "start"]'))
+    fake.calls.clear()
+    _run(tmp_path, only=["flows"])
+    assert fake.calls == ["make-flows"]  # another value is another command
+
+
 def test_a_rerun_moves_outputs_of_other_settings_aside_and_keeps_an_interrupted_run(tmp_path, fake, monkeypatch):
     _run(tmp_path)
     work = (tmp_path / "work").resolve()

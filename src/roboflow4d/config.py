@@ -102,10 +102,10 @@ class TrackConfig:
     num_candidates: int = 400  # points sampled before filtering; N are kept after it
     depth_tolerance: float = 0.01  # metres: a point is visible if it is this close to the depth surface
     min_mask_pixels: int = 20  # fewer gripper pixels in the first frame -> mesh fallback
-    # "first": one set of points per episode, chosen in its first frame and followed through all its samples
-    # (a point may be hidden at a later sample's start); "start": each sample chooses its own points in its
-    # start frame, as the planner does at run time (the gripper pixels the camera sees now)
-    query_frame: Literal["first", "start"] = "first"
+    # "start": each sample chooses its own points in its start frame, as the planner does at run time (the
+    # gripper pixels the camera sees now); "first": one set of points per episode, chosen in its first frame
+    # and followed through all its samples (a point may be hidden at a later sample's start)
+    query_frame: Literal["first", "start"] = "start"
     seed: int = 0
 
     def __post_init__(self) -> None:

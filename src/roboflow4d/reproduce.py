@@ -92,11 +92,26 @@ class Stage:
 def same_settings(recorded: dict | None, current: dict) -> bool:
     """Whether settings read from a record or marker are ``current``. A world-model preset written before an
     option existed means that option's default: options are added off, so that an older config rebuilds the
-    same model (:class:`~roboflow4d.model.config.ModelConfig`); adding one re-runs nothing."""
-    return recorded is not None and _complete_presets(recorded) == _complete_presets(current)
+    same model (:class:`~roboflow4d.model.config.ModelConfig`); adding one re-runs nothing. Likewise a
+    command written before the driver spelled out an option (:data:`IMPLICIT_OPTIONS`) means its old value."""
+    return recorded is not None and _normalised(recorded) == _normalised(current)
 
 
-def _complete_presets(settings: dict) -> dict:
+# Options whose default changed after records were made with them unwritten, at the value those records
+# used: the driver now writes them out, and a command without one is the same command as with this value.
+IMPLICIT_OPTIONS = {"make-flows": {"--query-frame": "first"}}
+
+
+def _without_implicit_options(command: list[str]) -> list[str]:
+    for option, value in IMPLICIT_OPTIONS.get(command[0] if command else "", {}).items():
+        if option in command and command.index(option) + 1 < len(command):
+            i = command.index(option)
+            if command[i + 1] == value:
+                command = command[:i] + command[i + 2:]
+    return command
+
+
+def _normalised(settings: dict) -> dict:
     from roboflow4d.config import config_from_dict
     from roboflow4d.model.config import ModelConfig
 
@@ -105,7 +120,9 @@ def _complete_presets(settings: dict) -> dict:
     if isinstance(preset_dict, dict):
         full = to_jsonable(dataclasses.asdict(config_from_dict(ModelConfig, preset_dict)))
         out["defaults"] = {**settings["defaults"], "preset": full}
-    out["needs"] = {name: _complete_presets(need) for name, need in settings.get("needs", {}).items()}
+    if "commands" in settings:
+        out["commands"] = [_without_implicit_options(list(c)) for c in settings["commands"]]
+    out["needs"] = {name: _normalised(need) for name, need in settings.get("needs", {}).items()}
     return out
 
 
@@ -129,7 +146,9 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     collect = Stage(task, "collect", [["collect", "--env", task, "--num-demos", str(config.demos),
                                        "--seed", str(config.seed), "--out", str(demos)]],
                     demos / "collect.json", demos / "collect.json", output=demos)
-    make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows)]],
+    # the reproduction's flow files keep the points of each episode's first frame (its records were made so)
+    make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows),
+                                        "--query-frame", "first"]],
                        flows, root / "flows_summary.json", [collect], output=flows)
     train_world = Stage(task, "world", [
         ["train-flow", "--flows", str(flows), "--out", str(world), "--steps", str(config.world_steps),
