@@ -117,6 +117,25 @@ def test_records_make_a_second_run_and_a_fresh_machine_run_nothing(tmp_path, fak
     assert fake.calls == []
 
 
+def test_a_stage_rebuilt_to_the_same_result_keeps_its_record_and_lists_the_rebuild(tmp_path, fake):
+    _run(tmp_path)
+    results = tmp_path / "results/maniskill/PushCube-v1"
+    first = {name: json.loads((results / f"{name}.json").read_text()) for name in ("collect", "flows", "world")}
+    for name in first:  # as an earlier machine left them
+        (results / f"{name}.json").write_text(json.dumps({**first[name], "date": "2026-01-01", "seconds": 9.0}))
+    shutil.rmtree(tmp_path / "work")
+    (results / "policy-dp-model.json").unlink()
+    fake.calls.clear()
+    _run(tmp_path, only=["policy-dp-model"])
+    assert fake.calls[:4] == ["collect", "make-flows", "train-flow", "eval-flow"]
+    for name in first:
+        record = json.loads((results / f"{name}.json").read_text())
+        assert (record["date"], record["seconds"]) == ("2026-01-01", 9.0)
+        assert len(record["rebuilt"]) == 1 and record["rebuilt"][0]["seconds"] < 60
+    record = json.loads((results / "policy-dp-model.json").read_text())
+    assert "rebuilt" not in record and record["date"] != "2026-01-01"
+
+
 def test_changed_settings_rerun_the_stage_and_rebuild_missing_inputs(tmp_path, fake):
     _run(tmp_path)
     shutil.rmtree(tmp_path / "work")

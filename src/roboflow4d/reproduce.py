@@ -15,7 +15,8 @@ settings, the result summary, wall time, machine and date. Re-run the command an
 skipped, so the reproduction continues where it stopped, on this machine or another. A stage whose
 settings changed (or those of a stage it depends on) runs again. The large artifacts (demos, flow files,
 checkpoints) live in the work folder; when a stage must run and the artifacts of a recorded stage it
-depends on are missing (a fresh machine), that stage runs again first, with the same seed.
+depends on are missing (a fresh machine), that stage runs again first, with the same seed; when it gets
+the very same result its record stays, listing the rebuild under ``rebuilt``.
 
 ``roboflow4d reproduce --report`` (and every run, at its end) writes ``docs/results/maniskill.md`` from
 the records: success per arm with Wilson intervals, and each flow arm against its base policy on the same
@@ -273,14 +274,22 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
                                   f"roboflow4d {' '.join(command)}; fix it and re-run, finished stages are kept")
     if stage.name == "flows":
         _flows_summary(stage.artifact, stage.result_file)
-    record = {"task": stage.task, "stage": stage.name, "settings": stage.settings(work),
-              "result": _portable(_small(json.loads(stage.result_file.read_text())), work),
-              "seconds": time.time() - start,
-              "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
-              "date": time.strftime("%Y-%m-%d")}
+    run = {"seconds": time.time() - start, "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
+           "date": time.strftime("%Y-%m-%d")}
+    result = _portable(_small(json.loads(stage.result_file.read_text())), work)
+    earlier = _recorded(results, stage, work)
+    if earlier is not None and _same_json(earlier.get("result"), result):
+        # rebuilt (a fresh machine) to the very same result: the record keeps its first run and lists this one
+        record = {**earlier, "rebuilt": [*earlier.get("rebuilt", []), run]}
+    else:
+        record = {"task": stage.task, "stage": stage.name, "settings": stage.settings(work), "result": result, **run}
     write_json(_record_path(results, stage), record)
     if stage.output is not None:
         _marker(stage.output).unlink(missing_ok=True)
+
+
+def _same_json(a, b) -> bool:
+    return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
 
 
 def _cores() -> int:
