@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from roboflow4d import reproduce as rp
+from roboflow4d import reproduce_report as rr
 from roboflow4d.errors import RoboFlow4DError
 
 CONFIG = rp.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4,
@@ -189,7 +190,7 @@ def test_a_changed_world_model_preset_reruns_the_model_arm_and_not_the_base(tmp_
 
     changed = {**model_config.PRESETS, "cpu-tiny": model_config.PRESETS["cpu-tiny"].replace(depth=5)}
     monkeypatch.setattr(model_config, "PRESETS", changed)
-    report = rp.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
+    report = rr.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
     row = next(line for line in report.splitlines() if "| dp | model |" in line)
     assert "not yet run" in row and "| dp | none | 1/4 = 25%" in report  # the base arm's record still holds
     stale = report.split("## Records from earlier settings")[1]
@@ -213,7 +214,7 @@ def test_an_option_added_to_the_model_config_later_reruns_nothing(tmp_path, fake
             assert '"point_crop"' not in path.read_text()
             rewritten += 1
     assert rewritten >= 4  # the world stage's record and those of the stages that need it
-    report = rp.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
+    report = rr.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
     assert "## Records from earlier settings" not in report and "not yet run" not in report
     # one stage interrupted, its marker written before the option existed: it resumes into its output
     record = tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json"
@@ -300,7 +301,7 @@ def test_a_note_in_a_current_record_reaches_the_report(tmp_path, fake):
     record = json.loads(record_path.read_text())
     record["note"] = "shared the cores with two other trainings"
     record_path.write_text(json.dumps(record))
-    report = rp.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
+    report = rr.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
     notes = report.split("## Notes on the records")[1]
     assert "- PushCube-v1 policy-dp-model: shared the cores with two other trainings" in notes
     assert "eval-dp-none" not in notes  # records without a note add no line

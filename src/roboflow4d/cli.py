@@ -226,7 +226,8 @@ def _cmd_demo(args: argparse.Namespace) -> None:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> None:
-    from roboflow4d.reproduce import ReproduceConfig, reproduce, write_report
+    from roboflow4d.reproduce import ReproduceConfig, reproduce
+    from roboflow4d.reproduce_report import write_report
 
     config = ReproduceConfig(tasks=tuple(args.tasks), episodes=args.episodes, policy_steps=args.policy_steps,
                              world_steps=args.world_steps, threads=args.threads, workers=args.workers)

@@ -1,0 +1,196 @@
+"""The report of ``roboflow4d reproduce``: ``docs/results/maniskill.md``, written from the stage records alone.
+
+Success per arm with Wilson intervals, each flow arm against its base policy on the same seeds (exact
+McNemar test), the fast/slow ratio ablation, how far the episodes got, the records' notes, and the records
+made with earlier settings (kept, out of the tables)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from roboflow4d.reproduce import STEP_BUDGETS, ReproduceConfig, current_record, plan_stages, record_path, same_settings
+
+PAPER = {  # the paper's ManiSkill3 table, success %
+    ("dp", "none"): {"PushCube-v1": 31, "PickCube-v1": 3, "StackCube-v1": 3},
+    ("dp", "model"): {"PushCube-v1": 41, "PickCube-v1": 13, "StackCube-v1": 12},
+    ("dit", "none"): {"PushCube-v1": 32, "PickCube-v1": 4, "StackCube-v1": 2},
+    ("dit", "model"): {"PushCube-v1": 45, "PickCube-v1": 14, "StackCube-v1": 12},
+}
+
+
+def _successes(record: dict) -> dict[int, bool]:
+    return {e["seed"]: bool(e["success"]) for e in record["result"]["episodes"]}
+
+
+def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    from roboflow4d.evaluate.stats import paired_comparison, wilson_interval
+
+    rows = []
+    for task in config.tasks:
+        stages = {s.name: s for s in plan_stages(config, task, work)}
+        for policy in config.policies:
+            base = current_record(results, stages[f"eval-{policy}-none"], work)
+            for flow in config.flows:
+                record = current_record(results, stages[f"eval-{policy}-{flow}"], work)
+                row = {"task": task, "policy": policy, "flow": flow, "paper": PAPER.get((policy, flow), {}).get(task)}
+                if record is not None:
+                    wins = _successes(record)
+                    k, n = sum(wins.values()), len(wins)
+                    summary = record["result"]["summary"]
+                    row.update(successes=k, episodes=n, rate=k / n, wilson=wilson_interval(k, n),
+                               planner_ms=summary["planner_latency_s"]["median"],
+                               policy_ms=summary["policy_latency_s"]["median"], hours=record["seconds"] / 3600,
+                               milestones=summary.get("milestones") or {})
+                    train = current_record(results, stages[f"policy-{policy}-{flow}"], work)
+                    if train is not None:
+                        row.update(val_mse=train["result"]["mse"], train_hours=train["seconds"] / 3600)
+                    if flow != "none" and base is not None:
+                        row["paired"] = paired_comparison(_successes(base), wins)
+                rows.append(row)
+    return rows
+
+
+def ratio_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    """The r ablation: one row per ratio, and the per-atomic-task rule, paired against the latter."""
+    from roboflow4d.evaluate.stats import paired_comparison, wilson_interval
+
+    if config.ablation_task not in config.tasks or "dp" not in config.policies or "model" not in config.flows:
+        return []
+    stages = {s.name: s for s in plan_stages(config, config.ablation_task, work)}
+    atomic = current_record(results, stages["eval-dp-model"], work)
+    rows = []
+    for r, name in [("atomic", "eval-dp-model"), *((str(r), f"eval-dp-model-r{r}") for r in config.ratios)]:
+        record = current_record(results, stages[name], work)
+        row: dict = {"r": r}
+        if record is not None:
+            wins = _successes(record)
+            k, n = sum(wins.values()), len(wins)
+            row.update(successes=k, episodes=n, rate=k / n, wilson=wilson_interval(k, n),
+                       plans=record["result"]["summary"]["planner_calls_per_episode"])
+            if r != "atomic" and atomic is not None:
+                row["paired"] = paired_comparison(_successes(atomic), wins)
+        rows.append(row)
+    return rows
+
+
+def _stored_records(config: ReproduceConfig, work: Path, results: Path):
+    """(task, stage, record, current) for every stage with a record file; ``current``: made with the stage's
+    settings of now. Each file is read once."""
+    for task in config.tasks:
+        for stage in plan_stages(config, task, work):
+            path = record_path(results, stage)
+            if path.is_file():
+                record = json.loads(path.read_text())
+                yield task, stage, record, same_settings(record.get("settings"), stage.settings(work))
+
+
+def stale_records(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
+    """One line per stage whose record exists but no longer matches its settings (an evaluation's line has
+    the success it recorded)."""
+    lines = []
+    for task, stage, record, current in _stored_records(config, work, results):
+        if current:
+            continue
+        line = f"{task} {stage.name}, recorded {record.get('date', '?')}"
+        if stage.name.startswith("eval-"):
+            wins = _successes(record)
+            line += f": {sum(wins.values())}/{len(wins)} successes"
+        lines.append(line)
+    return lines
+
+
+def record_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
+    """One line per current record that carries a ``note``: what its numbers need to be read right (a stage
+    resumed from an identical finished run, a wall time inflated by other jobs). Notes are written by hand
+    into the record; the driver never writes one."""
+    return [f"{task} {stage.name}: {record['note']}"
+            for task, stage, record, current in _stored_records(config, work, results)
+            if current and record.get("note")]
+
+
+def reported_tasks(config: ReproduceConfig, results: Path) -> tuple[str, ...]:
+    """The run's tasks and every other one with records, so that a run restricted to one task (``--tasks``)
+    rewrites the report without dropping the others' rows; the default order first."""
+    results = Path(results)
+    recorded = {p.name for p in results.iterdir() if p.is_dir()} if results.is_dir() else set()
+    tasks = [t for t in ReproduceConfig().tasks if t in recorded or t in config.tasks]
+    return tuple(tasks + [t for t in config.tasks if t not in tasks])
+
+
+def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
+    from roboflow4d.fileio import atomic_path
+
+    config = dataclasses.replace(config, tasks=reported_tasks(config, results))
+    rows = report_rows(config, work, results)
+    lines = [
+        "# ManiSkill3: base policies against policies with RoboFlow4D plans",
+        "",
+        "Written by `roboflow4d reproduce --report` from the stage records in `maniskill/` (commands, settings,",
+        "machine, date and wall time of every stage are in those records). Settings:",
+        f"{config.demos} motion-planned demos per task, world model {config.world_steps} steps, policies "
+        f"{config.policy_steps} steps x 64, preset cpu-tiny, training seed {config.seed};",
+        f"{config.episodes} closed-loop episodes per arm on seeds {config.eval_seed}.."
+        f"{config.eval_seed + config.episodes - 1} (the same for every arm), step budgets "
+        + ", ".join(f"{t} {STEP_BUDGETS.get(t, 100)}" for t in config.tasks) + ";",
+        "sync loop, a new plan per atomic task. Paper: the published success rates (their budgets and models).",
+        "",
+        "| task | policy | flow | success | 95% Wilson | vs base, same seeds (McNemar p) | paper | held-out MSE |"
+        " planner / policy ms | train + eval h |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        paper = "-" if r["paper"] is None else f"{r['paper']}%"
+        if "successes" not in r:
+            lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | not yet run | | | {paper} | | | |")
+            continue
+        lo, hi = r["wilson"]
+        paired = "-"
+        if "paired" in r:
+            p = r["paired"]
+            paired = f"+{p['only_b']} / -{p['only_a']} (p = {p['p_value']:.2f})"
+        mse = f"{r['val_mse']:.4f}" if "val_mse" in r else "-"
+        ms = "-" if r["planner_ms"] is None else f"{r['planner_ms'] * 1e3:.0f}"
+        hours = r.get("train_hours", 0.0) + r["hours"]
+        lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | {r['successes']}/{r['episodes']} = "
+                     f"{r['rate']:.0%} | {lo:.0%}-{hi:.0%} | {paired} | {paper} | {mse} | "
+                     f"{ms} / {r['policy_ms'] * 1e3:.0f} | {hours:.2f} |")
+    ablation = ratio_rows(config, work, results)
+    if ablation:
+        lines += ["", f"## The fast/slow ratio r ({config.ablation_task}, dp with RoboFlow4D plans)", "",
+                  "r: whole action chunks the executor runs per plan (8 control steps each); \"atomic\": a new "
+                  "plan when the atomic task completes (the rule of the table above). Counted in control steps "
+                  "instead, r < 8 cuts every chunk short: see PushCube-v1/diagnostics.md.",
+                  "", "| r | success | 95% Wilson | plans per episode | vs atomic, same seeds (McNemar p) |",
+                  "| --- | --- | --- | --- | --- |"]
+        for r in ablation:
+            if "successes" not in r:
+                lines.append(f"| {r['r']} | not yet run | | | |")
+                continue
+            lo, hi = r["wilson"]
+            paired = "-" if "paired" not in r else (f"+{r['paired']['only_b']} / -{r['paired']['only_a']} "
+                                                    f"(p = {r['paired']['p_value']:.2f})")
+            lines.append(f"| {r['r']} | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | {lo:.0%}-{hi:.0%} | "
+                         f"{r['plans']:.1f} | {paired} |")
+    progress = [r for r in rows if r.get("milestones")]
+    if progress:
+        lines += ["", "## How far the episodes got", "",
+                  "Episodes in which each of the task's own progress flags held at some step (success needs more: "
+                  "PickCube the cube at the goal and the robot still, StackCube the cube on the other, released "
+                  "and still).", ""]
+        lines += [f"- {r['task']} {r['policy']} {r['flow']}: "
+                  + ", ".join(f"{k} {v}/{r['episodes']}" for k, v in r["milestones"].items()) for r in progress]
+    notes = record_notes(config, work, results)
+    if notes:
+        lines += ["", "## Notes on the records", ""] + [f"- {line}" for line in notes]
+    stale = stale_records(config, work, results)
+    if stale:
+        lines += ["", "## Records from earlier settings", "",
+                  "Kept, but not in the tables: each was made with another command line or world-model preset "
+                  "than the current one, and the next run re-runs it.", ""]
+        lines += [f"- {line}" for line in stale]
+    out = results.parent / "maniskill.md"
+    with atomic_path(out) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return out
