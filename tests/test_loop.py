@@ -335,3 +335,25 @@ def test_the_tasks_progress_flags_are_kept_per_episode_and_counted():
     counts = summarise([result.to_dict(), short.to_dict()])["milestones"]
     assert counts == {"is_grasped": 1, "is_obj_placed": 0}
     assert summarise([result.to_dict(), plain.to_dict()])["milestones"] == {}
+
+
+def test_the_simulator_backend_is_checked_and_recorded_only_where_it_is_not_the_cpu(tmp_path, capsys):
+    import torch
+
+    from roboflow4d.cli import main
+    from roboflow4d.envs.maniskill import resolve_sim_backend
+    from roboflow4d.evaluate.closed_loop import EvalJob
+
+    job = EvalJob("PushCube-v1", "policy", None, LoopConfig(), 1000)
+    assert "sim_backend" not in job.meta()  # as in results files written before the option: still resumable
+    assert EvalJob("PushCube-v1", "policy", None, LoopConfig(), 1000, sim_backend="gpu").meta()["sim_backend"] == "gpu"
+    with pytest.raises(RoboFlow4DError, match="auto, cpu or gpu"):
+        resolve_sim_backend("cuda")
+    if torch.cuda.is_available():
+        assert resolve_sim_backend("auto") == "gpu"
+        return
+    assert resolve_sim_backend("auto") == "cpu"
+    code = main(["eval", "--env", "PushCube-v1", "--policy", str(tmp_path), "--episodes", "1", "--sim-backend", "gpu",
+                 "--out", str(tmp_path / "r.json")])
+    assert code == 2 and "needs a CUDA GPU and none is visible" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()

@@ -163,7 +163,8 @@ def _cmd_eval(args: argparse.Namespace) -> None:
     seed = default_seed(args.env) if args.seed is None else args.seed
     evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=seed,
                          loop=_loop_config(args, args.env), out=out, video_dir=args.video,
-                         video_episodes=args.video_episodes, compile=args.compile, workers=args.workers)
+                         video_episodes=args.video_episodes, compile=args.compile, workers=args.workers,
+                         sim_backend=args.sim_backend)
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 
@@ -369,6 +370,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes, each with its own simulator and a block of the seeds (same sync-mode results)")
+    p.add_argument("--sim-backend", default="cpu", choices=["cpu", "gpu", "auto"],
+                   help="ManiSkill's physics: cpu (the default, as every recorded result), gpu, or auto (GPU when "
+                        "one is visible); other physics give other episodes, so the results file records it")
     p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
     p.set_defaults(func=_cmd_eval)
 

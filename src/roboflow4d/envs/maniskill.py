@@ -58,10 +58,15 @@ def check_env_id(env_id: str) -> None:
 
 
 def resolve_sim_backend(backend: str) -> str:
-    if backend != "auto":
-        return backend
+    """``auto`` -> ``gpu`` where CUDA is visible, else ``cpu``; ``gpu`` without CUDA is refused."""
+    if backend not in ("auto", "cpu", "gpu"):
+        raise RoboFlow4DError(f"--sim-backend must be auto, cpu or gpu, got {backend!r}")
     import torch
 
+    if backend == "gpu" and not torch.cuda.is_available():
+        raise RoboFlow4DError("--sim-backend gpu needs a CUDA GPU and none is visible; use cpu (or auto)")
+    if backend != "auto":
+        return backend
     return "gpu" if torch.cuda.is_available() else "cpu"
 
 

@@ -103,14 +103,18 @@ def default_max_steps(env_id: str) -> int:
     return STEP_BUDGETS[parse_env_id(env_id)[0]] if is_libero(env_id) else 100
 
 
-def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: int):
-    """The loop environment of a ManiSkill or LIBERO env id, after checking what it can run."""
+def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: int, sim_backend: str = "cpu"):
+    """The loop environment of a ManiSkill or LIBERO env id, after checking what it can run. ``sim_backend``:
+    ManiSkill's physics, ``cpu``, ``gpu`` or ``auto`` (GPU when one is visible), one env per process."""
     from roboflow4d.envs.libero import NUM_INIT_STATES, is_libero, parse_env_id
+    from roboflow4d.envs.maniskill import resolve_sim_backend
 
     if not is_libero(env_id):
         from roboflow4d.loop.maniskill import ManiSkillLoopEnv
 
-        return ManiSkillLoopEnv(env_id, max_steps=max_steps)
+        return ManiSkillLoopEnv(env_id, max_steps=max_steps, sim_backend=resolve_sim_backend(sim_backend))
+    if sim_backend == "gpu":
+        raise RoboFlow4DError("--sim-backend gpu is ManiSkill's GPU simulator; LIBERO runs on MuJoCo (leave it out)")
     parse_env_id(env_id)
     if seed < 0 or seed + episodes > NUM_INIT_STATES:
         raise RoboFlow4DError(f"{env_id}: episodes run on the benchmark's initial states 0..{NUM_INIT_STATES - 1}; "
@@ -134,10 +138,13 @@ class EvalJob:
     compile: bool = False
     video_dir: str | None = None
     video_episodes: int = 2
+    sim_backend: str = "cpu"  # ManiSkill's physics: "cpu", "gpu" or "auto"
 
     def meta(self) -> dict:
-        return {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
+        meta = {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
                 "loop": dataclasses.asdict(self.loop), "compiled": self.compile}
+        # another simulator gives other episodes; the CPU one is left unsaid, as in results made before the option
+        return meta if self.sim_backend == "cpu" else {**meta, "sim_backend": self.sim_backend}
 
 
 def _part_file(out: Path, worker: int) -> Path:
@@ -198,7 +205,7 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
     if job.planner is not None and job.planner != ORACLE:
         model = RoboFlow4D.from_pretrained(_model_folder(Path(job.planner), "config.json"))
     env = make_loop_env(job.env_id, episodes=max(seeds) - job.seed + 1, seed=job.seed, planner=job.planner,
-                        max_steps=job.loop.max_steps)
+                        max_steps=job.loop.max_steps, sim_backend=job.sim_backend)
     executor = PolicyExecutor(fl_policy)
     world = None
     try:
@@ -261,18 +268,22 @@ def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, pro
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False,
-                         workers: int = 1) -> dict:
+                         workers: int = 1, sim_backend: str = "cpu") -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
     rounding, a minute or two of compilation before the first episode). ``workers`` > 1 runs the episodes
     in that many processes, each a contiguous block of seeds with its own simulator (every episode is
     seeded on its own, so sync-mode results do not depend on the count); each process writes a part file
-    beside ``out`` after every episode, merged into ``out`` at the end (and on a re-run after a kill)."""
+    beside ``out`` after every episode, merged into ``out`` at the end (and on a re-run after a kill).
+    ``sim_backend``: see :func:`make_loop_env`."""
+    from roboflow4d.envs.maniskill import resolve_sim_backend
+
     if workers < 1:
         raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
+    sim_backend = resolve_sim_backend(sim_backend)
     out = Path(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
-                  None if video_dir is None else str(video_dir), video_episodes)
+                  None if video_dir is None else str(video_dir), video_episodes, sim_backend)
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first
