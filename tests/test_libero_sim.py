@@ -157,7 +157,9 @@ def test_flows_are_made_from_libero_episodes_like_any_other(scene, rollout, tmp_
     write_episode(tmp_path / "demos" / "episode_000000.h5", episode)
     report = make_flows([tmp_path / "demos"], tmp_path / "flows.h5", FlowConfig(num_points=16, num_keyframes=4),
                         progress=False)
-    assert report.samples > 0 and report.track_sources == {"mask": 1}
+    # every sample's query points come from the hand's segmentation in its own start frame
+    assert report.samples > 0 and report.track_sources_per == "sample"
+    assert report.track_sources == {"mask": report.samples}
 
 
 def test_loop_env_starts_episodes_from_initial_states_and_refuses_what_it_cannot_run(scene):
