@@ -102,12 +102,17 @@ def same_settings(recorded: dict | None, current: dict) -> bool:
 IMPLICIT_OPTIONS = {"make-flows": {"--query-frame": "first"}}
 
 
+def _without_option(command: list[str], option: str, value: str | None = None) -> list[str]:
+    """``command`` without ``option`` and its value (only where the value is ``value``, when given)."""
+    if option not in command[:-1]:
+        return command
+    i = command.index(option)
+    return command if value is not None and command[i + 1] != value else command[:i] + command[i + 2:]
+
+
 def _without_implicit_options(command: list[str]) -> list[str]:
     for option, value in IMPLICIT_OPTIONS.get(command[0] if command else "", {}).items():
-        if option in command and command.index(option) + 1 < len(command):
-            i = command.index(option)
-            if command[i + 1] == value:
-                command = command[:i] + command[i + 2:]
+        command = _without_option(command, option, value)
     return command
 
 
@@ -132,9 +137,7 @@ SPEED_OPTIONS = ("--threads", "--workers")  # they change how fast a stage runs,
 def _without_speed_options(command: list[str]) -> list[str]:
     """Another machine's thread or worker count must not re-run a stage."""
     for option in SPEED_OPTIONS:
-        if option in command:
-            i = command.index(option)
-            command = command[:i] + command[i + 2:]
+        command = _without_option(command, option)
     return command
 
 
@@ -278,7 +281,7 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
            "date": time.strftime("%Y-%m-%d")}
     result = _portable(_small(json.loads(stage.result_file.read_text())), work)
     earlier = current_record(results, stage, work)
-    if earlier is not None and _same_json(earlier.get("result"), result):
+    if earlier is not None and earlier.get("result") == result:  # both as read from JSON
         # rebuilt (a fresh machine) to the very same result: the record keeps its first run and lists this one
         record = {**earlier, "rebuilt": [*earlier.get("rebuilt", []), run]}
     else:
@@ -286,10 +289,6 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
     write_json(record_path(results, stage), record)
     if stage.output is not None:
         _marker(stage.output).unlink(missing_ok=True)
-
-
-def _same_json(a, b) -> bool:
-    return json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
 
 
 def _cores() -> int:

@@ -103,18 +103,28 @@ def default_max_steps(env_id: str) -> int:
     return STEP_BUDGETS[parse_env_id(env_id)[0]] if is_libero(env_id) else 100
 
 
+def loop_sim_backend(env_id: str, backend: str) -> str:
+    """The physics an evaluation of ``env_id`` runs on, from ``--sim-backend`` (``cpu``, ``gpu`` or ``auto``:
+    GPU when one is visible): ManiSkill's CPU or GPU simulator, one env per process; LIBERO always ``cpu``."""
+    from roboflow4d.envs.libero import is_libero
+    from roboflow4d.envs.maniskill import resolve_sim_backend
+
+    if not is_libero(env_id):
+        return resolve_sim_backend(backend)
+    if backend == "gpu":
+        raise RoboFlow4DError("--sim-backend gpu is ManiSkill's GPU simulator; LIBERO runs on MuJoCo (leave it out)")
+    return "cpu"
+
+
 def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: int, sim_backend: str = "cpu"):
     """The loop environment of a ManiSkill or LIBERO env id, after checking what it can run. ``sim_backend``:
-    ManiSkill's physics, ``cpu``, ``gpu`` or ``auto`` (GPU when one is visible), one env per process."""
+    as resolved by :func:`loop_sim_backend`."""
     from roboflow4d.envs.libero import NUM_INIT_STATES, is_libero, parse_env_id
-    from roboflow4d.envs.maniskill import resolve_sim_backend
 
     if not is_libero(env_id):
         from roboflow4d.loop.maniskill import ManiSkillLoopEnv
 
-        return ManiSkillLoopEnv(env_id, max_steps=max_steps, sim_backend=resolve_sim_backend(sim_backend))
-    if sim_backend == "gpu":
-        raise RoboFlow4DError("--sim-backend gpu is ManiSkill's GPU simulator; LIBERO runs on MuJoCo (leave it out)")
+        return ManiSkillLoopEnv(env_id, max_steps=max_steps, sim_backend=sim_backend)
     parse_env_id(env_id)
     if seed < 0 or seed + episodes > NUM_INIT_STATES:
         raise RoboFlow4DError(f"{env_id}: episodes run on the benchmark's initial states 0..{NUM_INIT_STATES - 1}; "
@@ -138,7 +148,7 @@ class EvalJob:
     compile: bool = False
     video_dir: str | None = None
     video_episodes: int = 2
-    sim_backend: str = "cpu"  # ManiSkill's physics: "cpu", "gpu" or "auto"
+    sim_backend: str = "cpu"  # "cpu" or "gpu", as resolved by loop_sim_backend
 
     def meta(self) -> dict:
         meta = {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
@@ -275,12 +285,10 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     in that many processes, each a contiguous block of seeds with its own simulator (every episode is
     seeded on its own, so sync-mode results do not depend on the count); each process writes a part file
     beside ``out`` after every episode, merged into ``out`` at the end (and on a re-run after a kill).
-    ``sim_backend``: see :func:`make_loop_env`."""
-    from roboflow4d.envs.maniskill import resolve_sim_backend
-
+    ``sim_backend``: see :func:`loop_sim_backend`."""
     if workers < 1:
         raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
-    sim_backend = resolve_sim_backend(sim_backend)
+    sim_backend = loop_sim_backend(env_id, sim_backend)
     out = Path(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend)
