@@ -2,12 +2,15 @@
 
 usage: python benchmarks/train_speed.py --flows FILE.h5 [--preset cpu-tiny] [--batch-sizes 16 32]
                                         [--threads 1 2] [--steps 30] [--budget-min 45] [--out FILE.json]
+                                        [--variants "" "table_keypoints=8,diffusion.lambda_goal=0.5"]
 
 Each row runs ``train_flow`` itself (the training loop of ``roboflow4d train-flow``, data loading included)
 for ``--steps`` steps in a scratch folder, at one batch size and one torch thread count, and times every
 step from the run's own metrics log. The first 5 steps are warm-up and left out; the row gives the median
 and p90 seconds per step and how many steps the budget holds at the median. All rows run in the same
-process one after the other. Run it on a quiet machine: other load makes every row slower.
+process one after the other. Run it on a quiet machine: other load makes every row slower. ``--variants``
+times the preset with other options, side by side: each variant is a comma-separated list of the
+``train-flow --set`` assignments ("" is the preset as it is).
 """
 
 from __future__ import annotations
@@ -23,20 +26,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from roboflow4d.model.config import preset
+from roboflow4d.config import override
+from roboflow4d.model.config import ModelConfig, preset
 from roboflow4d.model.train import train_flow
 from roboflow4d.training import TrainConfig
 
 WARMUP_STEPS = 5
 
 
-def step_seconds(flows: Path, preset_name: str, batch_size: int, threads: int, steps: int) -> list[float]:
+def step_seconds(flows: Path, model: ModelConfig, batch_size: int, threads: int, steps: int) -> list[float]:
     """Seconds of each training step after the warm-up, from the metrics log of a scratch run."""
     torch.set_num_threads(threads)
     config = TrainConfig(steps=10**6, batch_size=batch_size, log_every=1, eval_every=10**9, save_every=10**9,
                          seed=0)
     with tempfile.TemporaryDirectory() as scratch:
-        train_flow(flows, scratch, preset(preset_name), config, progress=False, stop_after=steps + WARMUP_STEPS)
+        train_flow(flows, scratch, model, config, progress=False, stop_after=steps + WARMUP_STEPS)
         log = [json.loads(line) for line in (Path(scratch) / "metrics.jsonl").read_text().splitlines()]
     clock = [record["seconds"] for record in log]
     return np.diff(clock)[WARMUP_STEPS - 1:].tolist()
@@ -51,22 +55,27 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=30, help="timed steps per row, after 5 of warm-up")
     parser.add_argument("--budget-min", type=float, default=45.0)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--variants", nargs="+", default=[""],
+                        help='comma-separated --set assignments per variant; "" is the preset as it is')
     args = parser.parse_args()
 
     rows = []
-    for batch_size in args.batch_sizes:
-        for threads in args.threads:
-            seconds = step_seconds(args.flows, args.preset, batch_size, threads, args.steps)
-            median = statistics.median(seconds)
-            rows.append({"batch_size": batch_size, "threads": threads, "median_s": median,
-                         "p90_s": float(np.percentile(seconds, 90)), "samples_per_s": batch_size / median,
-                         "steps_in_budget": int(args.budget_min * 60 / median), "timed_steps": len(seconds)})
+    for variant in args.variants:
+        model = override(preset(args.preset), [a for a in variant.split(",") if a])
+        for batch_size in args.batch_sizes:
+            for threads in args.threads:
+                seconds = step_seconds(args.flows, model, batch_size, threads, args.steps)
+                median = statistics.median(seconds)
+                rows.append({"variant": variant or "preset", "batch_size": batch_size, "threads": threads,
+                             "median_s": median,
+                             "p90_s": float(np.percentile(seconds, 90)), "samples_per_s": batch_size / median,
+                             "steps_in_budget": int(args.budget_min * 60 / median), "timed_steps": len(seconds)})
     print(f"{args.preset}, {args.flows.name}, {platform.machine()}, torch {torch.__version__}, "
           f"{time.strftime('%Y-%m-%d')}; budget {args.budget_min:g} min")
-    print("| batch | threads | s per step (median / p90) | samples per s | steps in the budget |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| variant | batch | threads | s per step (median / p90) | samples per s | steps in the budget |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['batch_size']} | {r['threads']} | {r['median_s']:.3f} / {r['p90_s']:.3f} | "
+        print(f"| {r['variant']} | {r['batch_size']} | {r['threads']} | {r['median_s']:.3f} / {r['p90_s']:.3f} | "
               f"{r['samples_per_s']:.1f} | {r['steps_in_budget']} |")
     if args.out:
         args.out.write_text(json.dumps({"preset": args.preset, "flows": args.flows.name, "rows": rows,

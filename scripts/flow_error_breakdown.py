@@ -6,7 +6,9 @@ Start and horizon errors are also split by whether the camera sees the point at 
 shares of points seen at the start and at the goal keyframe are given too. On tasks
 of several atomic tasks, the lean toward the next goal tells imprecision
 from confusion: where the predicted goal centroid lies on the line from the true goal (0) to the goal of
-the episode's next atomic task (1), median over the samples that have one.
+the episode's next atomic task (1), median over the samples that have one. For a model with table
+keypoints, the distance in the table plane from the goal centroid to the nearest keypoint, beside the same
+for the keypoints of a sample half the split away (another scene): whether a keypoint follows the goal.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
 
@@ -44,7 +46,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     next_goal = [segment_goal.get((int(episodes[i]), int(every_segment[i]) + 1)) for i in chosen]
     generator = torch.Generator().manual_seed(seed)
     starts, goals, displacements, statics, centroids, predicted_goals = [], [], [], [], [], []
-    point_starts, point_goals, seen, seen_goal, shapes = [], [], [], [], []
+    point_starts, point_goals, seen, seen_goal, shapes, keypoints = [], [], [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
@@ -61,6 +63,8 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         seen_goal.append(batch["visibility"][:, :, -1] > 0.5)
         about = [x[:, :, -1] - x[:, :, -1].mean(1, keepdim=True) for x in (pred, true)]  # about the centroid
         shapes.append(torch.linalg.norm(about[0] - about[1], dim=-1).mean(-1))
+        if model.keypoints is not None:
+            keypoints.append(model.locate_keypoints(batch["images"])[0])
     start, goal, displacement, static, centroid, shape = (
         torch.cat(x).numpy() for x in (starts, goals, displacements, statics, centroids, shapes))
     point_start, point_goal, seen, seen_goal = (torch.cat(x).numpy()
@@ -71,6 +75,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         if following is not None:
             axis = following - true_goal
             lean[k] = float((predicted - true_goal) @ axis / max(float(axis @ axis), 1e-12))
+    nearest = _nearest_keypoint(torch.cat(keypoints).numpy(), ends[chosen]) if keypoints else None
     rows = []
     for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [
             (f"segment {s}", segments == s) for s in np.unique(segments)]:
@@ -85,7 +90,19 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
                      "static_horizon_l2_m": float(static[keep].mean()),
                      "lean_to_next_goal": (float(np.nanmedian(lean[keep])) if np.isfinite(lean[keep]).any()
                                            else None)})
+        if nearest is not None:
+            rows[-1].update({k: float(v[keep].mean()) for k, v in nearest.items()})
     return rows
+
+
+def _nearest_keypoint(points: np.ndarray, goals: np.ndarray) -> dict[str, np.ndarray]:
+    """Per sample, the distance in the table plane from its goal centroid (S, 3) to the nearest of its
+    keypoints (S, K, 3), and to the nearest keypoint of the sample half the split away."""
+    def nearest(p):
+        return np.linalg.norm(p[:, :, :2] - goals[:, None, :2], axis=-1).min(1)
+
+    return {"keypoint_to_goal_xy_m": nearest(points),
+            "other_scene_keypoint_to_goal_xy_m": nearest(np.roll(points, len(points) // 2, axis=0))}
 
 
 def _by_visibility(start: np.ndarray, goal: np.ndarray, seen: np.ndarray) -> dict:
@@ -126,6 +143,14 @@ def main() -> None:
         print(f"| {r['samples']} | {_cm(r['shape_error_m'])} | {r['seen_at_start']:.0%} | {r['seen_at_goal']:.0%} | "
               f"{_cm(r['start_m_seen'])} / {_cm(r['start_m_hidden'])} | "
               f"{_cm(r['horizon_l2_m_seen'])} / {_cm(r['horizon_l2_m_hidden'])} |")
+    if "keypoint_to_goal_xy_m" in rows[0]:
+        print()
+        print("| samples | nearest keypoint to the goal, in the table plane (cm) "
+              "| the same, another scene's keypoints (cm) |")
+        print("| --- | --- | --- |")
+        for r in rows:
+            print(f"| {r['samples']} | {_cm(r['keypoint_to_goal_xy_m'])} "
+                  f"| {_cm(r['other_scene_keypoint_to_goal_xy_m'])} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
 

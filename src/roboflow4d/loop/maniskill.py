@@ -118,8 +118,8 @@ class WorldModelPlanner:
         return frame_query_points(frame, self.link_seg_ids, self.model.config.num_points, self.rng)
 
     def camera(self, frame: dict) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """The start frame's camera for a camera-space model (None: the model's training camera)."""
-        if self.model.config.flow_space != "camera" or "intrinsic" not in frame:
+        """The start frame's camera for a model that uses one (None: the model's training camera)."""
+        if not self.model.config.uses_camera or "intrinsic" not in frame:
             return None
         return (torch.from_numpy(np.asarray(frame["intrinsic"], np.float32))[None],
                 torch.from_numpy(np.asarray(frame["extrinsic"], np.float32))[None])

@@ -50,8 +50,15 @@ class DiffusionConfig:
     # hidden points are unreliable, so they are ignored; simulator tracks are exact hidden or not, and
     # horizon_l2 counts every point, so 1 trains on all of them
     hidden_weight: float = 0.0
+    # an auxiliary head reads the condition (before any dropout) and predicts the goal: the mean of the
+    # points at the last keyframe, in the network's normalised space. It gives the encoders (the table
+    # keypoints above all) a direct signal from the start of training, when the DiT's zero-initialised
+    # gates still hide the condition; 0: no head (the paper)
+    lambda_goal: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.lambda_goal < 0:
+            raise RoboFlow4DError(f"lambda_goal must be >= 0, got {self.lambda_goal}")
         if not 0.0 <= self.hidden_weight <= 1.0:
             raise RoboFlow4DError(f"hidden_weight must be in [0, 1], got {self.hidden_weight}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
@@ -105,6 +112,10 @@ class ModelConfig:
     flow_space: str = "world"
     # the FlowDiT also cross-attends to the start frame's patch tokens with their image positions
     patch_memory: bool = False
+    # K spatial soft-argmax keypoints of the start frame, lifted along their camera rays to the plane
+    # z = keypoint_plane_z (metres, world), given to the FlowDiT (see model/keypoints.py); 0: none
+    table_keypoints: int = 0
+    keypoint_plane_z: float = 0.02
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
@@ -114,6 +125,17 @@ class ModelConfig:
             raise RoboFlow4DError(f"image_size {self.image_size} must be a multiple of the encoder patch sizes")
         if self.flow_space not in FLOW_SPACES:
             raise RoboFlow4DError(f"flow_space must be one of {', '.join(FLOW_SPACES)}, got {self.flow_space!r}")
+        if self.table_keypoints < 0:
+            raise RoboFlow4DError(f"table_keypoints must be >= 0, got {self.table_keypoints}")
+        if self.table_keypoints and self.flow_space != "world":
+            raise RoboFlow4DError("table_keypoints needs flow_space 'world' (its points are normalised like "
+                                  "world positions)")
+
+    @property
+    def uses_camera(self) -> bool:
+        """Whether the model needs the start frame's camera (it keeps its training camera for when none is
+        given): camera-space flows and table keypoints do."""
+        return self.flow_space == "camera" or self.table_keypoints > 0
 
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)

@@ -30,7 +30,8 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.layers import timestep_embedding
+from roboflow4d.model.keypoints import TableKeypoints
+from roboflow4d.model.layers import mlp, timestep_embedding
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -71,16 +72,19 @@ class RoboFlow4D(nn.Module):
         self.perceiver = Perceiver3D(config)
         self.dit = FlowDiT(config)
         self.patch_memory = PatchMemory(config) if config.patch_memory else None
+        self.keypoints = TableKeypoints(config) if config.table_keypoints else None
+        self.goal_head = mlp(4 * c, c, 3) if config.diffusion.lambda_goal > 0 else None
         num_memory = config.num_local if config.use_context_tokens else config.history
         if config.patch_memory:
             num_memory += (config.image_size // self.observation.dinov2.config.patch_size) ** 2
+        num_memory += config.table_keypoints
         self.null_cond = nn.Parameter(torch.zeros(1, 4 * c))
         self.null_memory = nn.Parameter(torch.randn(1, num_memory, c) * 0.02)
         self.register_buffer("position_mean", torch.zeros(3))
         self.register_buffer("position_std", torch.ones(3))
         self.register_buffer("teacher_mean", torch.zeros(config.teacher_dim))
         self.register_buffer("teacher_std", torch.ones(config.teacher_dim))
-        if config.flow_space == "camera":  # the training camera, used when a plan is given none
+        if config.uses_camera:  # the training camera, used when a plan is given none
             self.register_buffer("camera_intrinsic", torch.eye(3))  # normalised (image fractions)
             self.register_buffer("camera_extrinsic", torch.eye(3, 4))  # world -> camera
             self.register_buffer("reference_uv", torch.full((2,), 0.5))  # mean start pixel, for no points
@@ -101,8 +105,9 @@ class RoboFlow4D(nn.Module):
     def set_camera(self, intrinsic, extrinsic, reference_uv) -> None:
         """The training camera (normalised intrinsics, world -> camera extrinsics) and the mean start pixel
         (image fractions) of a ``camera``-space model."""
-        if self.config.flow_space != "camera":
-            raise RoboFlow4DError("set_camera is for models with flow_space 'camera'")
+        if not self.config.uses_camera:
+            raise RoboFlow4DError("set_camera is for models that use a camera: flow_space 'camera' or "
+                                  "table_keypoints")
         self.camera_intrinsic.copy_(torch.as_tensor(intrinsic))
         self.camera_extrinsic.copy_(torch.as_tensor(extrinsic))
         self.reference_uv.copy_(torch.as_tensor(reference_uv))
@@ -115,16 +120,22 @@ class RoboFlow4D(nn.Module):
         None: the training camera."""
         if self.config.flow_space == "world":
             return None
-        b = query_uv.shape[0]
         reference = torch.where(has_points[:, None, None], flow_space.image_fractions(query_uv, image_hw),
                                 self.reference_uv)
+        return reference, *self.start_camera(query_uv.shape[0], image_hw, camera, query_uv)
+
+    def start_camera(self, b: int, image_hw: tuple[int, int], camera: tuple | None,
+                     like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The start frame's camera per sample, as the network uses it: normalised intrinsics (B, 3, 3)
+        and extrinsics (B, 3, 4). ``camera``: pixel intrinsics of ``image_hw`` images and extrinsics;
+        None: the training camera. ``like``: a tensor of the dtype and device to use."""
         if camera is None:
-            return reference, self.camera_intrinsic.expand(b, 3, 3), self.camera_extrinsic.expand(b, 3, 4)
-        intrinsic, extrinsic = (torch.as_tensor(c, dtype=query_uv.dtype, device=query_uv.device) for c in camera)
+            return self.camera_intrinsic.expand(b, 3, 3), self.camera_extrinsic.expand(b, 3, 4)
+        intrinsic, extrinsic = (torch.as_tensor(c, dtype=like.dtype, device=like.device) for c in camera)
         if intrinsic.shape != (b, 3, 3) or extrinsic.shape != (b, 3, 4):
             raise RoboFlow4DError(f"camera must be intrinsics ({b}, 3, 3) and extrinsics ({b}, 3, 4), got "
                                   f"{tuple(intrinsic.shape)} and {tuple(extrinsic.shape)}")
-        return reference, flow_space.normalised_intrinsic(intrinsic, image_hw), extrinsic
+        return flow_space.normalised_intrinsic(intrinsic, image_hw), extrinsic
 
     def normalise(self, flow: torch.Tensor, frame: tuple | None = None) -> torch.Tensor:
         """World flows (B, N, K, 3) -> the network's normalised space (``frame`` from :meth:`flow_frame`)."""
@@ -149,29 +160,53 @@ class RoboFlow4D(nn.Module):
 
     # ---- the network ---------------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
-               has_points: torch.Tensor | None = None) -> Condition:
-        """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2)."""
-        query_uv, has_points = self._query_points(query_uv, has_points, images.shape[0], images.device)
+               has_points: torch.Tensor | None = None, camera: tuple | None = None) -> Condition:
+        """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2);
+        ``camera`` as in :meth:`plan` (used by a model that uses one, see ``ModelConfig.uses_camera``)."""
+        b = images.shape[0]
+        query_uv, has_points = self._query_points(query_uv, has_points, b, images.device)
         image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
         crops = point_crops(images[:, -1], query_uv, self.config.point_crop) if self.config.point_crop else None
+        start_camera = self.start_camera(b, image_hw, camera, images) if self.keypoints is not None else None
         images = resize_images(images, self.config.image_size)
         glob, t3d, pooled_points, memory, point_embed, aligned = self.encode_visual(images, query_uv, has_points,
-                                                                                    image_hw, crops)
+                                                                                    image_hw, crops, start_camera)
         text = self.encode_text(instructions, images.device)
         return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned)
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
-                      image_hw: tuple[int, int], crops: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+                      image_hw: tuple[int, int], crops: torch.Tensor | None = None,
+                      start_camera: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
         """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
-        tokens, and with ``patch_memory`` the start frame's patch tokens), point embeddings, g(c_3D).
-        ``crops``: the start frame's pixels around the query points for ``point_crop``
-        (:func:`~roboflow4d.model.encoders.point_crops`)."""
+        tokens, with ``patch_memory`` the start frame's patch tokens, with ``table_keypoints`` the keypoint
+        tokens), point embeddings, g(c_3D). ``crops``: the start frame's pixels around the query points for
+        ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`); ``start_camera``: normalised
+        intrinsics and extrinsics (:meth:`start_camera`) for ``table_keypoints``."""
         glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid, crops)
         t3d, aligned = self.perceiver(context)
-        memory = context if self.patch_memory is None else torch.cat([context, self.patch_memory(start_grid)], 1)
-        return glob, t3d, pooled_points, memory, point_embed, aligned
+        memory = [context]
+        if self.patch_memory is not None:
+            memory.append(self.patch_memory(start_grid))
+        if self.keypoints is not None:
+            tokens, keypoint_cond, _, _ = self.keypoints(images[:, -1], *start_camera, self.position_mean,
+                                                         self.position_std)
+            memory.append(tokens)
+            t3d = t3d + keypoint_cond
+        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned
+
+    @torch.inference_mode()
+    def locate_keypoints(self, images: torch.Tensor, camera: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A ``table_keypoints`` model's keypoints of the start frames of images (B, n, 3, H, W): world
+        points (B, K, 3, metres) and pixels (B, K, 2, in pixels of the input images)."""
+        if self.keypoints is None:
+            raise RoboFlow4DError("this model has no table keypoints (table_keypoints is 0)")
+        b, image_hw = images.shape[0], tuple(images.shape[-2:])
+        start_camera = self.start_camera(b, image_hw, camera, images)
+        frame = resize_images(images[:, -1], self.config.image_size)
+        _, _, points, uv = self.keypoints(frame, *start_camera, self.position_mean, self.position_std)
+        return points, uv * uv.new_tensor([image_hw[1], image_hw[0]])
 
     def encode_text(self, instructions: list[str], device) -> torch.Tensor:
         """T_text (B, C); with :meth:`cache_text` on, each instruction's features are computed once."""
@@ -199,7 +234,7 @@ class RoboFlow4D(nn.Module):
 
     # ---- training ------------------------------------------------------------------------------------
     def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """L = L_diff + λ_align L_align + λ_smooth L_smooth on a batch from FlowDataset."""
+        """L = L_diff + λ_align L_align + λ_smooth L_smooth (+ λ_goal L_goal) on a batch from FlowDataset."""
         cfg = self.config.diffusion
         images, flow = batch["images"], batch["flow"]
         b, device = flow.shape[0], flow.device
@@ -210,6 +245,7 @@ class RoboFlow4D(nn.Module):
         query_uv, has_points = self._query_points(batch["query_uv"], ~bernoulli(self.config.point_drop_prob), b,
                                                   device)
         condition = self.encode(images, batch["instruction"], query_uv, has_points)
+        goal = None if self.goal_head is None else self.goal_head(condition.cond)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
         x0 = self.normalise(flow, self.flow_frame(query_uv, has_points, tuple(images.shape[-2:])))
         noise = torch.randn(x0.shape, generator=generator, device=device)
@@ -227,6 +263,9 @@ class RoboFlow4D(nn.Module):
             teacher = (batch["teacher"] - self.teacher_mean) / self.teacher_std
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
+        if goal is not None:
+            losses["goal"] = (goal - x0[:, :, -1].mean(1)).square().sum(-1).mean()
+            total = total + cfg.lambda_goal * losses["goal"]
         losses["total"] = total
         return losses
 
@@ -237,14 +276,15 @@ class RoboFlow4D(nn.Module):
              generator: torch.Generator | None = None,
              camera: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """Flow plans (B, S, N, K, 3) in metres, world frame; the observation is encoded once, then only
-        the DiT runs. ``camera`` (a camera-space model only): the start frame's pixel intrinsics (B, 3, 3)
-        and world -> camera extrinsics (B, 3, 4); None: the camera the model was trained with."""
+        the DiT runs. ``camera`` (a model that uses one: camera-space flows or table keypoints): the start
+        frame's pixel intrinsics (B, 3, 3) and world -> camera extrinsics (B, 3, 4); None: the camera the
+        model was trained with."""
         cfg = self.config.diffusion
         w = cfg.cfg_scale if cfg_scale is None else cfg_scale
         b = images.shape[0]
         query_uv, has_points = self._query_points(query_uv, None, b, images.device)
         frame = self.flow_frame(query_uv, has_points, tuple(images.shape[-2:]), camera)
-        condition = self.encode(images, instructions, query_uv, has_points).repeat(num_samples)
+        condition = self.encode(images, instructions, query_uv, has_points, camera).repeat(num_samples)
         if w != 0:
             condition = condition.cat(self.null_condition(condition))
         shape = (b * num_samples, self.config.num_points, self.config.num_keyframes, 3)
@@ -333,6 +373,10 @@ def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
          - count_parameters(model.dit.out_modulation)),
         ("null condition", model.null_cond.numel() + model.null_memory.numel()),
     ]
+    if model.goal_head is not None:
+        rows.append(("goal head (training only)", count_parameters(model.goal_head)))
     if model.patch_memory is not None:
         rows.insert(4, ("patch memory (positions)", count_parameters(model.patch_memory)))
+    if model.keypoints is not None:
+        rows.insert(4, ("table keypoints", count_parameters(model.keypoints)))
     return rows

@@ -29,7 +29,7 @@ def teacher_statistics(dataset: FlowDataset) -> tuple[torch.Tensor, torch.Tensor
 
 def training_camera(dataset: FlowDataset) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """The one camera of the training split's episodes: pixel intrinsics, extrinsics and image size.
-    Camera-space training needs a fixed camera; a file with several is refused."""
+    Camera-space training and table keypoints need a fixed camera; a file with several is refused."""
     import h5py
 
     with h5py.File(dataset.path) as f:
@@ -40,7 +40,8 @@ def training_camera(dataset: FlowDataset) -> tuple[np.ndarray, np.ndarray, tuple
     spread = max(np.ptp(intrinsic, 0).max() / max(abs(intrinsic[0, 0, 0]), 1e-9), np.ptp(extrinsic, 0).max())
     if spread > 1e-4:
         raise RoboFlow4DError(f"{dataset.path}: the camera moves between frames (relative spread {spread:.2g}); "
-                              "flow_space 'camera' needs one fixed camera: train with `--set flow_space=world`")
+                              "flow_space 'camera' and table_keypoints need one fixed camera: train with "
+                              "`--set flow_space=world` and no table_keypoints")
     return intrinsic[0], extrinsic[0], image_hw
 
 
@@ -84,6 +85,12 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
         camera = camera_space_statistics(train_set)
         model.set_camera(camera["intrinsic"], camera["extrinsic"], camera["reference_uv"])
         mean, std = camera["mean"], camera["std"]
+    elif model_config.uses_camera:  # table keypoints: the camera, not camera-space statistics
+        from roboflow4d.model.flow_space import normalised_intrinsic
+
+        intrinsic, extrinsic, image_hw = training_camera(train_set)
+        model.set_camera(normalised_intrinsic(torch.from_numpy(intrinsic), image_hw), torch.from_numpy(extrinsic),
+                         torch.full((2,), 0.5))
     model.set_statistics(mean, std, *teacher_statistics(train_set))
     return fit(model, train_set, val_set, out, config, desc="train-flow", progress=progress,
                stop_after=stop_after)

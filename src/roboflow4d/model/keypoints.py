@@ -1,0 +1,83 @@
+"""Table keypoints: where things are in the start frame, as 3D points on the table (``table_keypoints``).
+
+A small convolutional net turns the start frame into K heatmaps; a softmax over each heatmap's pixels and
+the expected pixel under it (the spatial soft-argmax of deep spatial autoencoders, Levine et al. 2016)
+give K image points. Each is lifted along its camera ray to the horizontal plane ``z = keypoint_plane_z``
+(by default the height of a 4 cm cube's centre on a table at z = 0), which turns "where in the image" into
+"where on the table" exactly, with the camera, instead of leaving the network to learn that map.
+
+The keypoints become K tokens of the FlowDiT's cross-attention memory (each carries its 3D point, its
+pixel and which keypoint it is) and, flattened, a term of the condition. A track can then take its goal
+from the keypoint that follows the object it is going to. Nothing tells a heatmap which object to follow:
+it learns that from the flow loss alone, end to end.
+
+An option, off in both presets: the paper reads objects from DINOv2 patch tokens only.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from roboflow4d.model.config import ModelConfig
+from roboflow4d.model.layers import fourier_features, mlp
+
+BANDS = 3  # Fourier bands of the keypoints' coordinates: few, so their gradients stay smooth
+HIDDEN = 32  # channels of the heatmap net
+COORD_BOUND = 3.0  # the keypoints' normalised coordinates are bounded softly to +-this
+MIN_RAY_DEPTH, MAX_RAY_DEPTH = 0.05, 5.0  # metres along the optical axis: rays that never meet the plane
+
+
+def spatial_soft_argmax(heatmaps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """(B, K, h, w) heatmaps -> (B, K, 2) expected pixel (u, v) as fractions of the width and height, under
+    a softmax over each heatmap's pixels divided by ``temperature`` (K,); pixel centres sit at (i + 0.5) / w."""
+    b, k, h, w = heatmaps.shape
+    weights = torch.softmax(heatmaps.flatten(2) / temperature[:, None], dim=-1).view(b, k, h, w)
+    us = (torch.arange(w, device=heatmaps.device, dtype=heatmaps.dtype) + 0.5) / w
+    vs = (torch.arange(h, device=heatmaps.device, dtype=heatmaps.dtype) + 0.5) / h
+    return torch.stack([(weights.sum(2) * us).sum(-1), (weights.sum(3) * vs).sum(-1)], dim=-1)
+
+
+def lift_to_plane(uv: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor, plane_z: float) -> torch.Tensor:
+    """Image points (B, K, 2) in fractions of the image -> the world points (B, K, 3) where their camera
+    rays meet the plane z = ``plane_z``. ``intrinsic`` (B, 3, 3) normalised (see model/flow_space.py),
+    ``extrinsic`` (B, 3, 4) world -> camera. A ray that meets the plane behind the camera or very far
+    (one looking at or above the horizon) stops at the nearest end of [MIN_RAY_DEPTH, MAX_RAY_DEPTH]."""
+    rays = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)
+    rays = torch.einsum("bij,bkj->bki", torch.linalg.inv(intrinsic), rays)  # camera frame, unit depth
+    rotation, translation = extrinsic[:, :, :3], extrinsic[:, :, 3]
+    direction = torch.einsum("bji,bkj->bki", rotation, rays)  # world frame, per unit of depth
+    origin = -torch.einsum("bji,bj->bi", rotation, translation)[:, None]
+    dz = direction[..., 2]
+    safe = torch.where(dz.abs() < 1e-6, torch.full_like(dz, -1e-6), dz)
+    depth = ((plane_z - origin[..., 2]) / safe).clamp(MIN_RAY_DEPTH, MAX_RAY_DEPTH)
+    return origin + depth[..., None] * direction
+
+
+class TableKeypoints(nn.Module):
+    """Start frame (B, 3, H, W) in [0, 1] and its camera -> keypoint tokens (B, K, C), a condition term
+    (B, C), and the keypoints' world points (B, K, 3, metres) and pixels (B, K, 2, image fractions)."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        k, c = config.table_keypoints, config.dim
+        self.plane_z = config.keypoint_plane_z
+        self.net = nn.Sequential(
+            nn.Conv2d(3, HIDDEN, 5, stride=2, padding=2), nn.GroupNorm(4, HIDDEN), nn.GELU(),
+            nn.Conv2d(HIDDEN, HIDDEN, 3, padding=1), nn.GroupNorm(4, HIDDEN), nn.GELU(),
+            nn.Conv2d(HIDDEN, k, 3, padding=1),
+        )
+        self.log_temperature = nn.Parameter(torch.zeros(k))
+        self.identity = nn.Parameter(torch.randn(k, c) * 0.02)
+        self.embed = mlp(5 * (1 + 2 * BANDS), c, c)
+        self.to_condition = mlp(5 * k, c, c)
+
+    def forward(self, frame: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor,
+                position_mean: torch.Tensor, position_std: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        uv = spatial_soft_argmax(self.net((frame - 0.5) / 0.25), self.log_temperature.exp())
+        points = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z)
+        # normalised like the flows and softly bounded: a keypoint near the horizon lifts metres away
+        position = COORD_BOUND * torch.tanh((points - position_mean) / position_std / COORD_BOUND)
+        coords = torch.cat([position, uv * 2 - 1], dim=-1)  # (B, K, 5)
+        tokens = self.embed(fourier_features(coords, BANDS)) + self.identity
+        return tokens, self.to_condition(coords.flatten(1)), points, uv

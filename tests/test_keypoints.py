@@ -1,0 +1,185 @@
+"""Table keypoints: the spatial soft-argmax, the lift to the table plane, and models that use them."""
+
+import numpy as np
+import pytest
+import torch
+from test_flow_space import EXTRINSIC, INTRINSIC, _camera
+from test_model import TINY, _batch
+
+from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.data.geometry import project
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.model.config import DiffusionConfig, ModelConfig
+from roboflow4d.model.flow_space import normalised_intrinsic
+from roboflow4d.model.keypoints import MAX_RAY_DEPTH, MIN_RAY_DEPTH, lift_to_plane, spatial_soft_argmax
+from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
+from roboflow4d.model.train import TrainConfig, train_flow
+
+KEYPOINT_TINY = TINY.replace(table_keypoints=3, patch_memory=True)
+
+
+def test_soft_argmax_of_a_sharp_peak_is_that_pixels_centre_and_of_a_flat_map_the_image_centre():
+    heatmaps = torch.zeros(1, 2, 8, 16)
+    heatmaps[0, 0, 3, 5] = 50.0  # row 3, column 5 of a 16-wide, 8-high map
+    uv = spatial_soft_argmax(heatmaps, torch.ones(2))
+    torch.testing.assert_close(uv[0, 0], torch.tensor([5.5 / 16, 3.5 / 8]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(uv[0, 1], torch.tensor([0.5, 0.5]), atol=1e-6, rtol=0)
+    # a higher temperature flattens the same peak toward the centre
+    warm = spatial_soft_argmax(heatmaps, torch.full((2,), 20.0))
+    assert abs(warm[0, 0, 0] - 0.5) < abs(uv[0, 0, 0] - 0.5)
+
+
+def test_lifting_projected_table_points_recovers_them():
+    g = np.random.default_rng(0)
+    points = np.concatenate([g.uniform(-0.2, 0.2, (7, 2)), np.full((7, 1), 0.02)], axis=1).astype(np.float32)
+    uv, z = project(points, INTRINSIC, EXTRINSIC)
+    assert np.all(z > 0)
+    fractions = torch.from_numpy(uv / np.array([128, 96], np.float32))[None]  # width, height
+    lifted = lift_to_plane(fractions, *_camera(1), plane_z=0.02)
+    np.testing.assert_allclose(lifted[0].numpy(), points, atol=1e-5)
+    # the same pixels on a higher plane: nearer the camera on the same rays
+    higher = lift_to_plane(fractions, *_camera(1), plane_z=0.1)
+    torch.testing.assert_close(higher[..., 2], torch.full((1, 7), 0.1), atol=1e-5, rtol=0)
+    _, z_high = project(higher[0].numpy(), INTRINSIC, EXTRINSIC)
+    assert np.all(z_high < z)
+
+
+def test_rays_that_miss_the_plane_stop_at_the_depth_bounds():
+    # a camera at z = 1 looking along +x (horizontal): its image's upper half looks above the horizon
+    extrinsic = torch.tensor([[[0.0, -1, 0, 0], [0, 0, -1, 1], [1, 0, 0, 0]]])
+    k = torch.tensor([[[1.0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]])
+    points = lift_to_plane(torch.tensor([[[0.5, 0.1], [0.5, 0.9]]]), k, extrinsic, plane_z=0.0)
+    depth = points[0, :, 0]  # along the optical axis, +x
+    torch.testing.assert_close(depth[0], torch.tensor(MIN_RAY_DEPTH))  # above the horizon: behind the camera
+    torch.testing.assert_close(points[0, 1, 2], torch.tensor(0.0), atol=1e-6, rtol=0)  # below: on the plane
+    assert MIN_RAY_DEPTH < depth[1] < MAX_RAY_DEPTH
+
+
+def test_table_keypoints_are_checked():
+    with pytest.raises(RoboFlow4DError, match="table_keypoints needs flow_space 'world'"):
+        ModelConfig(table_keypoints=4, flow_space="camera")
+    with pytest.raises(RoboFlow4DError, match="table_keypoints must be >= 0"):
+        ModelConfig(table_keypoints=-1)
+    assert ModelConfig(table_keypoints=4).uses_camera and not ModelConfig().uses_camera
+
+
+def _keypoint_model():
+    """A keypoint model with its zero-initialised gates opened, so the memory and condition reach the plan."""
+    torch.manual_seed(0)
+    model = RoboFlow4D(KEYPOINT_TINY)
+    k, e = _camera(1)
+    model.set_camera(k[0], e[0], torch.full((2,), 0.5))
+    model.set_statistics(torch.tensor([0.0, 0.0, 0.05]), torch.tensor([0.1, 0.1, 0.05]))
+    for layer in (model.dit.out, model.dit.out_modulation[1], *(b.modulation[1] for b in model.dit.blocks)):
+        torch.nn.init.normal_(layer.weight, std=0.3)
+        torch.nn.init.normal_(layer.bias, std=0.3)
+    return model.eval()
+
+
+def test_a_keypoint_model_puts_its_keypoints_on_the_plane_and_uses_the_camera(tmp_path):
+    model = _keypoint_model()
+    batch = _batch()
+    memory = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).memory
+    assert memory.shape == (3, 4 + 16 + 3, 32)  # context, the 4 x 4 patches, the 3 keypoints
+    points, uv = model.locate_keypoints(batch["images"])
+    assert points.shape == (3, 3, 3) and uv.shape == (3, 3, 2)
+    torch.testing.assert_close(points[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)
+    assert torch.all((uv > 0) & (uv < 48))  # expected pixels lie inside the 48 x 48 input
+    # its pixels, projected from its points with the training camera, agree
+    pixel_k = INTRINSIC * np.array([48 / 128, 48 / 96, 1.0], np.float32)[:, None]
+    reprojected, _ = project(points.numpy().reshape(-1, 3), pixel_k, EXTRINSIC)
+    np.testing.assert_allclose(reprojected, uv.numpy().reshape(-1, 2), atol=1e-3)
+
+    def plan(m, **kwargs):
+        return m.plan(batch["images"], batch["instruction"], batch["query_uv"],
+                      generator=torch.Generator().manual_seed(2), **kwargs)
+
+    a = plan(model)
+    pixel_k = torch.from_numpy(pixel_k)
+    same = plan(model, camera=(pixel_k.expand(3, 3, 3), torch.from_numpy(EXTRINSIC).expand(3, 3, 4)))
+    torch.testing.assert_close(same, a, atol=1e-5, rtol=0)
+    moved = torch.from_numpy(EXTRINSIC).clone()
+    moved[:, 3] += torch.tensor([0.05, 0.0, 0.0])
+    assert not torch.allclose(plan(model, camera=(pixel_k.expand(3, 3, 3), moved.expand(3, 3, 4))), a, atol=1e-4)
+    model.save_pretrained(tmp_path / "m")
+    loaded = RoboFlow4D.from_pretrained(tmp_path / "m")
+    torch.testing.assert_close(plan(loaded), a, atol=0, rtol=0)
+    assert ("table keypoints", sum(p.numel() for p in model.keypoints.parameters())) in parameter_table(model)
+
+
+def test_the_loss_reaches_the_keypoint_net():
+    model = _keypoint_model().train()
+    batch = _batch()
+    model.loss(batch, torch.Generator().manual_seed(0))["total"].backward()
+    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
+    assert model.keypoints.log_temperature.grad.abs().sum() > 0
+
+
+def test_the_goal_head_reaches_the_keypoints_while_the_dit_gates_are_still_closed():
+    torch.manual_seed(0)
+    config = KEYPOINT_TINY.replace(point_drop_prob=0.0,
+                                   diffusion=DiffusionConfig(sample_steps=4, lambda_goal=0.5))
+    model = RoboFlow4D(config)
+    k, e = _camera(1)
+    model.set_camera(k[0], e[0], torch.full((2,), 0.5))
+    model.set_statistics(torch.tensor([0.0, 0.0, 0.05]), torch.tensor([0.1, 0.1, 0.05]))
+    batch = _batch()
+    losses = model.loss(batch, torch.Generator().manual_seed(0))
+    # the target: the points' mean at the last keyframe, normalised; the head reads the undropped condition
+    cond = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).cond
+    target = ((batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std)
+    expected = (model.goal_head(cond) - target).square().sum(-1).mean()
+    torch.testing.assert_close(losses["goal"], expected)
+    parts = losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"] + 0.5 * losses["goal"]
+    torch.testing.assert_close(losses["total"], parts)
+    # at initialisation the DiT's zero gates hide the keypoints from the diffusion loss; the goal does not
+    losses["diff"].backward(retain_graph=True)
+    grad = model.keypoints.net[0].weight.grad
+    assert grad is None or grad.abs().sum() == 0
+    losses["goal"].backward()
+    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
+    with pytest.raises(RoboFlow4DError, match="lambda_goal must be >= 0"):
+        DiffusionConfig(lambda_goal=-1.0)
+    assert RoboFlow4D(TINY).goal_head is None
+
+
+def test_a_locate_keypoints_call_on_a_model_without_them_is_refused():
+    with pytest.raises(RoboFlow4DError, match="no table keypoints"):
+        RoboFlow4D(TINY).locate_keypoints(torch.rand(1, 2, 3, 32, 32))
+
+
+@pytest.mark.sim
+def test_training_with_keypoints_takes_the_flow_files_camera(push_flows, tmp_path):
+    config = TrainConfig(steps=2, batch_size=4, warmup=1, save_every=2, eval_every=2, log_every=1)
+    folder = train_flow(push_flows, tmp_path / "run", KEYPOINT_TINY, config, progress=False)
+    model = RoboFlow4D.from_pretrained(folder)
+    dataset = FlowDataset(push_flows, "train")
+    import h5py
+
+    with h5py.File(push_flows) as f:
+        intrinsic, extrinsic = f["episodes/0/intrinsic"][0], f["episodes/0/extrinsic"][0]
+        hw = f["episodes/0/rgb"].shape[1:3]
+    torch.testing.assert_close(model.camera_intrinsic, normalised_intrinsic(torch.from_numpy(intrinsic), hw))
+    torch.testing.assert_close(model.camera_extrinsic, torch.from_numpy(extrinsic))
+    item = dataset[0]
+    points, _ = model.locate_keypoints(item["images"][None])
+    assert points.shape == (1, 3, 3)
+    torch.testing.assert_close(points[..., 2], torch.full((1, 3), 0.02), atol=1e-5, rtol=0)
+
+
+def test_the_error_breakdown_measures_the_nearest_keypoint_in_the_table_plane():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "scripts" / "flow_error_breakdown.py"
+    spec = importlib.util.spec_from_file_location("flow_error_breakdown", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    goals = np.array([[0.0, 0.0, 0.5], [1.0, 0.0, 0.0]])
+    points = np.array([[[0.3, 0.4, 0.0], [0.0, 0.1, 0.02]],  # nearest 0.1 (height does not count)
+                       [[1.0, 0.2, 0.02], [5.0, 5.0, 0.02]]])  # nearest 0.2
+    nearest = script._nearest_keypoint(points, goals)
+    np.testing.assert_allclose(nearest["keypoint_to_goal_xy_m"], [0.1, 0.2], atol=1e-12)
+    # another scene's keypoints: sample 0 gets sample 1's and the other way round
+    np.testing.assert_allclose(nearest["other_scene_keypoint_to_goal_xy_m"], [np.hypot(1.0, 0.2), np.hypot(0.7, 0.4)],
+                               atol=1e-12)
