@@ -91,18 +91,21 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
                      "lean_to_next_goal": (float(np.nanmedian(lean[keep])) if np.isfinite(lean[keep]).any()
                                            else None)})
         if nearest is not None:
-            rows[-1].update({k: float(v[keep].mean()) for k, v in nearest.items()})
+            rows[-1].update({k: float(v[keep].mean()) for k, v in nearest.items() if k != "each"})
+            rows[-1]["keypoint_to_goal_xy_m_each"] = np.median(nearest["each"][keep], 0).tolist()
     return rows
 
 
 def _nearest_keypoint(points: np.ndarray, goals: np.ndarray) -> dict[str, np.ndarray]:
     """Per sample, the distance in the table plane from its goal centroid (S, 3) to the nearest of its
-    keypoints (S, K, 3), and to the nearest keypoint of the sample half the split away."""
-    def nearest(p):
-        return np.linalg.norm(p[:, :, :2] - goals[:, None, :2], axis=-1).min(1)
+    keypoints (S, K, 3), to the nearest keypoint of the sample half the split away, and to each of its
+    keypoints (``each``, (S, K))."""
+    def distances(p):
+        return np.linalg.norm(p[:, :, :2] - goals[:, None, :2], axis=-1)
 
-    return {"keypoint_to_goal_xy_m": nearest(points),
-            "other_scene_keypoint_to_goal_xy_m": nearest(np.roll(points, len(points) // 2, axis=0))}
+    return {"keypoint_to_goal_xy_m": distances(points).min(1),
+            "other_scene_keypoint_to_goal_xy_m": distances(np.roll(points, len(points) // 2, axis=0)).min(1),
+            "each": distances(points)}
 
 
 def _by_visibility(start: np.ndarray, goal: np.ndarray, seen: np.ndarray) -> dict:
@@ -146,11 +149,12 @@ def main() -> None:
     if "keypoint_to_goal_xy_m" in rows[0]:
         print()
         print("| samples | nearest keypoint to the goal, in the table plane (cm) "
-              "| the same, another scene's keypoints (cm) |")
-        print("| --- | --- | --- |")
+              "| the same, another scene's keypoints (cm) | each keypoint, median (cm) |")
+        print("| --- | --- | --- | --- |")
         for r in rows:
+            each = " ".join(f"{100 * d:.1f}" for d in r["keypoint_to_goal_xy_m_each"])
             print(f"| {r['samples']} | {_cm(r['keypoint_to_goal_xy_m'])} "
-                  f"| {_cm(r['other_scene_keypoint_to_goal_xy_m'])} |")
+                  f"| {_cm(r['other_scene_keypoint_to_goal_xy_m'])} | {each} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
 

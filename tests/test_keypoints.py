@@ -183,3 +183,4 @@ def test_the_error_breakdown_measures_the_nearest_keypoint_in_the_table_plane():
     # another scene's keypoints: sample 0 gets sample 1's and the other way round
     np.testing.assert_allclose(nearest["other_scene_keypoint_to_goal_xy_m"], [np.hypot(1.0, 0.2), np.hypot(0.7, 0.4)],
                                atol=1e-12)
+    np.testing.assert_allclose(nearest["each"], [[0.5, 0.1], [0.2, np.hypot(4.0, 5.0)]], atol=1e-12)
