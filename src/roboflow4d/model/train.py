@@ -45,24 +45,31 @@ def training_camera(dataset: FlowDataset) -> tuple[np.ndarray, np.ndarray, tuple
     return intrinsic[0], extrinsic[0], image_hw
 
 
+def normalised_training_camera(dataset: FlowDataset) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
+    """:func:`training_camera` as the model keeps it: normalised intrinsics, extrinsics, and the image size."""
+    from roboflow4d.model.flow_space import normalised_intrinsic
+
+    intrinsic, extrinsic, image_hw = training_camera(dataset)
+    return normalised_intrinsic(torch.from_numpy(intrinsic), image_hw), torch.from_numpy(extrinsic), image_hw
+
+
 def camera_space_statistics(dataset: FlowDataset) -> dict[str, torch.Tensor]:
     """Normalisation of a ``camera``-space model, from the training split: the training camera
     (normalised intrinsics, extrinsics), the mean start pixel (image fractions), and the mean and std of
     (u - u_q, v - v_q, log z) over all points and keyframes."""
     import h5py
 
-    from roboflow4d.model.flow_space import image_fractions, normalised_intrinsic, world_to_camera_space
+    from roboflow4d.model.flow_space import image_fractions, world_to_camera_space
 
-    intrinsic, extrinsic, image_hw = training_camera(dataset)
+    k, extrinsic, image_hw = normalised_training_camera(dataset)
     with h5py.File(dataset.path) as f:
         flow = torch.from_numpy(f["flow"][()][dataset.indices])
         query_uv = torch.from_numpy(f["query_uv"][()][dataset.indices])
-    k = normalised_intrinsic(torch.from_numpy(intrinsic), image_hw)
     reference = image_fractions(query_uv, image_hw)
     b = len(flow)
-    x = world_to_camera_space(flow, reference, k.expand(b, 3, 3), torch.from_numpy(extrinsic).expand(b, 3, 4))
+    x = world_to_camera_space(flow, reference, k.expand(b, 3, 3), extrinsic.expand(b, 3, 4))
     x = x.reshape(-1, 3)
-    return {"intrinsic": k, "extrinsic": torch.from_numpy(extrinsic), "reference_uv": reference.reshape(-1, 2).mean(0),
+    return {"intrinsic": k, "extrinsic": extrinsic, "reference_uv": reference.reshape(-1, 2).mean(0),
             "mean": x.mean(0), "std": x.std(0).clamp_min(1e-6)}
 
 
@@ -86,11 +93,8 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
         model.set_camera(camera["intrinsic"], camera["extrinsic"], camera["reference_uv"])
         mean, std = camera["mean"], camera["std"]
     elif model_config.uses_camera:  # table keypoints: the camera, not camera-space statistics
-        from roboflow4d.model.flow_space import normalised_intrinsic
-
-        intrinsic, extrinsic, image_hw = training_camera(train_set)
-        model.set_camera(normalised_intrinsic(torch.from_numpy(intrinsic), image_hw), torch.from_numpy(extrinsic),
-                         torch.full((2,), 0.5))
+        intrinsic, extrinsic, _ = normalised_training_camera(train_set)
+        model.set_camera(intrinsic, extrinsic, torch.full((2,), 0.5))
     model.set_statistics(mean, std, *teacher_statistics(train_set))
     return fit(model, train_set, val_set, out, config, desc="train-flow", progress=progress,
                stop_after=stop_after)
