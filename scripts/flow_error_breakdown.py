@@ -8,7 +8,9 @@ of several atomic tasks, the lean toward the next goal tells imprecision
 from confusion: where the predicted goal centroid lies on the line from the true goal (0) to the goal of
 the episode's next atomic task (1), median over the samples that have one. For a model with table
 keypoints, the distance in the table plane from the goal centroid to the nearest keypoint, beside the same
-for the keypoints of a sample half the split away (another scene): whether a keypoint follows the goal.
+for the keypoints of a sample half the split away (another scene): whether a keypoint follows the goal;
+with ``goal_from_keypoints``, also how far the goal read from the keypoints (given to the FlowDiT) is from
+the true goal centroid, in 3D.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
 
@@ -46,7 +48,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     next_goal = [segment_goal.get((int(episodes[i]), int(every_segment[i]) + 1)) for i in chosen]
     generator = torch.Generator().manual_seed(seed)
     starts, goals, displacements, statics, centroids, predicted_goals = [], [], [], [], [], []
-    point_starts, point_goals, seen, seen_goal, shapes, keypoints = [], [], [], [], [], []
+    point_starts, point_goals, seen, seen_goal, shapes, keypoints, read_goals = [], [], [], [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
@@ -65,6 +67,8 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         shapes.append(torch.linalg.norm(about[0] - about[1], dim=-1).mean(-1))
         if model.keypoints is not None:
             keypoints.append(model.locate_keypoints(batch["images"])[0])
+        if model.keypoint_goal is not None:
+            read_goals.append(model.read_goal(batch["images"], batch["instruction"], batch["query_uv"]))
     start, goal, displacement, static, centroid, shape = (
         torch.cat(x).numpy() for x in (starts, goals, displacements, statics, centroids, shapes))
     point_start, point_goal, seen, seen_goal = (torch.cat(x).numpy()
@@ -76,6 +80,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
             axis = following - true_goal
             lean[k] = float((predicted - true_goal) @ axis / max(float(axis @ axis), 1e-12))
     nearest = _nearest_keypoint(torch.cat(keypoints).numpy(), ends[chosen]) if keypoints else None
+    read_error = (np.linalg.norm(torch.cat(read_goals).numpy() - ends[chosen], axis=-1) if read_goals else None)
     rows = []
     for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [
             (f"segment {s}", segments == s) for s in np.unique(segments)]:
@@ -93,6 +98,8 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         if nearest is not None:
             rows[-1].update({k: float(v[keep].mean()) for k, v in nearest.items() if k != "each"})
             rows[-1]["keypoint_to_goal_xy_m_each"] = np.median(nearest["each"][keep], 0).tolist()
+        if read_error is not None:
+            rows[-1]["read_goal_error_m"] = float(read_error[keep].mean())
     return rows
 
 
@@ -155,6 +162,12 @@ def main() -> None:
             each = " ".join(f"{100 * d:.1f}" for d in r["keypoint_to_goal_xy_m_each"])
             print(f"| {r['samples']} | {_cm(r['keypoint_to_goal_xy_m'])} "
                   f"| {_cm(r['other_scene_keypoint_to_goal_xy_m'])} | {each} |")
+    if "read_goal_error_m" in rows[0]:
+        print()
+        print("| samples | the goal read from the keypoints, 3D error (cm) | centroid error of the plan (cm) |")
+        print("| --- | --- | --- |")
+        for r in rows:
+            print(f"| {r['samples']} | {_cm(r['read_goal_error_m'])} | {_cm(r['centroid_error_m'])} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
 

@@ -63,13 +63,19 @@ def test_table_keypoints_are_checked():
     assert ModelConfig(table_keypoints=4).uses_camera and not ModelConfig().uses_camera
 
 
-def _keypoint_model():
-    """A keypoint model with its zero-initialised gates opened, so the memory and condition reach the plan."""
+def _model_with_camera(config: ModelConfig) -> RoboFlow4D:
+    """A model of config (seed 0) given the test camera and flow statistics, as training would."""
     torch.manual_seed(0)
-    model = RoboFlow4D(KEYPOINT_TINY)
+    model = RoboFlow4D(config)
     k, e = _camera(1)
     model.set_camera(k[0], e[0], torch.full((2,), 0.5))
     model.set_statistics(torch.tensor([0.0, 0.0, 0.05]), torch.tensor([0.1, 0.1, 0.05]))
+    return model
+
+
+def _keypoint_model():
+    """A keypoint model with its zero-initialised gates opened, so the memory and condition reach the plan."""
+    model = _model_with_camera(KEYPOINT_TINY)
     for layer in (model.dit.out, model.dit.out_modulation[1], *(b.modulation[1] for b in model.dit.blocks)):
         torch.nn.init.normal_(layer.weight, std=0.3)
         torch.nn.init.normal_(layer.bias, std=0.3)
@@ -116,13 +122,8 @@ def test_the_loss_reaches_the_keypoint_net():
 
 
 def test_the_goal_head_reaches_the_keypoints_while_the_dit_gates_are_still_closed():
-    torch.manual_seed(0)
-    config = KEYPOINT_TINY.replace(point_drop_prob=0.0,
-                                   diffusion=DiffusionConfig(sample_steps=4, lambda_goal=0.5))
-    model = RoboFlow4D(config)
-    k, e = _camera(1)
-    model.set_camera(k[0], e[0], torch.full((2,), 0.5))
-    model.set_statistics(torch.tensor([0.0, 0.0, 0.05]), torch.tensor([0.1, 0.1, 0.05]))
+    model = _model_with_camera(KEYPOINT_TINY.replace(point_drop_prob=0.0,
+                                                     diffusion=DiffusionConfig(sample_steps=4, lambda_goal=0.5)))
     batch = _batch()
     losses = model.loss(batch, torch.Generator().manual_seed(0))
     # the target: the points' mean at the last keyframe, normalised; the head reads the undropped condition
@@ -184,3 +185,65 @@ def test_the_error_breakdown_measures_the_nearest_keypoint_in_the_table_plane():
     np.testing.assert_allclose(nearest["other_scene_keypoint_to_goal_xy_m"], [np.hypot(1.0, 0.2), np.hypot(0.7, 0.4)],
                                atol=1e-12)
     np.testing.assert_allclose(nearest["each"], [[0.5, 0.1], [0.2, np.hypot(4.0, 5.0)]], atol=1e-12)
+
+
+GOAL_TINY = KEYPOINT_TINY.replace(goal_from_keypoints=True, keypoint_image_size=32, point_drop_prob=0.0,
+                                  diffusion=DiffusionConfig(sample_steps=4, lambda_goal=0.5))
+
+
+def test_goal_from_keypoints_is_checked():
+    with pytest.raises(RoboFlow4DError, match="goal_from_keypoints needs table_keypoints > 0"):
+        ModelConfig(goal_from_keypoints=True, diffusion=DiffusionConfig(lambda_goal=0.5))
+    with pytest.raises(RoboFlow4DError, match="diffusion.lambda_goal > 0"):
+        ModelConfig(goal_from_keypoints=True, table_keypoints=4)
+    with pytest.raises(RoboFlow4DError, match="keypoint_image_size must be >= 0"):
+        ModelConfig(keypoint_image_size=-1)
+
+
+def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_through_them(tmp_path):
+    model = _model_with_camera(GOAL_TINY)
+    assert model.goal_head is None
+    batch = _batch()
+    # the keypoint net sees the start frame at keypoint_image_size, whatever the input size
+    seen = []
+    hook = model.keypoints.net.register_forward_hook(lambda _m, inputs, _o: seen.append(inputs[0].shape))
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    hook.remove()
+    assert seen == [(3, 3, 32, 32)] and batch["images"].shape[-1] == 48
+    assert condition.memory.shape == (3, 4 + 16 + 3 + 1, 32)  # + the goal's token
+    # point hard at keypoint 1 with no offset: the goal is that keypoint's normalised position
+    last = model.keypoint_goal.pointer[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.0, 60.0, 0.0, 0.0, 0.0, 0.0]))
+    frame = model.keypoint_frame(batch["images"])
+    start_camera = model.start_camera(3, (48, 48), None, frame)
+    position = model.keypoints(frame, *start_camera, model.position_mean, model.position_std).position
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    torch.testing.assert_close(condition.goal, position[:, 1], atol=1e-6, rtol=0)
+    losses = model.train().loss(batch, torch.Generator().manual_seed(0))
+    target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
+    torch.testing.assert_close(losses["goal"], (position[:, 1] - target).square().sum(-1).mean())
+    # the DiT's zero gates hide the keypoints from the diffusion loss; the goal loss reaches them
+    losses["diff"].backward(retain_graph=True)
+    grad = model.keypoints.net[0].weight.grad
+    assert grad is None or grad.abs().sum() == 0
+    losses["goal"].backward()
+    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
+    # rebuilt exactly, and the goal's module is counted
+    model.eval().save_pretrained(tmp_path / "m")
+    loaded = RoboFlow4D.from_pretrained(tmp_path / "m")
+    again = loaded.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    torch.testing.assert_close(again.goal, condition.goal, atol=0, rtol=0)
+    assert ("goal from the keypoints", sum(p.numel() for p in model.keypoint_goal.parameters())) in \
+        parameter_table(model)
+
+
+def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one():
+    model = _model_with_camera(GOAL_TINY).eval()
+    batch = _batch()
+    goal = model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+    normalised = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal
+    torch.testing.assert_close(goal, normalised * model.position_std + model.position_mean)
+    with pytest.raises(RoboFlow4DError, match="goal_from_keypoints is off"):
+        _keypoint_model().read_goal(batch["images"], batch["instruction"], batch["query_uv"])

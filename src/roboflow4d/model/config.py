@@ -116,6 +116,13 @@ class ModelConfig:
     # z = keypoint_plane_z (metres, world), given to the FlowDiT (see model/keypoints.py); 0: none
     table_keypoints: int = 0
     keypoint_plane_z: float = 0.02
+    # side in pixels of the start frame the keypoint net sees (the frame as given, resized); 0: image_size.
+    # A 4 cm cube is about 2 pixels wide at 64x64 in the ManiSkill tasks' 128x128 views
+    keypoint_image_size: int = 0
+    # the goal is read from the keypoints: a head points at them (a softmax over the K keypoints, plus an
+    # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
+    # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)
+    goal_from_keypoints: bool = False
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
@@ -130,6 +137,11 @@ class ModelConfig:
         if self.table_keypoints and self.flow_space != "world":
             raise RoboFlow4DError("table_keypoints needs flow_space 'world' (its points are normalised like "
                                   "world positions)")
+        if self.keypoint_image_size < 0:
+            raise RoboFlow4DError(f"keypoint_image_size must be >= 0, got {self.keypoint_image_size}")
+        if self.goal_from_keypoints and not (self.table_keypoints and self.diffusion.lambda_goal > 0):
+            raise RoboFlow4DError("goal_from_keypoints needs table_keypoints > 0 and diffusion.lambda_goal > 0 "
+                                  "(the goal loss is what trains it)")
 
     @property
     def uses_camera(self) -> bool:

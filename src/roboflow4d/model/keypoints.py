@@ -11,10 +11,18 @@ pixel and which keypoint it is) and, flattened, a term of the condition. A track
 from the keypoint that follows the object it is going to. Nothing tells a heatmap which object to follow:
 it learns that from the flow loss alone, end to end.
 
-An option, off in both presets: the paper reads objects from DINOv2 patch tokens only.
+With ``goal_from_keypoints`` the goal is read from the keypoints directly (:class:`KeypointGoal`): a head
+points at them from the condition (which atomic task this is, where the gripper is) and adds an offset; the
+goal loss (``diffusion.lambda_goal``) then pulls the keypoint it points at toward the goal of each sample,
+which is a much more direct signal for a heatmap than the flow loss through the FlowDiT. The goal it gives
+is a memory token and a condition term of the FlowDiT.
+
+Options, off in both presets: the paper reads objects from DINOv2 patch tokens only.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -54,9 +62,16 @@ def lift_to_plane(uv: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Te
     return origin + depth[..., None] * direction
 
 
+class Keypoints(NamedTuple):
+    tokens: torch.Tensor  # (B, K, C) memory tokens
+    condition: torch.Tensor  # (B, C) a term of T_3D
+    position: torch.Tensor  # (B, K, 3) world points, normalised like the flows and softly bounded
+    points: torch.Tensor  # (B, K, 3) world points, metres
+    uv: torch.Tensor  # (B, K, 2) pixels, image fractions
+
+
 class TableKeypoints(nn.Module):
-    """Start frame (B, 3, H, W) in [0, 1] and its camera -> keypoint tokens (B, K, C), a condition term
-    (B, C), and the keypoints' world points (B, K, 3, metres) and pixels (B, K, 2, image fractions)."""
+    """Start frame (B, 3, H, W) in [0, 1] and its camera -> :class:`Keypoints`."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -73,11 +88,30 @@ class TableKeypoints(nn.Module):
         self.to_condition = mlp(5 * k, c, c)
 
     def forward(self, frame: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor,
-                position_mean: torch.Tensor, position_std: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                position_mean: torch.Tensor, position_std: torch.Tensor) -> Keypoints:
         uv = spatial_soft_argmax(self.net((frame - 0.5) / 0.25), self.log_temperature.exp())
         points = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z)
         # normalised like the flows and softly bounded: a keypoint near the horizon lifts metres away
         position = COORD_BOUND * torch.tanh((points - position_mean) / position_std / COORD_BOUND)
         coords = torch.cat([position, uv * 2 - 1], dim=-1)  # (B, K, 5)
         tokens = self.embed(fourier_features(coords, BANDS)) + self.identity
-        return tokens, self.to_condition(coords.flatten(1)), points, uv
+        return Keypoints(tokens, self.to_condition(coords.flatten(1)), position, points, uv)
+
+
+class KeypointGoal(nn.Module):
+    """The goal read from the keypoints: context (B, D) and keypoint positions (B, K, 3, normalised) ->
+    the goal (B, 3, normalised: a softmax-weighted keypoint plus an offset, both from the context) and its
+    embedding (B, C), for the FlowDiT's memory and condition."""
+
+    def __init__(self, config: ModelConfig, context_dim: int):
+        super().__init__()
+        k, c = config.table_keypoints, config.dim
+        self.pointer = mlp(context_dim, c, k + 3)
+        self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
+
+    def forward(self, context: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.pointer(context)
+        k = position.shape[1]
+        weights = torch.softmax(out[:, :k], dim=-1)
+        goal = torch.einsum("bk,bkd->bd", weights, position) + out[:, k:]
+        return goal, self.embed(fourier_features(goal / COORD_BOUND, BANDS))

@@ -30,7 +30,7 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.keypoints import TableKeypoints
+from roboflow4d.model.keypoints import KeypointGoal, TableKeypoints
 from roboflow4d.model.layers import mlp, timestep_embedding
 
 CONFIG_NAME = "config.json"
@@ -45,21 +45,26 @@ class Condition:
     memory: torch.Tensor  # (B, M, C) context tokens for cross-attention
     point_embed: torch.Tensor  # (B, N, C) per-point query embeddings (zero without points)
     aligned: torch.Tensor  # (B, D) g(c_3D), for the alignment loss
+    goal: torch.Tensor | None = None  # (B, 3) the goal read from the keypoints (goal_from_keypoints), normalised
 
     def select(self, keep: torch.Tensor, null: Condition) -> Condition:
-        """Per sample, this condition where ``keep`` is True and ``null`` elsewhere."""
+        """Per sample, this condition where ``keep`` is True and ``null`` elsewhere (the losses' terms,
+        ``aligned`` and ``goal``, stay this condition's)."""
         def mix(a, b):
             return torch.where(keep.view(-1, *([1] * (a.dim() - 1))), a, b.expand_as(a))
         return Condition(mix(self.cond, null.cond), mix(self.memory, null.memory),
-                         mix(self.point_embed, null.point_embed), self.aligned)
+                         mix(self.point_embed, null.point_embed), self.aligned, self.goal)
 
     def repeat(self, times: int) -> Condition:
-        return Condition(*(x.repeat_interleave(times, 0) for x in (self.cond, self.memory, self.point_embed,
-                                                                    self.aligned)))
+        return Condition(*(None if x is None else x.repeat_interleave(times, 0)
+                           for x in dataclasses.astuple(self)))
 
     def cat(self, other: Condition) -> Condition:
-        return Condition(*(torch.cat([a, b.expand_as(a)]) for a, b in
-                           zip(dataclasses.astuple(self), dataclasses.astuple(other), strict=True)))
+        """This condition's samples, then ``other``'s (broadcast to as many); ``goal`` only where both have one."""
+        def join(a, b):
+            return None if a is None or b is None else torch.cat([a, b.expand_as(a)])
+        return Condition(*(join(a, b) for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other),
+                                                        strict=True)))
 
 
 class RoboFlow4D(nn.Module):
@@ -73,11 +78,13 @@ class RoboFlow4D(nn.Module):
         self.dit = FlowDiT(config)
         self.patch_memory = PatchMemory(config) if config.patch_memory else None
         self.keypoints = TableKeypoints(config) if config.table_keypoints else None
-        self.goal_head = mlp(4 * c, c, 3) if config.diffusion.lambda_goal > 0 else None
+        self.keypoint_goal = KeypointGoal(config, 3 * c) if config.goal_from_keypoints else None
+        wants_goal_head = config.diffusion.lambda_goal > 0 and not config.goal_from_keypoints
+        self.goal_head = mlp(4 * c, c, 3) if wants_goal_head else None
         num_memory = config.num_local if config.use_context_tokens else config.history
         if config.patch_memory:
             num_memory += (config.image_size // self.observation.dinov2.config.patch_size) ** 2
-        num_memory += config.table_keypoints
+        num_memory += config.table_keypoints + int(config.goal_from_keypoints)
         self.null_cond = nn.Parameter(torch.zeros(1, 4 * c))
         self.null_memory = nn.Parameter(torch.randn(1, num_memory, c) * 0.02)
         self.register_buffer("position_mean", torch.zeros(3))
@@ -167,34 +174,48 @@ class RoboFlow4D(nn.Module):
         query_uv, has_points = self._query_points(query_uv, has_points, b, images.device)
         image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
         crops = point_crops(images[:, -1], query_uv, self.config.point_crop) if self.config.point_crop else None
-        start_camera = self.start_camera(b, image_hw, camera, images) if self.keypoints is not None else None
+        start_camera = keypoint_frame = None
+        if self.keypoints is not None:
+            start_camera = self.start_camera(b, image_hw, camera, images)
+            keypoint_frame = self.keypoint_frame(images)
         images = resize_images(images, self.config.image_size)
-        glob, t3d, pooled_points, memory, point_embed, aligned = self.encode_visual(images, query_uv, has_points,
-                                                                                    image_hw, crops, start_camera)
+        glob, t3d, pooled_points, memory, point_embed, aligned, goal = self.encode_visual(
+            images, query_uv, has_points, image_hw, crops, start_camera, keypoint_frame)
         text = self.encode_text(instructions, images.device)
-        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned)
+        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned, goal)
+
+    def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
+        """The start frame of images (B, n, 3, H, W) as the keypoint net sees it (``keypoint_image_size``)."""
+        return resize_images(images[:, -1], self.config.keypoint_image_size or self.config.image_size)
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int], crops: torch.Tensor | None = None,
-                      start_camera: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, ...]:
+                      start_camera: tuple[torch.Tensor, torch.Tensor] | None = None,
+                      keypoint_frame: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
         """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
         tokens, with ``patch_memory`` the start frame's patch tokens, with ``table_keypoints`` the keypoint
-        tokens), point embeddings, g(c_3D). ``crops``: the start frame's pixels around the query points for
-        ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`); ``start_camera``: normalised
-        intrinsics and extrinsics (:meth:`start_camera`) for ``table_keypoints``."""
+        tokens, with ``goal_from_keypoints`` the goal's token), point embeddings, g(c_3D), the goal read
+        from the keypoints (None without ``goal_from_keypoints``). ``crops``: the start frame's pixels
+        around the query points for ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
+        ``start_camera``: normalised intrinsics and extrinsics (:meth:`start_camera`) and
+        ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``."""
         glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid, crops)
         t3d, aligned = self.perceiver(context)
-        memory = [context]
+        memory, goal = [context], None
         if self.patch_memory is not None:
             memory.append(self.patch_memory(start_grid))
         if self.keypoints is not None:
-            tokens, keypoint_cond, _, _ = self.keypoints(images[:, -1], *start_camera, self.position_mean,
-                                                         self.position_std)
-            memory.append(tokens)
-            t3d = t3d + keypoint_cond
-        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned
+            frame = images[:, -1] if keypoint_frame is None else keypoint_frame
+            keypoints = self.keypoints(frame, *start_camera, self.position_mean, self.position_std)
+            memory.append(keypoints.tokens)
+            t3d = t3d + keypoints.condition
+            if self.keypoint_goal is not None:
+                goal, goal_embed = self.keypoint_goal(torch.cat([glob, t3d, pooled_points], -1), keypoints.position)
+                memory.append(goal_embed[:, None])
+                t3d = t3d + goal_embed
+        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, goal
 
     @torch.inference_mode()
     def locate_keypoints(self, images: torch.Tensor, camera: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -204,9 +225,20 @@ class RoboFlow4D(nn.Module):
             raise RoboFlow4DError("this model has no table keypoints (table_keypoints is 0)")
         b, image_hw = images.shape[0], tuple(images.shape[-2:])
         start_camera = self.start_camera(b, image_hw, camera, images)
-        frame = resize_images(images[:, -1], self.config.image_size)
-        _, _, points, uv = self.keypoints(frame, *start_camera, self.position_mean, self.position_std)
-        return points, uv * uv.new_tensor([image_hw[1], image_hw[0]])
+        keypoints = self.keypoints(self.keypoint_frame(images), *start_camera, self.position_mean,
+                                   self.position_std)
+        return keypoints.points, keypoints.uv * keypoints.uv.new_tensor([image_hw[1], image_hw[0]])
+
+    @torch.inference_mode()
+    def read_goal(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
+                  camera: tuple | None = None) -> torch.Tensor:
+        """A ``goal_from_keypoints`` model's goal for observations as in :meth:`plan`: (B, 3), metres, world
+        frame; the point its FlowDiT is told the gripper's points end around."""
+        if self.keypoint_goal is None:
+            raise RoboFlow4DError("this model reads no goal from keypoints (goal_from_keypoints is off)")
+        query_uv, has_points = self._query_points(query_uv, None, images.shape[0], images.device)
+        goal = self.encode(images, instructions, query_uv, has_points, camera).goal
+        return goal * self.position_std + self.position_mean
 
     def encode_text(self, instructions: list[str], device) -> torch.Tensor:
         """T_text (B, C); with :meth:`cache_text` on, each instruction's features are computed once."""
@@ -245,7 +277,7 @@ class RoboFlow4D(nn.Module):
         query_uv, has_points = self._query_points(batch["query_uv"], ~bernoulli(self.config.point_drop_prob), b,
                                                   device)
         condition = self.encode(images, batch["instruction"], query_uv, has_points)
-        goal = None if self.goal_head is None else self.goal_head(condition.cond)
+        goal = condition.goal if self.goal_head is None else self.goal_head(condition.cond)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
         x0 = self.normalise(flow, self.flow_frame(query_uv, has_points, tuple(images.shape[-2:])))
         noise = torch.randn(x0.shape, generator=generator, device=device)
@@ -263,7 +295,7 @@ class RoboFlow4D(nn.Module):
             teacher = (batch["teacher"] - self.teacher_mean) / self.teacher_std
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
-        if goal is not None:
+        if cfg.lambda_goal > 0:
             losses["goal"] = (goal - x0[:, :, -1].mean(1)).square().sum(-1).mean()
             total = total + cfg.lambda_goal * losses["goal"]
         losses["total"] = total
@@ -378,5 +410,7 @@ def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
     if model.patch_memory is not None:
         rows.insert(4, ("patch memory (positions)", count_parameters(model.patch_memory)))
     if model.keypoints is not None:
+        if model.keypoint_goal is not None:
+            rows.insert(4, ("goal from the keypoints", count_parameters(model.keypoint_goal)))
         rows.insert(4, ("table keypoints", count_parameters(model.keypoints)))
     return rows
