@@ -247,3 +247,19 @@ def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one(
     torch.testing.assert_close(goal, normalised * model.position_std + model.position_mean)
     with pytest.raises(RoboFlow4DError, match="goal_from_keypoints is off"):
         _keypoint_model().read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+
+
+def test_keypoint_heights_lift_each_keypoint_to_its_own_height_along_the_same_ray():
+    model = _model_with_camera(KEYPOINT_TINY.replace(keypoint_heights=True)).eval()
+    batch = _batch()
+    flat, flat_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
+    last = model.keypoints.net[-1]
+    with torch.no_grad():
+        last.bias[3:] = torch.tensor([0.0, 1.0, 2.5])  # height maps of 0, 1 and 2.5 everywhere
+    raised, raised_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(raised[..., 2], torch.tensor([0.02, 0.12, 0.27]).expand(3, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(raised_uv, flat_uv)  # the same pixels: along the same rays
+    pixel_k = INTRINSIC * np.array([48 / 128, 48 / 96, 1.0], np.float32)[:, None]
+    reprojected, _ = project(raised.numpy().reshape(-1, 3), pixel_k, EXTRINSIC)
+    np.testing.assert_allclose(reprojected, raised_uv.numpy().reshape(-1, 2), atol=1e-3)

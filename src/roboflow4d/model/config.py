@@ -119,6 +119,8 @@ class ModelConfig:
     # side in pixels of the start frame the keypoint net sees (the frame as given, resized); 0: image_size.
     # A 4 cm cube is about 2 pixels wide at 64x64 in the ManiSkill tasks' 128x128 views
     keypoint_image_size: int = 0
+    # each keypoint also reads its height above keypoint_plane_z from the image, and is lifted to it
+    keypoint_heights: bool = False
     # the goal is read from the keypoints: a head points at them (a softmax over the K keypoints, plus an
     # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
     # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)

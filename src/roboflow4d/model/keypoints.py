@@ -11,6 +11,11 @@ pixel and which keypoint it is) and, flattened, a term of the condition. A track
 from the keypoint that follows the object it is going to. Nothing tells a heatmap which object to follow:
 it learns that from the flow loss alone, end to end.
 
+With ``keypoint_heights`` each keypoint also reads its height above that plane from the image (a second
+map per keypoint, averaged under the same softmax): a thing seen off the table, like PickCube's goal sphere
+in mid-air, is then lifted to its own height along its ray. From one view its pixel alone leaves the
+height open; its apparent size is what tells it.
+
 With ``goal_from_keypoints`` the goal is read from the keypoints directly (:class:`KeypointGoal`): a head
 points at them from the condition (which atomic task this is, where the gripper is) and adds an offset; the
 goal loss (``diffusion.lambda_goal``) then pulls the keypoint it points at toward the goal of each sample,
@@ -34,21 +39,34 @@ BANDS = 3  # Fourier bands of the keypoints' coordinates: few, so their gradient
 HIDDEN = 32  # channels of the heatmap net
 COORD_BOUND = 3.0  # the keypoints' normalised coordinates are bounded softly to +-this
 MIN_RAY_DEPTH, MAX_RAY_DEPTH = 0.05, 5.0  # metres along the optical axis: rays that never meet the plane
+HEIGHT_SCALE = 0.1  # metres per unit of a keypoint's height map
 
 
-def spatial_soft_argmax(heatmaps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
-    """(B, K, h, w) heatmaps -> (B, K, 2) expected pixel (u, v) as fractions of the width and height, under
-    a softmax over each heatmap's pixels divided by ``temperature`` (K,); pixel centres sit at (i + 0.5) / w."""
+def heatmap_weights(heatmaps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """(B, K, h, w) heatmaps -> the softmax over each heatmap's pixels divided by ``temperature`` (K,)."""
     b, k, h, w = heatmaps.shape
-    weights = torch.softmax(heatmaps.flatten(2) / temperature[:, None], dim=-1).view(b, k, h, w)
-    us = (torch.arange(w, device=heatmaps.device, dtype=heatmaps.dtype) + 0.5) / w
-    vs = (torch.arange(h, device=heatmaps.device, dtype=heatmaps.dtype) + 0.5) / h
+    return torch.softmax(heatmaps.flatten(2) / temperature[:, None], dim=-1).view(b, k, h, w)
+
+
+def expected_pixel(weights: torch.Tensor) -> torch.Tensor:
+    """(B, K, h, w) pixel weights summing to one -> (B, K, 2) expected pixel (u, v) as fractions of the
+    width and height; pixel centres sit at (i + 0.5) / w."""
+    h, w = weights.shape[-2:]
+    us = (torch.arange(w, device=weights.device, dtype=weights.dtype) + 0.5) / w
+    vs = (torch.arange(h, device=weights.device, dtype=weights.dtype) + 0.5) / h
     return torch.stack([(weights.sum(2) * us).sum(-1), (weights.sum(3) * vs).sum(-1)], dim=-1)
 
 
-def lift_to_plane(uv: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor, plane_z: float) -> torch.Tensor:
+def spatial_soft_argmax(heatmaps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """(B, K, h, w) heatmaps -> (B, K, 2) the expected pixel under each heatmap's softmax (temperature (K,))."""
+    return expected_pixel(heatmap_weights(heatmaps, temperature))
+
+
+def lift_to_plane(uv: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor,
+                  plane_z: float | torch.Tensor) -> torch.Tensor:
     """Image points (B, K, 2) in fractions of the image -> the world points (B, K, 3) where their camera
-    rays meet the plane z = ``plane_z``. ``intrinsic`` (B, 3, 3) normalised (see model/flow_space.py),
+    rays meet the plane z = ``plane_z`` (a number, or one height per point, (B, K)). ``intrinsic``
+    (B, 3, 3) normalised (see model/flow_space.py),
     ``extrinsic`` (B, 3, 4) world -> camera. A ray that meets the plane behind the camera or very far
     (one looking at or above the horizon) stops at the nearest end of [MIN_RAY_DEPTH, MAX_RAY_DEPTH]."""
     rays = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)
@@ -77,11 +95,15 @@ class TableKeypoints(nn.Module):
         super().__init__()
         k, c = config.table_keypoints, config.dim
         self.plane_z = config.keypoint_plane_z
+        self.heights = config.keypoint_heights
         self.net = nn.Sequential(
             nn.Conv2d(3, HIDDEN, 5, stride=2, padding=2), nn.GroupNorm(4, HIDDEN), nn.GELU(),
             nn.Conv2d(HIDDEN, HIDDEN, 3, padding=1), nn.GroupNorm(4, HIDDEN), nn.GELU(),
-            nn.Conv2d(HIDDEN, k, 3, padding=1),
+            nn.Conv2d(HIDDEN, 2 * k if self.heights else k, 3, padding=1),
         )
+        if self.heights:  # every keypoint starts on the plane
+            nn.init.zeros_(self.net[-1].weight[k:])
+            nn.init.zeros_(self.net[-1].bias[k:])
         self.log_temperature = nn.Parameter(torch.zeros(k))
         self.identity = nn.Parameter(torch.randn(k, c) * 0.02)
         self.embed = mlp(5 * (1 + 2 * BANDS), c, c)
@@ -89,8 +111,14 @@ class TableKeypoints(nn.Module):
 
     def forward(self, frame: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor,
                 position_mean: torch.Tensor, position_std: torch.Tensor) -> Keypoints:
-        uv = spatial_soft_argmax(self.net((frame - 0.5) / 0.25), self.log_temperature.exp())
-        points = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z)
+        maps = self.net((frame - 0.5) / 0.25)
+        k = self.log_temperature.shape[0]
+        weights = heatmap_weights(maps[:, :k], self.log_temperature.exp())
+        uv = expected_pixel(weights)
+        plane_z = self.plane_z
+        if self.heights:
+            plane_z = plane_z + HEIGHT_SCALE * (weights * maps[:, k:]).sum((-2, -1))
+        points = lift_to_plane(uv, intrinsic, extrinsic, plane_z)
         # normalised like the flows and softly bounded: a keypoint near the horizon lifts metres away
         position = COORD_BOUND * torch.tanh((points - position_mean) / position_std / COORD_BOUND)
         coords = torch.cat([position, uv * 2 - 1], dim=-1)  # (B, K, 5)
