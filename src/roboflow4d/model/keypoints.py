@@ -66,9 +66,9 @@ def lift_to_plane(uv: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Te
                   plane_z: float | torch.Tensor) -> torch.Tensor:
     """Image points (B, K, 2) in fractions of the image -> the world points (B, K, 3) where their camera
     rays meet the plane z = ``plane_z`` (a number, or one height per point, (B, K)). ``intrinsic``
-    (B, 3, 3) normalised (see model/flow_space.py),
-    ``extrinsic`` (B, 3, 4) world -> camera. A ray that meets the plane behind the camera or very far
-    (one looking at or above the horizon) stops at the nearest end of [MIN_RAY_DEPTH, MAX_RAY_DEPTH]."""
+    (B, 3, 3) normalised (see model/flow_space.py), ``extrinsic`` (B, 3, 4) world -> camera. A ray that
+    meets the plane behind the camera or very far (one looking at or above the horizon) stops at the
+    nearest end of [MIN_RAY_DEPTH, MAX_RAY_DEPTH]."""
     rays = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)
     rays = torch.einsum("bij,bkj->bki", torch.linalg.inv(intrinsic), rays)  # camera frame, unit depth
     rotation, translation = extrinsic[:, :, :3], extrinsic[:, :, 3]
