@@ -6,9 +6,10 @@ import json
 import pytest
 import torch
 
+from roboflow4d.config import override
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion
-from roboflow4d.model.config import DiffusionConfig, EncoderSize, ModelConfig
+from roboflow4d.model.config import DiffusionConfig, EncoderSize, ModelConfig, preset
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 TINY = ModelConfig(dim=32, depth=2, heads=2, num_points=6, num_keyframes=5, history=2, image_size=32,
@@ -172,6 +173,22 @@ def test_paper_preset_encoders_have_the_published_sizes(capsys):
     assert rows["total"] == pytest.approx(sum(v for k, v in rows.items() if k != "total"), abs=0.05)
     assert rows["total"] == pytest.approx(759.6, rel=0.05)  # the paper's 0.76B
     assert f"{(rows['total'] / 759.609095 - 1) * 100:+.1f}%" in out
+
+
+def test_info_counts_the_options_set(capsys):
+    from roboflow4d.cli import main
+
+    options = ["table_keypoints=8", "diffusion.lambda_goal=0.5", "goal_from_keypoints=true"]
+    assert main(["info", *(x for o in options for x in ("--set", o))]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("preset cpu-tiny --set table_keypoints=8")
+    rows = {line[:34].strip(): float(line[34:].split()[0]) for line in out.splitlines() if line.endswith(" M")}
+    model = RoboFlow4D(override(preset("cpu-tiny"), options))
+    assert rows["goal from the keypoints"] == pytest.approx(
+        sum(p.numel() for p in model.keypoint_goal.parameters()) / 1e6, abs=0.005)
+    assert rows["total"] == pytest.approx(sum(p.numel() for p in model.parameters()) / 1e6, abs=0.01)
+    assert main(["info", "--set", "no_such=1"]) == 2
+    assert "no such option" in capsys.readouterr().err
 
 
 def test_fourier_features_keep_the_coordinates_and_add_two_per_band():

@@ -207,15 +207,16 @@ def _cmd_info(args: argparse.Namespace) -> None:
     from roboflow4d.model.config import preset
     from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
 
+    config = override(preset(args.preset), args.set)
     with torch.device("meta"):  # counts parameters without allocating them
-        model = RoboFlow4D(preset(args.preset))
+        model = RoboFlow4D(config)
     rows = parameter_table(model)
     total = sum(n for _, n in rows)
-    print(f"preset {args.preset}")
+    print(f"preset {args.preset}" + "".join(f" --set {a}" for a in args.set))
     for name, n in rows:
         print(f"  {name:32s} {n / 1e6:9.2f} M")
     print(f"  {'total':32s} {total / 1e6:9.2f} M")
-    if args.preset == "paper":
+    if args.preset == "paper" and not args.set:
         print(f"  the paper: 0.76B ({PAPER_PARAMETERS / 1e6:.1f} M in the authors' release); this preset "
               f"{(total / PAPER_PARAMETERS - 1) * 100:+.1f}%")
 
@@ -412,6 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("info", help="parameter count of a model preset, by module")
     p.add_argument("--preset", default="cpu-tiny")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a model option, as in train-flow (repeatable)")
     p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser("envs", help="list the supported ManiSkill3 tasks and their instructions")
