@@ -106,12 +106,14 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
 def _nearest_keypoint(points: np.ndarray, goals: np.ndarray) -> dict[str, np.ndarray]:
     """Per sample, the distance in the table plane from its goal centroid (S, 3) to the nearest of its
     keypoints (S, K, 3), to the nearest keypoint of the sample half the split away, and to each of its
-    keypoints (``each``, (S, K))."""
+    keypoints (``each``, (S, K)); and in 3D to the nearest of its keypoints (heights count: with
+    ``keypoint_heights`` the keypoints leave the plane)."""
     def distances(p):
         return np.linalg.norm(p[:, :, :2] - goals[:, None, :2], axis=-1)
 
     return {"keypoint_to_goal_xy_m": distances(points).min(1),
             "other_scene_keypoint_to_goal_xy_m": distances(np.roll(points, len(points) // 2, axis=0)).min(1),
+            "keypoint_to_goal_3d_m": np.linalg.norm(points - goals[:, None], axis=-1).min(1),
             "each": distances(points)}
 
 
@@ -156,12 +158,12 @@ def main() -> None:
     if "keypoint_to_goal_xy_m" in rows[0]:
         print()
         print("| samples | nearest keypoint to the goal, in the table plane (cm) "
-              "| the same, another scene's keypoints (cm) | each keypoint, median (cm) |")
-        print("| --- | --- | --- | --- |")
+              "| the same, another scene's keypoints (cm) | nearest in 3D (cm) | each keypoint, median (cm) |")
+        print("| --- | --- | --- | --- | --- |")
         for r in rows:
             each = " ".join(f"{100 * d:.1f}" for d in r["keypoint_to_goal_xy_m_each"])
             print(f"| {r['samples']} | {_cm(r['keypoint_to_goal_xy_m'])} "
-                  f"| {_cm(r['other_scene_keypoint_to_goal_xy_m'])} | {each} |")
+                  f"| {_cm(r['other_scene_keypoint_to_goal_xy_m'])} | {_cm(r['keypoint_to_goal_3d_m'])} | {each} |")
     if "read_goal_error_m" in rows[0]:
         print()
         print("| samples | the goal read from the keypoints, 3D error (cm) | centroid error of the plan (cm) |")

@@ -185,6 +185,9 @@ def test_the_error_breakdown_measures_the_nearest_keypoint_in_the_table_plane():
     np.testing.assert_allclose(nearest["other_scene_keypoint_to_goal_xy_m"], [np.hypot(1.0, 0.2), np.hypot(0.7, 0.4)],
                                atol=1e-12)
     np.testing.assert_allclose(nearest["each"], [[0.5, 0.1], [0.2, np.hypot(4.0, 5.0)]], atol=1e-12)
+    # in 3D the height counts: sample 0's second keypoint is 0.1 off in y and 0.48 below the goal
+    np.testing.assert_allclose(nearest["keypoint_to_goal_3d_m"], [np.hypot(0.1, 0.48), np.hypot(0.2, 0.02)],
+                               atol=1e-12)
 
 
 GOAL_TINY = KEYPOINT_TINY.replace(goal_from_keypoints=True, keypoint_image_size=32, point_drop_prob=0.0,
