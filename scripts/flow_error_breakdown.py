@@ -111,10 +111,11 @@ def _nearest_keypoint(points: np.ndarray, goals: np.ndarray) -> dict[str, np.nda
     def distances(p):
         return np.linalg.norm(p[:, :, :2] - goals[:, None, :2], axis=-1)
 
-    return {"keypoint_to_goal_xy_m": distances(points).min(1),
+    own = distances(points)
+    return {"keypoint_to_goal_xy_m": own.min(1),
             "other_scene_keypoint_to_goal_xy_m": distances(np.roll(points, len(points) // 2, axis=0)).min(1),
             "keypoint_to_goal_3d_m": np.linalg.norm(points - goals[:, None], axis=-1).min(1),
-            "each": distances(points)}
+            "each": own}
 
 
 def _by_visibility(start: np.ndarray, goal: np.ndarray, seen: np.ndarray) -> dict:

@@ -207,8 +207,7 @@ class RoboFlow4D(nn.Module):
         if self.patch_memory is not None:
             memory.append(self.patch_memory(start_grid))
         if self.keypoints is not None:
-            frame = images[:, -1] if keypoint_frame is None else keypoint_frame
-            keypoints = self.keypoints(frame, *start_camera, self.position_mean, self.position_std)
+            keypoints = self.keypoints(keypoint_frame, *start_camera, self.position_mean, self.position_std)
             memory.append(keypoints.tokens)
             t3d = t3d + keypoints.condition
             if self.keypoint_goal is not None:
@@ -236,9 +235,7 @@ class RoboFlow4D(nn.Module):
         frame; the point its FlowDiT is told the gripper's points end around."""
         if self.keypoint_goal is None:
             raise RoboFlow4DError("this model reads no goal from keypoints (goal_from_keypoints is off)")
-        query_uv, has_points = self._query_points(query_uv, None, images.shape[0], images.device)
-        goal = self.encode(images, instructions, query_uv, has_points, camera).goal
-        return goal * self.position_std + self.position_mean
+        return self.denormalise(self.encode(images, instructions, query_uv, camera=camera).goal)
 
     def encode_text(self, instructions: list[str], device) -> torch.Tensor:
         """T_text (B, C); with :meth:`cache_text` on, each instruction's features are computed once."""
