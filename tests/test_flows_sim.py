@@ -5,6 +5,7 @@ import json
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from roboflow4d.cli import main
 from roboflow4d.config import FlowConfig, TrackConfig
@@ -69,6 +70,22 @@ def test_dataset_items_and_split_by_episode(push_flows):
     first = train[0]
     assert int(first["start_t"]) == 0
     np.testing.assert_array_equal(first["images"][0].numpy(), first["images"][1].numpy())
+
+
+def test_dataset_items_are_their_samples_rows_of_the_file(push_flows):
+    with h5py.File(push_flows) as f:
+        for split in ("train", "val"):
+            dataset = FlowDataset(push_flows, split)
+            for item in (0, len(dataset) - 1):
+                i, x = int(dataset.indices[item]), dataset[item]
+                episode, start = int(f["episode"][i]), int(f["start_t"][i])
+                assert (int(x["episode"]), int(x["start_t"])) == (episode, start)
+                for name in ("flow", "visibility", "query_uv", "keyframe_t"):
+                    np.testing.assert_array_equal(x[name].numpy(), f[name][i])
+                np.testing.assert_array_equal(x["teacher"].numpy(), f[f"episodes/{episode}/teacher"][start])
+                frames = np.stack([f[f"episodes/{episode}/rgb"][t] for t in f["history_t"][i]])
+                pixels = (x["images"] * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+                np.testing.assert_array_equal(pixels, frames)
 
 
 def test_statistics_come_from_training_samples(push_flows):

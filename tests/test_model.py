@@ -280,3 +280,40 @@ def test_training_timesteps_start_at_train_t_min(model, monkeypatch):
     assert high.eval().plan(batch["images"], batch["instruction"], steps=1).shape == (1, 1, 6, 5, 3)
     with pytest.raises(RoboFlow4DError, match="trained on timesteps >= 90 only.*use --steps 1"):
         high.plan(batch["images"], batch["instruction"], steps=4)
+
+
+def test_train_points_trains_on_a_fresh_subset_and_the_goal_on_all_points(monkeypatch):
+    config = TINY.replace(train_points=3, diffusion=dataclasses.replace(TINY.diffusion, lambda_goal=0.5))
+    torch.manual_seed(0)
+    model = RoboFlow4D(config)
+    batch = _batch(b=4)
+    codes = torch.arange(1, 7) / 10  # each point's visibility tells which points the diffusion loss saw
+    batch["visibility"] = codes.view(1, 6, 1).expand(4, 6, 5).clone()
+    seen, goals = [], []
+    original = diffusion.weighted_v_loss
+    monkeypatch.setattr(diffusion, "weighted_v_loss",
+                        lambda v_pred, v_target, weight: seen.append(weight) or original(v_pred, v_target, weight))
+    model.goal_head.register_forward_hook(lambda module, args, out: goals.append(out))
+    losses = [model.loss(batch, generator=torch.Generator().manual_seed(s)) for s in range(2)]
+    kept = [torch.round(w[:, :, 0] * 10).long() - 1 for w in seen]  # (B, 3) point indices
+    for index in kept:
+        assert index.shape == (4, 3)
+        assert all(len(set(row.tolist())) == 3 and row.tolist() == sorted(row.tolist()) for row in index)
+    assert not torch.equal(kept[0], kept[1])  # drawn anew every step
+    centroid = model.normalise(batch["flow"])[:, :, -1].mean(1)  # of all six points
+    expected = (goals[0] - centroid).square().sum(-1).mean()
+    torch.testing.assert_close(losses[0]["goal"], expected)
+
+
+def test_train_points_of_zero_or_n_keep_every_point_and_draw_nothing_more():
+    batch = _batch()
+    losses = []
+    for keep in (0, 6):
+        torch.manual_seed(0)
+        model = RoboFlow4D(TINY.replace(train_points=keep))
+        losses.append(model.loss(batch, generator=torch.Generator().manual_seed(0)))
+    assert losses[0].keys() == losses[1].keys()
+    for name in losses[0]:
+        assert torch.equal(losses[0][name], losses[1][name])
+    with pytest.raises(RoboFlow4DError, match=r"train_points must be >= 0"):
+        TINY.replace(train_points=-1)

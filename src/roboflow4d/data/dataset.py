@@ -56,6 +56,9 @@ def collate_samples(items: list[dict]) -> dict:
     return out
 
 
+_INDEX_FIELDS = ("episode", "start_t", "history_t", "instruction", "keyframe_t")
+
+
 class FlowDataset(Dataset):
     """Flow samples of one split.
 
@@ -84,7 +87,10 @@ class FlowDataset(Dataset):
             self.teacher_dim = f["episodes/0/teacher"].shape[1]
             self.episode_names = [n.decode() if isinstance(n, bytes) else n for n in f["episode_names"][()]]
             self.stats = {k: torch.from_numpy(f[f"stats/{k}"][()]) for k in f["stats"]}
+            # each sample's small index fields, held in memory: one HDF5 read costs about a millisecond
+            self._index = {name: f[name][()][self.indices] for name in _INDEX_FIELDS}
         self._file: h5py.File | None = None  # opened lazily, once per worker process
+        self._episodes: dict[int, dict[str, h5py.Dataset]] = {}
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -92,31 +98,36 @@ class FlowDataset(Dataset):
     def _h5(self) -> h5py.File:
         if self._file is None:
             self._file = h5py.File(self.path, "r")
+            self._episodes = {}
         return self._file
+
+    def _episode(self, episode: int) -> dict[str, h5py.Dataset]:
+        """The episode's ``rgb`` and ``teacher`` datasets, looked up once per open file."""
+        if episode not in self._episodes:
+            group = self._h5()[f"episodes/{episode}"]
+            self._episodes[episode] = {"rgb": group["rgb"], "teacher": group["teacher"]}
+        return self._episodes[episode]
 
     def __getitem__(self, item: int) -> dict:
         f = self._h5()
         i = int(self.indices[item])
-        episode = int(f["episode"][i])
-        group = f[f"episodes/{episode}"]
-        history = f["history_t"][i]
-        frames, inverse = np.unique(history, return_inverse=True)
+        episode, start, instruction = (self._index[name][item] for name in ("episode", "start_t", "instruction"))
+        group = self._episode(int(episode))
+        frames, inverse = np.unique(self._index["history_t"][item], return_inverse=True)
         images = group["rgb"][frames][inverse]  # h5py needs increasing indices; history may repeat frame 0
-        start = int(f["start_t"][i])
-        instruction = f["instruction"][i]
         return {
             "images": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
             "instruction": instruction.decode() if isinstance(instruction, bytes) else str(instruction),
             "query_uv": torch.from_numpy(f["query_uv"][i]),
             "flow": torch.from_numpy(f["flow"][i]),
             "visibility": torch.from_numpy(f["visibility"][i]),
-            "teacher": torch.from_numpy(group["teacher"][start]),
-            "keyframe_t": torch.from_numpy(f["keyframe_t"][i].astype(np.int64)),
-            "episode": torch.tensor(episode),
-            "start_t": torch.tensor(start),
+            "teacher": torch.from_numpy(group["teacher"][int(start)]),
+            "keyframe_t": torch.from_numpy(self._index["keyframe_t"][item].astype(np.int64)),
+            "episode": torch.tensor(int(episode)),
+            "start_t": torch.tensor(int(start)),
         }
 
     def __getstate__(self):  # h5py handles do not cross process boundaries
         state = self.__dict__.copy()
-        state["_file"] = None
+        state["_file"], state["_episodes"] = None, {}
         return state

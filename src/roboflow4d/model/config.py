@@ -125,6 +125,10 @@ class ModelConfig:
     # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
     # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)
     goal_from_keypoints: bool = False
+    # training only: each sample's losses see a random subset of this many of its N points, drawn anew
+    # every step; the FlowDiT attends across points, so a step's cost falls with it. Planning still
+    # predicts all N. 0 (or >= N): every point
+    train_points: int = 0
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
     def __post_init__(self) -> None:
@@ -141,6 +145,8 @@ class ModelConfig:
                                   "world positions)")
         if self.keypoint_image_size < 0:
             raise RoboFlow4DError(f"keypoint_image_size must be >= 0, got {self.keypoint_image_size}")
+        if self.train_points < 0:
+            raise RoboFlow4DError(f"train_points must be >= 0 (0: every point), got {self.train_points}")
         if self.goal_from_keypoints and not (self.table_keypoints and self.diffusion.lambda_goal > 0):
             raise RoboFlow4DError("goal_from_keypoints needs table_keypoints > 0 and diffusion.lambda_goal > 0 "
                                   "(the goal loss is what trains it)")

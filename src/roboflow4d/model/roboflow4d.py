@@ -273,17 +273,22 @@ class RoboFlow4D(nn.Module):
 
         query_uv, has_points = self._query_points(batch["query_uv"], ~bernoulli(self.config.point_drop_prob), b,
                                                   device)
+        x0 = self.normalise(flow, self.flow_frame(query_uv, has_points, tuple(images.shape[-2:])))
+        goal_target = x0[:, :, -1].mean(1)  # the centroid of all N points, whichever the losses see
+        visibility = batch["visibility"]
+        keep = training_points(b, x0.shape[1], self.config.train_points, generator, device)
+        if keep is not None:
+            query_uv, x0, visibility = (take_points(x, keep) for x in (query_uv, x0, visibility))
         condition = self.encode(images, batch["instruction"], query_uv, has_points)
         goal = condition.goal if self.goal_head is None else self.goal_head(condition.cond)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
-        x0 = self.normalise(flow, self.flow_frame(query_uv, has_points, tuple(images.shape[-2:])))
         noise = torch.randn(x0.shape, generator=generator, device=device)
         t = torch.randint(int(cfg.train_t_min * cfg.train_timesteps), cfg.train_timesteps, (b,), generator=generator,
                           device=device)
         x_t = self._noise_scheduler.add_noise(x0, noise, t)
         v_target = self._noise_scheduler.get_velocity(x0, noise, t)
         v_pred = self.velocity(x_t, t, condition)
-        weight = batch["visibility"] + cfg.hidden_weight * (1 - batch["visibility"])
+        weight = visibility + cfg.hidden_weight * (1 - visibility)
         losses = {"diff": diffusion.weighted_v_loss(v_pred, v_target, weight)}
         x0_pred = diffusion.predicted_x0(x_t, v_pred, self._alphas_cumprod, t)
         losses["smooth"] = diffusion.smoothness_loss(x0_pred, cfg.charbonnier_eps)
@@ -293,7 +298,7 @@ class RoboFlow4D(nn.Module):
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
         if cfg.lambda_goal > 0:
-            losses["goal"] = (goal - x0[:, :, -1].mean(1)).square().sum(-1).mean()
+            losses["goal"] = (goal - goal_target).square().sum(-1).mean()
             total = total + cfg.lambda_goal * losses["goal"]
         losses["total"] = total
         return losses
@@ -379,6 +384,21 @@ class RoboFlow4D(nn.Module):
         model = cls(config, hf_configs=meta.get("transformers"), tokenizer=tokenizer)
         load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME)
         return model.to(device).eval()
+
+
+def training_points(b: int, n: int, keep: int, generator: torch.Generator | None,
+                    device) -> torch.Tensor | None:
+    """Which ``keep`` of the N points each of b samples trains on (``train_points``): indices (B, keep), a
+    random subset per sample in ascending order; None when every point is kept (keep 0 or >= n)."""
+    if keep <= 0 or keep >= n:
+        return None
+    order = torch.rand(b, n, generator=generator, device=device).argsort(1)
+    return order[:, :keep].sort(1).values
+
+
+def take_points(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x (B, N, ...) at the points ``index`` (B, M): (B, M, ...)."""
+    return x.gather(1, index.view(*index.shape, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:]))
 
 
 def count_parameters(module: nn.Module) -> int:
