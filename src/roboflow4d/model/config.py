@@ -125,9 +125,9 @@ class ModelConfig:
     # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
     # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)
     goal_from_keypoints: bool = False
-    # training only: each sample's losses see a random subset of this many of its N points, drawn anew
-    # every step; the FlowDiT attends across points, so a step's cost falls with it. Planning still
-    # predicts all N. 0 (or >= N): every point
+    # training only: each sample's losses (the validation losses too) see a random subset of this many of
+    # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
+    # it. Planning still predicts all N. 0 (or >= N): every point
     train_points: int = 0
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
 
