@@ -266,3 +266,31 @@ def test_keypoint_heights_lift_each_keypoint_to_its_own_height_along_the_same_ra
     pixel_k = INTRINSIC * np.array([48 / 128, 48 / 96, 1.0], np.float32)[:, None]
     reprojected, _ = project(raised.numpy().reshape(-1, 3), pixel_k, EXTRINSIC)
     np.testing.assert_allclose(reprojected, raised_uv.numpy().reshape(-1, 2), atol=1e-3)
+
+
+def test_keypoint_glimpses_lift_along_the_same_rays_and_read_only_the_pixels_around_each_keypoint():
+    model = _model_with_camera(KEYPOINT_TINY.replace(keypoint_glimpse=5)).eval()
+    batch = _batch()
+    flat, flat_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
+    with torch.no_grad():
+        model.keypoints.glimpse[-1].bias.fill_(1.5)
+    raised, raised_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(raised[..., 2], torch.full((3, 3), 0.17), atol=1e-5, rtol=0)
+    torch.testing.assert_close(raised_uv, flat_uv)
+
+    net = model.keypoints
+    torch.nn.init.normal_(net.glimpse[-1].weight)
+    frame = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    uv = torch.tensor([[[0.25, 0.25], [0.75, 0.5]]], requires_grad=True)  # pixels (8, 8) and (24, 16)
+    height = net.glimpse_height(frame, uv)
+    changed = frame.clone()
+    changed[..., 20:, :6] = 0.0  # outside both 5x5 glimpses
+    torch.testing.assert_close(net.glimpse_height(changed, uv), height)
+    changed[..., 16, 24] = 1.0 - changed[..., 16, 24]  # inside the second one only
+    moved = net.glimpse_height(changed, uv)
+    assert moved[0, 0] == height[0, 0] and moved[0, 1] != height[0, 1]
+    height.sum().backward()
+    assert uv.grad is None or not uv.grad.any()  # the glimpse reads the keypoint's pixel, it does not move it
+    with pytest.raises(RoboFlow4DError, match="keypoint_glimpse must be >= 0 and needs table_keypoints > 0"):
+        TINY.replace(keypoint_glimpse=5)

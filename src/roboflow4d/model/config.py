@@ -121,6 +121,10 @@ class ModelConfig:
     keypoint_image_size: int = 0
     # each keypoint also reads its height above keypoint_plane_z from the image, and is lifted to it
     keypoint_heights: bool = False
+    # side in pixels of each keypoint's glimpse: the keypoint frame's pixels centred on it, from which an
+    # MLP reads its height above keypoint_plane_z (added to keypoint_heights' when both are on). A glimpse
+    # as wide as an object sees its whole outline, and so its apparent size; 0: none
+    keypoint_glimpse: int = 0
     # the goal is read from the keypoints: a head points at them (a softmax over the K keypoints, plus an
     # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
     # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)
@@ -145,6 +149,9 @@ class ModelConfig:
                                   "world positions)")
         if self.keypoint_image_size < 0:
             raise RoboFlow4DError(f"keypoint_image_size must be >= 0, got {self.keypoint_image_size}")
+        if self.keypoint_glimpse < 0 or (self.keypoint_glimpse and not self.table_keypoints):
+            raise RoboFlow4DError(f"keypoint_glimpse must be >= 0 and needs table_keypoints > 0, got "
+                                  f"keypoint_glimpse={self.keypoint_glimpse}, table_keypoints={self.table_keypoints}")
         if self.train_points < 0:
             raise RoboFlow4DError(f"train_points must be >= 0 (0: every point), got {self.train_points}")
         if self.goal_from_keypoints and not (self.table_keypoints and self.diffusion.lambda_goal > 0):

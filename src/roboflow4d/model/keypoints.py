@@ -16,6 +16,11 @@ map per keypoint, averaged under the same softmax): a thing seen off the table, 
 in mid-air, is then lifted to its own height along its ray. From one view its pixel alone leaves the
 height open; its apparent size is what tells it.
 
+With ``keypoint_glimpse`` a keypoint's height is (also) read from its glimpse: the pixels of the frame in
+a square centred on it, through an MLP that also knows where in the image the keypoint is. A glimpse wider
+than an object sees its whole outline at the frame's own resolution, and so how large it looks, which a
+heatmap's few-pixel receptive field may not.
+
 With ``goal_from_keypoints`` the goal is read from the keypoints directly (:class:`KeypointGoal`): a head
 points at them from the condition (which atomic task this is, where the gripper is) and adds an offset; the
 goal loss (``diffusion.lambda_goal``) then pulls the keypoint it points at toward the goal of each sample,
@@ -33,6 +38,7 @@ import torch
 from torch import nn
 
 from roboflow4d.model.config import ModelConfig
+from roboflow4d.model.encoders import point_crops
 from roboflow4d.model.layers import fourier_features, mlp
 
 BANDS = 3  # Fourier bands of the keypoints' coordinates: few, so their gradients stay smooth
@@ -104,6 +110,11 @@ class TableKeypoints(nn.Module):
         if self.heights:  # every keypoint starts on the plane
             nn.init.zeros_(self.net[-1].weight[k:])
             nn.init.zeros_(self.net[-1].bias[k:])
+        self.glimpse_side = config.keypoint_glimpse
+        if self.glimpse_side:  # every keypoint starts on the plane
+            self.glimpse = mlp(3 * self.glimpse_side ** 2 + 2, c, 1)
+            nn.init.zeros_(self.glimpse[-1].weight)
+            nn.init.zeros_(self.glimpse[-1].bias)
         self.log_temperature = nn.Parameter(torch.zeros(k))
         self.identity = nn.Parameter(torch.randn(k, c) * 0.02)
         self.embed = mlp(5 * (1 + 2 * BANDS), c, c)
@@ -118,12 +129,23 @@ class TableKeypoints(nn.Module):
         plane_z = self.plane_z
         if self.heights:
             plane_z = plane_z + HEIGHT_SCALE * (weights * maps[:, k:]).sum((-2, -1))
+        if self.glimpse_side:
+            plane_z = plane_z + HEIGHT_SCALE * self.glimpse_height(frame, uv)
         points = lift_to_plane(uv, intrinsic, extrinsic, plane_z)
         # normalised like the flows and softly bounded: a keypoint near the horizon lifts metres away
         position = COORD_BOUND * torch.tanh((points - position_mean) / position_std / COORD_BOUND)
         coords = torch.cat([position, uv * 2 - 1], dim=-1)  # (B, K, 5)
         tokens = self.embed(fourier_features(coords, BANDS)) + self.identity
         return Keypoints(tokens, self.to_condition(coords.flatten(1)), position, points, uv)
+
+    def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """Each keypoint's height (B, K, in units of HEIGHT_SCALE) read from its glimpse of ``frame``
+        (B, 3, H, W) at ``uv`` (B, K, 2, image fractions). The glimpse follows the keypoint but does not move
+        it: the height's gradient stops at the pixel."""
+        h, w = frame.shape[-2:]
+        centre = uv.detach() * torch.tensor([w, h], dtype=uv.dtype, device=uv.device)
+        pixels = point_crops(frame, centre, self.glimpse_side)  # (B, K, 3 S^2)
+        return self.glimpse(torch.cat([pixels, uv.detach() * 2 - 1], dim=-1)).squeeze(-1)
 
 
 class KeypointGoal(nn.Module):
