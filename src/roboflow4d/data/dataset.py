@@ -98,7 +98,6 @@ class FlowDataset(Dataset):
     def _h5(self) -> h5py.File:
         if self._file is None:
             self._file = h5py.File(self.path, "r")
-            self._episodes = {}
         return self._file
 
     def _episode(self, episode: int) -> dict[str, h5py.Dataset]:

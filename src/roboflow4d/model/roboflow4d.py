@@ -398,7 +398,7 @@ def training_points(b: int, n: int, keep: int, generator: torch.Generator | None
 
 def take_points(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """x (B, N, ...) at the points ``index`` (B, M): (B, M, ...)."""
-    return x.gather(1, index.view(*index.shape, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:]))
+    return x[torch.arange(x.shape[0], device=x.device)[:, None], index]
 
 
 def count_parameters(module: nn.Module) -> int:
