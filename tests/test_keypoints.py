@@ -10,6 +10,7 @@ from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.data.geometry import project
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.config import DiffusionConfig, ModelConfig
+from roboflow4d.model.encoders import point_crops
 from roboflow4d.model.flow_space import normalised_intrinsic
 from roboflow4d.model.keypoints import MAX_RAY_DEPTH, MIN_RAY_DEPTH, lift_to_plane, spatial_soft_argmax
 from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
@@ -294,3 +295,40 @@ def test_keypoint_glimpses_lift_along_the_same_rays_and_read_only_the_pixels_aro
     assert uv.grad is None or not uv.grad.any()  # the glimpse reads the keypoint's pixel, it does not move it
     with pytest.raises(RoboFlow4DError, match="keypoint_glimpse must be >= 0 and needs table_keypoints > 0"):
         TINY.replace(keypoint_glimpse=5)
+
+
+def _green_square(side: int, top: int, left: int) -> torch.Tensor:
+    """A 32x32 grey frame with a green side x side square whose top-left pixel is (top, left)."""
+    frame = torch.full((1, 3, 32, 32), 0.5)
+    frame[0, :, top:top + side, left:left + side] = torch.tensor([0.0, 1.0, 0.0])[:, None, None]
+    return frame
+
+
+def test_glimpse_masks_measure_an_objects_apparent_width_wherever_it_lies_in_the_glimpse():
+    model = _model_with_camera(KEYPOINT_TINY.replace(keypoint_glimpse=7, keypoint_glimpse_masks=2)).eval()
+    net = model.keypoints
+    first, second = net.masks[0], net.masks[-1]
+    with torch.no_grad():  # mask 0: a sharp classifier of green; mask 1: nothing
+        first.weight.zero_()
+        first.bias.fill_(-5.0)
+        first.weight[0] = torch.tensor([-20.0, 20.0, -20.0])
+        second.weight.zero_()
+        second.weight[0, 0] = 1.0
+        second.bias[:] = torch.tensor([-16.0, -30.0])
+    uv = torch.tensor([[[16.5 / 32, 16.5 / 32]]])  # the centre of pixel (16, 16): a 7x7 glimpse spans 13..19
+    for side, top, left in [(3, 15, 15), (3, 13, 17), (5, 14, 13), (1, 19, 19)]:
+        pixels = point_crops(_green_square(side, top, left), uv * 32, 7)
+        width, inverse = net.mask_widths(pixels)
+        torch.testing.assert_close(width[0, 0], torch.tensor([side / 7, 0.0]), atol=2e-3, rtol=0)
+        torch.testing.assert_close(inverse[0, 0], torch.tensor([1 / (1 + side), 1.0]), atol=2e-3, rtol=0)
+    outside = point_crops(_green_square(3, 2, 2), uv * 32, 7)  # a square outside the glimpse is not seen
+    torch.testing.assert_close(net.mask_widths(outside)[0][0, 0], torch.zeros(2), atol=2e-3, rtol=0)
+    with torch.no_grad():  # the widths reach the height: a glimpse MLP that reads only them
+        net.glimpse[0].weight.zero_()
+        net.glimpse[-1].weight.zero_()
+        net.glimpse[0].weight[0, -4] = 1.0  # mask 0's width
+        net.glimpse[-1].weight[0, 0] = 1.0
+    small, large = (net.glimpse_height(_green_square(s, 15, 15), uv) for s in (1, 5))
+    assert large.item() > small.item() + 0.3
+    with pytest.raises(RoboFlow4DError, match="keypoint_glimpse_masks must be >= 0 and needs keypoint_glimpse > 0"):
+        KEYPOINT_TINY.replace(keypoint_glimpse_masks=2)

@@ -125,6 +125,10 @@ class ModelConfig:
     # MLP reads its height above keypoint_plane_z (added to keypoint_heights' when both are on). A glimpse
     # as wide as an object sees its whole outline, and so its apparent size; 0: none
     keypoint_glimpse: int = 0
+    # the glimpse MLP also reads the areas of this many learned masks of each glimpse: a per-pixel classifier
+    # of colour, summed over the glimpse's pixels. An object of known size that a mask covers looks as wide
+    # as the square root of its area, which tells its distance (see model/keypoints.py); 0: none
+    keypoint_glimpse_masks: int = 0
     # the goal is read from the keypoints: a head points at them (a softmax over the K keypoints, plus an
     # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
     # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)
@@ -152,6 +156,10 @@ class ModelConfig:
         if self.keypoint_glimpse < 0 or (self.keypoint_glimpse and not self.table_keypoints):
             raise RoboFlow4DError(f"keypoint_glimpse must be >= 0 and needs table_keypoints > 0, got "
                                   f"keypoint_glimpse={self.keypoint_glimpse}, table_keypoints={self.table_keypoints}")
+        if self.keypoint_glimpse_masks < 0 or (self.keypoint_glimpse_masks and not self.keypoint_glimpse):
+            raise RoboFlow4DError(f"keypoint_glimpse_masks must be >= 0 and needs keypoint_glimpse > 0, got "
+                                  f"keypoint_glimpse_masks={self.keypoint_glimpse_masks}, "
+                                  f"keypoint_glimpse={self.keypoint_glimpse}")
         if self.train_points < 0:
             raise RoboFlow4DError(f"train_points must be >= 0 (0: every point), got {self.train_points}")
         if self.goal_from_keypoints and not (self.table_keypoints and self.diffusion.lambda_goal > 0):

@@ -21,6 +21,13 @@ a square centred on it, through an MLP that also knows where in the image the ke
 than an object sees its whole outline at the frame's own resolution, and so how large it looks, which a
 heatmap's few-pixel receptive field may not.
 
+With ``keypoint_glimpse_masks`` the glimpse MLP also reads how much of the glimpse each of a few learned
+masks covers: a small per-pixel classifier of colour, its sigmoid summed over the glimpse's pixels. Such an
+area is a count, the same wherever in the glimpse the object lies, and its square root is the object's
+apparent width, to a fraction of a pixel: for a thing of fixed size (PickCube's goal sphere) the distance
+along its ray, and so its height, is inversely proportional to that width. The MLP gets the width and its
+inverse; it still has to learn which mask follows what, and the map to a height, from the losses.
+
 With ``goal_from_keypoints`` the goal is read from the keypoints directly (:class:`KeypointGoal`): a head
 points at them from the condition (which atomic task this is, where the gripper is) and adds an offset; the
 goal loss (``diffusion.lambda_goal``) then pulls the keypoint it points at toward the goal of each sample,
@@ -111,8 +118,10 @@ class TableKeypoints(nn.Module):
             nn.init.zeros_(self.net[-1].weight[k:])
             nn.init.zeros_(self.net[-1].bias[k:])
         self.glimpse_side = config.keypoint_glimpse
+        masks = config.keypoint_glimpse_masks
+        self.masks = mlp(3, HIDDEN, masks) if masks else None  # a colour classifier per pixel
         if self.glimpse_side:  # every keypoint starts on the plane
-            self.glimpse = mlp(3 * self.glimpse_side ** 2 + 2, c, 1)
+            self.glimpse = mlp(3 * self.glimpse_side ** 2 + 2 + 2 * masks, c, 1)
             nn.init.zeros_(self.glimpse[-1].weight)
             nn.init.zeros_(self.glimpse[-1].bias)
         self.log_temperature = nn.Parameter(torch.zeros(k))
@@ -145,7 +154,19 @@ class TableKeypoints(nn.Module):
         h, w = frame.shape[-2:]
         centre = uv.detach() * torch.tensor([w, h], dtype=uv.dtype, device=uv.device)
         pixels = point_crops(frame, centre, self.glimpse_side)  # (B, K, 3 S^2)
-        return self.glimpse(torch.cat([pixels, uv.detach() * 2 - 1], dim=-1)).squeeze(-1)
+        features = [pixels, uv.detach() * 2 - 1]
+        if self.masks is not None:
+            features += self.mask_widths(pixels)
+        return self.glimpse(torch.cat(features, dim=-1)).squeeze(-1)
+
+    def mask_widths(self, pixels: torch.Tensor) -> list[torch.Tensor]:
+        """Glimpses (B, K, 3 S^2, channel-major, centred on 0.5) -> the apparent width of what each mask
+        covers in them, sqrt(area) / S, and its inverse 1 / (1 + sqrt(area)): two (B, K, M) tensors."""
+        b, k, _ = pixels.shape
+        colours = pixels.view(b, k, 3, -1).transpose(-1, -2)  # (B, K, S^2, 3)
+        area = torch.sigmoid(self.masks(colours)).sum(2)  # (B, K, M), pixels
+        width = (area + 1e-6).sqrt()
+        return [width / self.glimpse_side, 1.0 / (1.0 + width)]
 
 
 class KeypointGoal(nn.Module):
