@@ -205,3 +205,25 @@ def test_query_frame_start_chooses_each_samples_points_among_those_seen_at_its_s
         k, ext = start[f"episodes/{e}/intrinsic"][t], start[f"episodes/{e}/extrinsic"][t]
         projected, _ = project(start["flow"][i, :, 0], k, ext)
         np.testing.assert_allclose(projected, start["query_uv"][i], atol=1e-3)
+
+
+def test_first_frame_flows_begin_each_history_at_the_episodes_first_frame(push_demos, push_flows, tmp_path):
+    from test_model import TINY
+
+    from roboflow4d.model.roboflow4d import RoboFlow4D
+    from roboflow4d.model.train import TrainConfig, train_flow
+
+    out = tmp_path / "push_first.h5"
+    make_flows([push_demos], out, FlowConfig(val_fraction=0.5, first_frame=True), progress=False)
+    dataset = FlowDataset(out, "train")
+    with h5py.File(out) as f:
+        history, start = f["history_t"][()], f["start_t"][()]
+        latest = dataset.indices[np.argmax(start[dataset.indices])]  # a late start: its oldest frame is still 0
+        first_rgb = f[f"episodes/{f['episode'][latest]}/rgb"][0]
+    assert (history[:, 0] == 0).all() and (history[:, -1] == start).all() and start[latest] > 10
+    assert dataset.first_frame and not FlowDataset(push_flows, "train").first_frame
+    oldest = dataset[int(np.flatnonzero(dataset.indices == latest)[0])]["images"][0]
+    np.testing.assert_array_equal((oldest.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8), first_rgb)
+    config = TrainConfig(steps=1, batch_size=4, warmup=1, save_every=1, eval_every=1, log_every=1)
+    folder = train_flow(out, tmp_path / "run", TINY, config, progress=False)
+    assert RoboFlow4D.from_pretrained(folder).config.history_first_frame  # the planner must know it too

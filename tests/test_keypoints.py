@@ -332,3 +332,28 @@ def test_glimpse_masks_measure_an_objects_apparent_width_wherever_it_lies_in_the
     assert large.item() > small.item() + 0.3
     with pytest.raises(RoboFlow4DError, match="keypoint_glimpse_masks must be >= 0 and needs keypoint_glimpse > 0"):
         KEYPOINT_TINY.replace(keypoint_glimpse_masks=2)
+
+
+def test_keypoints_of_the_oldest_frame_follow_the_start_frames_and_come_from_that_frame_alone():
+    config = KEYPOINT_TINY.replace(keypoint_oldest_frame=True, diffusion=DiffusionConfig(lambda_goal=0.5),
+                                   goal_from_keypoints=True)
+    model = _model_with_camera(config).eval()
+    images = _batch()["images"]  # (3, 2, ...): the oldest frame, then the start frame
+    points, uv = model.locate_keypoints(images)
+    assert points.shape == (3, 6, 3) and uv.shape == (3, 6, 2)
+    swapped, swapped_uv = model.locate_keypoints(images.flip(1))  # the same net reads each frame
+    torch.testing.assert_close(swapped[:, :3], points[:, 3:])
+    torch.testing.assert_close(swapped_uv[:, 3:], uv[:, :3])
+    other = images.clone()
+    other[:, 0] = torch.rand(other[:, 0].shape, generator=torch.Generator().manual_seed(1))
+    moved, _ = model.locate_keypoints(other)  # a new oldest frame moves only its own keypoints
+    torch.testing.assert_close(moved[:, :3], points[:, :3])
+    assert (moved[:, 3:] - points[:, 3:]).abs().amax() > 1e-3
+    batch = _batch()
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    assert condition.memory.shape == (3, 4 + 16 + 6 + 1, 32)  # context, patches, both frames' keypoints, the goal
+    assert model.keypoint_goal.pointer[-1].out_features == 6 + 3
+    losses = model.train().loss(batch, torch.Generator().manual_seed(0))
+    assert all(torch.isfinite(v) for v in losses.values())
+    with pytest.raises(RoboFlow4DError, match="keypoint_oldest_frame needs table_keypoints > 0 and history >= 2"):
+        KEYPOINT_TINY.replace(keypoint_oldest_frame=True, history=1)

@@ -357,3 +357,23 @@ def test_the_simulator_backend_is_checked_and_recorded_only_where_it_is_not_the_
                  "--out", str(tmp_path / "r.json")])
     assert code == 2 and "needs a CUDA GPU and none is visible" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
+
+
+class FirstFramePlanner(RecordingPlanner):
+    """A planner trained on make-flows --first-frame: it records the steps of the frames it is given."""
+
+    history, first_frame = 2, True
+
+    def plan(self, history):
+        self.calls.append([obs["t"] for obs in history])
+        return line_plan(history[-1]["pos"], self.length)[None]
+
+
+def test_a_first_frame_planner_gets_the_episodes_first_observation_before_the_recent_ones():
+    from roboflow4d.model.planning import model_history
+
+    planner = FirstFramePlanner()
+    run(LoopConfig(replan="every", replan_every=4, max_steps=12), planner)
+    assert [calls[0] for calls in planner.calls] == [0, 0, 0]  # the first observation, long after the deque's
+    assert [calls[-1] for calls in planner.calls] == [0, 4, 8]
+    assert [model_history(calls, 2, True) for calls in planner.calls] == [[0, 0], [0, 4], [0, 8]]

@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from roboflow4d.config import SegmentConfig
+from roboflow4d.config import FlowConfig, SegmentConfig
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times, start_frames
+from roboflow4d.errors import RoboFlow4DError
 
 
 def test_gripper_signal_repeats_last_command_and_binarises():
@@ -65,3 +66,21 @@ def test_goal_warp_puts_keyframes_near_the_goal_and_paper_warp_near_the_start():
 
 def test_start_frames_stop_before_the_goal():
     assert start_frames((10, 20), 3).tolist() == [10, 13, 16, 19]
+
+
+def test_history_frames_end_at_the_start_frame_and_with_first_frame_begin_at_the_episodes_first():
+    from roboflow4d.data.flows import history_frames
+    from roboflow4d.model.planning import model_history
+
+    assert history_frames(5, 3).tolist() == [3, 4, 5]
+    assert history_frames(1, 3).tolist() == [0, 0, 1]
+    assert history_frames(5, 3, first_frame=True).tolist() == [0, 4, 5]
+    assert history_frames(1, 3, first_frame=True).tolist() == [0, 0, 1]
+    assert history_frames(0, 2, first_frame=True).tolist() == [0, 0]
+    # at run time the planner reads the same frames from the episode's frames so far
+    for t in range(7):
+        for n in (2, 3):
+            for first in (False, True):
+                assert model_history(list(range(t + 1)), n, first) == history_frames(t, n, first).tolist()
+    with pytest.raises(RoboFlow4DError, match="--first-frame needs --history >= 2"):
+        FlowConfig(history=1, first_frame=True)

@@ -28,7 +28,7 @@ def _cmd_collect(args: argparse.Namespace) -> None:
 def _flow_config(args: argparse.Namespace) -> FlowConfig:
     return FlowConfig(
         num_points=args.num_points, num_keyframes=args.num_keyframes, gamma=args.gamma,
-        keyframe_warp=args.keyframe_warp, history=args.history,
+        keyframe_warp=args.keyframe_warp, history=args.history, first_frame=args.first_frame,
         stride=args.stride, val_fraction=args.val_fraction, split_seed=args.seed,
         tracks=TrackConfig(method=args.track_method, num_candidates=max(args.candidates, args.num_points),
                            query_frame=args.query_frame, seed=args.seed),
@@ -297,6 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keyframe-warp", default=d.keyframe_warp, choices=["goal", "paper"],
                    help="goal: 1-(1-k/(K-1))^gamma, dense near the goal; paper: the printed (k/(K-1))^gamma")
     p.add_argument("--history", type=int, default=d.history, help="n image frames per sample")
+    p.add_argument("--first-frame", action="store_true",
+                   help="the oldest history frame is the episode's first, the others end at the start frame")
     p.add_argument("--stride", type=int, default=d.stride, help="start-frame stride inside a segment")
     p.add_argument("--debounce", type=int, default=d.segments.debounce, help="frames a gripper change must hold")
     p.add_argument("--l-min", type=int, default=d.segments.min_length, help="shortest segment kept, frames")
@@ -402,7 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plan", help="one flow plan for one observation")
     p.add_argument("--model", required=True, type=Path)
     p.add_argument("--image", required=True, type=Path)
-    p.add_argument("--history", nargs="*", type=Path, default=[], help="earlier frames, oldest first")
+    p.add_argument("--history", nargs="*", type=Path, default=[],
+                   help="earlier frames, oldest first; for a model trained on make-flows --first-frame, the "
+                        "first of them is the episode's first frame")
     p.add_argument("--instruction", required=True)
     p.add_argument("--points", type=Path, default=None, help="JSON [[u, v], ...] or .npy of query points")
     p.add_argument("--steps", type=int, default=None)

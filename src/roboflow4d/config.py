@@ -151,6 +151,9 @@ class FlowConfig:
     gamma: float = 1.5  # keyframe warp exponent; > 1 puts more keyframes near the goal
     keyframe_warp: Literal["goal", "paper"] = "goal"  # see roboflow4d.data.segments.keyframe_warp
     history: int = 2  # n image frames ending at the start frame
+    # the oldest of the n frames is the episode's first (what the planner saw when the episode began, before
+    # the arm or a carried object hid anything), the other n - 1 end at the start frame
+    first_frame: bool = False
     stride: int = 2  # start frames are taken every `stride` frames inside a segment
     val_fraction: float = 0.1  # episodes held out for validation
     split_seed: int = 0
@@ -165,6 +168,7 @@ class FlowConfig:
         _require(self.gamma > 0, f"--gamma must be > 0, got {self.gamma}")
         _require(self.keyframe_warp in ("goal", "paper"), "--keyframe-warp must be 'goal' or 'paper'")
         _require(self.history >= 1, f"--history must be >= 1, got {self.history}")
+        _require(self.history >= 2 or not self.first_frame, "--first-frame needs --history >= 2")
         _require(self.stride >= 1, f"--stride must be >= 1, got {self.stride}")
         _require(0.0 <= self.val_fraction < 1.0, f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         _require(self.teacher_grid >= 1, "teacher_grid must be >= 1")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import h5py
@@ -84,6 +85,8 @@ class FlowDataset(Dataset):
                                       "episodes or another --val-fraction")
             self.num_points, self.num_keyframes = f["flow"].shape[1:3]
             self.history = f["history_t"].shape[1]
+            # the oldest history frame is the episode's first (make-flows --first-frame)
+            self.first_frame = bool(json.loads(f.attrs.get("config", "{}")).get("first_frame", False))
             self.teacher_dim = f["episodes/0/teacher"].shape[1]
             self.episode_names = [n.decode() if isinstance(n, bytes) else n for n in f["episode_names"][()]]
             self.stats = {k: torch.from_numpy(f[f"stats/{k}"][()]) for k in f["stats"]}

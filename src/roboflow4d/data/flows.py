@@ -10,6 +10,7 @@ dataset                    shape, dtype        meaning
 ``query_uv``               (S, N, 2) f32       the points' pixel coordinates at the start frame
 ``keyframe_t``             (S, K) int32        frame index of each keyframe (t_0 = start, t_{K-1} = goal)
 ``history_t``              (S, n) int32        image history frames, oldest first, ending at the start frame
+                                               (with ``first_frame`` the oldest is frame 0)
 ``episode``                (S,) int32          index into ``episode_names``
 ``segment``                (S,) int32          atomic segment index within the episode
 ``start_t``                (S,) int32          start frame
@@ -119,6 +120,14 @@ def split_like(files: list[Path], flow_file: str | Path) -> np.ndarray:
     return is_val
 
 
+def history_frames(t: int, n: int, first_frame: bool = False) -> np.ndarray:
+    """The n history frames of a sample starting at frame t, oldest first, ending at t (frame 0 repeated
+    before the episode began); with ``first_frame`` the oldest is the episode's first frame."""
+    if first_frame:
+        return np.concatenate([[0], np.maximum(np.arange(t - n + 2, t + 1), 0)])
+    return np.maximum(np.arange(t - n + 1, t + 1), 0)
+
+
 def _episode_samples(tracks_at, segments, config: FlowConfig) -> dict[str, list]:
     """The samples of one episode; ``tracks_at(t)`` gives the tracked query points of a sample starting at t."""
     out: dict[str, list] = {k: [] for k in ("flow", "visibility", "query_uv", "keyframe_t", "history_t",
@@ -131,7 +140,7 @@ def _episode_samples(tracks_at, segments, config: FlowConfig) -> dict[str, list]
             out["visibility"].append(tracks.visibility[times].T)
             out["query_uv"].append(tracks.uv[t])
             out["keyframe_t"].append(times)
-            out["history_t"].append(np.maximum(np.arange(t - config.history + 1, t + 1), 0))
+            out["history_t"].append(history_frames(int(t), config.history, config.first_frame))
             out["segment"].append(index)
             out["start_t"].append(t)
             out["track_source"].append(tracks.source)

@@ -17,12 +17,8 @@ import torch
 
 from roboflow4d.data.tracks import query_points
 from roboflow4d.envs.maniskill import INSTRUCTIONS, _np, gripper_info, make_env, observe
+from roboflow4d.model.planning import model_history
 from roboflow4d.policy.data import resize_frames
-
-
-def _frames(history: list[dict], count: int) -> list[dict]:
-    """The last ``count`` observations, the oldest repeated when the episode is younger (as in training)."""
-    return ([history[0]] * max(count - len(history), 0) + list(history))[-count:]
 
 
 def frame_query_points(frame: dict, link_seg_ids: np.ndarray, num_points: int,
@@ -89,7 +85,7 @@ class PolicyExecutor:
         self.generator.manual_seed(seed)
 
     def act(self, history: list[dict], plan: np.ndarray | None) -> np.ndarray:
-        frames = _frames(history, self.obs_horizon)
+        frames = model_history(list(history), self.obs_horizon)
         images = resize_frames(np.stack([f["rgb"] for f in frames]), self.policy.config.image_size)
         state = np.stack([np.concatenate([f["qpos"], f["tcp_pose"]]) for f in frames]).astype(np.float32)
         obs = {"images": images[None].float() / 255.0, "state": torch.from_numpy(state)[None]}
@@ -106,6 +102,8 @@ class WorldModelPlanner:
         self.model, self.instruction = model, instruction
         self.link_seg_ids = link_seg_ids
         self.history = model.config.history
+        # the loop then passes the episode's first observation as the oldest of history (see loop/runner.py)
+        self.first_frame = model.config.history_first_frame
         self.num_samples, self.steps = num_samples, steps
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -125,7 +123,7 @@ class WorldModelPlanner:
                 torch.from_numpy(np.asarray(frame["extrinsic"], np.float32))[None])
 
     def plan(self, history: list[dict]) -> np.ndarray:
-        frames = _frames(history, self.history)
+        frames = model_history(list(history), self.history, self.first_frame)
         images = torch.from_numpy(np.stack([f["rgb"] for f in frames])).permute(0, 3, 1, 2).float() / 255.0
         uv = self.query_points(frames[-1])
         uv = None if uv is None else torch.from_numpy(uv)[None]

@@ -4,7 +4,8 @@ The loop is written against three small interfaces so that it runs the same on a
 test double:
 
 - an environment: ``reset(seed) -> obs``, ``step(action) -> (obs, success)``, ``tcp_position(obs) -> (3,)``;
-- a planner: ``plan(history) -> (S, N, K, 3)`` plans in metres (S samples) from the recent observations;
+- a planner: ``plan(history) -> (S, N, K, 3)`` plans in metres (S samples) from the recent observations
+  (a planner whose ``first_frame`` is true gets the episode's first observation before them);
 - an executor: ``act(history, plan or None) -> (H, A)`` an action chunk.
 
 The planner runs in its own thread in both modes, so that a call that hangs past ``planner_timeout`` can be
@@ -157,6 +158,7 @@ class ClosedLoop:
         history: deque = deque(maxlen=max(self.executor.obs_horizon, getattr(self.planner, "history", 1)))
         obs = env.reset(seed)
         history.append(obs)
+        self._first_obs = obs
         start = self.clock()
         if self.planner is not None:
             self._request(history, obs, reason="start", wait=True)
@@ -229,6 +231,9 @@ class ClosedLoop:
         self._result.planner_calls += 1
         self._request_origin = np.asarray(self._env.tcp_position(obs), dtype=np.float64)
         frames = list(history)
+        if getattr(self.planner, "first_frame", False):  # its oldest frame is the episode's first
+            frames = [self._first_obs, *frames]
+            _materialise(frames[:1])
         # lazily rendered frames are rendered here, on the loop's thread, which owns the renderer's GL context
         _materialise(frames[-getattr(self.planner, "history", len(frames)):])
         self._pending = _PlannerCall(self.planner, frames, self.clock)

@@ -83,6 +83,8 @@ class ModelConfig:
     num_points: int = 32  # N
     num_keyframes: int = 10  # K
     history: int = 2  # n
+    # the oldest of the n frames is the episode's first (set from the flow file, make-flows --first-frame)
+    history_first_frame: bool = False
     image_size: int = 64  # images are resized to this before the encoders
     num_local: int = 16  # context tokens L (the FlowDiT's cross-attention memory)
     num_3d_queries: int = 8
@@ -129,6 +131,10 @@ class ModelConfig:
     # of colour, summed over the glimpse's pixels. An object of known size that a mask covers looks as wide
     # as the square root of its area, which tells its distance (see model/keypoints.py); 0: none
     keypoint_glimpse_masks: int = 0
+    # the keypoint net also finds K keypoints in the oldest history frame, lifted with the start frame's
+    # (fixed) camera. With flows made by `make-flows --first-frame` that is the episode's first frame, which
+    # shows what the arm or a carried object hides later (PickCube's goal sphere)
+    keypoint_oldest_frame: bool = False
     # the goal is read from the keypoints: a head points at them (a softmax over the K keypoints, plus an
     # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
     # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)
@@ -156,6 +162,9 @@ class ModelConfig:
         if self.keypoint_glimpse < 0 or (self.keypoint_glimpse and not self.table_keypoints):
             raise RoboFlow4DError(f"keypoint_glimpse must be >= 0 and needs table_keypoints > 0, got "
                                   f"keypoint_glimpse={self.keypoint_glimpse}, table_keypoints={self.table_keypoints}")
+        if self.keypoint_oldest_frame and not (self.table_keypoints and self.history >= 2):
+            raise RoboFlow4DError(f"keypoint_oldest_frame needs table_keypoints > 0 and history >= 2, got "
+                                  f"table_keypoints={self.table_keypoints}, history={self.history}")
         if self.keypoint_glimpse_masks < 0 or (self.keypoint_glimpse_masks and not self.keypoint_glimpse):
             raise RoboFlow4DError(f"keypoint_glimpse_masks must be >= 0 and needs keypoint_glimpse > 0, got "
                                   f"keypoint_glimpse_masks={self.keypoint_glimpse_masks}, "
@@ -171,6 +180,11 @@ class ModelConfig:
         """Whether the model needs the start frame's camera (it keeps its training camera for when none is
         given): camera-space flows and table keypoints do."""
         return self.flow_space == "camera" or self.table_keypoints > 0
+
+    @property
+    def keypoint_count(self) -> int:
+        """How many keypoints the model has in all: table_keypoints per frame the keypoint net reads."""
+        return self.table_keypoints * (2 if self.keypoint_oldest_frame else 1)
 
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)

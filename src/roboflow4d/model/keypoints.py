@@ -28,6 +28,11 @@ apparent width, to a fraction of a pixel: for a thing of fixed size (PickCube's 
 along its ray, and so its height, is inversely proportional to that width. The MLP gets the width and its
 inverse; it still has to learn which mask follows what, and the map to a height, from the losses.
 
+With ``keypoint_oldest_frame`` the same net also finds K keypoints in the oldest frame of the history, with
+their own identities; made with ``make-flows --first-frame`` that frame is the episode's first, in which the
+camera may see what the arm or a carried object hides at the start frame. Both frames are lifted with the
+start frame's camera, which training checks is fixed.
+
 With ``goal_from_keypoints`` the goal is read from the keypoints directly (:class:`KeypointGoal`): a head
 points at them from the condition (which atomic task this is, where the gripper is) and adds an offset; the
 goal loss (``diffusion.lambda_goal``) then pulls the keypoint it points at toward the goal of each sample,
@@ -102,7 +107,8 @@ class Keypoints(NamedTuple):
 
 
 class TableKeypoints(nn.Module):
-    """Start frame (B, 3, H, W) in [0, 1] and its camera -> :class:`Keypoints`."""
+    """Frames (B, F, 3, H, W) in [0, 1] (the start frame; with ``keypoint_oldest_frame`` also the oldest
+    history frame) and the start camera -> :class:`Keypoints` of F K keypoints, frame by frame."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -125,21 +131,24 @@ class TableKeypoints(nn.Module):
             nn.init.zeros_(self.glimpse[-1].weight)
             nn.init.zeros_(self.glimpse[-1].bias)
         self.log_temperature = nn.Parameter(torch.zeros(k))
-        self.identity = nn.Parameter(torch.randn(k, c) * 0.02)
+        self.identity = nn.Parameter(torch.randn(config.keypoint_count, c) * 0.02)  # each frame's its own
         self.embed = mlp(5 * (1 + 2 * BANDS), c, c)
-        self.to_condition = mlp(5 * k, c, c)
+        self.to_condition = mlp(5 * config.keypoint_count, c, c)
 
-    def forward(self, frame: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor,
+    def forward(self, frames: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor,
                 position_mean: torch.Tensor, position_std: torch.Tensor) -> Keypoints:
+        b = frames.shape[0]
+        frame = frames.flatten(0, 1)  # (B F, 3, H, W): the same net finds K keypoints in each frame
         maps = self.net((frame - 0.5) / 0.25)
         k = self.log_temperature.shape[0]
         weights = heatmap_weights(maps[:, :k], self.log_temperature.exp())
         uv = expected_pixel(weights)
-        plane_z = self.plane_z
+        plane_z = torch.full_like(uv[..., 0], self.plane_z)  # (B F, K), metres
         if self.heights:
             plane_z = plane_z + HEIGHT_SCALE * (weights * maps[:, k:]).sum((-2, -1))
         if self.glimpse_side:
             plane_z = plane_z + HEIGHT_SCALE * self.glimpse_height(frame, uv)
+        uv, plane_z = uv.reshape(b, -1, 2), plane_z.reshape(b, -1)  # (B, F K, ...), frame by frame
         points = lift_to_plane(uv, intrinsic, extrinsic, plane_z)
         # normalised like the flows and softly bounded: a keypoint near the horizon lifts metres away
         position = COORD_BOUND * torch.tanh((points - position_mean) / position_std / COORD_BOUND)
@@ -176,7 +185,7 @@ class KeypointGoal(nn.Module):
 
     def __init__(self, config: ModelConfig, context_dim: int):
         super().__init__()
-        k, c = config.table_keypoints, config.dim
+        k, c = config.keypoint_count, config.dim
         self.pointer = mlp(context_dim, c, k + 3)
         self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
 

@@ -40,6 +40,15 @@ def load_points(path: str | Path, num_points: int) -> torch.Tensor:
     return torch.from_numpy(points.astype(np.float32))
 
 
+def model_history(frames: list, n: int, first_frame: bool = False) -> list:
+    """The n frames a model reads from an episode's frames so far (oldest first, the current last), as in
+    training: the most recent n, the oldest repeated while there are fewer; with ``first_frame`` (a model
+    trained on ``make-flows --first-frame``) the first of ``frames`` and the most recent n - 1."""
+    if first_frame:
+        return [frames[0], *model_history(frames, n - 1)]
+    return ([frames[0]] * max(n - len(frames), 0) + list(frames))[-n:]
+
+
 def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, *, history: list | None = None,
                     points: str | Path | None = None, steps: int | None = None, num_samples: int = 1,
                     seed: int = 0, out: str | Path | None = None) -> dict:
@@ -47,8 +56,7 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     frames = [load_image(p) for p in [*(history or []), image]]
     if len({f.shape for f in frames}) != 1:
         raise RoboFlow4DError("the history images and the current image must have the same size")
-    n = model.config.history
-    frames = ([frames[0]] * max(n - len(frames), 0) + frames)[-n:]  # repeat the oldest, as in training
+    frames = model_history(frames, model.config.history, model.config.history_first_frame)
     images = torch.stack(frames)[None]
     uv = load_points(points, model.config.num_points)[None] if points else None
     start = time.perf_counter()

@@ -84,7 +84,7 @@ class RoboFlow4D(nn.Module):
         num_memory = config.num_local if config.use_context_tokens else config.history
         if config.patch_memory:
             num_memory += (config.image_size // self.observation.dinov2.config.patch_size) ** 2
-        num_memory += config.table_keypoints + int(config.goal_from_keypoints)
+        num_memory += config.keypoint_count + int(config.goal_from_keypoints)
         self.null_cond = nn.Parameter(torch.zeros(1, 4 * c))
         self.null_memory = nn.Parameter(torch.randn(1, num_memory, c) * 0.02)
         self.register_buffer("position_mean", torch.zeros(3))
@@ -185,8 +185,11 @@ class RoboFlow4D(nn.Module):
         return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned, goal)
 
     def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
-        """The start frame of images (B, n, 3, H, W) as the keypoint net sees it (``keypoint_image_size``)."""
-        return resize_images(images[:, -1], self.config.keypoint_image_size or self.config.image_size)
+        """The frames of images (B, n, 3, H, W) the keypoint net reads, as it sees them
+        (``keypoint_image_size``): (B, F, 3, h, w), the start frame first, then with
+        ``keypoint_oldest_frame`` the oldest history frame."""
+        frames = images[:, [-1, 0]] if self.config.keypoint_oldest_frame else images[:, -1:]
+        return resize_images(frames, self.config.keypoint_image_size or self.config.image_size)
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int], crops: torch.Tensor | None = None,
@@ -219,7 +222,8 @@ class RoboFlow4D(nn.Module):
     @torch.inference_mode()
     def locate_keypoints(self, images: torch.Tensor, camera: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """A ``table_keypoints`` model's keypoints of the start frames of images (B, n, 3, H, W): world
-        points (B, K, 3, metres) and pixels (B, K, 2, in pixels of the input images)."""
+        points (B, K, 3, metres) and pixels (B, K, 2, in pixels of the input images); with
+        ``keypoint_oldest_frame`` the oldest frame's K follow the start frame's."""
         if self.keypoints is None:
             raise RoboFlow4DError("this model has no table keypoints (table_keypoints is 0)")
         b, image_hw = images.shape[0], tuple(images.shape[-2:])

@@ -80,7 +80,8 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     train_set, val_set = FlowDataset(flow_file, "train"), FlowDataset(flow_file, "val")
     # The data decides N, K, n and the teacher's width; the preset decides everything else.
     model_config = model_config.replace(num_points=train_set.num_points, num_keyframes=train_set.num_keyframes,
-                                        history=train_set.history, teacher_dim=train_set.teacher_dim)
+                                        history=train_set.history, history_first_frame=train_set.first_frame,
+                                        teacher_dim=train_set.teacher_dim)
     run = {"model": dataclasses.asdict(model_config), "train": dataclasses.asdict(config),
            "flows": str(flow_file)}
     record_run(out, run, "model", config)
