@@ -41,7 +41,7 @@ def test_query_points_for_the_planner_lie_on_the_gripper():
         obs = env.reset(3)
 
         class Config:
-            history, num_points = 2, 16
+            history, num_points, history_first_frame = 2, 16, False
 
         model = type("M", (), {"config": Config()})()
         planner = WorldModelPlanner(model, env.instruction, env.link_seg_ids)

@@ -1,0 +1,39 @@
+"""scripts/goal_visibility.py on a real PickCube demo: the goal's id, and its visible fraction per sample."""
+
+import importlib.util
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from roboflow4d.config import FlowConfig
+from roboflow4d.data.flows import make_flows
+
+
+def _script():
+    path = Path(__file__).parents[1] / "scripts" / "goal_visibility.py"
+    spec = importlib.util.spec_from_file_location("goal_visibility", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.sim
+def test_the_goal_is_the_green_sphere_and_its_fractions_are_of_the_episodes_most(pick_demos, tmp_path):
+    script = _script()
+    goal_id = script.goal_segmentation_id("PickCube-v1")
+    demo = sorted(Path(pick_demos).glob("*.h5"))[0]
+    counts = script.goal_pixels(demo, goal_id)
+    with h5py.File(demo) as f:
+        t = int(np.argmax(counts))
+        rgb, seg = f["obs/rgb"][t].astype(int), f["obs/segmentation"][t]
+    sphere = rgb[seg == goal_id]
+    assert counts.max() > 5 and (sphere[:, 1] > sphere[:, 0] + 40).all() and (sphere[:, 1] > sphere[:, 2] + 40).all()
+    flows = tmp_path / "pick.h5"
+    make_flows([pick_demos], flows, FlowConfig(val_fraction=0.0), progress=False)
+    at_start, at_best = script.visible_fractions(str(flows), [str(pick_demos)], "train", goal_id)
+    with h5py.File(flows) as f:
+        start = f["start_t"][()]
+    np.testing.assert_allclose(at_start, counts[start] / counts.max())
+    assert (at_best >= at_start).all() and at_best.max() <= 1.0
