@@ -1,17 +1,11 @@
 """scripts/monocular_goal_bound.py: the cell means and PickCube's goal prior."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
+from script_loader import load_script
 
 
 def _script():
-    path = Path(__file__).parents[1] / "scripts" / "monocular_goal_bound.py"
-    spec = importlib.util.spec_from_file_location("monocular_goal_bound", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("monocular_goal_bound")
 
 
 def test_each_goal_is_measured_against_its_cells_mean():

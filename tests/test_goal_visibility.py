@@ -1,22 +1,18 @@
 """scripts/goal_visibility.py on a real PickCube demo: the goal's id, and its visible fraction per sample."""
 
-import importlib.util
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from script_loader import load_script
 
 from roboflow4d.config import FlowConfig
 from roboflow4d.data.flows import make_flows
 
 
 def _script():
-    path = Path(__file__).parents[1] / "scripts" / "goal_visibility.py"
-    spec = importlib.util.spec_from_file_location("goal_visibility", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("goal_visibility")
 
 
 @pytest.mark.sim
