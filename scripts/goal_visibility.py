@@ -23,11 +23,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
-from roboflow4d.data.dataset import FlowDataset, collate_samples
+from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.evaluate.flow_metrics import flow_errors
+from roboflow4d.evaluate.flow_metrics import sample_errors
 from roboflow4d.fileio import write_json
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
@@ -53,21 +52,20 @@ def goal_pixels(demo: Path, goal_id: int) -> np.ndarray:
         return (f["obs/segmentation"][()] == goal_id).sum((1, 2))
 
 
-def visible_fractions(flows: str, demos: list[str], split: str, goal_id: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per sample of ``split``: the goal's visible fraction at its start frame and the most of it seen in
+def visible_fractions(dataset: FlowDataset, demos: list[str], goal_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample of ``dataset``: the goal's visible fraction at its start frame and the most of it seen in
     any of its frames (start and history), each as a fraction of the episode's most."""
     folders = {Path(d).name: Path(d) for d in demos}
-    dataset = FlowDataset(flows, split)
-    with h5py.File(flows) as f:
-        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["episode_names"][()]]
+    with h5py.File(dataset.path) as f:
         episodes = f["episode"][()][dataset.indices]
         start = f["start_t"][()][dataset.indices]
         history = f["history_t"][()][dataset.indices]
     counts = {}
     for e in np.unique(episodes):
-        folder, episode = names[e].split("/")
+        folder, episode = dataset.episode_names[e].split("/")
         if folder not in folders:
-            raise RoboFlow4DError(f"episode {names[e]} of {flows} is in no --demos folder named {folder!r}")
+            raise RoboFlow4DError(f"episode {dataset.episode_names[e]} of {dataset.path} is in no --demos "
+                                  f"folder named {folder!r}")
         counts[e] = goal_pixels(folders[folder] / f"{episode}.h5", goal_id)
     at_start, at_best = np.zeros(len(start)), np.zeros(len(start))
     for i, (e, t, h) in enumerate(zip(episodes, start, history, strict=True)):
@@ -77,17 +75,16 @@ def visible_fractions(flows: str, demos: list[str], split: str, goal_id: int) ->
     return at_start, at_best
 
 
-def horizon_errors(model_dir: str, flows: str, split: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Per sample of ``split``: the model's and the static baseline's horizon error (metres)."""
-    model = RoboFlow4D.from_pretrained(model_dir)
-    generator = torch.Generator().manual_seed(seed)
-    model_errors, static_errors = [], []
-    for batch in DataLoader(FlowDataset(flows, split), batch_size=32, collate_fn=collate_samples):
-        pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
-        true = batch["flow"]
-        model_errors.append(flow_errors(pred, true)["horizon_l2"])
-        static_errors.append(flow_errors(true[:, :, :1].expand_as(true), true)["horizon_l2"])
-    return torch.cat(model_errors).numpy(), torch.cat(static_errors).numpy()
+def horizon_errors(model_dir: str, flows: str, dataset: FlowDataset) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample of ``dataset``: the model's and the static baseline's horizon error (metres), as
+    ``eval-flow`` samples them (seed 0)."""
+    mean_displacement = FlowDataset(flows, "train").stats["displacement_mean"]
+    errors, _ = sample_errors(RoboFlow4D.from_pretrained(model_dir), dataset, mean_displacement, progress=False)
+    return tuple(torch.cat(errors[f"{name}/horizon_l2"]).numpy() for name in ("model", "static"))
+
+
+def _cm(metres: float | None) -> str:
+    return "-" if metres is None else f"{100 * metres:.1f}"
 
 
 def main() -> None:
@@ -102,16 +99,14 @@ def main() -> None:
     args = parser.parse_args()
 
     goal_id = goal_segmentation_id(args.env_id)
-    at_start, at_best = visible_fractions(args.flows, args.demos, args.split, goal_id)
+    dataset = FlowDataset(args.flows, args.split)
+    at_start, at_best = visible_fractions(dataset, args.demos, goal_id)
     with h5py.File(args.flows) as f:
-        segments = f["segment"][()][FlowDataset(args.flows, args.split).indices]
-    errors = horizon_errors(args.model, args.flows, args.split) if args.model else None
+        segments = f["segment"][()][dataset.indices]
+    errors = horizon_errors(args.model, args.flows, dataset) if args.model else None
     groups = {"hidden": at_start == 0, "partly seen": (at_start > 0) & (at_start < args.seen),
               "seen": at_start >= args.seen}
     rows = []
-    print(f"| segment | goal at the start frame | samples | share | hidden in every frame it has |"
-          f"{' horizon_l2 (cm) | static (cm) |' if errors else ''}")
-    print(f"| --- | --- | --- | --- | --- |{' --- | --- |' if errors else ''}")
     for segment in np.unique(segments):
         here = segments == segment
         for name, group in groups.items():
@@ -120,13 +115,17 @@ def main() -> None:
                    "share": float(keep.sum() / max(here.sum(), 1)),
                    "hidden_in_all_frames": float((at_best[keep] == 0).mean()) if keep.any() else None}
             if errors is not None:
-                row["horizon_l2_m"] = float(errors[0][keep].mean()) if keep.any() else None
-                row["static_horizon_l2_m"] = float(errors[1][keep].mean()) if keep.any() else None
+                row["horizon_l2_m"], row["static_horizon_l2_m"] = (
+                    float(e[keep].mean()) if keep.any() else None for e in errors)
             rows.append(row)
-            tail = (f" {100 * row['horizon_l2_m']:.1f} | {100 * row['static_horizon_l2_m']:.1f} |"
-                    if errors is not None and keep.any() else (" - | - |" if errors is not None else ""))
-            hidden = f"{row['hidden_in_all_frames']:.2f}" if keep.any() else "-"
-            print(f"| {segment} | {name} | {row['samples']} | {row['share']:.2f} | {hidden} |{tail}")
+    extra = " horizon_l2 (cm) | static (cm) |" if errors is not None else ""
+    print(f"| segment | goal at the start frame | samples | share | hidden in every frame it has |{extra}")
+    print(f"| --- | --- | --- | --- | --- |{' --- | --- |' if errors is not None else ''}")
+    for row in rows:
+        hidden = "-" if row["hidden_in_all_frames"] is None else f"{row['hidden_in_all_frames']:.2f}"
+        tail = (f" {_cm(row['horizon_l2_m'])} | {_cm(row['static_horizon_l2_m'])} |" if errors is not None
+                else "")
+        print(f"| {row['segment']} | {row['goal_at_start']} | {row['samples']} | {row['share']:.2f} | {hidden} |{tail}")
     if args.out:
         write_json(args.out, {"flows": args.flows, "split": args.split, "model": args.model,
                               "goal_segmentation_id": goal_id, "seen_threshold": args.seen, "rows": rows})

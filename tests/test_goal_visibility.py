@@ -8,6 +8,7 @@ import pytest
 from script_loader import load_script
 
 from roboflow4d.config import FlowConfig
+from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.data.flows import make_flows
 
 
@@ -28,7 +29,7 @@ def test_the_goal_is_the_green_sphere_and_its_fractions_are_of_the_episodes_most
     assert counts.max() > 5 and (sphere[:, 1] > sphere[:, 0] + 40).all() and (sphere[:, 1] > sphere[:, 2] + 40).all()
     flows = tmp_path / "pick.h5"
     make_flows([pick_demos], flows, FlowConfig(val_fraction=0.0), progress=False)
-    at_start, at_best = script.visible_fractions(str(flows), [str(pick_demos)], "train", goal_id)
+    at_start, at_best = script.visible_fractions(FlowDataset(flows, "train"), [str(pick_demos)], goal_id)
     with h5py.File(flows) as f:
         start = f["start_t"][()]
     np.testing.assert_allclose(at_start, counts[start] / counts.max())

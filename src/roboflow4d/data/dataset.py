@@ -117,9 +117,7 @@ class FlowDataset(Dataset):
         group = self._episode(int(episode))
         # one read per frame: h5py's list indexing reads every chunk between the first and last frame asked
         # for (50 ms for frames 0 and 50 of an episode, against 0.1 ms for the two alone)
-        rgb = group["rgb"]
-        frames = {int(t): rgb[int(t)] for t in self._index["history_t"][item]}
-        images = np.stack([frames[int(t)] for t in self._index["history_t"][item]])
+        images = np.stack([group["rgb"][int(t)] for t in self._index["history_t"][item]])
         return {
             "images": torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0),
             "instruction": instruction.decode() if isinstance(instruction, bytes) else str(instruction),

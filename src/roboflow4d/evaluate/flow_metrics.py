@@ -28,15 +28,15 @@ def flow_errors(pred: torch.Tensor, true: torch.Tensor) -> dict[str, torch.Tenso
     return {"horizon_l2": dist[..., -1].mean(-1), "ade": dist.mean((-1, -2))}
 
 
-def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = "val", steps: int | None = None,
-                  cfg_scale: float | None = None, batch_size: int = 32, seed: int = 0,
-                  max_samples: int | None = None, progress: bool = True) -> dict:
-    model = RoboFlow4D.from_pretrained(model_dir)
-    dataset = FlowDataset(flow_file, split)
-    mean_disp = FlowDataset(flow_file, "train").stats["displacement_mean"]  # (K, 3)
+def sample_errors(model: RoboFlow4D, dataset: FlowDataset, mean_displacement: torch.Tensor, *,
+                  steps: int | None = None, cfg_scale: float | None = None, batch_size: int = 32, seed: int = 0,
+                  max_samples: int | None = None, progress: bool = True) -> tuple[dict[str, list], float]:
+    """Each sample's errors, batch by batch, for the model and both baselines (``mean_displacement`` (K, 3):
+    the training set's mean displacement per keyframe): {"model/horizon_l2": [(B,) per batch], ...}, and
+    the seconds spent planning. Samples are taken in order, from a generator seeded with ``seed``."""
     loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
     g = torch.Generator().manual_seed(seed)
-    sums: dict[str, float] = {}
+    errors: dict[str, list] = {}
     count, seconds = 0, 0.0
     for batch in tqdm(loader, desc="eval-flow", disable=not progress):
         if max_samples is not None and count >= max_samples:
@@ -47,12 +47,24 @@ def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = 
                           cfg_scale=cfg_scale, generator=g)[:, 0]
         seconds += time.perf_counter() - start
         static = true[:, :, :1].expand_as(true)
-        baselines = {"model": pred, "static": static, "mean_motion": static + mean_disp}
+        baselines = {"model": pred, "static": static, "mean_motion": static + mean_displacement}
         for name, flow in baselines.items():
             for metric, values in flow_errors(flow, true).items():
-                key = f"{name}/{metric}"
-                sums[key] = sums.get(key, 0.0) + values.sum().item()
+                errors.setdefault(f"{name}/{metric}", []).append(values)
         count += len(true)
+    return errors, seconds
+
+
+def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = "val", steps: int | None = None,
+                  cfg_scale: float | None = None, batch_size: int = 32, seed: int = 0,
+                  max_samples: int | None = None, progress: bool = True) -> dict:
+    model = RoboFlow4D.from_pretrained(model_dir)
+    mean_disp = FlowDataset(flow_file, "train").stats["displacement_mean"]  # (K, 3)
+    errors, seconds = sample_errors(model, FlowDataset(flow_file, split), mean_disp, steps=steps,
+                                    cfg_scale=cfg_scale, batch_size=batch_size, seed=seed,
+                                    max_samples=max_samples, progress=progress)
+    count = sum(len(values) for values in errors["model/horizon_l2"])
+    sums = {k: sum(values.sum().item() for values in batches) for k, batches in errors.items()}
     result = {k: v / count for k, v in sums.items()}
     summary = {
         "horizon_l2": result["model/horizon_l2"], "ade": result["model/ade"],
