@@ -87,8 +87,10 @@ def _cm(metres: float | None) -> str:
     return "-" if metres is None else f"{100 * metres:.1f}"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def goal_parser(description: str) -> argparse.ArgumentParser:
+    """The options this script shares with goal_reading.py: the flow file and its demos, the split, a model,
+    the task, and the visible fraction that counts as seen."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--flows", required=True)
     parser.add_argument("--demos", nargs="+", required=True)
     parser.add_argument("--split", default="val")
@@ -96,7 +98,11 @@ def main() -> None:
     parser.add_argument("--env-id", default="PickCube-v1")
     parser.add_argument("--seen", type=float, default=0.8)
     parser.add_argument("--out", default=None)
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = goal_parser(__doc__.splitlines()[0]).parse_args()
 
     goal_id = goal_segmentation_id(args.env_id)
     dataset = FlowDataset(args.flows, args.split)

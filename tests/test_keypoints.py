@@ -1,5 +1,7 @@
 """Table keypoints: the spatial soft-argmax, the lift to the table plane, and models that use them."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -12,7 +14,13 @@ from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.config import DiffusionConfig, ModelConfig
 from roboflow4d.model.encoders import point_crops
 from roboflow4d.model.flow_space import normalised_intrinsic
-from roboflow4d.model.keypoints import MAX_RAY_DEPTH, MIN_RAY_DEPTH, lift_to_plane, spatial_soft_argmax
+from roboflow4d.model.keypoints import (
+    MAX_RAY_DEPTH,
+    MIN_RAY_DEPTH,
+    KeypointGoal,
+    lift_to_plane,
+    spatial_soft_argmax,
+)
 from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
 from roboflow4d.model.train import TrainConfig, train_flow
 
@@ -241,6 +249,46 @@ def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_t
     torch.testing.assert_close(again.goal, condition.goal, atol=0, rtol=0)
     assert ("goal from the keypoints", sum(p.numel() for p in model.keypoint_goal.parameters())) in \
         parameter_table(model)
+
+
+def test_the_goal_loss_with_the_pointers_spread_is_its_expected_error_over_the_keypoints():
+    torch.manual_seed(0)
+    head = KeypointGoal(GOAL_TINY, context_dim=12)
+    context, position, target = torch.randn(5, 12), torch.randn(5, 3, 3), torch.randn(5, 3)
+    with torch.no_grad():
+        head.pointer[-1].weight.normal_()  # a pointer that spreads its weight unevenly
+    reading = head(context, position)
+    out = head.pointer(context)
+    weights, offset = torch.softmax(out[:, :3], -1), out[:, 3:]
+    expected = (weights * (position + offset[:, None] - target[:, None]).square().sum(-1)).sum(-1)
+    torch.testing.assert_close((reading.goal - target).square().sum(-1) + reading.spread, expected)
+    assert reading.spread.min() > 0
+    # the spread trains the pointer only: through it no keypoint is pulled (they would collapse onto one)
+    position.requires_grad_(True)
+    head(context, position).spread.sum().backward()
+    assert position.grad is None and head.pointer[-1].weight.grad.abs().sum() > 0
+    # pointing at one keypoint leaves no spread
+    with torch.no_grad():
+        head.pointer[-1].weight.zero_()
+        head.pointer[-1].bias.copy_(torch.tensor([0.0, 60.0, 0.0, 0.0, 0.0, 0.0]))
+    torch.testing.assert_close(head(context, position).spread, torch.zeros(5), atol=1e-6, rtol=0)
+
+
+def test_the_goal_loss_counts_the_spread_by_its_weight_and_the_spread_needs_a_keypoint_goal():
+    batch = _batch()
+    losses = []
+    for spread in (0.0, 2.0):
+        config = GOAL_TINY.replace(diffusion=dataclasses.replace(GOAL_TINY.diffusion, goal_spread=spread))
+        torch.manual_seed(0)
+        losses.append(_model_with_camera(config).train().loss(batch, torch.Generator().manual_seed(0)))
+    plain, spread = losses
+    assert "goal_spread" not in plain and spread["goal_spread"] > 0
+    torch.testing.assert_close(spread["goal"], plain["goal"] + 2.0 * spread["goal_spread"])
+    torch.testing.assert_close(spread["diff"], plain["diff"])
+    with pytest.raises(RoboFlow4DError, match="goal_spread must be >= 0"):
+        DiffusionConfig(goal_spread=-1.0)
+    with pytest.raises(RoboFlow4DError, match="it needs goal_from_keypoints=true"):
+        KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_spread=1.0))
 
 
 def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one():

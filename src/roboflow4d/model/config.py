@@ -55,10 +55,19 @@ class DiffusionConfig:
     # keypoints above all) a direct signal from the start of training, when the DiT's zero-initialised
     # gates still hide the condition; 0: no head (the paper)
     lambda_goal: float = 0.0
+    # with goal_from_keypoints, the goal loss also counts this much of the pointer's spread: the mean, under
+    # its softmax, of the squared distance of the keypoints it points at from the point they average to.
+    # 1 makes the goal loss, for the pointer, its expected squared error over the keypoints, so that it
+    # chooses the one nearest the goal, which the goal loss then moves alone (the keypoints get no gradient
+    # from the spread: see model/keypoints.py GoalReading); 0: the error of the average alone (a mixture of
+    # keypoints and the offset can then stand in for any keypoint's height)
+    goal_spread: float = 0.0
 
     def __post_init__(self) -> None:
         if self.lambda_goal < 0:
             raise RoboFlow4DError(f"lambda_goal must be >= 0, got {self.lambda_goal}")
+        if self.goal_spread < 0:
+            raise RoboFlow4DError(f"goal_spread must be >= 0, got {self.goal_spread}")
         if not 0.0 <= self.hidden_weight <= 1.0:
             raise RoboFlow4DError(f"hidden_weight must be in [0, 1], got {self.hidden_weight}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
@@ -174,6 +183,9 @@ class ModelConfig:
         if self.goal_from_keypoints and not (self.table_keypoints and self.diffusion.lambda_goal > 0):
             raise RoboFlow4DError("goal_from_keypoints needs table_keypoints > 0 and diffusion.lambda_goal > 0 "
                                   "(the goal loss is what trains it)")
+        if self.diffusion.goal_spread and not self.goal_from_keypoints:
+            raise RoboFlow4DError("diffusion.goal_spread weighs the spread of the keypoints the goal is read from: "
+                                  "it needs goal_from_keypoints=true")
 
     @property
     def uses_camera(self) -> bool:

@@ -178,10 +178,21 @@ class TableKeypoints(nn.Module):
         return [width / self.glimpse_side, 1.0 / (1.0 + width)]
 
 
+class GoalReading(NamedTuple):
+    goal: torch.Tensor  # (B, 3) normalised: the softmax-weighted keypoint plus the offset
+    embed: torch.Tensor  # (B, C) for the FlowDiT's memory and condition
+    # (B,) the pointer's spread: sum_k w_k |p_k - sum_j w_j p_j|^2 with the keypoints held fixed (no
+    # gradient reaches them through it). |goal - target|^2 + spread is then the pointer's expected squared
+    # error over the keypoints, sum_k w_k |p_k + offset - target|^2, as the pointer's weights see it, while
+    # the keypoints are pulled only through the goal: were they not held, every keypoint the pointer weighs
+    # would be pulled toward each goal, and they all collapse onto one point (measured)
+    spread: torch.Tensor
+
+
 class KeypointGoal(nn.Module):
     """The goal read from the keypoints: context (B, D) and keypoint positions (B, K, 3, normalised) ->
-    the goal (B, 3, normalised: a softmax-weighted keypoint plus an offset, both from the context) and its
-    embedding (B, C), for the FlowDiT's memory and condition."""
+    a :class:`GoalReading`: the goal (a softmax-weighted keypoint plus an offset, both from the context),
+    its embedding for the FlowDiT, and how spread the keypoints it points at are."""
 
     def __init__(self, config: ModelConfig, context_dim: int):
         super().__init__()
@@ -189,9 +200,12 @@ class KeypointGoal(nn.Module):
         self.pointer = mlp(context_dim, c, k + 3)
         self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
 
-    def forward(self, context: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, context: torch.Tensor, position: torch.Tensor) -> GoalReading:
         out = self.pointer(context)
         k = position.shape[1]
         weights = torch.softmax(out[:, :k], dim=-1)
-        goal = torch.einsum("bk,bkd->bd", weights, position) + out[:, k:]
-        return goal, self.embed(fourier_features(goal / COORD_BOUND, BANDS))
+        pointed = torch.einsum("bk,bkd->bd", weights, position)
+        held = position.detach()
+        spread = (weights * (held - torch.einsum("bk,bkd->bd", weights, held)[:, None]).square().sum(-1)).sum(-1)
+        goal = pointed + out[:, k:]
+        return GoalReading(goal, self.embed(fourier_features(goal / COORD_BOUND, BANDS)), spread)

@@ -46,14 +46,15 @@ class Condition:
     point_embed: torch.Tensor  # (B, N, C) per-point query embeddings (zero without points)
     aligned: torch.Tensor  # (B, D) g(c_3D), for the alignment loss
     goal: torch.Tensor | None = None  # (B, 3) the goal read from the keypoints (goal_from_keypoints), normalised
+    goal_spread: torch.Tensor | None = None  # (B,) how spread the keypoints it is read from are (GoalReading)
 
     def select(self, keep: torch.Tensor, null: Condition) -> Condition:
         """Per sample, this condition where ``keep`` is True and ``null`` elsewhere (the losses' terms,
-        ``aligned`` and ``goal``, stay this condition's)."""
+        ``aligned`` and the goal's, stay this condition's)."""
         def mix(a, b):
             return torch.where(keep.view(-1, *([1] * (a.dim() - 1))), a, b.expand_as(a))
         return Condition(mix(self.cond, null.cond), mix(self.memory, null.memory),
-                         mix(self.point_embed, null.point_embed), self.aligned, self.goal)
+                         mix(self.point_embed, null.point_embed), self.aligned, self.goal, self.goal_spread)
 
     def repeat(self, times: int) -> Condition:
         return Condition(*(None if x is None else x.repeat_interleave(times, 0)
@@ -179,10 +180,11 @@ class RoboFlow4D(nn.Module):
             start_camera = self.start_camera(b, image_hw, camera, images)
             keypoint_frame = self.keypoint_frame(images)
         images = resize_images(images, self.config.image_size)
-        glob, t3d, pooled_points, memory, point_embed, aligned, goal = self.encode_visual(
+        glob, t3d, pooled_points, memory, point_embed, aligned, goal, spread = self.encode_visual(
             images, query_uv, has_points, image_hw, crops, start_camera, keypoint_frame)
         text = self.encode_text(instructions, images.device)
-        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned, goal)
+        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned, goal,
+                         spread)
 
     def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
         """The frames of images (B, n, 3, H, W) the keypoint net reads, as it sees them
@@ -199,14 +201,14 @@ class RoboFlow4D(nn.Module):
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
         tokens, with ``patch_memory`` the start frame's patch tokens, with ``table_keypoints`` the keypoint
         tokens, with ``goal_from_keypoints`` the goal's token), point embeddings, g(c_3D), the goal read
-        from the keypoints (None without ``goal_from_keypoints``). ``crops``: the start frame's pixels
-        around the query points for ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
+        from the keypoints and its spread (both None without ``goal_from_keypoints``). ``crops``: the start
+        frame's pixels around the query points for ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
         ``start_camera``: normalised intrinsics and extrinsics (:meth:`start_camera`) and
         ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``."""
         glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid, crops)
         t3d, aligned = self.perceiver(context)
-        memory, goal = [context], None
+        memory, goal, spread = [context], None, None
         if self.patch_memory is not None:
             memory.append(self.patch_memory(start_grid))
         if self.keypoints is not None:
@@ -214,10 +216,11 @@ class RoboFlow4D(nn.Module):
             memory.append(keypoints.tokens)
             t3d = t3d + keypoints.condition
             if self.keypoint_goal is not None:
-                goal, goal_embed = self.keypoint_goal(torch.cat([glob, t3d, pooled_points], -1), keypoints.position)
+                goal, goal_embed, spread = self.keypoint_goal(torch.cat([glob, t3d, pooled_points], -1),
+                                                              keypoints.position)
                 memory.append(goal_embed[:, None])
                 t3d = t3d + goal_embed
-        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, goal
+        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, goal, spread
 
     @torch.inference_mode()
     def locate_keypoints(self, images: torch.Tensor, camera: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -303,6 +306,9 @@ class RoboFlow4D(nn.Module):
             total = total + cfg.lambda_align * losses["align"]
         if cfg.lambda_goal > 0:
             losses["goal"] = (goal - goal_target).square().sum(-1).mean()
+            if cfg.goal_spread:
+                losses["goal_spread"] = condition.goal_spread.mean()
+                losses["goal"] = losses["goal"] + cfg.goal_spread * losses["goal_spread"]
             total = total + cfg.lambda_goal * losses["goal"]
         losses["total"] = total
         return losses
