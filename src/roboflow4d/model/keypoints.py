@@ -37,7 +37,8 @@ With ``goal_from_keypoints`` the goal is read from the keypoints directly (:clas
 points at them from the condition (which atomic task this is, where the gripper is) and adds an offset; the
 goal loss (``diffusion.lambda_goal``) then pulls the keypoint it points at toward the goal of each sample,
 which is a much more direct signal for a heatmap than the flow loss through the FlowDiT. The goal it gives
-is a memory token and a condition term of the FlowDiT.
+is a memory token and a condition term of the FlowDiT. With ``diffusion.goal_spread`` the goal loss also
+counts how spread the keypoints pointed at are (:class:`GoalReading`), so that the pointer chooses one.
 
 Options, off in both presets: the paper reads objects from DINOv2 patch tokens only.
 """
