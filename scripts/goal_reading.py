@@ -27,11 +27,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
-from goal_visibility import goal_parser, goal_segmentation_id, visible_fractions
+from goal_visibility import episode_files, goal_parser, goal_segmentation_id, visible_fractions
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from roboflow4d.data.dataset import FlowDataset, collate_samples
+from roboflow4d.data.episodes import DEPTH_UNIT
+from roboflow4d.data.geometry import backproject
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.model.encoders import point_crops
@@ -42,36 +44,23 @@ from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
 def sphere_in_view(demo: Path, goal_id: int, radius: float) -> dict:
-    """The goal sphere of one demo, at the frame that shows most of it: its pixel centroid (u, v, pixels),
-    its centre (world, metres) and every frame's count of its pixels."""
+    """The goal sphere of one demo: its pixel centroid (u, v, pixels) and centre (world, metres) at the
+    frame that shows most of it, and every frame's mask of it (T, H, W) and count of its pixels (T,)."""
     with h5py.File(demo) as f:
         mask = f["obs/segmentation"][()] == goal_id
         counts = mask.sum((1, 2))
         t = int(counts.argmax())
         if counts[t] == 0:
             raise RoboFlow4DError(f"{demo} never shows the goal sphere (segmentation id {goal_id})")
-        depth = f["obs/depth"][t] / 1000.0  # millimetres
+        depth = f["obs/depth"][t] * DEPTH_UNIT
         intrinsic, extrinsic = f["camera/intrinsic"][t], f["camera/extrinsic"][t]
-    ys, xs = np.nonzero(mask[t])
-    z = depth[ys, xs]
-    camera = np.stack([(xs + 0.5 - intrinsic[0, 2]) / intrinsic[0, 0] * z,
-                       (ys + 0.5 - intrinsic[1, 2]) / intrinsic[1, 1] * z, z], axis=-1).mean(0)
-    camera = camera + 2 / 3 * radius * camera / np.linalg.norm(camera)  # from the surface to the centre
-    rotation, translation = extrinsic[:, :3], extrinsic[:, 3]
-    return {"uv": np.array([xs.mean() + 0.5, ys.mean() + 0.5]), "centre": (camera - translation) @ rotation,
-            "counts": counts}
-
-
-def spheres(dataset: FlowDataset, demos: list[str], goal_id: int, radius: float) -> dict[int, dict]:
-    """:func:`sphere_in_view` for each episode of ``dataset``, by episode index."""
-    folders = {Path(d).name: Path(d) for d in demos}
-    with h5py.File(dataset.path) as f:
-        episodes = np.unique(f["episode"][()][dataset.indices])
-    out = {}
-    for e in episodes:
-        folder, episode = dataset.episode_names[e].split("/")
-        out[int(e)] = sphere_in_view(folders[folder] / f"{episode}.h5", goal_id, radius)
-    return out
+    rows, cols = np.nonzero(mask[t])
+    surface = backproject(rows, cols, depth[rows, cols], intrinsic, extrinsic).mean(0)
+    eye = -extrinsic[:, :3].T @ extrinsic[:, 3]
+    view = (surface - eye) / np.linalg.norm(surface - eye)
+    return {"uv": np.array([cols.mean() + 0.5, rows.mean() + 0.5]),
+            "centre": surface + 2 / 3 * radius * view,  # from the visible surface's mean to the centre
+            "mask": mask, "counts": counts}
 
 
 def keypoint_report(model_dir: str, dataset: FlowDataset, demos: list[str], goal_id: int, radius: float,
@@ -89,7 +78,7 @@ def keypoint_report(model_dir: str, dataset: FlowDataset, demos: list[str], goal
     chosen = np.nonzero((segments == segment) & (at_start >= seen))[0]
     if not len(chosen):
         raise RoboFlow4DError(f"no samples of segment {segment} see the goal at their start frame")
-    sphere = spheres(dataset, demos, goal_id, radius)
+    sphere = {e: sphere_in_view(path, goal_id, radius) for e, path in episode_files(dataset, demos).items()}
     pointer = []
     hook = model.keypoint_goal.pointer.register_forward_hook(lambda _m, _i, out: pointer.append(out.detach()))
     points, pixels, read = [], [], []
@@ -119,12 +108,6 @@ def keypoint_report(model_dir: str, dataset: FlowDataset, demos: list[str], goal
             "goal_above_sphere_m_mean": (goals[chosen] - centre).mean(0).tolist()}
 
 
-def episode_names(dataset: FlowDataset) -> set[str]:
-    """The names ("folder/episode") of the episodes of one split of a flow file."""
-    with h5py.File(dataset.path) as f:
-        return {dataset.episode_names[e] for e in np.unique(f["episode"][()][dataset.indices])}
-
-
 def goal_radius(env_id: str) -> float:
     """The radius of the task's goal sphere (PickCube draws it with its success threshold)."""
     from roboflow4d.envs.maniskill import make_env
@@ -143,27 +126,22 @@ def glimpse_probe(flows: str, demos: list[str], goal_id: int, radius: float, sid
                   jitter: float, steps: int, seed: int) -> dict:
     """Train an MLP shaped as a keypoint's glimpse head to read the sphere's height from a glimpse centred
     on it (see the module's docstring): 3D errors on the flow file's held-out and training episodes."""
-    names = {split: episode_names(FlowDataset(flows, split)) for split in ("train", "val")}
+    held_out = {path: split == "val" for split in ("train", "val")
+                for path in episode_files(FlowDataset(flows, split), demos).values()}
+    folders = [Path(d) for d in demos]
     frames, uvs, centres, split, camera = [], [], [], [], None
-    for folder in demos:
-        for demo in sorted(Path(folder).glob("episode_*.h5")):
-            name = f"{Path(folder).name}/{demo.stem}"
-            where = "val" if name in names["val"] else "train" if name in names["train"] else None
-            if where is None:
-                continue
-            sphere = sphere_in_view(demo, goal_id, radius)
-            with h5py.File(demo) as f:
-                chosen = np.nonzero(sphere["counts"] >= seen * sphere["counts"].max())[0][::every]
-                rgb = f["obs/rgb"][()]
-                mask = f["obs/segmentation"][()] == goal_id
-                if camera is None:  # training requires one fixed camera for keypoints: the first demo's
-                    camera = f["camera/intrinsic"][0], f["camera/extrinsic"][0], rgb.shape[1:3]
-            for t in chosen:
-                ys, xs = np.nonzero(mask[t])
-                frames.append(rgb[t])
-                uvs.append((xs.mean() + 0.5, ys.mean() + 0.5))
-                centres.append(sphere["centre"])
-                split.append(where == "val")
+    for demo in sorted(held_out, key=lambda path: (folders.index(path.parent), path.name)):
+        sphere = sphere_in_view(demo, goal_id, radius)
+        with h5py.File(demo) as f:
+            rgb = f["obs/rgb"][()]
+            if camera is None:  # training requires one fixed camera for keypoints: the first demo's
+                camera = f["camera/intrinsic"][0], f["camera/extrinsic"][0], rgb.shape[1:3]
+        for t in np.nonzero(sphere["counts"] >= seen * sphere["counts"].max())[0][::every]:
+            ys, xs = np.nonzero(sphere["mask"][t])
+            frames.append(rgb[t])
+            uvs.append((xs.mean() + 0.5, ys.mean() + 0.5))
+            centres.append(sphere["centre"])
+            split.append(held_out[demo])
     generator = torch.Generator().manual_seed(seed)
     image = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255
     uv = torch.tensor(np.array(uvs), dtype=torch.float32)

@@ -52,21 +52,30 @@ def goal_pixels(demo: Path, goal_id: int) -> np.ndarray:
         return (f["obs/segmentation"][()] == goal_id).sum((1, 2))
 
 
-def visible_fractions(dataset: FlowDataset, demos: list[str], goal_id: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per sample of ``dataset``: the goal's visible fraction at its start frame and the most of it seen in
-    any of its frames (start and history), each as a fraction of the episode's most."""
+def episode_files(dataset: FlowDataset, demos: list[str]) -> dict[int, Path]:
+    """The demo file of each episode of ``dataset``, by episode index: its name ("folder/episode") is
+    matched to the ``demos`` folder of that name."""
     folders = {Path(d).name: Path(d) for d in demos}
     with h5py.File(dataset.path) as f:
-        episodes = f["episode"][()][dataset.indices]
-        start = f["start_t"][()][dataset.indices]
-        history = f["history_t"][()][dataset.indices]
-    counts = {}
-    for e in np.unique(episodes):
+        episodes = np.unique(f["episode"][()][dataset.indices])
+    files = {}
+    for e in episodes:
         folder, episode = dataset.episode_names[e].split("/")
         if folder not in folders:
             raise RoboFlow4DError(f"episode {dataset.episode_names[e]} of {dataset.path} is in no --demos "
                                   f"folder named {folder!r}")
-        counts[e] = goal_pixels(folders[folder] / f"{episode}.h5", goal_id)
+        files[int(e)] = folders[folder] / f"{episode}.h5"
+    return files
+
+
+def visible_fractions(dataset: FlowDataset, demos: list[str], goal_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample of ``dataset``: the goal's visible fraction at its start frame and the most of it seen in
+    any of its frames (start and history), each as a fraction of the episode's most."""
+    with h5py.File(dataset.path) as f:
+        episodes = f["episode"][()][dataset.indices]
+        start = f["start_t"][()][dataset.indices]
+        history = f["history_t"][()][dataset.indices]
+    counts = {e: goal_pixels(path, goal_id) for e, path in episode_files(dataset, demos).items()}
     at_start, at_best = np.zeros(len(start)), np.zeros(len(start))
     for i, (e, t, h) in enumerate(zip(episodes, start, history, strict=True)):
         most = max(int(counts[e].max()), 1)
