@@ -10,9 +10,12 @@ the episode's next atomic task (1), median over the samples that have one. For a
 keypoints, the distance in the table plane from the goal centroid to the nearest keypoint, beside the same
 for the keypoints of a sample half the split away (another scene): whether a keypoint follows the goal;
 with ``goal_from_keypoints``, also how far the goal read from the keypoints (given to the FlowDiT) is from
-the true goal centroid, in 3D.
+the true goal centroid, in 3D. With ``--given-goal`` (``goal_from_keypoints`` models) every plan is given
+the true goal centroid in place of the goal the model reads: how good the plans would be, were the goal
+read exactly, for a FlowDiT trained on the goals it read.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
+                                              [--given-goal]
 
 Prints a markdown table and, with --out, writes it as JSON. Sampling uses the model's own settings, seed 0.
 """
@@ -32,7 +35,8 @@ from roboflow4d.fileio import write_json
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
-def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: int = 0) -> list[dict]:
+def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: int = 0,
+              given_goal: bool = False) -> list[dict]:
     model = RoboFlow4D.from_pretrained(model_dir)
     dataset = FlowDataset(flows, split)
     chosen = np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int)
@@ -50,8 +54,10 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     starts, goals, displacements, statics, centroids, predicted_goals = [], [], [], [], [], []
     point_starts, point_goals, seen, seen_goal, shapes, keypoints, read_goals = [], [], [], [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
-        pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator)[:, 0]
         true = batch["flow"]
+        goal = true[:, :, -1].mean(1) if given_goal else None
+        pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], generator=generator,
+                          goal=goal)[:, 0]
         starts.append(torch.linalg.norm(pred[:, :, 0] - true[:, :, 0], dim=-1).mean(-1))
         goals.append(flow_errors(pred, true)["horizon_l2"])
         statics.append(flow_errors(true[:, :, :1].expand_as(true), true)["horizon_l2"])
@@ -137,9 +143,11 @@ def main() -> None:
     parser.add_argument("--flows", required=True)
     parser.add_argument("--split", default="val")
     parser.add_argument("--max-samples", type=int, default=400)
+    parser.add_argument("--given-goal", action="store_true",
+                        help="give every plan the true goal centroid (goal_from_keypoints models)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    rows = breakdown(args.model, args.flows, args.split, args.max_samples)
+    rows = breakdown(args.model, args.flows, args.split, args.max_samples, given_goal=args.given_goal)
     print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) "
           "| centroid error at the goal (m) | static (m) | lean to the next goal |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -172,7 +180,8 @@ def main() -> None:
         for r in rows:
             print(f"| {r['samples']} | {_cm(r['read_goal_error_m'])} | {_cm(r['centroid_error_m'])} |")
     if args.out:
-        write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split, "rows": rows})
+        write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split,
+                              "given_goal": args.given_goal, "rows": rows})
 
 
 if __name__ == "__main__":

@@ -15,12 +15,18 @@ from roboflow4d.model.config import DiffusionConfig, ModelConfig
 from roboflow4d.model.encoders import point_crops
 from roboflow4d.model.flow_space import normalised_intrinsic
 from roboflow4d.model.keypoints import (
+    BANDS,
+    COORD_BOUND,
     MAX_RAY_DEPTH,
     MIN_RAY_DEPTH,
     KeypointGoal,
+    goal_assignment_loss,
+    goal_responsibilities,
     lift_to_plane,
+    pointer_spread,
     spatial_soft_argmax,
 )
+from roboflow4d.model.layers import fourier_features
 from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
 from roboflow4d.model.train import TrainConfig, train_flow
 
@@ -82,13 +88,17 @@ def _model_with_camera(config: ModelConfig) -> RoboFlow4D:
     return model
 
 
-def _keypoint_model():
-    """A keypoint model with its zero-initialised gates opened, so the memory and condition reach the plan."""
-    model = _model_with_camera(KEYPOINT_TINY)
+def _open_gates(model: RoboFlow4D) -> RoboFlow4D:
+    """The model with its FlowDiT's zero-initialised gates opened, so the memory and condition reach the plan."""
     for layer in (model.dit.out, model.dit.out_modulation[1], *(b.modulation[1] for b in model.dit.blocks)):
         torch.nn.init.normal_(layer.weight, std=0.3)
         torch.nn.init.normal_(layer.bias, std=0.3)
     return model.eval()
+
+
+def _keypoint_model():
+    """A keypoint model with its zero-initialised gates opened."""
+    return _open_gates(_model_with_camera(KEYPOINT_TINY))
 
 
 def test_a_keypoint_model_puts_its_keypoints_on_the_plane_and_uses_the_camera(tmp_path):
@@ -261,17 +271,21 @@ def test_the_goal_loss_with_the_pointers_spread_is_its_expected_error_over_the_k
     out = head.pointer(context)
     weights, offset = torch.softmax(out[:, :3], -1), out[:, 3:]
     expected = (weights * (position + offset[:, None] - target[:, None]).square().sum(-1)).sum(-1)
-    torch.testing.assert_close((reading.goal - target).square().sum(-1) + reading.spread, expected)
-    assert reading.spread.min() > 0
+    spread = pointer_spread(reading.log_weights, reading.candidates)
+    torch.testing.assert_close((reading.goal - target).square().sum(-1) + spread, expected)
+    assert spread.min() > 0
     # the spread trains the pointer only: through it no keypoint is pulled (they would collapse onto one)
     position.requires_grad_(True)
-    head(context, position).spread.sum().backward()
+    again = head(context, position)
+    pointer_spread(again.log_weights, again.candidates).sum().backward()
     assert position.grad is None and head.pointer[-1].weight.grad.abs().sum() > 0
     # pointing at one keypoint leaves no spread
     with torch.no_grad():
         head.pointer[-1].weight.zero_()
         head.pointer[-1].bias.copy_(torch.tensor([0.0, 60.0, 0.0, 0.0, 0.0, 0.0]))
-    torch.testing.assert_close(head(context, position).spread, torch.zeros(5), atol=1e-6, rtol=0)
+    pointed = head(context, position)
+    torch.testing.assert_close(pointer_spread(pointed.log_weights, pointed.candidates), torch.zeros(5), atol=1e-6,
+                               rtol=0)
 
 
 def test_the_goal_loss_counts_the_spread_by_its_weight_and_the_spread_needs_a_keypoint_goal():
@@ -289,6 +303,98 @@ def test_the_goal_loss_counts_the_spread_by_its_weight_and_the_spread_needs_a_ke
         DiffusionConfig(goal_spread=-1.0)
     with pytest.raises(RoboFlow4DError, match="it needs goal_from_keypoints=true"):
         KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_spread=1.0))
+
+
+def test_each_goal_is_answered_by_the_keypoints_near_it_and_the_pointer_learns_which():
+    scale = torch.tensor([0.1, 0.1, 0.05])  # metres per normalised unit, anisotropic as the flows' are
+    target = torch.zeros(2, 3)
+    # keypoint 1 is 1 cm from the goal, keypoints 0 and 2 are 10 cm off; the pointer prefers keypoint 0
+    candidates = torch.tensor([[1.0, 0, 0], [0.1, 0, 0], [0, 0, 2.0]]).expand(2, 3, 3).clone().requires_grad_(True)
+    logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]], requires_grad=True)
+    log_weights = torch.log_softmax(logits, -1)
+    resp = goal_responsibilities(log_weights, candidates, target, scale, sigma=0.02)
+    assert not resp.requires_grad
+    torch.testing.assert_close(resp.sum(-1), torch.ones(2))
+    # the near keypoint answers, whatever the pointer prefers: the far ones' errors are 12.4 nats worse
+    assert resp[:, 1].min() > 0.999
+    # a wide Gaussian leaves the answer to the pointer
+    torch.testing.assert_close(goal_responsibilities(log_weights, candidates, target, scale, sigma=100.0),
+                               log_weights.exp().detach(), atol=1e-4, rtol=0)
+    error, choice = goal_assignment_loss(log_weights, candidates, target, scale, sigma=0.02)
+    torch.testing.assert_close(error, (resp * candidates.square().sum(-1)).sum(-1))
+    torch.testing.assert_close(choice, -(resp * log_weights).sum(-1))
+    (error + choice).sum().backward()
+    # only the keypoint that answers is pulled toward the goal; the pointer learns toward the answer
+    near, far = candidates.grad[:, 1].abs().max(), candidates.grad[:, [0, 2]].abs().max()
+    assert near > 0.1 and far < 1e-3 * near
+    torch.testing.assert_close(logits.grad, log_weights.exp().detach() - resp)
+    assert logits.grad[:, 1].max() < 0  # the answering keypoint's logit rises
+
+
+def test_the_goal_loss_by_assignment_replaces_the_goals_error_and_is_checked():
+    batch = _batch()
+    config = GOAL_TINY.replace(diffusion=dataclasses.replace(GOAL_TINY.diffusion, goal_assign_sigma=0.02))
+    torch.manual_seed(0)
+    model = _model_with_camera(config).train()
+    losses = model.loss(batch, torch.Generator().manual_seed(0))
+    assert "goal_spread" not in losses and losses["goal_assigned"] > 0 and losses["goal_choice"] > 0
+    expected = losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"] + \
+        0.5 * (losses["goal_assigned"] + losses["goal_choice"])
+    torch.testing.assert_close(losses["total"], expected)
+    # the goal's error is still reported, for comparison, but no longer trained
+    losses["total"].backward()
+    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
+    with pytest.raises(RoboFlow4DError, match="goal_assign_sigma must be >= 0"):
+        DiffusionConfig(goal_assign_sigma=-0.01)
+    with pytest.raises(RoboFlow4DError, match="set one of them, not both"):
+        DiffusionConfig(goal_assign_sigma=0.02, goal_spread=1.0)
+    with pytest.raises(RoboFlow4DError, match="goal_assign_sigma assigns .* it needs goal_from_keypoints=true"):
+        KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_assign_sigma=0.02))
+
+
+def test_a_plan_can_be_given_its_goal_and_given_its_own_reading_it_is_unchanged():
+    model = _open_gates(_model_with_camera(GOAL_TINY))
+    batch = _batch()
+    images, instruction, uv = batch["images"], batch["instruction"], batch["query_uv"]
+
+    def plan(goal=None):
+        return model.plan(images, instruction, uv, generator=torch.Generator().manual_seed(0), goal=goal)
+
+    read = model.read_goal(images, instruction, uv)
+    torch.testing.assert_close(plan(read), plan(), atol=1e-5, rtol=0)
+    elsewhere = read + torch.tensor([0.2, -0.1, 0.1])
+    assert (plan(elsewhere) - plan()).abs().max() > 1e-3
+    # the reading stays the model's own; only what the FlowDiT is given changes, sample by sample
+    given = model.encode(images, instruction, uv, goal=elsewhere)
+    torch.testing.assert_close(model.denormalise(given.goal), read, atol=1e-5, rtol=0)
+    own = model.encode(images, instruction, uv)
+    partly = elsewhere.clone()
+    partly[1] = float("nan")  # sample 1 keeps the goal it reads
+    mixed = model.encode(images, instruction, uv, normalised_goal=model.normalise(partly))
+    torch.testing.assert_close(mixed.memory[1], own.memory[1])
+    torch.testing.assert_close(mixed.memory[[0, 2]], given.memory[[0, 2]])
+    with pytest.raises(RoboFlow4DError, match="goal_from_keypoints is off"):
+        _model_with_camera(KEYPOINT_TINY).plan(images, instruction, uv, goal=read)
+
+
+def test_teacher_forcing_gives_the_flowdit_the_true_goal_while_the_goal_loss_trains_the_reading():
+    batch = _batch()
+    target = (batch["flow"][:, :, -1].mean(1) - torch.tensor([0.0, 0.0, 0.05])) / torch.tensor([0.1, 0.1, 0.05])
+    seen = {}
+    for forcing in (0.0, 1.0):
+        config = GOAL_TINY.replace(diffusion=dataclasses.replace(GOAL_TINY.diffusion, goal_teacher_forcing=forcing))
+        model = _model_with_camera(config).train()
+        hook = model.keypoint_goal.embed.register_forward_hook(lambda _m, i, _o, f=forcing: seen.update({f: i[0]}))
+        losses = model.loss(batch, torch.Generator().manual_seed(0))
+        hook.remove()
+        seen[forcing, "goal"] = losses["goal"]
+    torch.testing.assert_close(seen[1.0], fourier_features(target / COORD_BOUND, BANDS))
+    assert (seen[0.0] - seen[1.0]).abs().max() > 1e-3  # without it, the goal read
+    torch.testing.assert_close(seen[1.0, "goal"], seen[0.0, "goal"])  # the goal loss is the reading's
+    with pytest.raises(RoboFlow4DError, match=r"goal_teacher_forcing must be in \[0, 1\]"):
+        DiffusionConfig(goal_teacher_forcing=1.5)
+    with pytest.raises(RoboFlow4DError, match="goal_teacher_forcing gives .* it needs goal_from_keypoints=true"):
+        KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_teacher_forcing=1.0))
 
 
 def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one():

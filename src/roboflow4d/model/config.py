@@ -59,15 +59,33 @@ class DiffusionConfig:
     # its softmax, of the squared distance of the keypoints it points at from the point they average to.
     # 1 makes the goal loss, for the pointer, its expected squared error over the keypoints, so that it
     # chooses the one nearest the goal, which the goal loss then moves alone (the keypoints get no gradient
-    # from the spread: see model/keypoints.py GoalReading); 0: the error of the average alone (a mixture of
+    # from the spread: see model/keypoints.py pointer_spread); 0: the error of the average alone (a mixture of
     # keypoints and the offset can then stand in for any keypoint's height)
     goal_spread: float = 0.0
+    # with goal_from_keypoints, > 0 replaces the goal's error by an assignment (EM on a mixture of Gaussians
+    # of this many metres, one per keypoint plus the offset, weighted by the pointer): each goal pulls only
+    # the keypoints that answer for it, so the one that does must itself be at the goal, its height too,
+    # and the pointer learns by cross-entropy which keypoint answers (see model/keypoints.py
+    # goal_assignment_loss); 0: the error of the pointer's average (the goal the FlowDiT is given either way)
+    goal_assign_sigma: float = 0.0
+    # with goal_from_keypoints, the share of training samples whose FlowDiT is given the true goal (the mean
+    # of the points at the last keyframe) in place of the goal read from the keypoints (which the goal loss
+    # still trains): a FlowDiT trained on read goals learns to trust them only as far as they are right,
+    # one trained on true goals follows the goal it is given; 0: always the goal read
+    goal_teacher_forcing: float = 0.0
 
     def __post_init__(self) -> None:
         if self.lambda_goal < 0:
             raise RoboFlow4DError(f"lambda_goal must be >= 0, got {self.lambda_goal}")
         if self.goal_spread < 0:
             raise RoboFlow4DError(f"goal_spread must be >= 0, got {self.goal_spread}")
+        if self.goal_assign_sigma < 0:
+            raise RoboFlow4DError(f"goal_assign_sigma must be >= 0 (metres; 0: off), got {self.goal_assign_sigma}")
+        if not 0.0 <= self.goal_teacher_forcing <= 1.0:
+            raise RoboFlow4DError(f"goal_teacher_forcing must be in [0, 1], got {self.goal_teacher_forcing}")
+        if self.goal_assign_sigma and self.goal_spread:
+            raise RoboFlow4DError("goal_assign_sigma replaces the goal's error that goal_spread adds to: set one "
+                                  "of them, not both")
         if not 0.0 <= self.hidden_weight <= 1.0:
             raise RoboFlow4DError(f"hidden_weight must be in [0, 1], got {self.hidden_weight}")
         if self.timestep_spacing not in ("leading", "trailing", "linspace"):
@@ -186,6 +204,12 @@ class ModelConfig:
         if self.diffusion.goal_spread and not self.goal_from_keypoints:
             raise RoboFlow4DError("diffusion.goal_spread weighs the spread of the keypoints the goal is read from: "
                                   "it needs goal_from_keypoints=true")
+        if self.diffusion.goal_teacher_forcing and not self.goal_from_keypoints:
+            raise RoboFlow4DError("diffusion.goal_teacher_forcing gives the FlowDiT the true goal in place of the "
+                                  "one read from the keypoints: it needs goal_from_keypoints=true")
+        if self.diffusion.goal_assign_sigma and not self.goal_from_keypoints:
+            raise RoboFlow4DError("diffusion.goal_assign_sigma assigns each goal to the keypoints the goal is read "
+                                  "from: it needs goal_from_keypoints=true")
 
     @property
     def uses_camera(self) -> bool:

@@ -38,7 +38,9 @@ points at them from the condition (which atomic task this is, where the gripper 
 goal loss (``diffusion.lambda_goal``) then pulls the keypoint it points at toward the goal of each sample,
 which is a much more direct signal for a heatmap than the flow loss through the FlowDiT. The goal it gives
 is a memory token and a condition term of the FlowDiT. With ``diffusion.goal_spread`` the goal loss also
-counts how spread the keypoints pointed at are (:class:`GoalReading`), so that the pointer chooses one.
+counts how spread the keypoints pointed at are (:func:`pointer_spread`), so that the pointer chooses one.
+With ``diffusion.goal_assign_sigma`` the goal loss is instead an assignment (:func:`goal_assignment_loss`):
+each goal pulls only the keypoints near it, and the pointer learns which those are.
 
 Options, off in both presets: the paper reads objects from DINOv2 patch tokens only.
 """
@@ -181,19 +183,16 @@ class TableKeypoints(nn.Module):
 
 class GoalReading(NamedTuple):
     goal: torch.Tensor  # (B, 3) normalised: the softmax-weighted keypoint plus the offset
-    embed: torch.Tensor  # (B, C) for the FlowDiT's memory and condition
-    # (B,) the pointer's spread: sum_k w_k |p_k - sum_j w_j p_j|^2 with the keypoints held fixed (no
-    # gradient reaches them through it). |goal - target|^2 + spread is then the pointer's expected squared
-    # error over the keypoints, sum_k w_k |p_k + offset - target|^2, as the pointer's weights see it, while
-    # the keypoints are pulled only through the goal: were they not held, every keypoint the pointer weighs
-    # would be pulled toward each goal, and they all collapse onto one point (measured)
-    spread: torch.Tensor
+    embed: torch.Tensor  # (B, C) for the FlowDiT's memory and condition: of the goal, or of the one given
+    log_weights: torch.Tensor  # (B, K) the pointer's log-softmax over the keypoints
+    candidates: torch.Tensor  # (B, K, 3) normalised: each keypoint plus the offset, the goal were it chosen alone
 
 
 class KeypointGoal(nn.Module):
     """The goal read from the keypoints: context (B, D) and keypoint positions (B, K, 3, normalised) ->
     a :class:`GoalReading`: the goal (a softmax-weighted keypoint plus an offset, both from the context),
-    its embedding for the FlowDiT, and how spread the keypoints it points at are."""
+    its embedding for the FlowDiT, and what the goal's losses need (:func:`pointer_spread`,
+    :func:`goal_assignment_loss`)."""
 
     def __init__(self, config: ModelConfig, context_dim: int):
         super().__init__()
@@ -201,12 +200,46 @@ class KeypointGoal(nn.Module):
         self.pointer = mlp(context_dim, c, k + 3)
         self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
 
-    def forward(self, context: torch.Tensor, position: torch.Tensor) -> GoalReading:
+    def forward(self, context: torch.Tensor, position: torch.Tensor, given: torch.Tensor | None = None) -> GoalReading:
+        """``given`` (B, 3, normalised): the goals the FlowDiT is given in place of the ones read (a row of
+        NaN: the one read); the reading itself, ``goal`` included, is the pointer's either way."""
         out = self.pointer(context)
         k = position.shape[1]
-        weights = torch.softmax(out[:, :k], dim=-1)
-        pointed = torch.einsum("bk,bkd->bd", weights, position)
-        held = position.detach()
-        spread = (weights * (held - torch.einsum("bk,bkd->bd", weights, held)[:, None]).square().sum(-1)).sum(-1)
-        goal = pointed + out[:, k:]
-        return GoalReading(goal, self.embed(fourier_features(goal / COORD_BOUND, BANDS)), spread)
+        log_weights = torch.log_softmax(out[:, :k], dim=-1)
+        offset = out[:, k:]
+        goal = torch.einsum("bk,bkd->bd", log_weights.exp(), position) + offset
+        shown = goal if given is None else torch.where(given.isnan(), goal, given)
+        embed = self.embed(fourier_features(shown / COORD_BOUND, BANDS))
+        return GoalReading(goal, embed, log_weights, position + offset[:, None])
+
+
+def pointer_spread(log_weights: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+    """(B,) the pointer's spread: sum_k w_k |c_k - sum_j w_j c_j|^2 with the candidates held fixed (no
+    gradient reaches the keypoints through it). |goal - target|^2 + spread is then the pointer's expected
+    squared error over the keypoints, sum_k w_k |c_k - target|^2, as the pointer's weights see it, while the
+    keypoints are pulled only through the goal: were they not held, every keypoint the pointer weighs would
+    be pulled toward each goal, and they all collapse onto one point (measured)."""
+    weights, held = log_weights.exp(), candidates.detach()
+    mean = torch.einsum("bk,bkd->bd", weights, held)
+    return (weights * (held - mean[:, None]).square().sum(-1)).sum(-1)
+
+
+def goal_responsibilities(log_weights: torch.Tensor, candidates: torch.Tensor, target: torch.Tensor,
+                          scale: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, K) how much each keypoint answers for each sample's goal (no gradient): the posterior of a
+    mixture whose components are the candidates (B, K, 3, normalised), each an isotropic Gaussian of
+    ``sigma`` metres (``scale`` (3,): metres per normalised unit), weighted by the pointer."""
+    error = ((candidates - target[:, None]) * scale).square().sum(-1)  # (B, K), metres^2
+    return torch.softmax(log_weights - error / (2 * sigma ** 2), dim=-1).detach()
+
+
+def goal_assignment_loss(log_weights: torch.Tensor, candidates: torch.Tensor, target: torch.Tensor,
+                         scale: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The goal's loss by assignment, an EM step on the mixture of :func:`goal_responsibilities`: -> (the
+    responsibility-weighted squared error of the candidates, which pulls each keypoint (and the offset)
+    only toward the goals it answers for, (B,); the pointer's cross-entropy to the responsibilities, (B,)).
+    With a small ``sigma`` each goal is answered by the keypoint nearest it, which must then be at the
+    goal itself, its height included, instead of a mixture of several standing in for it."""
+    resp = goal_responsibilities(log_weights, candidates, target, scale, sigma)
+    error = (candidates - target[:, None]).square().sum(-1)  # (B, K), normalised like the goal loss
+    return (resp * error).sum(-1), -(resp * log_weights).sum(-1)

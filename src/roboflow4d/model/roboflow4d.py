@@ -30,7 +30,7 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.keypoints import KeypointGoal, TableKeypoints
+from roboflow4d.model.keypoints import KeypointGoal, TableKeypoints, goal_assignment_loss, pointer_spread
 from roboflow4d.model.layers import mlp, timestep_embedding
 
 CONFIG_NAME = "config.json"
@@ -46,7 +46,8 @@ class Condition:
     point_embed: torch.Tensor  # (B, N, C) per-point query embeddings (zero without points)
     aligned: torch.Tensor  # (B, D) g(c_3D), for the alignment loss
     goal: torch.Tensor | None = None  # (B, 3) the goal read from the keypoints (goal_from_keypoints), normalised
-    goal_spread: torch.Tensor | None = None  # (B,) how spread the keypoints it is read from are (GoalReading)
+    goal_log_weights: torch.Tensor | None = None  # (B, K) the pointer's over the keypoints (GoalReading)
+    goal_candidates: torch.Tensor | None = None  # (B, K, 3) each keypoint plus the offset (GoalReading)
 
     def select(self, keep: torch.Tensor, null: Condition) -> Condition:
         """Per sample, this condition where ``keep`` is True and ``null`` elsewhere (the losses' terms,
@@ -54,7 +55,8 @@ class Condition:
         def mix(a, b):
             return torch.where(keep.view(-1, *([1] * (a.dim() - 1))), a, b.expand_as(a))
         return Condition(mix(self.cond, null.cond), mix(self.memory, null.memory),
-                         mix(self.point_embed, null.point_embed), self.aligned, self.goal, self.goal_spread)
+                         mix(self.point_embed, null.point_embed), self.aligned, self.goal, self.goal_log_weights,
+                         self.goal_candidates)
 
     def repeat(self, times: int) -> Condition:
         return Condition(*(None if x is None else x.repeat_interleave(times, 0)
@@ -168,9 +170,12 @@ class RoboFlow4D(nn.Module):
 
     # ---- the network ---------------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
-               has_points: torch.Tensor | None = None, camera: tuple | None = None) -> Condition:
+               has_points: torch.Tensor | None = None, camera: tuple | None = None,
+               goal: torch.Tensor | None = None, normalised_goal: torch.Tensor | None = None) -> Condition:
         """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2);
-        ``camera`` as in :meth:`plan` (used by a model that uses one, see ``ModelConfig.uses_camera``)."""
+        ``camera`` as in :meth:`plan` (used by a model that uses one, see ``ModelConfig.uses_camera``);
+        ``goal`` as in :meth:`plan`, or ``normalised_goal`` (B, 3) in the network's space, where a row of
+        NaN leaves that sample the goal it reads."""
         b = images.shape[0]
         query_uv, has_points = self._query_points(query_uv, has_points, b, images.device)
         image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
@@ -180,11 +185,16 @@ class RoboFlow4D(nn.Module):
             start_camera = self.start_camera(b, image_hw, camera, images)
             keypoint_frame = self.keypoint_frame(images)
         images = resize_images(images, self.config.image_size)
-        glob, t3d, pooled_points, memory, point_embed, aligned, goal, spread = self.encode_visual(
-            images, query_uv, has_points, image_hw, crops, start_camera, keypoint_frame)
+        if goal is not None or normalised_goal is not None:
+            if self.keypoint_goal is None:
+                raise RoboFlow4DError("a goal can only be given to a model that reads its goal from keypoints "
+                                      "(goal_from_keypoints is off)")
+            goal = self.normalise(goal) if goal is not None else normalised_goal
+        glob, t3d, pooled_points, memory, point_embed, aligned, *reading = self.encode_visual(
+            images, query_uv, has_points, image_hw, crops, start_camera, keypoint_frame, goal)
         text = self.encode_text(instructions, images.device)
-        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned, goal,
-                         spread)
+        return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned,
+                         *reading)
 
     def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
         """The frames of images (B, n, 3, H, W) the keypoint net reads, as it sees them
@@ -196,19 +206,22 @@ class RoboFlow4D(nn.Module):
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int], crops: torch.Tensor | None = None,
                       start_camera: tuple[torch.Tensor, torch.Tensor] | None = None,
-                      keypoint_frame: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
+                      keypoint_frame: torch.Tensor | None = None,
+                      given_goal: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
         """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
         tokens, with ``patch_memory`` the start frame's patch tokens, with ``table_keypoints`` the keypoint
         tokens, with ``goal_from_keypoints`` the goal's token), point embeddings, g(c_3D), the goal read
-        from the keypoints and its spread (both None without ``goal_from_keypoints``). ``crops``: the start
+        from the keypoints, the pointer's log-weights and the candidates (:class:`GoalReading`; all None without
+        ``goal_from_keypoints``). ``crops``: the start
         frame's pixels around the query points for ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
         ``start_camera``: normalised intrinsics and extrinsics (:meth:`start_camera`) and
-        ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``."""
+        ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``; ``given_goal`` (B, 3, normalised):
+        the goal the FlowDiT is given instead of the one read (``goal_from_keypoints``)."""
         glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid, crops)
         t3d, aligned = self.perceiver(context)
-        memory, goal, spread = [context], None, None
+        memory, reading = [context], None
         if self.patch_memory is not None:
             memory.append(self.patch_memory(start_grid))
         if self.keypoints is not None:
@@ -216,11 +229,12 @@ class RoboFlow4D(nn.Module):
             memory.append(keypoints.tokens)
             t3d = t3d + keypoints.condition
             if self.keypoint_goal is not None:
-                goal, goal_embed, spread = self.keypoint_goal(torch.cat([glob, t3d, pooled_points], -1),
-                                                              keypoints.position)
-                memory.append(goal_embed[:, None])
-                t3d = t3d + goal_embed
-        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, goal, spread
+                reading = self.keypoint_goal(torch.cat([glob, t3d, pooled_points], -1), keypoints.position,
+                                             given_goal)
+                memory.append(reading.embed[:, None])
+                t3d = t3d + reading.embed
+        goal = (None,) * 3 if reading is None else (reading.goal, reading.log_weights, reading.candidates)
+        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, *goal
 
     @torch.inference_mode()
     def locate_keypoints(self, images: torch.Tensor, camera: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -286,7 +300,11 @@ class RoboFlow4D(nn.Module):
         keep = training_points(b, x0.shape[1], self.config.train_points, generator, device)
         if keep is not None:
             query_uv, x0, visibility = (take_points(x, keep) for x in (query_uv, x0, visibility))
-        condition = self.encode(images, batch["instruction"], query_uv, has_points)
+        given = None
+        if cfg.goal_teacher_forcing:  # the FlowDiT is given the true goal of these samples
+            forced = bernoulli(cfg.goal_teacher_forcing)[:, None]
+            given = torch.where(forced, goal_target, torch.full_like(goal_target, float("nan")))
+        condition = self.encode(images, batch["instruction"], query_uv, has_points, normalised_goal=given)
         goal = condition.goal if self.goal_head is None else self.goal_head(condition.cond)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
         noise = torch.randn(x0.shape, generator=generator, device=device)
@@ -306,10 +324,17 @@ class RoboFlow4D(nn.Module):
             total = total + cfg.lambda_align * losses["align"]
         if cfg.lambda_goal > 0:
             losses["goal"] = (goal - goal_target).square().sum(-1).mean()
-            if cfg.goal_spread:
-                losses["goal_spread"] = condition.goal_spread.mean()
-                losses["goal"] = losses["goal"] + cfg.goal_spread * losses["goal_spread"]
-            total = total + cfg.lambda_goal * losses["goal"]
+            if cfg.goal_assign_sigma:  # replaces the goal's error by an assignment to the keypoints
+                error, choice = goal_assignment_loss(condition.goal_log_weights, condition.goal_candidates,
+                                                     goal_target, self.position_std, cfg.goal_assign_sigma)
+                losses["goal_assigned"], losses["goal_choice"] = error.mean(), choice.mean()
+                total = total + cfg.lambda_goal * (losses["goal_assigned"] + losses["goal_choice"])
+            else:
+                if cfg.goal_spread:
+                    losses["goal_spread"] = pointer_spread(condition.goal_log_weights,
+                                                           condition.goal_candidates).mean()
+                    losses["goal"] = losses["goal"] + cfg.goal_spread * losses["goal_spread"]
+                total = total + cfg.lambda_goal * losses["goal"]
         losses["total"] = total
         return losses
 
@@ -318,17 +343,20 @@ class RoboFlow4D(nn.Module):
     def plan(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None, *,
              num_samples: int = 1, steps: int | None = None, cfg_scale: float | None = None,
              generator: torch.Generator | None = None,
-             camera: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+             camera: tuple[torch.Tensor, torch.Tensor] | None = None,
+             goal: torch.Tensor | None = None) -> torch.Tensor:
         """Flow plans (B, S, N, K, 3) in metres, world frame; the observation is encoded once, then only
         the DiT runs. ``camera`` (a model that uses one: camera-space flows or table keypoints): the start
         frame's pixel intrinsics (B, 3, 3) and world -> camera extrinsics (B, 3, 4); None: the camera the
-        model was trained with."""
+        model was trained with. ``goal`` (B, 3), metres, world frame (``goal_from_keypoints`` models): where
+        the gripper's points are to end around (the mean of the points at the last keyframe), given to the
+        FlowDiT in place of the goal the model reads from its keypoints; None: the goal it reads."""
         cfg = self.config.diffusion
         w = cfg.cfg_scale if cfg_scale is None else cfg_scale
         b = images.shape[0]
         query_uv, has_points = self._query_points(query_uv, None, b, images.device)
         frame = self.flow_frame(query_uv, has_points, tuple(images.shape[-2:]), camera)
-        condition = self.encode(images, instructions, query_uv, has_points, camera).repeat(num_samples)
+        condition = self.encode(images, instructions, query_uv, has_points, camera, goal).repeat(num_samples)
         if w != 0:
             condition = condition.cat(self.null_condition(condition))
         shape = (b * num_samples, self.config.num_points, self.config.num_keyframes, 3)
