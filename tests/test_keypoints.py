@@ -1,6 +1,7 @@
 """Table keypoints: the spatial soft-argmax, the lift to the table plane, and models that use them."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -27,6 +28,7 @@ from roboflow4d.model.keypoints import (
     spatial_soft_argmax,
 )
 from roboflow4d.model.layers import fourier_features
+from roboflow4d.model.planning import plan_from_files
 from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
 from roboflow4d.model.train import TrainConfig, train_flow
 
@@ -375,6 +377,28 @@ def test_a_plan_can_be_given_its_goal_and_given_its_own_reading_it_is_unchanged(
     torch.testing.assert_close(mixed.memory[[0, 2]], given.memory[[0, 2]])
     with pytest.raises(RoboFlow4DError, match="goal_from_keypoints is off"):
         _model_with_camera(KEYPOINT_TINY).plan(images, instruction, uv, goal=read)
+
+
+def test_roboflow4d_plan_takes_a_goal_and_refuses_a_malformed_one(tmp_path, capsys):
+    from PIL import Image
+
+    from roboflow4d.cli import main
+
+    model = _open_gates(_model_with_camera(GOAL_TINY))
+    model.save_pretrained(tmp_path / "m")
+    batch = _batch()
+    for i, frame in enumerate(batch["images"][0]):
+        Image.fromarray((frame.permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(tmp_path / f"f{i}.png")
+    args = ["plan", "--model", str(tmp_path / "m"), "--image", str(tmp_path / "f1.png"), "--history",
+            str(tmp_path / "f0.png"), "--instruction", "pick up the cube", "--out", str(tmp_path / "p.json")]
+    plans = {}
+    for goal in (None, ["0.1", "-0.1", "0.2"]):
+        assert main([*args, *(["--goal", *goal] if goal else [])]) == 0
+        plans[goal is None] = json.loads((tmp_path / "p.json").read_text())
+    assert plans[False]["goal"] == pytest.approx([0.1, -0.1, 0.2]) and plans[True]["goal"] is None
+    assert np.abs(np.array(plans[False]["flow"]) - np.array(plans[True]["flow"])).max() > 1e-3
+    with pytest.raises(RoboFlow4DError, match="a goal is three numbers"):
+        plan_from_files(tmp_path / "m", tmp_path / "f1.png", "pick up the cube", goal=[0.1, 0.2])
 
 
 def test_teacher_forcing_gives_the_flowdit_the_true_goal_while_the_goal_loss_trains_the_reading():

@@ -194,7 +194,8 @@ def _cmd_plan(args: argparse.Namespace) -> None:
     from roboflow4d.model.planning import plan_from_files
 
     result = plan_from_files(args.model, args.image, args.instruction, history=args.history, points=args.points,
-                             steps=args.steps, num_samples=args.num_samples, seed=args.seed, out=args.out)
+                             steps=args.steps, num_samples=args.num_samples, seed=args.seed, goal=args.goal,
+                             out=args.out)
     print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
 
 
@@ -412,6 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--num-samples", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--goal", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="metres, world frame: where the gripper's points are to end around, in place of the goal "
+                        "the model reads (a model trained with goal_from_keypoints)")
     p.add_argument("--out", type=Path, default=Path("plan.json"))
     p.set_defaults(func=_cmd_plan)
 

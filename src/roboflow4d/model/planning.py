@@ -51,8 +51,12 @@ def model_history(frames: list, n: int, first_frame: bool = False) -> list:
 
 def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, *, history: list | None = None,
                     points: str | Path | None = None, steps: int | None = None, num_samples: int = 1,
-                    seed: int = 0, out: str | Path | None = None) -> dict:
+                    seed: int = 0, goal: list[float] | None = None, out: str | Path | None = None) -> dict:
+    """``goal``: (x, y, z) metres, world frame, for a model that reads its goal from keypoints: where the
+    gripper's points are to end around, in place of the goal it reads."""
     model = RoboFlow4D.from_pretrained(model_dir)
+    if goal is not None and len(goal) != 3:
+        raise RoboFlow4DError(f"a goal is three numbers (x y z, metres, world frame), got {len(goal)}")
     frames = [load_image(p) for p in [*(history or []), image]]
     if len({f.shape for f in frames}) != 1:
         raise RoboFlow4DError("the history images and the current image must have the same size")
@@ -61,11 +65,12 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     uv = load_points(points, model.config.num_points)[None] if points else None
     start = time.perf_counter()
     flow = model.plan(images, [instruction], uv, steps=steps, num_samples=num_samples,
-                      generator=torch.Generator().manual_seed(seed))[0]
+                      generator=torch.Generator().manual_seed(seed),
+                      goal=None if goal is None else torch.tensor([goal], dtype=torch.float32))[0]
     latency = time.perf_counter() - start
     result = {"flow": flow.tolist(), "shape": list(flow.shape), "units": "metres, world frame",
               "latency_s": latency, "instruction": instruction, "with_points": uv is not None,
-              "steps": steps or model.config.diffusion.sample_steps}
+              "steps": steps or model.config.diffusion.sample_steps, "goal": goal}
     if out:
         write_json(out, result)
     return result
