@@ -212,9 +212,9 @@ class RoboFlow4D(nn.Module):
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
         tokens, with ``patch_memory`` the start frame's patch tokens, with ``table_keypoints`` the keypoint
         tokens, with ``goal_from_keypoints`` the goal's token), point embeddings, g(c_3D), the goal read
-        from the keypoints, the pointer's log-weights and the candidates (:class:`GoalReading`; all None without
-        ``goal_from_keypoints``). ``crops``: the start
-        frame's pixels around the query points for ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
+        from the keypoints, the pointer's log-weights and the candidates (:class:`GoalReading`; all None
+        without ``goal_from_keypoints``). ``crops``: the start frame's pixels around the query points for
+        ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
         ``start_camera``: normalised intrinsics and extrinsics (:meth:`start_camera`) and
         ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``; ``given_goal`` (B, 3, normalised):
         the goal the FlowDiT is given instead of the one read (``goal_from_keypoints``)."""
@@ -233,8 +233,8 @@ class RoboFlow4D(nn.Module):
                                              given_goal)
                 memory.append(reading.embed[:, None])
                 t3d = t3d + reading.embed
-        goal = (None,) * 3 if reading is None else (reading.goal, reading.log_weights, reading.candidates)
-        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, *goal
+        goal_fields = (None,) * 3 if reading is None else (reading.goal, reading.log_weights, reading.candidates)
+        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, *goal_fields
 
     @torch.inference_mode()
     def locate_keypoints(self, images: torch.Tensor, camera: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
