@@ -29,7 +29,7 @@ def goal_offsets(dataset: FlowDataset, demos: list[str]) -> tuple[np.ndarray, np
         episodes = f["episode"][()][dataset.indices]
         segments = f["segment"][()][dataset.indices]
         last = f["keyframe_t"][()][dataset.indices, -1]
-        goals = f["flow"][()][dataset.indices][:, :, -1].mean(1)
+        goals = f["flow"][:, :, -1][dataset.indices].mean(1)  # the last keyframe only
     tcp = {}
     for e, path in episode_files(dataset, demos).items():
         with h5py.File(path) as f:

@@ -201,15 +201,14 @@ class ModelConfig:
         if self.goal_from_keypoints and not (self.table_keypoints and self.diffusion.lambda_goal > 0):
             raise RoboFlow4DError("goal_from_keypoints needs table_keypoints > 0 and diffusion.lambda_goal > 0 "
                                   "(the goal loss is what trains it)")
-        if self.diffusion.goal_spread and not self.goal_from_keypoints:
-            raise RoboFlow4DError("diffusion.goal_spread weighs the spread of the keypoints the goal is read from: "
-                                  "it needs goal_from_keypoints=true")
-        if self.diffusion.goal_teacher_forcing and not self.goal_from_keypoints:
-            raise RoboFlow4DError("diffusion.goal_teacher_forcing gives the FlowDiT the true goal in place of the "
-                                  "one read from the keypoints: it needs goal_from_keypoints=true")
-        if self.diffusion.goal_assign_sigma and not self.goal_from_keypoints:
-            raise RoboFlow4DError("diffusion.goal_assign_sigma assigns each goal to the keypoints the goal is read "
-                                  "from: it needs goal_from_keypoints=true")
+        keypoint_goal_options = {  # the diffusion options that act on the goal read from the keypoints
+            "goal_spread": "weighs the spread of the keypoints the goal is read from",
+            "goal_teacher_forcing": "gives the FlowDiT the true goal in place of the one read from the keypoints",
+            "goal_assign_sigma": "assigns each goal to the keypoints the goal is read from",
+        }
+        for name, what in keypoint_goal_options.items():
+            if getattr(self.diffusion, name) and not self.goal_from_keypoints:
+                raise RoboFlow4DError(f"diffusion.{name} {what}: it needs goal_from_keypoints=true")
 
     @property
     def uses_camera(self) -> bool:

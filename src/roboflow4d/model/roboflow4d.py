@@ -324,17 +324,16 @@ class RoboFlow4D(nn.Module):
             total = total + cfg.lambda_align * losses["align"]
         if cfg.lambda_goal > 0:
             losses["goal"] = (goal - goal_target).square().sum(-1).mean()
+            goal_term = losses["goal"]
+            if cfg.goal_spread:
+                losses["goal_spread"] = pointer_spread(condition.goal_log_weights, condition.goal_candidates).mean()
+                goal_term = losses["goal"] = losses["goal"] + cfg.goal_spread * losses["goal_spread"]
             if cfg.goal_assign_sigma:  # replaces the goal's error by an assignment to the keypoints
                 error, choice = goal_assignment_loss(condition.goal_log_weights, condition.goal_candidates,
                                                      goal_target, self.position_std, cfg.goal_assign_sigma)
                 losses["goal_assigned"], losses["goal_choice"] = error.mean(), choice.mean()
-                total = total + cfg.lambda_goal * (losses["goal_assigned"] + losses["goal_choice"])
-            else:
-                if cfg.goal_spread:
-                    losses["goal_spread"] = pointer_spread(condition.goal_log_weights,
-                                                           condition.goal_candidates).mean()
-                    losses["goal"] = losses["goal"] + cfg.goal_spread * losses["goal_spread"]
-                total = total + cfg.lambda_goal * losses["goal"]
+                goal_term = losses["goal_assigned"] + losses["goal_choice"]
+            total = total + cfg.lambda_goal * goal_term
         losses["total"] = total
         return losses
 
