@@ -68,7 +68,7 @@ def keypoint_report(model_dir: str, dataset: FlowDataset, demos: list[str], goal
     """Per keypoint, on the seen carries: image and 3D distances to the sphere, height error, pointer
     weight; and the read goal's error (see the module's docstring)."""
     model = RoboFlow4D.from_pretrained(model_dir)
-    if model.keypoint_goal is None:
+    if not model.config.goal_from_keypoints:
         raise RoboFlow4DError(f"{model_dir} reads no goal from keypoints (goal_from_keypoints is off)")
     at_start, _ = visible_fractions(dataset, demos, goal_id)
     with h5py.File(dataset.path) as f:
@@ -79,18 +79,20 @@ def keypoint_report(model_dir: str, dataset: FlowDataset, demos: list[str], goal
     if not len(chosen):
         raise RoboFlow4DError(f"no samples of segment {segment} see the goal at their start frame")
     sphere = {e: sphere_in_view(path, goal_id, radius) for e, path in episode_files(dataset, demos).items()}
-    pointer = []
-    hook = model.keypoint_goal.pointer.register_forward_hook(lambda _m, _i, out: pointer.append(out.detach()))
+    pointer = []  # a goal reader (goal_reader) has no pointer: its weights are then left out
+    hooks = [] if model.keypoint_goal is None else [
+        model.keypoint_goal.pointer.register_forward_hook(lambda _m, _i, out: pointer.append(out.detach()))]
     points, pixels, read = [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=32, collate_fn=collate_samples):
         p, uv = model.locate_keypoints(batch["images"])
         points.append(p)
         pixels.append(uv)
         read.append(model.read_goal(batch["images"], batch["instruction"], batch["query_uv"]))
-    hook.remove()
+    for hook in hooks:
+        hook.remove()
     points, pixels, read = (torch.cat(x).numpy() for x in (points, pixels, read))
     k = points.shape[1]
-    weights = torch.softmax(torch.cat(pointer)[:, :k], -1).numpy()
+    weights = torch.softmax(torch.cat(pointer)[:, :k], -1).numpy() if pointer else None
     centre = np.stack([sphere[int(e)]["centre"] for e in episodes[chosen]])
     uv = np.stack([sphere[int(e)]["uv"] for e in episodes[chosen]])
     image = np.linalg.norm(pixels - uv[:, None], axis=-1)
@@ -100,12 +102,16 @@ def keypoint_report(model_dir: str, dataset: FlowDataset, demos: list[str], goal
             "keypoint_to_sphere_px_median": np.median(image, 0).tolist(),
             "keypoint_to_sphere_3d_m_median": np.median(np.linalg.norm(points - centre[:, None], axis=-1), 0).tolist(),
             "keypoint_height_error_m_median": np.median(np.abs(points[..., 2] - centre[:, None, 2]), 0).tolist(),
-            "pointer_weight_mean": weights.mean(0).tolist(),
+            "pointer_weight_mean": None if weights is None else weights.mean(0).tolist(),
             "nearest_in_image_px_median": float(np.median(image[rows, nearest])),
             "nearest_in_image_height_error_m_median": float(np.median(np.abs(points[rows, nearest, 2] - centre[:, 2]))),
-            "pointer_weight_on_nearest_mean": float(weights[rows, nearest].mean()),
+            "pointer_weight_on_nearest_mean": None if weights is None else float(weights[rows, nearest].mean()),
             "read_goal_error_m": float(np.linalg.norm(read - goals[chosen], axis=-1).mean()),
             "goal_above_sphere_m_mean": (goals[chosen] - centre).mean(0).tolist()}
+
+
+def _weight(weight: float | None) -> str:
+    return "-" if weight is None else f"{weight:.2f}"  # a goal reader has no pointer
 
 
 def goal_radius(env_id: str) -> float:
@@ -208,15 +214,15 @@ def main() -> None:
         print(f"{report['samples']} samples of segment {args.segment} that see the goal at the start")
         print("| keypoint | to the sphere in the image (px) | in 3D (cm) | height error (cm) | pointer weight |")
         print("| --- | --- | --- | --- | --- |")
+        weights = report["pointer_weight_mean"] or [None] * len(report["keypoint_to_sphere_px_median"])
         for i, (px, d3, dz, wt) in enumerate(zip(report["keypoint_to_sphere_px_median"],
                                                  report["keypoint_to_sphere_3d_m_median"],
-                                                 report["keypoint_height_error_m_median"],
-                                                 report["pointer_weight_mean"], strict=True)):
-            print(f"| {i} | {px:.1f} | {100 * d3:.1f} | {100 * dz:.1f} | {wt:.2f} |")
+                                                 report["keypoint_height_error_m_median"], weights, strict=True)):
+            print(f"| {i} | {px:.1f} | {100 * d3:.1f} | {100 * dz:.1f} | {_weight(wt)} |")
         print(f"nearest keypoint in the image: {report['nearest_in_image_px_median']:.2f} px, height error "
               f"{100 * report['nearest_in_image_height_error_m_median']:.1f} cm, pointer weight "
-              f"{report['pointer_weight_on_nearest_mean']:.2f}; read goal {100 * report['read_goal_error_m']:.2f} "
-              "cm off")
+              f"{_weight(report['pointer_weight_on_nearest_mean'])}; read goal "
+              f"{100 * report['read_goal_error_m']:.2f} cm off")
     if args.probe:
         result["probe"] = [glimpse_probe(args.flows, args.demos, goal_id, radius, args.side, args.seen, args.every,
                                          jitter, args.steps, args.seed) for jitter in args.jitter]

@@ -230,7 +230,7 @@ def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_t
     batch = _batch()
     # the keypoint net sees the start frame at keypoint_image_size, whatever the input size
     seen = []
-    hook = model.keypoints.net.register_forward_hook(lambda _m, inputs, _o: seen.append(inputs[0].shape))
+    hook = model.keypoints.net[0].register_forward_hook(lambda _m, inputs, _o: seen.append(inputs[0].shape))
     condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
     hook.remove()
     assert seen == [(3, 3, 32, 32)] and batch["images"].shape[-1] == 48

@@ -73,6 +73,9 @@ class DiffusionConfig:
     # still trains): a FlowDiT trained on read goals learns to trust them only as far as they are right,
     # one trained on true goals follows the goal it is given; 0: always the goal read
     goal_teacher_forcing: float = 0.0
+    # with goal_reader, the weight of the cross-entropy between its map's softmax and the goal's pixel (the
+    # mean of the points at the last keyframe, projected into the frame it reads)
+    lambda_goal_pixel: float = 0.1
 
     def __post_init__(self) -> None:
         if self.lambda_goal < 0:
@@ -81,6 +84,8 @@ class DiffusionConfig:
             raise RoboFlow4DError(f"goal_spread must be >= 0, got {self.goal_spread}")
         if self.goal_assign_sigma < 0:
             raise RoboFlow4DError(f"goal_assign_sigma must be >= 0 (metres; 0: off), got {self.goal_assign_sigma}")
+        if self.lambda_goal_pixel < 0:
+            raise RoboFlow4DError(f"lambda_goal_pixel must be >= 0, got {self.lambda_goal_pixel}")
         if not 0.0 <= self.goal_teacher_forcing <= 1.0:
             raise RoboFlow4DError(f"goal_teacher_forcing must be in [0, 1], got {self.goal_teacher_forcing}")
         if self.goal_assign_sigma and self.goal_spread:
@@ -166,6 +171,15 @@ class ModelConfig:
     # offset) from the condition, and the goal it gives is a token of the FlowDiT's memory and a term of
     # its condition; diffusion.lambda_goal trains it (see model/keypoints.py)
     goal_from_keypoints: bool = False
+    # with goal_from_keypoints, the goal is read by its own head instead of a pointer at the keypoints (see
+    # model/goal_reader.py): a map over the keypoint net's features of the last frame it reads, modulated by
+    # the condition, trained by cross-entropy to the goal's pixel (diffusion.lambda_goal_pixel), and a
+    # glimpse (keypoint_glimpse) there that reads the goal's height, trained by the goal loss
+    goal_reader: bool = False
+    # the frame the goal reader reads: "start", or "oldest", the oldest history frame (with flows made by
+    # `make-flows --first-frame` the episode's first, which shows PickCube's goal sphere where the arm hides
+    # it later); the keypoint net's features of it are computed for the reader if it reads no keypoints there
+    goal_reader_frame: str = "start"
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -209,6 +223,18 @@ class ModelConfig:
         for name, what in keypoint_goal_options.items():
             if getattr(self.diffusion, name) and not self.goal_from_keypoints:
                 raise RoboFlow4DError(f"diffusion.{name} {what}: it needs goal_from_keypoints=true")
+        if self.goal_reader and not (self.goal_from_keypoints and self.keypoint_glimpse):
+            raise RoboFlow4DError("goal_reader reads the goal in place of goal_from_keypoints' pointer, with a "
+                                  "glimpse: it needs goal_from_keypoints=true and keypoint_glimpse > 0")
+        if self.goal_reader_frame not in ("start", "oldest"):
+            raise RoboFlow4DError(f"goal_reader_frame must be 'start' or 'oldest', got {self.goal_reader_frame!r}")
+        if self.goal_reader_frame == "oldest" and not (self.goal_reader and self.history >= 2):
+            raise RoboFlow4DError(f"goal_reader_frame 'oldest' needs goal_reader=true and history >= 2, got "
+                                  f"goal_reader={self.goal_reader}, history={self.history}")
+        for name in ("goal_spread", "goal_assign_sigma"):
+            if self.goal_reader and getattr(self.diffusion, name):
+                raise RoboFlow4DError(f"diffusion.{name} acts on the pointer at the keypoints, which goal_reader "
+                                      "replaces: set one of them, not both")
 
     @property
     def uses_camera(self) -> bool:
@@ -219,7 +245,13 @@ class ModelConfig:
     @property
     def keypoint_count(self) -> int:
         """How many keypoints the model has in all: table_keypoints per frame the keypoint net reads."""
-        return self.table_keypoints * (2 if self.keypoint_oldest_frame else 1)
+        return self.table_keypoints * self.keypoint_frames
+
+    @property
+    def keypoint_frames(self) -> int:
+        """How many frames the keypoint net finds keypoints in: the start frame, and the oldest with
+        keypoint_oldest_frame."""
+        return 2 if self.keypoint_oldest_frame else 1
 
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)

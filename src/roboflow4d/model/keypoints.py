@@ -40,7 +40,8 @@ which is a much more direct signal for a heatmap than the flow loss through the 
 is a memory token and a condition term of the FlowDiT. With ``diffusion.goal_spread`` the goal loss also
 counts how spread the keypoints pointed at are (:func:`pointer_spread`), so that the pointer chooses one.
 With ``diffusion.goal_assign_sigma`` the goal loss is instead an assignment (:func:`goal_assignment_loss`):
-each goal pulls only the keypoints near it, and the pointer learns which those are.
+each goal pulls only the keypoints near it, and the pointer learns which those are. With ``goal_reader``
+the goal is read by its own head instead, trained on the goal's pixel (see model/goal_reader.py).
 
 Options, off in both presets: the paper reads objects from DINOv2 patch tokens only.
 """
@@ -107,6 +108,7 @@ class Keypoints(NamedTuple):
     position: torch.Tensor  # (B, K, 3) world points, normalised like the flows and softly bounded
     points: torch.Tensor  # (B, K, 3) world points, metres
     uv: torch.Tensor  # (B, K, 2) pixels, image fractions
+    features: torch.Tensor  # (B, F, HIDDEN, h, w) the heatmap net's features of each frame, before its last layer
 
 
 class TableKeypoints(nn.Module):
@@ -142,7 +144,8 @@ class TableKeypoints(nn.Module):
                 position_mean: torch.Tensor, position_std: torch.Tensor) -> Keypoints:
         b = frames.shape[0]
         frame = frames.flatten(0, 1)  # (B F, 3, H, W): the same net finds K keypoints in each frame
-        maps = self.net((frame - 0.5) / 0.25)
+        features = self.trunk(frame)
+        maps = self.net[-1](features)
         k = self.log_temperature.shape[0]
         weights = heatmap_weights(maps[:, :k], self.log_temperature.exp())
         uv = expected_pixel(weights)
@@ -157,7 +160,12 @@ class TableKeypoints(nn.Module):
         position = COORD_BOUND * torch.tanh((points - position_mean) / position_std / COORD_BOUND)
         coords = torch.cat([position, uv * 2 - 1], dim=-1)  # (B, K, 5)
         tokens = self.embed(fourier_features(coords, BANDS)) + self.identity
-        return Keypoints(tokens, self.to_condition(coords.flatten(1)), position, points, uv)
+        return Keypoints(tokens, self.to_condition(coords.flatten(1)), position, points, uv,
+                         features.view(b, -1, *features.shape[1:]))
+
+    def trunk(self, frame: torch.Tensor) -> torch.Tensor:
+        """Frames (B, 3, H, W) in [0, 1] -> the heatmap net's features (B, HIDDEN, h, w), before its last layer."""
+        return self.net[:-1]((frame - 0.5) / 0.25)
 
     def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
         """Each keypoint's height (B, K, in units of HEIGHT_SCALE) read from its glimpse of ``frame``
@@ -184,8 +192,9 @@ class TableKeypoints(nn.Module):
 class GoalReading(NamedTuple):
     goal: torch.Tensor  # (B, 3) normalised: the softmax-weighted keypoint plus the offset
     embed: torch.Tensor  # (B, C) for the FlowDiT's memory and condition: of the goal, or of the one given
-    log_weights: torch.Tensor  # (B, K) the pointer's log-softmax over the keypoints
-    candidates: torch.Tensor  # (B, K, 3) normalised: each keypoint plus the offset, the goal were it chosen alone
+    log_weights: torch.Tensor  # (B, K) the pointer's log-softmax over the keypoints; goal_reader: its map's (B, h, w)
+    candidates: torch.Tensor | None  # (B, K, 3) normalised: each keypoint plus the offset, the goal were it chosen
+    # alone; goal_reader: None
 
 
 class KeypointGoal(nn.Module):

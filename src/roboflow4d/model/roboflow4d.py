@@ -30,7 +30,14 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.keypoints import KeypointGoal, TableKeypoints, goal_assignment_loss, pointer_spread
+from roboflow4d.model.goal_reader import GoalReader, pixel_loss, project_to_image
+from roboflow4d.model.keypoints import (
+    KeypointGoal,
+    Keypoints,
+    TableKeypoints,
+    goal_assignment_loss,
+    pointer_spread,
+)
 from roboflow4d.model.layers import mlp, timestep_embedding
 
 CONFIG_NAME = "config.json"
@@ -81,7 +88,9 @@ class RoboFlow4D(nn.Module):
         self.dit = FlowDiT(config)
         self.patch_memory = PatchMemory(config) if config.patch_memory else None
         self.keypoints = TableKeypoints(config) if config.table_keypoints else None
-        self.keypoint_goal = KeypointGoal(config, 3 * c) if config.goal_from_keypoints else None
+        pointer = config.goal_from_keypoints and not config.goal_reader
+        self.keypoint_goal = KeypointGoal(config, 3 * c) if pointer else None
+        self.goal_reader = GoalReader(config, 3 * c) if config.goal_reader else None
         wants_goal_head = config.diffusion.lambda_goal > 0 and not config.goal_from_keypoints
         self.goal_head = mlp(4 * c, c, 3) if wants_goal_head else None
         num_memory = config.num_local if config.use_context_tokens else config.history
@@ -186,7 +195,7 @@ class RoboFlow4D(nn.Module):
             keypoint_frame = self.keypoint_frame(images)
         images = resize_images(images, self.config.image_size)
         if goal is not None or normalised_goal is not None:
-            if self.keypoint_goal is None:
+            if not self.config.goal_from_keypoints:
                 raise RoboFlow4DError("a goal can only be given to a model that reads its goal from keypoints "
                                       "(goal_from_keypoints is off)")
             goal = self.normalise(goal) if goal is not None else normalised_goal
@@ -199,9 +208,20 @@ class RoboFlow4D(nn.Module):
     def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
         """The frames of images (B, n, 3, H, W) the keypoint net reads, as it sees them
         (``keypoint_image_size``): (B, F, 3, h, w), the start frame first, then with
-        ``keypoint_oldest_frame`` the oldest history frame."""
-        frames = images[:, [-1, 0]] if self.config.keypoint_oldest_frame else images[:, -1:]
+        ``keypoint_oldest_frame`` or a goal reader of the oldest frame (``goal_reader_frame``) the oldest
+        history frame."""
+        oldest = self.config.keypoint_oldest_frame or self.config.goal_reader_frame == "oldest"
+        frames = images[:, [-1, 0]] if oldest else images[:, -1:]
         return resize_images(frames, self.config.keypoint_image_size or self.config.image_size)
+
+    def reader_view(self, keypoints: Keypoints, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The keypoint net's features (B, HIDDEN, h, w) of the frame the goal reader reads, and that frame
+        (B, 3, H, W), from the keypoint frames (:meth:`keypoint_frame`) and their :class:`Keypoints`."""
+        index = 0 if self.config.goal_reader_frame == "start" else 1
+        frame = frames[:, index]
+        if index < keypoints.features.shape[1]:
+            return keypoints.features[:, index], frame
+        return self.keypoints.trunk(frame), frame  # a frame the keypoint net finds no keypoints in
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int], crops: torch.Tensor | None = None,
@@ -225,12 +245,17 @@ class RoboFlow4D(nn.Module):
         if self.patch_memory is not None:
             memory.append(self.patch_memory(start_grid))
         if self.keypoints is not None:
-            keypoints = self.keypoints(keypoint_frame, *start_camera, self.position_mean, self.position_std)
+            keypoints = self.keypoints(keypoint_frame[:, :self.config.keypoint_frames], *start_camera,
+                                       self.position_mean, self.position_std)
             memory.append(keypoints.tokens)
             t3d = t3d + keypoints.condition
+            context = torch.cat([glob, t3d, pooled_points], -1)
             if self.keypoint_goal is not None:
-                reading = self.keypoint_goal(torch.cat([glob, t3d, pooled_points], -1), keypoints.position,
-                                             given_goal)
+                reading = self.keypoint_goal(context, keypoints.position, given_goal)
+            elif self.goal_reader is not None:
+                reading = self.goal_reader(*self.reader_view(keypoints, keypoint_frame), *start_camera, context,
+                                           self.position_mean, self.position_std, given_goal)
+            if reading is not None:
                 memory.append(reading.embed[:, None])
                 t3d = t3d + reading.embed
         goal_fields = (None,) * 3 if reading is None else (reading.goal, reading.log_weights, reading.candidates)
@@ -245,7 +270,8 @@ class RoboFlow4D(nn.Module):
             raise RoboFlow4DError("this model has no table keypoints (table_keypoints is 0)")
         b, image_hw = images.shape[0], tuple(images.shape[-2:])
         start_camera = self.start_camera(b, image_hw, camera, images)
-        keypoints = self.keypoints(self.keypoint_frame(images), *start_camera, self.position_mean,
+        frames = self.keypoint_frame(images)[:, :self.config.keypoint_frames]
+        keypoints = self.keypoints(frames, *start_camera, self.position_mean,
                                    self.position_std)
         return keypoints.points, keypoints.uv * keypoints.uv.new_tensor([image_hw[1], image_hw[0]])
 
@@ -254,7 +280,7 @@ class RoboFlow4D(nn.Module):
                   camera: tuple | None = None) -> torch.Tensor:
         """A ``goal_from_keypoints`` model's goal for observations as in :meth:`plan`: (B, 3), metres, world
         frame; the point its FlowDiT is told the gripper's points end around."""
-        if self.keypoint_goal is None:
+        if not self.config.goal_from_keypoints:
             raise RoboFlow4DError("this model reads no goal from keypoints (goal_from_keypoints is off)")
         return self.denormalise(self.encode(images, instructions, query_uv, camera=camera).goal)
 
@@ -334,6 +360,11 @@ class RoboFlow4D(nn.Module):
                 losses["goal_assigned"], losses["goal_choice"] = error.mean(), choice.mean()
                 goal_term = losses["goal_assigned"] + losses["goal_choice"]
             total = total + cfg.lambda_goal * goal_term
+        if self.goal_reader is not None:  # the reader's map is told the goal's pixel in the frame it reads
+            camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
+            uv = project_to_image(self.denormalise(goal_target), *camera)
+            losses["goal_pixel"] = pixel_loss(condition.goal_log_weights, uv).mean()
+            total = total + cfg.lambda_goal_pixel * losses["goal_pixel"]
         losses["total"] = total
         return losses
 
@@ -466,5 +497,7 @@ def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
     if model.keypoints is not None:
         if model.keypoint_goal is not None:
             rows.insert(4, ("goal from the keypoints", count_parameters(model.keypoint_goal)))
+        if model.goal_reader is not None:
+            rows.insert(4, ("goal reader", count_parameters(model.goal_reader)))
         rows.insert(4, ("table keypoints", count_parameters(model.keypoints)))
     return rows

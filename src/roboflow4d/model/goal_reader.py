@@ -1,0 +1,118 @@
+"""The goal read by its own head, trained where it is seen (``goal_reader``).
+
+The goal of a sample is where its gripper's points end: their mean at the last keyframe. The camera is
+fixed, so that point has a pixel in the frame the keypoint net reads, and training knows it. The reader
+makes one map over the keypoint net's features of that frame (:class:`~roboflow4d.model.keypoints.
+TableKeypoints`), modulated by the condition (which atomic task this is decides which object the goal is
+near: the cube for a reach, the goal sphere for a carry), and its softmax over the pixels is trained by
+cross-entropy to the goal's pixel, spread bilinearly over the four nearest cells so that the expected pixel
+of a perfect map is the goal's own (:func:`pixel_target`). A glimpse of the frame at the expected pixel then
+reads the goal's height, and the goal is that pixel lifted along its ray to that height; the goal loss
+(``diffusion.lambda_goal``) trains the height and, through the expected pixel, the map too.
+
+This replaces the pointer of ``goal_from_keypoints`` (:class:`~roboflow4d.model.keypoints.KeypointGoal`),
+whose only signal is the goal's 3D error through a mixture of keypoints: a mixture can stand in for a goal
+without any keypoint being at it. Here the map is told in the image where the goal is, one sample at a
+time. The goal reaches the FlowDiT as the pointer's did: a memory token and a condition term.
+
+Off in both presets: the paper reads no goal.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from roboflow4d.model.config import ModelConfig
+from roboflow4d.model.encoders import point_crops
+from roboflow4d.model.keypoints import (
+    BANDS,
+    COORD_BOUND,
+    HEIGHT_SCALE,
+    HIDDEN,
+    GoalReading,
+    expected_pixel,
+    lift_to_plane,
+)
+from roboflow4d.model.layers import fourier_features, mlp
+
+DILATION = 4  # of the reader's own convolution: its map sees some 30 pixels of the frame around each cell
+
+
+def project_to_image(points: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor) -> torch.Tensor:
+    """World points (B, 3) -> their pixels (B, 2) in fractions of the image; ``intrinsic`` (B, 3, 3)
+    normalised, ``extrinsic`` (B, 3, 4) world -> camera (as in :func:`~roboflow4d.model.keypoints.lift_to_plane`)."""
+    cam = torch.einsum("bij,bj->bi", extrinsic[:, :, :3], points) + extrinsic[:, :, 3]
+    uv = torch.einsum("bij,bj->bi", intrinsic, cam / cam[:, 2:3].clamp_min(1e-3))
+    return uv[:, :2]
+
+
+def pixel_target(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Pixels (B, 2) in image fractions -> (B, h w) a distribution over an h x w map's cells: the pixel
+    spread bilinearly over the four cells whose centres ((i + 0.5) / w) surround it, so that its expected
+    pixel (:func:`~roboflow4d.model.keypoints.expected_pixel`) is the pixel itself; a pixel beyond the outer
+    cells' centres is moved onto them."""
+    b = uv.shape[0]
+    x = (uv[:, 0] * w - 0.5).clamp(0, w - 1)
+    y = (uv[:, 1] * h - 0.5).clamp(0, h - 1)
+    x0, y0 = x.floor().clamp(max=w - 2).long(), y.floor().clamp(max=h - 2).long()
+    fx, fy = x - x0, y - y0
+    target = uv.new_zeros(b, h * w)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            target.scatter_add_(1, ((y0 + dy) * w + x0 + dx)[:, None], (wy * wx)[:, None])
+    return target
+
+
+class GoalReader(nn.Module):
+    """The keypoint net's features of one frame (B, HIDDEN, h, w), that frame (B, 3, H, W) in [0, 1], its
+    camera and the context (B, D) -> a :class:`~roboflow4d.model.keypoints.GoalReading` whose log-weights
+    are the map's log-softmax over its cells, (B, h, w) (and no candidates)."""
+
+    def __init__(self, config: ModelConfig, context_dim: int):
+        super().__init__()
+        c = config.dim
+        self.plane_z = config.keypoint_plane_z
+        self.side = config.keypoint_glimpse
+        self.conv = nn.Sequential(nn.Conv2d(HIDDEN, HIDDEN, 3, padding=DILATION, dilation=DILATION),
+                                  nn.GroupNorm(4, HIDDEN), nn.GELU())
+        self.film = nn.Linear(context_dim, 2 * HIDDEN)  # zero: the same map for every condition at first
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+        self.to_map = nn.Sequential(nn.GELU(), nn.Conv2d(HIDDEN, 1, 1))
+        self.height = mlp(3 * self.side ** 2 + 2, c, 1)
+        nn.init.zeros_(self.height[-1].weight)  # the goal starts on the plane
+        nn.init.zeros_(self.height[-1].bias)
+        self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
+
+    def forward(self, features: torch.Tensor, frame: torch.Tensor, intrinsic: torch.Tensor,
+                extrinsic: torch.Tensor, context: torch.Tensor, position_mean: torch.Tensor,
+                position_std: torch.Tensor, given: torch.Tensor | None = None) -> GoalReading:
+        """``given`` (B, 3, normalised): the goals the FlowDiT is given in place of the ones read (a row of
+        NaN: the one read); the reading itself is the reader's either way."""
+        b, _, h, w = features.shape
+        scale, shift = self.film(context)[:, :, None, None].chunk(2, dim=1)
+        logits = self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1)  # (B, h w)
+        log_weights = torch.log_softmax(logits, dim=-1).view(b, h, w)
+        uv = expected_pixel(log_weights.exp()[:, None])  # (B, 1, 2), image fractions
+        height = self.glimpse_height(frame, uv)
+        point = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z + HEIGHT_SCALE * height)[:, 0]
+        goal = COORD_BOUND * torch.tanh((point - position_mean) / position_std / COORD_BOUND)
+        shown = goal if given is None else torch.where(given.isnan(), goal, given)
+        embed = self.embed(fourier_features(shown / COORD_BOUND, BANDS))
+        return GoalReading(goal, embed, log_weights, None)
+
+    def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """The goal's height above the plane (B, 1, in units of HEIGHT_SCALE) read from the glimpse of
+        ``frame`` at ``uv`` (B, 1, 2, image fractions); the glimpse follows the pixel but does not move it."""
+        h, w = frame.shape[-2:]
+        centre = uv.detach() * uv.new_tensor([w, h])
+        pixels = point_crops(frame, centre, self.side)
+        return self.height(torch.cat([pixels, uv.detach() * 2 - 1], dim=-1)).squeeze(-1)
+
+
+def pixel_loss(log_weights: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """(B,) the cross-entropy of a map's log-softmax over its cells (B, h, w) to the pixels ``uv`` (B, 2,
+    image fractions), each spread over the cells by :func:`pixel_target`."""
+    b, h, w = log_weights.shape
+    return -(pixel_target(uv, h, w) * log_weights.view(b, -1)).sum(-1)

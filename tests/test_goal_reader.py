@@ -1,0 +1,184 @@
+"""The goal reader: the goal's pixel as a target, the cross-entropy to it, and a model that reads its goal so."""
+
+import dataclasses
+
+import pytest
+import torch
+from test_flow_space import _camera
+from test_keypoints import GOAL_TINY, _model_with_camera
+from test_model import _batch
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.model.config import DiffusionConfig
+from roboflow4d.model.encoders import resize_images
+from roboflow4d.model.goal_reader import pixel_loss, pixel_target, project_to_image
+from roboflow4d.model.keypoints import COORD_BOUND, HEIGHT_SCALE, expected_pixel, lift_to_plane
+from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
+
+READER_TINY = GOAL_TINY.replace(goal_reader=True, keypoint_glimpse=5,
+                                diffusion=dataclasses.replace(GOAL_TINY.diffusion, lambda_goal_pixel=0.1))
+
+
+def test_projecting_a_lifted_pixel_gives_the_pixel_back():
+    uv = torch.tensor([[[0.3, 0.6]], [[0.55, 0.45]]])
+    points = lift_to_plane(uv, *_camera(2), plane_z=torch.tensor([[0.02], [0.2]]))
+    torch.testing.assert_close(project_to_image(points[:, 0], *_camera(2)), uv[:, 0], atol=1e-6, rtol=0)
+
+
+def test_a_pixels_target_sums_to_one_over_four_cells_and_its_expected_pixel_is_the_pixel():
+    uv = torch.tensor([[0.3, 0.6], [0.51, 0.07], [0.5 / 16, 0.5 / 8]])  # the last on a cell's centre
+    target = pixel_target(uv, 8, 16)
+    torch.testing.assert_close(target.sum(-1), torch.ones(3))
+    assert ((target > 0).sum(-1) <= 4).all() and (target[2] > 0).sum() == 1
+    torch.testing.assert_close(expected_pixel(target.view(3, 1, 8, 16))[:, 0], uv, atol=1e-6, rtol=0)
+    # beyond the outer cells' centres: on them, still one in all
+    outside = pixel_target(torch.tensor([[-0.2, 1.3]]), 8, 16)
+    assert outside.sum() == pytest.approx(1.0) and outside.view(8, 16)[7, 0] == pytest.approx(1.0)
+
+
+def test_the_pixel_loss_is_least_for_the_map_that_is_the_target_and_then_its_entropy():
+    uv = torch.tensor([[0.3, 0.6]])
+    target = pixel_target(uv, 8, 16)
+    exact = target.clamp_min(1e-12).log().view(1, 8, 16)
+    entropy = -(target * target.clamp_min(1e-12).log()).sum(-1)
+    torch.testing.assert_close(pixel_loss(exact, uv), entropy)
+    flat = torch.full((1, 8, 16), -torch.log(torch.tensor(128.0)))
+    elsewhere = torch.log_softmax(torch.zeros(1, 128).index_fill(1, torch.tensor([5]), 20.0), -1).view(1, 8, 16)
+    assert pixel_loss(exact, uv) < pixel_loss(flat, uv) < pixel_loss(elsewhere, uv)
+
+
+def test_the_goal_reader_is_checked():
+    with pytest.raises(RoboFlow4DError, match="goal_reader .* needs goal_from_keypoints=true and keypoint_glimpse"):
+        GOAL_TINY.replace(goal_reader=True)  # no glimpse
+    with pytest.raises(RoboFlow4DError, match="goal_reader .* needs goal_from_keypoints=true"):
+        GOAL_TINY.replace(goal_from_keypoints=False, goal_reader=True, keypoint_glimpse=5)
+    with pytest.raises(RoboFlow4DError, match="diffusion.goal_spread acts on the pointer"):
+        READER_TINY.replace(diffusion=dataclasses.replace(READER_TINY.diffusion, goal_spread=1.0))
+    with pytest.raises(RoboFlow4DError, match="lambda_goal_pixel must be >= 0"):
+        DiffusionConfig(lambda_goal_pixel=-1.0)
+
+
+def _bounded(model: RoboFlow4D, point: torch.Tensor) -> torch.Tensor:
+    """A world point (B, 3) as a reader gives it: normalised, softly bounded, back in metres."""
+    normalised = (point - model.position_mean) / model.position_std
+    return model.denormalise(COORD_BOUND * torch.tanh(normalised / COORD_BOUND))
+
+
+def test_the_reader_lifts_its_expected_pixel_to_the_height_its_glimpse_reads(tmp_path):
+    model = _model_with_camera(READER_TINY)
+    assert model.keypoint_goal is None
+    batch = _batch()
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    assert condition.goal_log_weights.shape == (3, 16, 16) and condition.goal_candidates is None
+    assert condition.memory.shape == (3, 4 + 16 + 3 + 1, 32)  # + the goal's token
+    torch.testing.assert_close(condition.goal_log_weights.exp().sum((1, 2)), torch.ones(3))
+    # a new reader: its height starts at zero, so the goal is its expected pixel lifted to the plane
+    uv = expected_pixel(condition.goal_log_weights.exp()[:, None])
+    start_camera = model.start_camera(3, (48, 48), None, uv)
+    on_plane = lift_to_plane(uv, *start_camera, plane_z=READER_TINY.keypoint_plane_z)[:, 0]
+    torch.testing.assert_close(model.read_goal(batch["images"], batch["instruction"], batch["query_uv"]),
+                               _bounded(model, on_plane), atol=1e-5, rtol=0)
+    # a height read from the glimpse lifts the goal along the same ray
+    with torch.no_grad():
+        model.goal_reader.height[-1].bias.fill_(0.5)
+    lifted = model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+    higher = lift_to_plane(uv, *start_camera, plane_z=READER_TINY.keypoint_plane_z + 0.5 * HEIGHT_SCALE)[:, 0]
+    torch.testing.assert_close(lifted, _bounded(model, higher), atol=1e-5, rtol=0)
+    assert (lifted[:, 2] - _bounded(model, on_plane)[:, 2] > 0.02).all()
+    # rebuilt exactly, and counted
+    model.eval().save_pretrained(tmp_path / "m")
+    again = RoboFlow4D.from_pretrained(tmp_path / "m").read_goal(batch["images"], batch["instruction"],
+                                                                  batch["query_uv"])
+    torch.testing.assert_close(again, lifted, atol=0, rtol=0)
+    assert ("goal reader", sum(p.numel() for p in model.goal_reader.parameters())) in parameter_table(model)
+
+
+def test_the_readers_map_follows_the_condition_once_its_modulation_is_trained():
+    model = _model_with_camera(READER_TINY).eval()
+    features = torch.randn(2, 32, 16, 16)
+    frame, camera = torch.rand(2, 3, 32, 32), _camera(2)
+    stats = model.position_mean, model.position_std
+    contexts = torch.randn(2, 3 * READER_TINY.dim)
+    same = torch.stack([features[0], features[0]])
+    reading = model.goal_reader(same, frame[[0, 0]], *camera, contexts, *stats)
+    torch.testing.assert_close(reading.log_weights[0], reading.log_weights[1])  # zero modulation at first
+    torch.nn.init.normal_(model.goal_reader.film.weight, std=0.5)
+    reading = model.goal_reader(same, frame[[0, 0]], *camera, contexts, *stats)
+    assert (reading.log_weights[0] - reading.log_weights[1]).abs().max() > 1e-2
+    # a given goal changes what the FlowDiT is told, not the reading
+    given = model.goal_reader(same, frame[[0, 0]], *camera, contexts, *stats, torch.full((2, 3), 0.3))
+    torch.testing.assert_close(given.goal, reading.goal)
+    assert (given.embed - reading.embed).abs().max() > 1e-3
+    assert reading.goal.abs().max() <= COORD_BOUND
+
+
+def test_the_pixel_loss_trains_the_readers_map_and_the_goal_loss_its_height():
+    model = _model_with_camera(READER_TINY).train()
+    batch = _batch()
+    losses = model.loss(batch, torch.Generator().manual_seed(0))
+    target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
+    camera = model.start_camera(3, (48, 48), None, target)
+    uv = project_to_image(model.denormalise(target), *camera)
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    torch.testing.assert_close(losses["goal_pixel"], pixel_loss(condition.goal_log_weights, uv).mean())
+    expected = losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"] + 0.5 * losses["goal"] + \
+        0.1 * losses["goal_pixel"]
+    torch.testing.assert_close(losses["total"], expected)
+    losses["goal_pixel"].backward(retain_graph=True)
+    assert model.goal_reader.to_map[-1].weight.grad.abs().sum() > 0
+    assert model.keypoints.net[0].weight.grad.abs().sum() > 0  # the keypoint net's features learn it too
+    assert model.goal_reader.height[0].weight.grad is None  # the map's loss does not reach the height
+    model.zero_grad()
+    losses["goal"].backward()
+    assert model.goal_reader.height[-1].weight.grad.abs().sum() > 0
+
+
+def test_a_reader_trained_on_one_scene_finds_its_goals_pixel():
+    torch.manual_seed(0)
+    model = _model_with_camera(READER_TINY).train()
+    batch = _batch(b=2)
+    batch["images"][:] = 0.2
+    goal = torch.tensor([0.05, -0.04, 0.08])  # metres, world; its pixel is where the scene is bright
+    camera = model.start_camera(2, (48, 48), None, goal)
+    exact = project_to_image(goal.expand(2, 3), *camera)[0] * 48
+    u, v = exact.floor().long().tolist()
+    batch["images"][:, :, :, v - 2:v + 3, u - 2:u + 3] = 1.0
+    batch["flow"] = goal.expand(2, 6, 5, 3).clone() + torch.randn(2, 6, 5, 3) * 1e-3
+    parameters = [*model.goal_reader.parameters(), *model.keypoints.parameters()]
+    optimiser = torch.optim.Adam(parameters, lr=1e-2)
+    for step in range(60):
+        optimiser.zero_grad()
+        loss = model.loss(batch, torch.Generator().manual_seed(step))
+        (loss["goal_pixel"] + loss["goal"]).backward()
+        optimiser.step()
+    read = model.eval().read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+    pixel = project_to_image(read, *camera) * 48
+    assert (pixel - exact).abs().max() < 1.0, (pixel, exact)
+    assert (read - goal).norm(dim=-1).max() < 0.03, read
+
+
+def test_a_reader_of_the_oldest_frame_reads_that_frame_with_the_keypoint_nets_features():
+    batch = _batch()
+    oldest = resize_images(batch["images"][:, 0], 32)
+    for keypoint_oldest_frame, trunk_batches in ((False, [3, 3]), (True, [6])):
+        config = READER_TINY.replace(goal_reader_frame="oldest", keypoint_oldest_frame=keypoint_oldest_frame)
+        model = _model_with_camera(config).eval()
+        seen, calls = {}, []
+        hooks = [model.goal_reader.register_forward_hook(lambda _m, i, _o, s=seen: s.update(frame=i[1])),
+                 model.keypoints.net[0].register_forward_hook(lambda _m, i, _o, c=calls: c.append(i[0].shape[0]))]
+        condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+        for hook in hooks:
+            hook.remove()
+        torch.testing.assert_close(seen["frame"], oldest, atol=1e-5, rtol=0)
+        assert calls == trunk_batches  # the oldest frame's features are computed once, for whom needs them
+        assert condition.memory.shape[1] == 4 + 16 + 3 * config.keypoint_frames + 1
+        # its reading is of that frame: another oldest frame, another goal
+        changed = batch["images"].clone()
+        changed[:, 0] = torch.rand_like(changed[:, 0])
+        torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+        assert (model.read_goal(changed, batch["instruction"], batch["query_uv"])
+                - model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])).abs().max() > 1e-3
+    with pytest.raises(RoboFlow4DError, match="goal_reader_frame must be 'start' or 'oldest'"):
+        READER_TINY.replace(goal_reader_frame="first")
+    with pytest.raises(RoboFlow4DError, match="goal_reader_frame 'oldest' needs goal_reader=true"):
+        GOAL_TINY.replace(goal_reader_frame="oldest")
