@@ -73,7 +73,7 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         shapes.append(torch.linalg.norm(about[0] - about[1], dim=-1).mean(-1))
         if model.keypoints is not None:
             keypoints.append(model.locate_keypoints(batch["images"])[0])
-        if model.keypoint_goal is not None:
+        if model.config.goal_from_keypoints:
             read_goals.append(model.read_goal(batch["images"], batch["instruction"], batch["query_uv"]))
     start, goal, displacement, static, centroid, shape = (
         torch.cat(x).numpy() for x in (starts, goals, displacements, statics, centroids, shapes))

@@ -182,3 +182,33 @@ def test_a_reader_of_the_oldest_frame_reads_that_frame_with_the_keypoint_nets_fe
         READER_TINY.replace(goal_reader_frame="first")
     with pytest.raises(RoboFlow4DError, match="goal_reader_frame 'oldest' needs goal_reader=true"):
         GOAL_TINY.replace(goal_reader_frame="oldest")
+
+
+def test_with_an_offset_the_reader_looks_for_the_goal_minus_it_and_adds_it_back():
+    offset = (0.01, -0.02, 0.07)
+    model = _model_with_camera(READER_TINY.replace(goal_reader_offset=offset)).train()
+    plain = _model_with_camera(READER_TINY).train()  # the same weights (seed 0), no offset
+    batch = _batch()
+    target = batch["flow"][:, :, -1].mean(1)
+    camera = model.start_camera(3, (48, 48), None, target)
+    losses = model.loss(batch, torch.Generator().manual_seed(0))
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    below = project_to_image(target - torch.tensor(offset), *camera)
+    torch.testing.assert_close(losses["goal_pixel"], pixel_loss(condition.goal_log_weights, below).mean())
+    assert (losses["goal_pixel"] - plain.loss(batch, torch.Generator().manual_seed(0))["goal_pixel"]).abs() > 1e-4
+    found = plain.eval().read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+    read = model.eval().read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+    torch.testing.assert_close(read, _bounded(model, _unbounded(plain, found) + torch.tensor(offset)), atol=1e-5,
+                               rtol=0)
+    # the offset is the config's, not a weight
+    assert "goal_reader.offset" not in model.state_dict()
+    with pytest.raises(RoboFlow4DError, match="goal_reader_offset must be three finite numbers"):
+        READER_TINY.replace(goal_reader_offset=(0.0, 0.1))
+    with pytest.raises(RoboFlow4DError, match="goal_reader_offset is the goal reader's"):
+        GOAL_TINY.replace(goal_reader_offset=(0.0, 0.0, 0.07))
+
+
+def _unbounded(model: RoboFlow4D, point: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`_bounded`."""
+    normalised = (point - model.position_mean) / model.position_std
+    return model.denormalise(COORD_BOUND * torch.atanh(normalised / COORD_BOUND))

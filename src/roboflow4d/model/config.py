@@ -8,6 +8,7 @@ from scratch on a CPU. ``paper`` is the published model: DINOv2-base + SigLIP-ba
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from roboflow4d.config import config_from_dict
@@ -180,6 +181,11 @@ class ModelConfig:
     # `make-flows --first-frame` the episode's first, which shows PickCube's goal sphere where the arm hides
     # it later); the keypoint net's features of it are computed for the reader if it reads no keypoints there
     goal_reader_frame: str = "start"
+    # with goal_reader, where the gripper's points end relative to what the reader finds, metres, world frame:
+    # its map and glimpse are trained on the goal minus this offset (the point the tool centre goes to, on
+    # PickCube the cube or the goal sphere, a thing the camera sees; scripts/goal_offset.py measures it for
+    # a robot's gripper points), and the goal is the point they read plus it; zero: the goal itself
+    goal_reader_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -231,6 +237,11 @@ class ModelConfig:
         if self.goal_reader_frame == "oldest" and not (self.goal_reader and self.history >= 2):
             raise RoboFlow4DError(f"goal_reader_frame 'oldest' needs goal_reader=true and history >= 2, got "
                                   f"goal_reader={self.goal_reader}, history={self.history}")
+        if len(self.goal_reader_offset) != 3 or not all(math.isfinite(x) for x in self.goal_reader_offset):
+            raise RoboFlow4DError(f"goal_reader_offset must be three finite numbers (metres), got "
+                                  f"{self.goal_reader_offset!r}")
+        if any(self.goal_reader_offset) and not self.goal_reader:
+            raise RoboFlow4DError("goal_reader_offset is the goal reader's: it needs goal_reader=true")
         for name in ("goal_spread", "goal_assign_sigma"):
             if self.goal_reader and getattr(self.diffusion, name):
                 raise RoboFlow4DError(f"diffusion.{name} acts on the pointer at the keypoints, which goal_reader "

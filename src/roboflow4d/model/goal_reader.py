@@ -10,6 +10,10 @@ of a perfect map is the goal's own (:func:`pixel_target`). A glimpse of the fram
 reads the goal's height, and the goal is that pixel lifted along its ray to that height; the goal loss
 (``diffusion.lambda_goal``) trains the height and, through the expected pixel, the map too.
 
+With ``goal_reader_offset`` the map and glimpse look for the goal minus that offset instead: where the
+tool centre goes (on PickCube the cube or the goal sphere, things the camera sees, where the goal itself
+sits some 7 cm above them in mid-air), and the goal is what they find plus the offset.
+
 This replaces the pointer of ``goal_from_keypoints`` (:class:`~roboflow4d.model.keypoints.KeypointGoal`),
 whose only signal is the goal's 3D error through a mixture of keypoints: a mixture can stand in for a goal
 without any keypoint being at it. Here the map is told in the image where the goal is, one sample at a
@@ -84,6 +88,9 @@ class GoalReader(nn.Module):
         nn.init.zeros_(self.height[-1].weight)  # the goal starts on the plane
         nn.init.zeros_(self.height[-1].bias)
         self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
+        # where the goal is from what the map and glimpse find (goal_reader_offset): part of the config, not
+        # of the weights
+        self.register_buffer("offset", torch.tensor(config.goal_reader_offset), persistent=False)
 
     def forward(self, features: torch.Tensor, frame: torch.Tensor, intrinsic: torch.Tensor,
                 extrinsic: torch.Tensor, context: torch.Tensor, position_mean: torch.Tensor,
@@ -96,7 +103,8 @@ class GoalReader(nn.Module):
         log_weights = torch.log_softmax(logits, dim=-1).view(b, h, w)
         uv = expected_pixel(log_weights.exp()[:, None])  # (B, 1, 2), image fractions
         height = self.glimpse_height(frame, uv)
-        point = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z + HEIGHT_SCALE * height)[:, 0]
+        found = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z + HEIGHT_SCALE * height)[:, 0]
+        point = found + self.offset
         goal = COORD_BOUND * torch.tanh((point - position_mean) / position_std / COORD_BOUND)
         shown = goal if given is None else torch.where(given.isnan(), goal, given)
         embed = self.embed(fourier_features(shown / COORD_BOUND, BANDS))

@@ -362,7 +362,7 @@ class RoboFlow4D(nn.Module):
             total = total + cfg.lambda_goal * goal_term
         if self.goal_reader is not None:  # the reader's map is told the goal's pixel in the frame it reads
             camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
-            uv = project_to_image(self.denormalise(goal_target), *camera)
+            uv = project_to_image(self.denormalise(goal_target) - self.goal_reader.offset, *camera)
             losses["goal_pixel"] = pixel_loss(condition.goal_log_weights, uv).mean()
             total = total + cfg.lambda_goal_pixel * losses["goal_pixel"]
         losses["total"] = total
