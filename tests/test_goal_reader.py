@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 from test_flow_space import _camera
@@ -212,3 +213,26 @@ def _unbounded(model: RoboFlow4D, point: torch.Tensor) -> torch.Tensor:
     """The inverse of :func:`_bounded`."""
     normalised = (point - model.position_mean) / model.position_std
     return model.denormalise(COORD_BOUND * torch.atanh(normalised / COORD_BOUND))
+
+
+def test_the_reader_report_measures_the_pixel_the_height_and_the_goal_against_the_target():
+    from script_loader import load_script
+
+    script = load_script("goal_reader_report")
+    offset = (0.01, -0.02, 0.07)
+    model = _model_with_camera(READER_TINY.replace(goal_reader_offset=offset, image_size=32)).eval()
+    batch = _batch()
+    items = [{key: value[i] for key, value in batch.items()} for i in range(3)]
+    errors = script.reader_errors(model, items, np.arange(3))
+    with torch.no_grad():
+        condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    goal = batch["flow"][:, :, -1].mean(1)
+    target = goal - torch.tensor(offset)
+    camera = model.start_camera(3, (48, 48), None, goal)
+    pixel = expected_pixel(condition.goal_log_weights.exp()[:, None])[:, 0]
+    read = model.denormalise(condition.goal)
+    np.testing.assert_allclose(errors[:, 0], ((pixel - project_to_image(target, *camera)) * 32).norm(dim=-1),
+                               rtol=1e-5)
+    np.testing.assert_allclose(errors[:, 1], (read - torch.tensor(offset) - target)[:, 2].abs(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(errors[:, 2], (read - goal).norm(dim=-1), rtol=1e-5)
+    assert np.all((errors[:, 3] > 0) & (errors[:, 3] <= 1))

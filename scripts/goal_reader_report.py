@@ -1,0 +1,97 @@
+"""Where a goal reader (``goal_reader``) goes wrong, per atomic task: in the image or in the height.
+
+For each sample the reader is trained to find a pixel: the goal (the mean of the gripper's points at the
+last keyframe) minus the reader's offset (``goal_reader_offset``), projected with the training camera.
+This reports how far the reader's expected pixel is from it (pixels of the frame the reader reads), how far
+the height it reads is from that point's, the 3D error of the goal it reads, and how peaked its map is
+(the largest cell's probability), on a seeded random subset of a split.
+
+usage: python scripts/goal_reader_report.py --model DIR --flows FILE.h5 [--split val] [--samples 300]
+                                            [--out FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from roboflow4d.data.dataset import FlowDataset, collate_samples
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import write_json
+from roboflow4d.model.goal_reader import project_to_image
+from roboflow4d.model.keypoints import expected_pixel
+from roboflow4d.model.roboflow4d import RoboFlow4D
+
+
+@torch.inference_mode()
+def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -> np.ndarray:
+    """(S, 4) per chosen sample: the expected pixel's distance to the target pixel (pixels of the frame
+    the reader reads), the height error of what it finds (metres), the read goal's 3D error (metres), and
+    the map's largest cell probability."""
+    side = model.config.keypoint_image_size or model.config.image_size
+    rows = []
+    for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=50, collate_fn=collate_samples):
+        condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+        goal = batch["flow"][:, :, -1].mean(1)
+        target = goal - model.goal_reader.offset  # what the reader looks for
+        camera = model.start_camera(len(goal), tuple(batch["images"].shape[-2:]), None, goal)
+        weights = condition.goal_log_weights.exp()
+        pixel = expected_pixel(weights[:, None])[:, 0] * side
+        read = model.denormalise(condition.goal)
+        rows.append(torch.stack([
+            (pixel - project_to_image(target, *camera) * side).norm(dim=-1),
+            (read - model.goal_reader.offset - target)[:, 2].abs(),
+            (read - goal).norm(dim=-1),
+            weights.flatten(1).max(1).values], dim=1))
+    return torch.cat(rows).numpy()
+
+
+def report(model_dir: str, flows: str, split: str, samples: int, seed: int) -> dict:
+    model = RoboFlow4D.from_pretrained(model_dir).eval()
+    if model.goal_reader is None:
+        raise RoboFlow4DError(f"{model_dir} has no goal reader (goal_reader is off)")
+    dataset = FlowDataset(flows, split)
+    chosen = np.sort(np.random.default_rng(seed).permutation(len(dataset))[:samples])
+    with h5py.File(dataset.path) as f:
+        segments = f["segment"][()][dataset.indices][chosen]
+    errors = reader_errors(model, dataset, chosen)
+    rows = []
+    for name, keep in [("all", np.ones(len(chosen), dtype=bool))] + [
+            (f"segment {s}", segments == s) for s in np.unique(segments)]:
+        e = errors[keep]
+        rows.append({"samples": name, "count": int(keep.sum()),
+                     "pixel_error_px_median": float(np.median(e[:, 0])), "pixel_error_px_mean": float(e[:, 0].mean()),
+                     "height_error_m": float(e[:, 1].mean()), "read_goal_error_m": float(e[:, 2].mean()),
+                     "peak_probability": float(e[:, 3].mean())})
+    return {"model": model_dir, "flows": flows, "split": split, "seed": seed,
+            "reader_frame": model.config.goal_reader_frame, "offset_m": list(model.config.goal_reader_offset),
+            "rows": rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True)
+    parser.add_argument("--flows", required=True)
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--samples", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    torch.manual_seed(args.seed)
+    result = report(args.model, args.flows, args.split, args.samples, args.seed)
+    print(f"{args.model} on {args.split} ({result['reader_frame']} frame)")
+    print("| samples | count | pixel error, median / mean (px) | height error (cm) | read goal error (cm) | map peak |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for r in result["rows"]:
+        print(f"| {r['samples']} | {r['count']} | {r['pixel_error_px_median']:.2f} / {r['pixel_error_px_mean']:.2f} | "
+              f"{100 * r['height_error_m']:.2f} | {100 * r['read_goal_error_m']:.2f} | {r['peak_probability']:.3f} |")
+    if args.out:
+        write_json(args.out, result)
+
+
+if __name__ == "__main__":
+    main()
