@@ -236,3 +236,19 @@ def test_the_reader_report_measures_the_pixel_the_height_and_the_goal_against_th
     np.testing.assert_allclose(errors[:, 1], (read - torch.tensor(offset) - target)[:, 2].abs(), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(errors[:, 2], (read - goal).norm(dim=-1), rtol=1e-5)
     assert np.all((errors[:, 3] > 0) & (errors[:, 3] <= 1))
+
+
+def test_with_the_context_the_readers_height_follows_the_condition_as_well_as_the_glimpse():
+    model = _model_with_camera(READER_TINY.replace(goal_reader_height_context=True)).eval()
+    torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+    frame, uv = torch.rand(2, 3, 32, 32), torch.full((2, 1, 2), 0.5)
+    same = frame[[0, 0]]
+    contexts = torch.randn(2, 3 * READER_TINY.dim)
+    heights = model.goal_reader.glimpse_height(same, uv, contexts)
+    assert (heights[0] - heights[1]).abs() > 1e-3  # one glimpse, two conditions
+    plain = _model_with_camera(READER_TINY).eval()
+    torch.nn.init.normal_(plain.goal_reader.height[-1].weight, std=0.5)
+    heights = plain.goal_reader.glimpse_height(same, uv)
+    torch.testing.assert_close(heights[0], heights[1])  # without it, the glimpse alone
+    with pytest.raises(RoboFlow4DError, match="goal_reader_height_context is the goal reader's"):
+        GOAL_TINY.replace(goal_reader_height_context=True)

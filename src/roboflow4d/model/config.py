@@ -186,6 +186,9 @@ class ModelConfig:
     # PickCube the cube or the goal sphere, a thing the camera sees; scripts/goal_offset.py measures it for
     # a robot's gripper points), and the goal is the point they read plus it; zero: the goal itself
     goal_reader_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # with goal_reader, its glimpse head also reads the condition (which atomic task this is, and so which
+    # object it measures: a cube on the table or a sphere in mid-air); off: the glimpse and its pixel alone
+    goal_reader_height_context: bool = False
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -242,6 +245,8 @@ class ModelConfig:
                                   f"{self.goal_reader_offset!r}")
         if any(self.goal_reader_offset) and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_offset is the goal reader's: it needs goal_reader=true")
+        if self.goal_reader_height_context and not self.goal_reader:
+            raise RoboFlow4DError("goal_reader_height_context is the goal reader's: it needs goal_reader=true")
         for name in ("goal_spread", "goal_assign_sigma"):
             if self.goal_reader and getattr(self.diffusion, name):
                 raise RoboFlow4DError(f"diffusion.{name} acts on the pointer at the keypoints, which goal_reader "

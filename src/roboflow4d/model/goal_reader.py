@@ -84,7 +84,8 @@ class GoalReader(nn.Module):
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
         self.to_map = nn.Sequential(nn.GELU(), nn.Conv2d(HIDDEN, 1, 1))
-        self.height = mlp(3 * self.side ** 2 + 2, c, 1)
+        self.height_context = config.goal_reader_height_context
+        self.height = mlp(3 * self.side ** 2 + 2 + (context_dim if self.height_context else 0), c, 1)
         nn.init.zeros_(self.height[-1].weight)  # the goal starts on the plane
         nn.init.zeros_(self.height[-1].bias)
         self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
@@ -102,7 +103,7 @@ class GoalReader(nn.Module):
         logits = self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1)  # (B, h w)
         log_weights = torch.log_softmax(logits, dim=-1).view(b, h, w)
         uv = expected_pixel(log_weights.exp()[:, None])  # (B, 1, 2), image fractions
-        height = self.glimpse_height(frame, uv)
+        height = self.glimpse_height(frame, uv, context if self.height_context else None)
         found = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z + HEIGHT_SCALE * height)[:, 0]
         point = found + self.offset
         goal = COORD_BOUND * torch.tanh((point - position_mean) / position_std / COORD_BOUND)
@@ -110,13 +111,17 @@ class GoalReader(nn.Module):
         embed = self.embed(fourier_features(shown / COORD_BOUND, BANDS))
         return GoalReading(goal, embed, log_weights, None)
 
-    def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor,
+                       context: torch.Tensor | None = None) -> torch.Tensor:
         """The goal's height above the plane (B, 1, in units of HEIGHT_SCALE) read from the glimpse of
-        ``frame`` at ``uv`` (B, 1, 2, image fractions); the glimpse follows the pixel but does not move it."""
+        ``frame`` at ``uv`` (B, 1, 2, image fractions), and with ``goal_reader_height_context`` from the
+        ``context`` (B, D) too; the glimpse follows the pixel but does not move it."""
         h, w = frame.shape[-2:]
         centre = uv.detach() * uv.new_tensor([w, h])
-        pixels = point_crops(frame, centre, self.side)
-        return self.height(torch.cat([pixels, uv.detach() * 2 - 1], dim=-1)).squeeze(-1)
+        features = [point_crops(frame, centre, self.side), uv.detach() * 2 - 1]
+        if context is not None:
+            features.append(context[:, None])
+        return self.height(torch.cat(features, dim=-1)).squeeze(-1)
 
 
 def pixel_loss(log_weights: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
