@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, Subset
 from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
-from roboflow4d.model.goal_reader import project_to_image
+from roboflow4d.model.flow_space import project_to_image
 from roboflow4d.model.keypoints import expected_pixel
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
@@ -37,14 +37,14 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=50, collate_fn=collate_samples):
         condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
         goal = batch["flow"][:, :, -1].mean(1)
-        target = goal - model.goal_reader.offset  # what the reader looks for
+        target = goal - model.goal_reader.offset  # what the reader looks for; it adds the offset back
         camera = model.start_camera(len(goal), tuple(batch["images"].shape[-2:]), None, goal)
         weights = condition.goal_log_weights.exp()
         pixel = expected_pixel(weights[:, None])[:, 0] * side
         read = model.denormalise(condition.goal)
         rows.append(torch.stack([
-            (pixel - project_to_image(target, *camera) * side).norm(dim=-1),
-            (read - model.goal_reader.offset - target)[:, 2].abs(),
+            (pixel - project_to_image(target, *camera)[0] * side).norm(dim=-1),
+            (read - goal)[:, 2].abs(),  # what it finds, plus the offset, minus the target plus the offset
             (read - goal).norm(dim=-1),
             weights.flatten(1).max(1).values], dim=1))
     return torch.cat(rows).numpy()

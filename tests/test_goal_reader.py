@@ -12,9 +12,11 @@ from test_model import _batch
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.config import DiffusionConfig
 from roboflow4d.model.encoders import resize_images
-from roboflow4d.model.goal_reader import pixel_loss, pixel_target, project_to_image
+from roboflow4d.model.flow_space import project_to_image
+from roboflow4d.model.goal_reader import pixel_loss, pixel_target
 from roboflow4d.model.keypoints import COORD_BOUND, HEIGHT_SCALE, expected_pixel, lift_to_plane
-from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
+from roboflow4d.model.roboflow4d import RoboFlow4D
+from roboflow4d.model.summary import parameter_table
 
 READER_TINY = GOAL_TINY.replace(goal_reader=True, keypoint_glimpse=5,
                                 diffusion=dataclasses.replace(GOAL_TINY.diffusion, lambda_goal_pixel=0.1))
@@ -23,7 +25,7 @@ READER_TINY = GOAL_TINY.replace(goal_reader=True, keypoint_glimpse=5,
 def test_projecting_a_lifted_pixel_gives_the_pixel_back():
     uv = torch.tensor([[[0.3, 0.6]], [[0.55, 0.45]]])
     points = lift_to_plane(uv, *_camera(2), plane_z=torch.tensor([[0.02], [0.2]]))
-    torch.testing.assert_close(project_to_image(points[:, 0], *_camera(2)), uv[:, 0], atol=1e-6, rtol=0)
+    torch.testing.assert_close(project_to_image(points[:, 0], *_camera(2))[0], uv[:, 0], atol=1e-6, rtol=0)
 
 
 def test_a_pixels_target_sums_to_one_over_four_cells_and_its_expected_pixel_is_the_pixel():
@@ -119,7 +121,7 @@ def test_the_pixel_loss_trains_the_readers_map_and_the_goal_loss_its_height():
     losses = model.loss(batch, torch.Generator().manual_seed(0))
     target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
     camera = model.start_camera(3, (48, 48), None, target)
-    uv = project_to_image(model.denormalise(target), *camera)
+    uv, _ = project_to_image(model.denormalise(target), *camera)
     condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
     torch.testing.assert_close(losses["goal_pixel"], pixel_loss(condition.goal_log_weights, uv).mean())
     expected = losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"] + 0.5 * losses["goal"] + \
@@ -141,7 +143,7 @@ def test_a_reader_trained_on_one_scene_finds_its_goals_pixel():
     batch["images"][:] = 0.2
     goal = torch.tensor([0.05, -0.04, 0.08])  # metres, world; its pixel is where the scene is bright
     camera = model.start_camera(2, (48, 48), None, goal)
-    exact = project_to_image(goal.expand(2, 3), *camera)[0] * 48
+    exact = project_to_image(goal.expand(2, 3), *camera)[0][0] * 48
     u, v = exact.floor().long().tolist()
     batch["images"][:, :, :, v - 2:v + 3, u - 2:u + 3] = 1.0
     batch["flow"] = goal.expand(2, 6, 5, 3).clone() + torch.randn(2, 6, 5, 3) * 1e-3
@@ -153,7 +155,7 @@ def test_a_reader_trained_on_one_scene_finds_its_goals_pixel():
         (loss["goal_pixel"] + loss["goal"]).backward()
         optimiser.step()
     read = model.eval().read_goal(batch["images"], batch["instruction"], batch["query_uv"])
-    pixel = project_to_image(read, *camera) * 48
+    pixel = project_to_image(read, *camera)[0] * 48
     assert (pixel - exact).abs().max() < 1.0, (pixel, exact)
     assert (read - goal).norm(dim=-1).max() < 0.03, read
 
@@ -194,7 +196,7 @@ def test_with_an_offset_the_reader_looks_for_the_goal_minus_it_and_adds_it_back(
     camera = model.start_camera(3, (48, 48), None, target)
     losses = model.loss(batch, torch.Generator().manual_seed(0))
     condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
-    below = project_to_image(target - torch.tensor(offset), *camera)
+    below, _ = project_to_image(target - torch.tensor(offset), *camera)
     torch.testing.assert_close(losses["goal_pixel"], pixel_loss(condition.goal_log_weights, below).mean())
     assert (losses["goal_pixel"] - plain.loss(batch, torch.Generator().manual_seed(0))["goal_pixel"]).abs() > 1e-4
     found = plain.eval().read_goal(batch["images"], batch["instruction"], batch["query_uv"])
@@ -231,7 +233,7 @@ def test_the_reader_report_measures_the_pixel_the_height_and_the_goal_against_th
     camera = model.start_camera(3, (48, 48), None, goal)
     pixel = expected_pixel(condition.goal_log_weights.exp()[:, None])[:, 0]
     read = model.denormalise(condition.goal)
-    np.testing.assert_allclose(errors[:, 0], ((pixel - project_to_image(target, *camera)) * 32).norm(dim=-1),
+    np.testing.assert_allclose(errors[:, 0], ((pixel - project_to_image(target, *camera)[0]) * 32).norm(dim=-1),
                                rtol=1e-5)
     np.testing.assert_allclose(errors[:, 1], (read - torch.tensor(offset) - target)[:, 2].abs(), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(errors[:, 2], (read - goal).norm(dim=-1), rtol=1e-5)

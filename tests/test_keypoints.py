@@ -29,7 +29,8 @@ from roboflow4d.model.keypoints import (
 )
 from roboflow4d.model.layers import fourier_features
 from roboflow4d.model.planning import plan_from_files
-from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
+from roboflow4d.model.roboflow4d import RoboFlow4D
+from roboflow4d.model.summary import parameter_table
 from roboflow4d.model.train import TrainConfig, train_flow
 
 KEYPOINT_TINY = TINY.replace(table_keypoints=3, patch_memory=True)

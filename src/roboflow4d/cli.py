@@ -206,7 +206,8 @@ def _cmd_info(args: argparse.Namespace) -> None:
     import torch
 
     from roboflow4d.model.config import preset
-    from roboflow4d.model.roboflow4d import RoboFlow4D, parameter_table
+    from roboflow4d.model.roboflow4d import RoboFlow4D
+    from roboflow4d.model.summary import parameter_table
 
     config = override(preset(args.preset), args.set)
     with torch.device("meta"):  # counts parameters without allocating them

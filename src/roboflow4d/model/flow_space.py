@@ -33,15 +33,25 @@ def normalised_intrinsic(intrinsic: torch.Tensor, image_hw: tuple[int, int]) -> 
     return intrinsic * scale[:, None]
 
 
+def project_to_image(points: torch.Tensor, intrinsic: torch.Tensor,
+                     extrinsic: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """World points (B, ..., 3) -> their pixels (B, ..., 2) in image fractions and their depths along the
+    optical axis (B, ..., 1), clamped to MIN_DEPTH. ``intrinsic`` (B, 3, 3) normalised; ``extrinsic``
+    (B, 3, 4) world -> camera."""
+    flat = points.reshape(points.shape[0], -1, 3)
+    cam = torch.einsum("bij,bmj->bmi", extrinsic[:, :, :3], flat) + extrinsic[:, None, :, 3]
+    z = cam[..., 2:3].clamp_min(MIN_DEPTH)
+    uv = torch.einsum("bij,bmj->bmi", intrinsic[:, :2], cam / z)
+    return uv.view(*points.shape[:-1], 2), z.view(*points.shape[:-1], 1)
+
+
 def world_to_camera_space(flow: torch.Tensor, reference_uv: torch.Tensor, intrinsic: torch.Tensor,
                           extrinsic: torch.Tensor) -> torch.Tensor:
     """World flows (B, N, K, 3) -> (u - u_ref, v - v_ref, log z) (B, N, K, 3).
 
     ``reference_uv`` (B, N, 2) in image fractions; ``intrinsic`` (B, 3, 3) normalised; ``extrinsic``
     (B, 3, 4) world -> camera."""
-    cam = torch.einsum("bij,bnkj->bnki", extrinsic[:, :, :3], flow) + extrinsic[:, None, None, :, 3]
-    z = cam[..., 2:3].clamp_min(MIN_DEPTH)
-    uv = torch.einsum("bij,bnkj->bnki", intrinsic[:, :2], cam / z)
+    uv, z = project_to_image(flow, intrinsic, extrinsic)
     return torch.cat([uv - reference_uv[:, :, None], z.log()], dim=-1)
 
 

@@ -43,14 +43,6 @@ from roboflow4d.model.layers import fourier_features, mlp
 DILATION = 4  # of the reader's own convolution: its map sees some 30 pixels of the frame around each cell
 
 
-def project_to_image(points: torch.Tensor, intrinsic: torch.Tensor, extrinsic: torch.Tensor) -> torch.Tensor:
-    """World points (B, 3) -> their pixels (B, 2) in fractions of the image; ``intrinsic`` (B, 3, 3)
-    normalised, ``extrinsic`` (B, 3, 4) world -> camera (as in :func:`~roboflow4d.model.keypoints.lift_to_plane`)."""
-    cam = torch.einsum("bij,bj->bi", extrinsic[:, :, :3], points) + extrinsic[:, :, 3]
-    uv = torch.einsum("bij,bj->bi", intrinsic, cam / cam[:, 2:3].clamp_min(1e-3))
-    return uv[:, :2]
-
-
 def pixel_target(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """Pixels (B, 2) in image fractions -> (B, h w) a distribution over an h x w map's cells: the pixel
     spread bilinearly over the four cells whose centres ((i + 0.5) / w) surround it, so that its expected

@@ -30,7 +30,7 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.goal_reader import GoalReader, pixel_loss, project_to_image
+from roboflow4d.model.goal_reader import GoalReader, pixel_loss
 from roboflow4d.model.keypoints import (
     KeypointGoal,
     Keypoints,
@@ -249,13 +249,13 @@ class RoboFlow4D(nn.Module):
                                        self.position_mean, self.position_std)
             memory.append(keypoints.tokens)
             t3d = t3d + keypoints.condition
-            context = torch.cat([glob, t3d, pooled_points], -1)
-            if self.keypoint_goal is not None:
-                reading = self.keypoint_goal(context, keypoints.position, given_goal)
-            elif self.goal_reader is not None:
-                reading = self.goal_reader(*self.reader_view(keypoints, keypoint_frame), *start_camera, context,
-                                           self.position_mean, self.position_std, given_goal)
-            if reading is not None:
+            if self.config.goal_from_keypoints:
+                context = torch.cat([glob, t3d, pooled_points], -1)
+                if self.keypoint_goal is not None:
+                    reading = self.keypoint_goal(context, keypoints.position, given_goal)
+                else:
+                    reading = self.goal_reader(*self.reader_view(keypoints, keypoint_frame), *start_camera,
+                                               context, self.position_mean, self.position_std, given_goal)
                 memory.append(reading.embed[:, None])
                 t3d = t3d + reading.embed
         goal_fields = (None,) * 3 if reading is None else (reading.goal, reading.log_weights, reading.candidates)
@@ -362,7 +362,7 @@ class RoboFlow4D(nn.Module):
             total = total + cfg.lambda_goal * goal_term
         if self.goal_reader is not None:  # the reader's map is told the goal's pixel in the frame it reads
             camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
-            uv = project_to_image(self.denormalise(goal_target) - self.goal_reader.offset, *camera)
+            uv, _ = flow_space.project_to_image(self.denormalise(goal_target) - self.goal_reader.offset, *camera)
             losses["goal_pixel"] = pixel_loss(condition.goal_log_weights, uv).mean()
             total = total + cfg.lambda_goal_pixel * losses["goal_pixel"]
         losses["total"] = total
@@ -467,37 +467,3 @@ def training_points(b: int, n: int, keep: int, generator: torch.Generator | None
 def take_points(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """x (B, N, ...) at the points ``index`` (B, M): (B, M, ...)."""
     return x[torch.arange(x.shape[0], device=x.device)[:, None], index]
-
-
-def count_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-
-
-def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
-    """Parameter counts by module, as `roboflow4d info` prints them."""
-    obs = model.observation
-    rows = [
-        ("DINOv2 (local patch tokens)", count_parameters(obs.dinov2)),
-        ("SigLIP (global image + text)", count_parameters(obs.siglip)),
-        ("projections + context tokens", count_parameters(obs) - count_parameters(obs.dinov2)
-         - count_parameters(obs.siglip)),
-        ("point encoder", count_parameters(model.points)),
-        ("3D perceiver + align head", count_parameters(model.perceiver)),
-        ("FlowDiT: adaLN modulators", sum(count_parameters(b.modulation) for b in model.dit.blocks)
-         + count_parameters(model.dit.out_modulation)),
-        ("FlowDiT: the rest", count_parameters(model.dit) - sum(count_parameters(b.modulation)
-                                                               for b in model.dit.blocks)
-         - count_parameters(model.dit.out_modulation)),
-        ("null condition", model.null_cond.numel() + model.null_memory.numel()),
-    ]
-    if model.goal_head is not None:
-        rows.append(("goal head (training only)", count_parameters(model.goal_head)))
-    if model.patch_memory is not None:
-        rows.insert(4, ("patch memory (positions)", count_parameters(model.patch_memory)))
-    if model.keypoints is not None:
-        if model.keypoint_goal is not None:
-            rows.insert(4, ("goal from the keypoints", count_parameters(model.keypoint_goal)))
-        if model.goal_reader is not None:
-            rows.insert(4, ("goal reader", count_parameters(model.goal_reader)))
-        rows.insert(4, ("table keypoints", count_parameters(model.keypoints)))
-    return rows
