@@ -11,7 +11,7 @@ from test_model import _batch
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.config import DiffusionConfig
-from roboflow4d.model.encoders import resize_images
+from roboflow4d.model.encoders import point_crops, resize_images
 from roboflow4d.model.flow_space import project_to_image
 from roboflow4d.model.goal_reader import pixel_loss, pixel_target
 from roboflow4d.model.keypoints import COORD_BOUND, HEIGHT_SCALE, expected_pixel, lift_to_plane
@@ -254,3 +254,62 @@ def test_with_the_context_the_readers_height_follows_the_condition_as_well_as_th
     torch.testing.assert_close(heights[0], heights[1])  # without it, the glimpse alone
     with pytest.raises(RoboFlow4DError, match="goal_reader_height_context is the goal reader's"):
         GOAL_TINY.replace(goal_reader_height_context=True)
+
+
+def test_with_its_own_loss_the_height_is_trained_by_its_error_and_the_goals_x_y_train_only_the_map():
+    height_tiny = READER_TINY.replace(diffusion=dataclasses.replace(READER_TINY.diffusion, lambda_goal_height=2.0))
+    model, plain = _model_with_camera(height_tiny).train(), _model_with_camera(READER_TINY).train()
+    torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+    plain.load_state_dict(model.state_dict())
+    features = torch.randn(3, 32, 16, 16)
+    frame, camera, contexts = torch.rand(3, 3, 32, 32), _camera(3), torch.randn(3, 3 * READER_TINY.dim)
+    stats = model.position_mean, model.position_std
+    own = model.goal_reader(features, frame, *camera, contexts, *stats).goal
+    joint = plain.goal_reader(features, frame, *camera, contexts, *stats).goal
+    torch.testing.assert_close(own, joint, atol=0, rtol=0)  # the same goal either way
+    own[:, :2].sum().backward()
+    assert model.goal_reader.height[-1].weight.grad.abs().max() == 0  # exactly
+    assert model.goal_reader.to_map[-1].weight.grad.abs().sum() > 0
+    joint[:, :2].sum().backward()
+    assert plain.goal_reader.height[-1].weight.grad.abs().sum() > 0  # without it, x and y move the height
+    model.zero_grad()
+    model.goal_reader(features, frame, *camera, contexts, *stats).goal[:, 2].sum().backward()
+    assert model.goal_reader.height[-1].weight.grad.abs().sum() > 0
+    # the loss: the squared error of the height in units of HEIGHT_SCALE, by its weight
+    batch = _batch()
+    losses = model.loss(batch, torch.Generator().manual_seed(0))
+    target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
+    read = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal
+    expected = ((read[:, 2] - target[:, 2]) * model.position_std[2] / HEIGHT_SCALE).square().mean()
+    torch.testing.assert_close(losses["goal_height"], expected)
+    torch.testing.assert_close(losses["total"], losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"]
+                               + 0.5 * losses["goal"] + 0.1 * losses["goal_pixel"] + 2.0 * losses["goal_height"])
+    with pytest.raises(RoboFlow4DError, match="lambda_goal_height trains the goal reader's height"):
+        GOAL_TINY.replace(diffusion=dataclasses.replace(GOAL_TINY.diffusion, lambda_goal_height=1.0))
+    with pytest.raises(RoboFlow4DError, match="lambda_goal_height must be >= 0"):
+        DiffusionConfig(lambda_goal_height=-1.0)
+
+
+def test_in_training_the_jittered_glimpse_is_taken_about_the_expected_pixel_and_planning_takes_it_there():
+    model = _model_with_camera(READER_TINY.replace(goal_reader_glimpse_jitter=3.0)).train()
+    torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+    frame, uv = torch.rand(2, 3, 32, 32), torch.tensor([[[0.4, 0.5]], [[0.6, 0.3]]])
+    shift = torch.tensor([[2.0, -1.0], [-3.0, 0.5]])
+    # the pixels about the moved centre, beside the expected pixel itself
+    crops = point_crops(frame, uv * 32 + shift[:, None], READER_TINY.keypoint_glimpse)
+    by_hand = model.goal_reader.height(torch.cat([crops, uv * 2 - 1], dim=-1)).squeeze(-1)
+    torch.testing.assert_close(model.goal_reader.glimpse_height(frame, uv, shift=shift), by_hand)
+    assert (by_hand - model.goal_reader.glimpse_height(frame, uv)).abs().max() > 1e-4
+    plain = _model_with_camera(READER_TINY).train()
+    plain.load_state_dict(model.state_dict())
+    batch = _batch()
+    jittered = model.loss(batch, torch.Generator().manual_seed(0))
+    still = plain.loss(batch, torch.Generator().manual_seed(0))
+    assert (jittered["goal"] - still["goal"]).abs() > 1e-6  # another glimpse, another height
+    model.eval(), plain.eval()
+    reads = [m.read_goal(batch["images"], batch["instruction"], batch["query_uv"]) for m in (model, plain)]
+    torch.testing.assert_close(*reads, atol=0, rtol=0)
+    with pytest.raises(RoboFlow4DError, match="goal_reader_glimpse_jitter moves the goal reader's glimpse"):
+        GOAL_TINY.replace(goal_reader_glimpse_jitter=2.0)
+    with pytest.raises(RoboFlow4DError, match="goal_reader_glimpse_jitter must be >= 0"):
+        READER_TINY.replace(goal_reader_glimpse_jitter=-1.0)

@@ -77,6 +77,11 @@ class DiffusionConfig:
     # with goal_reader, the weight of the cross-entropy between its map's softmax and the goal's pixel (the
     # mean of the points at the last keyframe, projected into the frame it reads)
     lambda_goal_pixel: float = 0.1
+    # with goal_reader, > 0 trains its glimpse head's height by the height's own error: this weight times
+    # the squared error of the read goal's height, in units of 10 cm (the goal's own loss already counts
+    # it), and the goal's x and y, which move along the ray with the height whenever the pixel is off,
+    # no longer train the height (only the map); 0: the goal's 3D error trains the height alone
+    lambda_goal_height: float = 0.0
 
     def __post_init__(self) -> None:
         if self.lambda_goal < 0:
@@ -87,6 +92,8 @@ class DiffusionConfig:
             raise RoboFlow4DError(f"goal_assign_sigma must be >= 0 (metres; 0: off), got {self.goal_assign_sigma}")
         if self.lambda_goal_pixel < 0:
             raise RoboFlow4DError(f"lambda_goal_pixel must be >= 0, got {self.lambda_goal_pixel}")
+        if self.lambda_goal_height < 0:
+            raise RoboFlow4DError(f"lambda_goal_height must be >= 0, got {self.lambda_goal_height}")
         if not 0.0 <= self.goal_teacher_forcing <= 1.0:
             raise RoboFlow4DError(f"goal_teacher_forcing must be in [0, 1], got {self.goal_teacher_forcing}")
         if self.goal_assign_sigma and self.goal_spread:
@@ -189,6 +196,11 @@ class ModelConfig:
     # with goal_reader, its glimpse head also reads the condition (which atomic task this is, and so which
     # object it measures: a cube on the table or a sphere in mid-air); off: the glimpse and its pixel alone
     goal_reader_height_context: bool = False
+    # with goal_reader, in training its glimpse is taken this many pixels (of the frame it reads) at most from
+    # the map's expected pixel, uniformly in x and y, so that the glimpse head sees each of the few scenes
+    # from many places and reads the goal's height from what is there instead of learning each scene's by
+    # heart; 0: always at the expected pixel (planning always is)
+    goal_reader_glimpse_jitter: float = 0.0
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -247,6 +259,15 @@ class ModelConfig:
             raise RoboFlow4DError("goal_reader_offset is the goal reader's: it needs goal_reader=true")
         if self.goal_reader_height_context and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_height_context is the goal reader's: it needs goal_reader=true")
+        if not (math.isfinite(self.goal_reader_glimpse_jitter) and self.goal_reader_glimpse_jitter >= 0):
+            raise RoboFlow4DError(f"goal_reader_glimpse_jitter must be >= 0 (pixels), got "
+                                  f"{self.goal_reader_glimpse_jitter}")
+        if self.goal_reader_glimpse_jitter and not self.goal_reader:
+            raise RoboFlow4DError("goal_reader_glimpse_jitter moves the goal reader's glimpse: it needs "
+                                  "goal_reader=true")
+        if self.diffusion.lambda_goal_height and not self.goal_reader:
+            raise RoboFlow4DError("diffusion.lambda_goal_height trains the goal reader's height: it needs "
+                                  "goal_reader=true")
         for name in ("goal_spread", "goal_assign_sigma"):
             if self.goal_reader and getattr(self.diffusion, name):
                 raise RoboFlow4DError(f"diffusion.{name} acts on the pointer at the keypoints, which goal_reader "

@@ -8,7 +8,10 @@ near: the cube for a reach, the goal sphere for a carry), and its softmax over t
 cross-entropy to the goal's pixel, spread bilinearly over the four nearest cells so that the expected pixel
 of a perfect map is the goal's own (:func:`pixel_target`). A glimpse of the frame at the expected pixel then
 reads the goal's height, and the goal is that pixel lifted along its ray to that height; the goal loss
-(``diffusion.lambda_goal``) trains the height and, through the expected pixel, the map too.
+(``diffusion.lambda_goal``) trains the height and, through the expected pixel, the map too. With
+``diffusion.lambda_goal_height`` the height is trained by its own error instead: the goal's x and y, which
+slide along the ray as the height changes, then train the map alone, so the height does not learn to make
+up for a pixel that is off.
 
 With ``goal_reader_offset`` the map and glimpse look for the goal minus that offset instead: where the
 tool centre goes (on PickCube the cube or the goal sphere, things the camera sees, where the goal itself
@@ -77,6 +80,7 @@ class GoalReader(nn.Module):
         nn.init.zeros_(self.film.bias)
         self.to_map = nn.Sequential(nn.GELU(), nn.Conv2d(HIDDEN, 1, 1))
         self.height_context = config.goal_reader_height_context
+        self.height_own_loss = config.diffusion.lambda_goal_height > 0
         self.height = mlp(3 * self.side ** 2 + 2 + (context_dim if self.height_context else 0), c, 1)
         nn.init.zeros_(self.height[-1].weight)  # the goal starts on the plane
         nn.init.zeros_(self.height[-1].bias)
@@ -87,29 +91,40 @@ class GoalReader(nn.Module):
 
     def forward(self, features: torch.Tensor, frame: torch.Tensor, intrinsic: torch.Tensor,
                 extrinsic: torch.Tensor, context: torch.Tensor, position_mean: torch.Tensor,
-                position_std: torch.Tensor, given: torch.Tensor | None = None) -> GoalReading:
+                position_std: torch.Tensor, given: torch.Tensor | None = None,
+                glimpse_shift: torch.Tensor | None = None) -> GoalReading:
         """``given`` (B, 3, normalised): the goals the FlowDiT is given in place of the ones read (a row of
-        NaN: the one read); the reading itself is the reader's either way."""
+        NaN: the one read); the reading itself is the reader's either way. ``glimpse_shift`` (B, 2, pixels
+        of ``frame``): where the glimpse is taken from the expected pixel (``goal_reader_glimpse_jitter``;
+        None: at it)."""
         b, _, h, w = features.shape
         scale, shift = self.film(context)[:, :, None, None].chunk(2, dim=1)
         logits = self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1)  # (B, h w)
         log_weights = torch.log_softmax(logits, dim=-1).view(b, h, w)
         uv = expected_pixel(log_weights.exp()[:, None])  # (B, 1, 2), image fractions
-        height = self.glimpse_height(frame, uv, context if self.height_context else None)
-        found = lift_to_plane(uv, intrinsic, extrinsic, self.plane_z + HEIGHT_SCALE * height)[:, 0]
+        height = self.glimpse_height(frame, uv, context if self.height_context else None, glimpse_shift)
+        z = self.plane_z + HEIGHT_SCALE * height
+        if self.height_own_loss:  # the same point; its x, y reach the map but not the height
+            found = lift_to_plane(uv, intrinsic, extrinsic, z.detach())[:, 0]
+            found = found + torch.nn.functional.pad(z - z.detach(), (2, 0))
+        else:
+            found = lift_to_plane(uv, intrinsic, extrinsic, z)[:, 0]
         point = found + self.offset
         goal = COORD_BOUND * torch.tanh((point - position_mean) / position_std / COORD_BOUND)
         shown = goal if given is None else torch.where(given.isnan(), goal, given)
         embed = self.embed(fourier_features(shown / COORD_BOUND, BANDS))
         return GoalReading(goal, embed, log_weights, None)
 
-    def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor,
-                       context: torch.Tensor | None = None) -> torch.Tensor:
+    def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None = None,
+                       shift: torch.Tensor | None = None) -> torch.Tensor:
         """The goal's height above the plane (B, 1, in units of HEIGHT_SCALE) read from the glimpse of
-        ``frame`` at ``uv`` (B, 1, 2, image fractions), and with ``goal_reader_height_context`` from the
-        ``context`` (B, D) too; the glimpse follows the pixel but does not move it."""
+        ``frame`` at ``uv`` (B, 1, 2, image fractions), moved by ``shift`` (B, 2, pixels) if given, and
+        with ``goal_reader_height_context`` from the ``context`` (B, D) too; the glimpse follows the pixel
+        but does not move it."""
         h, w = frame.shape[-2:]
         centre = uv.detach() * uv.new_tensor([w, h])
+        if shift is not None:
+            centre = centre + shift[:, None]
         features = [point_crops(frame, centre, self.side), uv.detach() * 2 - 1]
         if context is not None:
             features.append(context[:, None])
@@ -121,3 +136,10 @@ def pixel_loss(log_weights: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     image fractions), each spread over the cells by :func:`pixel_target`."""
     b, h, w = log_weights.shape
     return -(pixel_target(uv, h, w) * log_weights.view(b, -1)).sum(-1)
+
+
+def height_loss(goal: torch.Tensor, target: torch.Tensor, position_std: torch.Tensor) -> torch.Tensor:
+    """(B,) the squared error of read goals' heights, in units of HEIGHT_SCALE: goals and targets (B, 3)
+    normalised by ``position_std`` (3,). The read goal's height is its glimpse's (plus the offset), whatever
+    its pixel: a point lifted along its ray to a plane is on that plane."""
+    return ((goal[:, 2] - target[:, 2]) * position_std[2] / HEIGHT_SCALE).square()
