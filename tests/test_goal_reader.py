@@ -313,3 +313,26 @@ def test_in_training_the_jittered_glimpse_is_taken_about_the_expected_pixel_and_
         GOAL_TINY.replace(goal_reader_glimpse_jitter=2.0)
     with pytest.raises(RoboFlow4DError, match="goal_reader_glimpse_jitter must be >= 0"):
         READER_TINY.replace(goal_reader_glimpse_jitter=-1.0)
+
+
+def test_the_glimpse_probe_reads_a_height_shown_in_the_glimpse_and_jitters_only_in_training():
+    from script_loader import load_script
+
+    script = load_script("glimpse_probe")
+    generator = torch.Generator().manual_seed(0)
+    height = torch.rand(96, generator=generator)
+    uv = 0.3 + 0.4 * torch.rand(96, 2, generator=generator)
+    frames = torch.zeros(96, 3, 32, 32)
+    for i in range(96):  # a 3x3 patch whose brightness is the height, at the pixel
+        x, y = (uv[i] * 32).long()
+        frames[i, :, y - 1:y + 2, x - 1:x + 2] = height[i]
+    crops, position = script.glimpses(frames, uv, 7, 0.0)
+    torch.testing.assert_close(crops, point_crops(frames, (uv * 32)[:, None], 7)[:, 0])
+    torch.testing.assert_close(position, uv * 2 - 1)
+    moved, same_position = script.glimpses(frames, uv, 7, 2.0, torch.Generator().manual_seed(1))
+    assert (moved - crops).abs().max() > 0.1 and torch.equal(same_position, position)
+    data = frames.half(), uv, height
+    train, val = (tuple(x[:64] for x in data), tuple(x[64:] for x in data))
+    result = script.probe(train, val, 7, "mlp", 1.0, 400, 0)
+    constant = (height[64:] - height[:64].mean()).abs().mean() * HEIGHT_SCALE
+    assert result["jitter_px"] == 1.0 and result["val_mean_m"] < 0.5 * float(constant)
