@@ -336,3 +336,32 @@ def test_the_glimpse_probe_reads_a_height_shown_in_the_glimpse_and_jitters_only_
     result = script.probe(train, val, 7, "mlp", 1.0, 400, 0)
     constant = (height[64:] - height[:64].mean()).abs().mean() * HEIGHT_SCALE
     assert result["jitter_px"] == 1.0 and result["val_mean_m"] < 0.5 * float(constant)
+
+
+def test_in_training_the_glimpse_can_be_taken_at_the_goals_own_pixel():
+    model = _model_with_camera(READER_TINY.replace(goal_reader_glimpse_at_goal=True)).train()
+    torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+    features, frame = torch.randn(2, 32, 16, 16), torch.rand(2, 3, 32, 32)
+    camera, contexts = _camera(2), torch.randn(2, 3 * READER_TINY.dim)
+    stats = model.position_mean, model.position_std
+    reading = model.goal_reader(features, frame, *camera, contexts, *stats)
+    expected = expected_pixel(reading.log_weights.exp()[:, None])[:, 0]
+    at = torch.tensor([[0.2, 0.7], [0.8, 0.4]])
+    placed = model.goal_reader(features, frame, *camera, contexts, *stats, glimpse_at=at)
+    # the height from the glimpse there; the goal lifted from the map's expected pixel to it
+    height = model.goal_reader.glimpse_height(frame, at[:, None])
+    point = lift_to_plane(expected[:, None], *camera, READER_TINY.keypoint_plane_z + HEIGHT_SCALE * height)[:, 0]
+    by_hand = COORD_BOUND * torch.tanh((point - model.position_mean) / model.position_std / COORD_BOUND)
+    torch.testing.assert_close(placed.goal, by_hand, atol=1e-5, rtol=0)
+    assert (placed.goal - reading.goal).abs().max() > 1e-4
+    plain = _model_with_camera(READER_TINY).train()
+    plain.load_state_dict(model.state_dict())
+    batch = _batch()
+    at_goal, still = (m.loss(batch, torch.Generator().manual_seed(0)) for m in (model, plain))
+    assert (at_goal["goal"] - still["goal"]).abs() > 1e-6
+    torch.testing.assert_close(at_goal["goal_pixel"], still["goal_pixel"])  # the map is not moved by it
+    model.eval(), plain.eval()
+    reads = [m.read_goal(batch["images"], batch["instruction"], batch["query_uv"]) for m in (model, plain)]
+    torch.testing.assert_close(*reads, atol=0, rtol=0)  # planning reads at the expected pixel
+    with pytest.raises(RoboFlow4DError, match="goal_reader_glimpse_at_goal places the goal reader's glimpse"):
+        GOAL_TINY.replace(goal_reader_glimpse_at_goal=True)

@@ -197,10 +197,14 @@ class ModelConfig:
     # object it measures: a cube on the table or a sphere in mid-air); off: the glimpse and its pixel alone
     goal_reader_height_context: bool = False
     # with goal_reader, in training its glimpse is taken this many pixels (of the frame it reads) at most from
-    # the map's expected pixel, uniformly in x and y, so that the glimpse head sees each of the few scenes
-    # from many places and reads the goal's height from what is there instead of learning each scene's by
-    # heart; 0: always at the expected pixel (planning always is)
+    # where it would be (see goal_reader_glimpse_at_goal), uniformly in x and y, so that the glimpse head
+    # sees each of the few scenes from many places and reads the goal's height from what is there instead
+    # of learning each scene's by heart; 0: not moved (planning never moves it)
     goal_reader_glimpse_jitter: float = 0.0
+    # with goal_reader, in training its glimpse is taken at the goal's own pixel (the one its map is trained
+    # toward) instead of the map's expected pixel, which is off and moves while the map learns, so that
+    # the glimpse head learns the height from glimpses of the goal; planning takes it at the expected pixel
+    goal_reader_glimpse_at_goal: bool = False
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -264,6 +268,9 @@ class ModelConfig:
                                   f"{self.goal_reader_glimpse_jitter}")
         if self.goal_reader_glimpse_jitter and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_glimpse_jitter moves the goal reader's glimpse: it needs "
+                                  "goal_reader=true")
+        if self.goal_reader_glimpse_at_goal and not self.goal_reader:
+            raise RoboFlow4DError("goal_reader_glimpse_at_goal places the goal reader's glimpse: it needs "
                                   "goal_reader=true")
         if self.diffusion.lambda_goal_height and not self.goal_reader:
             raise RoboFlow4DError("diffusion.lambda_goal_height trains the goal reader's height: it needs "

@@ -92,17 +92,20 @@ class GoalReader(nn.Module):
     def forward(self, features: torch.Tensor, frame: torch.Tensor, intrinsic: torch.Tensor,
                 extrinsic: torch.Tensor, context: torch.Tensor, position_mean: torch.Tensor,
                 position_std: torch.Tensor, given: torch.Tensor | None = None,
-                glimpse_shift: torch.Tensor | None = None) -> GoalReading:
+                glimpse_at: torch.Tensor | None = None, glimpse_shift: torch.Tensor | None = None) -> GoalReading:
         """``given`` (B, 3, normalised): the goals the FlowDiT is given in place of the ones read (a row of
-        NaN: the one read); the reading itself is the reader's either way. ``glimpse_shift`` (B, 2, pixels
-        of ``frame``): where the glimpse is taken from the expected pixel (``goal_reader_glimpse_jitter``;
-        None: at it)."""
+        NaN: the one read); the reading itself is the reader's either way. The glimpse that reads the height
+        is taken at ``glimpse_at`` (B, 2, image fractions; ``goal_reader_glimpse_at_goal``; None: the map's
+        expected pixel), moved by ``glimpse_shift`` (B, 2, pixels of ``frame``;
+        ``goal_reader_glimpse_jitter``; None: not moved); the goal is lifted from the expected pixel
+        either way."""
         b, _, h, w = features.shape
         scale, shift = self.film(context)[:, :, None, None].chunk(2, dim=1)
         logits = self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1)  # (B, h w)
         log_weights = torch.log_softmax(logits, dim=-1).view(b, h, w)
         uv = expected_pixel(log_weights.exp()[:, None])  # (B, 1, 2), image fractions
-        height = self.glimpse_height(frame, uv, context if self.height_context else None, glimpse_shift)
+        at = uv if glimpse_at is None else glimpse_at[:, None]
+        height = self.glimpse_height(frame, at, context if self.height_context else None, glimpse_shift)
         z = self.plane_z + HEIGHT_SCALE * height
         if self.height_own_loss:  # the same point; its x, y reach the map but not the height
             found = lift_to_plane(uv, intrinsic, extrinsic, z.detach())[:, 0]

@@ -181,12 +181,13 @@ class RoboFlow4D(nn.Module):
     def encode(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
                has_points: torch.Tensor | None = None, camera: tuple | None = None,
                goal: torch.Tensor | None = None, normalised_goal: torch.Tensor | None = None,
-               glimpse_shift: torch.Tensor | None = None) -> Condition:
+               glimpse_at: torch.Tensor | None = None, glimpse_shift: torch.Tensor | None = None) -> Condition:
         """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2);
         ``camera`` as in :meth:`plan` (used by a model that uses one, see ``ModelConfig.uses_camera``);
         ``goal`` as in :meth:`plan`, or ``normalised_goal`` (B, 3) in the network's space, where a row of
-        NaN leaves that sample the goal it reads; ``glimpse_shift`` (B, 2, pixels) moves a goal reader's
-        glimpse (training, ``goal_reader_glimpse_jitter``)."""
+        NaN leaves that sample the goal it reads; a goal reader's glimpse (training) is taken at
+        ``glimpse_at`` (B, 2, image fractions; ``goal_reader_glimpse_at_goal``) instead of its map's
+        expected pixel, and moved by ``glimpse_shift`` (B, 2, pixels; ``goal_reader_glimpse_jitter``)."""
         b = images.shape[0]
         query_uv, has_points = self._query_points(query_uv, has_points, b, images.device)
         image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
@@ -202,7 +203,8 @@ class RoboFlow4D(nn.Module):
                                       "(goal_from_keypoints is off)")
             goal = self.normalise(goal) if goal is not None else normalised_goal
         glob, t3d, pooled_points, memory, point_embed, aligned, *reading = self.encode_visual(
-            images, query_uv, has_points, image_hw, crops, start_camera, keypoint_frame, goal, glimpse_shift)
+            images, query_uv, has_points, image_hw, crops, start_camera, keypoint_frame, goal, glimpse_at,
+            glimpse_shift)
         text = self.encode_text(instructions, images.device)
         return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned,
                          *reading)
@@ -230,6 +232,7 @@ class RoboFlow4D(nn.Module):
                       start_camera: tuple[torch.Tensor, torch.Tensor] | None = None,
                       keypoint_frame: torch.Tensor | None = None,
                       given_goal: torch.Tensor | None = None,
+                      glimpse_at: torch.Tensor | None = None,
                       glimpse_shift: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
         """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
@@ -240,8 +243,8 @@ class RoboFlow4D(nn.Module):
         ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
         ``start_camera``: normalised intrinsics and extrinsics (:meth:`start_camera`) and
         ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``; ``given_goal`` (B, 3, normalised):
-        the goal the FlowDiT is given instead of the one read (``goal_from_keypoints``); ``glimpse_shift``:
-        see :meth:`encode`."""
+        the goal the FlowDiT is given instead of the one read (``goal_from_keypoints``); ``glimpse_at``,
+        ``glimpse_shift``: see :meth:`encode`."""
         glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid, crops)
         t3d, aligned = self.perceiver(context)
@@ -260,7 +263,7 @@ class RoboFlow4D(nn.Module):
                 else:
                     reading = self.goal_reader(*self.reader_view(keypoints, keypoint_frame), *start_camera,
                                                context, self.position_mean, self.position_std, given_goal,
-                                               glimpse_shift)
+                                               glimpse_at, glimpse_shift)
                 memory.append(reading.embed[:, None])
                 t3d = t3d + reading.embed
         goal_fields = (None,) * 3 if reading is None else (reading.goal, reading.log_weights, reading.candidates)
@@ -335,12 +338,18 @@ class RoboFlow4D(nn.Module):
         if cfg.goal_teacher_forcing:  # the FlowDiT is given the true goal of these samples
             forced = bernoulli(cfg.goal_teacher_forcing)[:, None]
             given = torch.where(forced, goal_target, torch.full_like(goal_target, float("nan")))
-        shift = None
-        if self.config.goal_reader_glimpse_jitter:  # the reader's glimpse, taken about its expected pixel
+        goal_pixel = glimpse_at = shift = None
+        if self.goal_reader is not None:  # where the goal is in the frame the reader reads
+            camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
+            goal_pixel, _ = flow_space.project_to_image(self.denormalise(goal_target) - self.goal_reader.offset,
+                                                        *camera)
+            if self.config.goal_reader_glimpse_at_goal:
+                glimpse_at = goal_pixel
+        if self.config.goal_reader_glimpse_jitter:  # the reader's glimpse, taken about its centre
             jitter = self.config.goal_reader_glimpse_jitter
             shift = (torch.rand(b, 2, generator=generator, device=device) * 2 - 1) * jitter
         condition = self.encode(images, batch["instruction"], query_uv, has_points, normalised_goal=given,
-                                glimpse_shift=shift)
+                                glimpse_at=glimpse_at, glimpse_shift=shift)
         goal = condition.goal if self.goal_head is None else self.goal_head(condition.cond)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
         noise = torch.randn(x0.shape, generator=generator, device=device)
@@ -371,9 +380,7 @@ class RoboFlow4D(nn.Module):
                 goal_term = losses["goal_assigned"] + losses["goal_choice"]
             total = total + cfg.lambda_goal * goal_term
         if self.goal_reader is not None:  # the reader's map is told the goal's pixel in the frame it reads
-            camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
-            uv, _ = flow_space.project_to_image(self.denormalise(goal_target) - self.goal_reader.offset, *camera)
-            losses["goal_pixel"] = pixel_loss(condition.goal_log_weights, uv).mean()
+            losses["goal_pixel"] = pixel_loss(condition.goal_log_weights, goal_pixel).mean()
             total = total + cfg.lambda_goal_pixel * losses["goal_pixel"]
             if cfg.lambda_goal_height:
                 losses["goal_height"] = height_loss(goal, goal_target, self.position_std).mean()
