@@ -29,8 +29,8 @@ from tqdm import tqdm
 from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
-from roboflow4d.model.encoders import point_crops
 from roboflow4d.model.flow_space import project_to_image
+from roboflow4d.model.goal_reader import glimpse_inputs
 from roboflow4d.model.keypoints import HEIGHT_SCALE
 from roboflow4d.model.layers import mlp
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -63,11 +63,9 @@ def glimpses(frames: torch.Tensor, uv: torch.Tensor, side: int, jitter: float,
              generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The glimpses (S, 3 side^2) about ``uv`` moved by up to ``jitter`` pixels, and the pixels (S, 2) in
     [-1, 1] (unmoved, as the reader gives them)."""
-    h, w = frames.shape[-2:]
-    centre = uv * uv.new_tensor([w, h])
-    if jitter:
-        centre = centre + (torch.rand(centre.shape, generator=generator) * 2 - 1) * jitter
-    return point_crops(frames.float(), centre[:, None], side)[:, 0], uv * 2 - 1
+    shift = (torch.rand(uv.shape, generator=generator) * 2 - 1) * jitter if jitter else None
+    crops, position = glimpse_inputs(frames.float(), uv[:, None], side, shift)
+    return crops[:, 0], position[:, 0]
 
 
 class ConvHead(nn.Module):

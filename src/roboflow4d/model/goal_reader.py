@@ -63,6 +63,18 @@ def pixel_target(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
     return target
 
 
+def glimpse_inputs(frame: torch.Tensor, uv: torch.Tensor, side: int,
+                   shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the reader's glimpse head reads: the ``side`` x ``side`` crops (B, P, 3 side^2) of ``frame``
+    (B, 3, H, W) about the pixels ``uv`` (B, P, 2, image fractions) moved by ``shift`` (B, 2, pixels of
+    ``frame``) if given, and the unmoved pixels (B, P, 2) in [-1, 1]."""
+    h, w = frame.shape[-2:]
+    centre = uv * uv.new_tensor([w, h])
+    if shift is not None:
+        centre = centre + shift[:, None]
+    return point_crops(frame, centre, side), uv * 2 - 1
+
+
 class GoalReader(nn.Module):
     """The keypoint net's features of one frame (B, HIDDEN, h, w), that frame (B, 3, H, W) in [0, 1], its
     camera and the context (B, D) -> a :class:`~roboflow4d.model.keypoints.GoalReading` whose log-weights
@@ -124,11 +136,7 @@ class GoalReader(nn.Module):
         ``frame`` at ``uv`` (B, 1, 2, image fractions), moved by ``shift`` (B, 2, pixels) if given, and
         with ``goal_reader_height_context`` from the ``context`` (B, D) too; the glimpse follows the pixel
         but does not move it."""
-        h, w = frame.shape[-2:]
-        centre = uv.detach() * uv.new_tensor([w, h])
-        if shift is not None:
-            centre = centre + shift[:, None]
-        features = [point_crops(frame, centre, self.side), uv.detach() * 2 - 1]
+        features = list(glimpse_inputs(frame, uv.detach(), self.side, shift))
         if context is not None:
             features.append(context[:, None])
         return self.height(torch.cat(features, dim=-1)).squeeze(-1)
