@@ -4,7 +4,10 @@ For each sample the reader is trained to find a pixel: the goal (the mean of the
 last keyframe) minus the reader's offset (``goal_reader_offset``), projected with the training camera.
 This reports how far the reader's expected pixel is from it (pixels of the frame the reader reads), how far
 the height it reads is from that point's, the 3D error of the goal it reads, and how peaked its map is
-(the largest cell's probability), on a seeded random subset of a split.
+(the largest cell's probability), on a seeded random subset of a split. It also splits the 3D error in
+two: the goal lifted from the reader's pixel to the true height (the pixel's share alone) and from the
+true pixel to the reader's height (the height's share alone); a point far along an oblique ray moves
+more than its height does.
 
 usage: python scripts/goal_reader_report.py --model DIR --flows FILE.h5 [--split val] [--samples 300]
                                             [--out FILE.json]
@@ -23,15 +26,16 @@ from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.model.flow_space import project_to_image
-from roboflow4d.model.keypoints import expected_pixel
+from roboflow4d.model.keypoints import expected_pixel, lift_to_plane
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
 @torch.inference_mode()
 def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -> np.ndarray:
-    """(S, 4) per chosen sample: the expected pixel's distance to the target pixel (pixels of the frame
-    the reader reads), the height error of what it finds (metres), the read goal's 3D error (metres), and
-    the map's largest cell probability."""
+    """(S, 6) per chosen sample: the expected pixel's distance to the target pixel (pixels of the frame
+    the reader reads), the height error of what it finds (metres), the read goal's 3D error (metres), the
+    map's largest cell probability, and the 3D errors (metres) of the goal lifted from the reader's pixel
+    at the true height and from the true pixel at the read height."""
     side = model.config.keypoint_image_size or model.config.image_size
     rows = []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=50, collate_fn=collate_samples):
@@ -40,13 +44,20 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
         target = goal - model.goal_reader.offset  # what the reader looks for; it adds the offset back
         camera = model.start_camera(len(goal), tuple(batch["images"].shape[-2:]), None, goal)
         weights = condition.goal_log_weights.exp()
-        pixel = expected_pixel(weights[:, None])[:, 0] * side
+        uv = expected_pixel(weights[:, None])[:, 0]
+        target_uv = project_to_image(target, *camera)[0]
+        pixel = uv * side
         read = model.denormalise(condition.goal)
+        found = read - model.goal_reader.offset  # what the reader found before the offset
+        pixel_only = lift_to_plane(uv[:, None], *camera, target[:, 2:3])[:, 0]
+        height_only = lift_to_plane(target_uv[:, None], *camera, found[:, 2:3])[:, 0]
         rows.append(torch.stack([
-            (pixel - project_to_image(target, *camera)[0] * side).norm(dim=-1),
+            (pixel - target_uv * side).norm(dim=-1),
             (read - goal)[:, 2].abs(),  # what it finds, plus the offset, minus the target plus the offset
             (read - goal).norm(dim=-1),
-            weights.flatten(1).max(1).values], dim=1))
+            weights.flatten(1).max(1).values,
+            (pixel_only - target).norm(dim=-1),
+            (height_only - target).norm(dim=-1)], dim=1))
     return torch.cat(rows).numpy()
 
 
@@ -66,7 +77,8 @@ def report(model_dir: str, flows: str, split: str, samples: int, seed: int) -> d
         rows.append({"samples": name, "count": int(keep.sum()),
                      "pixel_error_px_median": float(np.median(e[:, 0])), "pixel_error_px_mean": float(e[:, 0].mean()),
                      "height_error_m": float(e[:, 1].mean()), "read_goal_error_m": float(e[:, 2].mean()),
-                     "peak_probability": float(e[:, 3].mean())})
+                     "peak_probability": float(e[:, 3].mean()),
+                     "pixel_only_error_m": float(e[:, 4].mean()), "height_only_error_m": float(e[:, 5].mean())})
     return {"model": model_dir, "flows": flows, "split": split, "seed": seed,
             "reader_frame": model.config.goal_reader_frame, "offset_m": list(model.config.goal_reader_offset),
             "rows": rows}
@@ -84,11 +96,13 @@ def main() -> None:
     torch.manual_seed(args.seed)
     result = report(args.model, args.flows, args.split, args.samples, args.seed)
     print(f"{args.model} on {args.split} ({result['reader_frame']} frame)")
-    print("| samples | count | pixel error, median / mean (px) | height error (cm) | read goal error (cm) | map peak |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| samples | count | pixel error, median / mean (px) | height error (cm) | read goal error (cm) | map peak | "
+          "3D error of the pixel alone / the height alone (cm) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in result["rows"]:
         print(f"| {r['samples']} | {r['count']} | {r['pixel_error_px_median']:.2f} / {r['pixel_error_px_mean']:.2f} | "
-              f"{100 * r['height_error_m']:.2f} | {100 * r['read_goal_error_m']:.2f} | {r['peak_probability']:.3f} |")
+              f"{100 * r['height_error_m']:.2f} | {100 * r['read_goal_error_m']:.2f} | {r['peak_probability']:.3f} | "
+              f"{100 * r['pixel_only_error_m']:.2f} / {100 * r['height_only_error_m']:.2f} |")
     if args.out:
         write_json(args.out, result)
 

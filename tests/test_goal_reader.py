@@ -238,6 +238,15 @@ def test_the_reader_report_measures_the_pixel_the_height_and_the_goal_against_th
     np.testing.assert_allclose(errors[:, 1], (read - torch.tensor(offset) - target)[:, 2].abs(), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(errors[:, 2], (read - goal).norm(dim=-1), rtol=1e-5)
     assert np.all((errors[:, 3] > 0) & (errors[:, 3] <= 1))
+    # the error split in two: the read pixel at the true height, the true pixel at the read height
+    found = read - torch.tensor(offset)
+    pixel_only = lift_to_plane(pixel[:, None], *camera, target[:, 2:3])[:, 0]
+    true_uv = project_to_image(target, *camera)[0]
+    height_only = lift_to_plane(true_uv[:, None], *camera, found[:, 2:3])[:, 0]
+    np.testing.assert_allclose(errors[:, 4], (pixel_only - target).norm(dim=-1), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(errors[:, 5], (height_only - target).norm(dim=-1), rtol=1e-4, atol=1e-6)
+    # along the true ray, only the height is off: never less than the height's own error
+    assert np.all(errors[:, 5] >= errors[:, 1] - 1e-6)
 
 
 def test_with_the_context_the_readers_height_follows_the_condition_as_well_as_the_glimpse():

@@ -20,11 +20,13 @@ from roboflow4d.model.keypoints import (
     COORD_BOUND,
     MAX_RAY_DEPTH,
     MIN_RAY_DEPTH,
+    GivenGoal,
     KeypointGoal,
     goal_assignment_loss,
     goal_responsibilities,
     lift_to_plane,
     pointer_spread,
+    shown_goal,
     spatial_soft_argmax,
 )
 from roboflow4d.model.layers import fourier_features
@@ -420,6 +422,47 @@ def test_teacher_forcing_gives_the_flowdit_the_true_goal_while_the_goal_loss_tra
         DiffusionConfig(goal_teacher_forcing=1.5)
     with pytest.raises(RoboFlow4DError, match="goal_teacher_forcing gives .* it needs goal_from_keypoints=true"):
         KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_teacher_forcing=1.0))
+
+
+def test_a_given_goal_moves_toward_the_goal_read_by_its_share_of_the_readings_error():
+    read = torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.5], [-1.0, 0.0, 1.0]], requires_grad=True)
+    true = torch.tensor([[0.0, 0.0, 0.0], [float("nan")] * 3, [1.0, 1.0, 1.0]])
+    shown = shown_goal(read, GivenGoal(true, torch.tensor([0.25, 0.7, 0.0])))
+    torch.testing.assert_close(shown[0], torch.tensor([0.25, 0.5, 0.75]))  # a quarter of the way to the read
+    torch.testing.assert_close(shown[1], read[1].detach())  # a row of NaN: the goal read
+    torch.testing.assert_close(shown[2], true[2])  # share 0: the true goal
+    shown.sum().backward()
+    torch.testing.assert_close(read.grad, torch.tensor([[0.0] * 3, [1.0] * 3, [0.0] * 3]))  # only the read row
+    torch.testing.assert_close(shown_goal(read, true), torch.where(true.isnan(), read, true))
+    assert shown_goal(read, None) is read
+
+
+def test_teacher_error_shows_the_flowdit_goals_between_the_true_and_the_read_and_is_refused_alone():
+    batch = _batch()
+    seen = {}
+    for error in (0.0, 1.0):
+        diffusion = dataclasses.replace(GOAL_TINY.diffusion, goal_teacher_forcing=1.0, goal_teacher_error=error)
+        torch.manual_seed(0)
+        model = _model_with_camera(GOAL_TINY.replace(diffusion=diffusion)).train()
+        hook = model.keypoint_goal.embed.register_forward_hook(lambda _m, i, _o, e=error: seen.update({e: i[0]}))
+        goals = model.keypoint_goal.register_forward_hook(lambda _m, _i, o, e=error: seen.update({(e, "read"): o.goal}))
+        model.loss(batch, torch.Generator().manual_seed(0))
+        hook.remove()
+        goals.remove()
+    read = seen[0.0, "read"]
+    torch.testing.assert_close(seen[1.0, "read"], read)  # the reading is the same
+    true = seen[0.0]  # forced without the error: the true goal's features
+    assert (seen[1.0] - true).abs().max() > 1e-3
+    # each shown goal lies between the true and the read: its features are those of some point true + s (read - true)
+    target = (batch["flow"][:, :, -1].mean(1) - torch.tensor([0.0, 0.0, 0.05])) / torch.tensor([0.1, 0.1, 0.05])
+    shown = seen[1.0][:, :3] * COORD_BOUND  # fourier_features starts with the coordinates themselves
+    step = (shown - target) / (read - target)
+    assert torch.all(step > -1e-4) and torch.all(step < 1 + 1e-4)
+    torch.testing.assert_close(step, step[:, :1].expand_as(step), atol=1e-4, rtol=0)  # one share per sample
+    with pytest.raises(RoboFlow4DError, match="goal_teacher_error must be >= 0"):
+        DiffusionConfig(goal_teacher_error=-0.5, goal_teacher_forcing=1.0)
+    with pytest.raises(RoboFlow4DError, match="goal_teacher_error moves the goals goal_teacher_forcing gives"):
+        DiffusionConfig(goal_teacher_error=1.0)
 
 
 def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one():

@@ -74,6 +74,11 @@ class DiffusionConfig:
     # still trains): a FlowDiT trained on read goals learns to trust them only as far as they are right,
     # one trained on true goals follows the goal it is given; 0: always the goal read
     goal_teacher_forcing: float = 0.0
+    # with goal_teacher_forcing, > 0 moves each forced goal toward the goal read by a share of the reading's
+    # own error drawn uniformly in [0, this] (no gradient into the reading): the FlowDiT learns how far to
+    # trust a goal that can be off, and to lean on what it sees where the goal is likely off (say the
+    # gripper is already near where it is going); 0: the true goal exactly
+    goal_teacher_error: float = 0.0
     # with goal_reader, the weight of the cross-entropy between its map's softmax and the goal's pixel (the
     # mean of the points at the last keyframe, projected into the frame it reads)
     lambda_goal_pixel: float = 0.1
@@ -96,6 +101,11 @@ class DiffusionConfig:
             raise RoboFlow4DError(f"lambda_goal_height must be >= 0, got {self.lambda_goal_height}")
         if not 0.0 <= self.goal_teacher_forcing <= 1.0:
             raise RoboFlow4DError(f"goal_teacher_forcing must be in [0, 1], got {self.goal_teacher_forcing}")
+        if self.goal_teacher_error < 0:
+            raise RoboFlow4DError(f"goal_teacher_error must be >= 0, got {self.goal_teacher_error}")
+        if self.goal_teacher_error and not self.goal_teacher_forcing:
+            raise RoboFlow4DError("goal_teacher_error moves the goals goal_teacher_forcing gives: set "
+                                  "goal_teacher_forcing > 0 too")
         if self.goal_assign_sigma and self.goal_spread:
             raise RoboFlow4DError("goal_assign_sigma replaces the goal's error that goal_spread adds to: set one "
                                   "of them, not both")

@@ -37,9 +37,11 @@ from roboflow4d.model.keypoints import (
     COORD_BOUND,
     HEIGHT_SCALE,
     HIDDEN,
+    GivenGoal,
     GoalReading,
     expected_pixel,
     lift_to_plane,
+    shown_goal,
 )
 from roboflow4d.model.layers import fourier_features, mlp
 
@@ -103,14 +105,15 @@ class GoalReader(nn.Module):
 
     def forward(self, features: torch.Tensor, frame: torch.Tensor, intrinsic: torch.Tensor,
                 extrinsic: torch.Tensor, context: torch.Tensor, position_mean: torch.Tensor,
-                position_std: torch.Tensor, given: torch.Tensor | None = None,
+                position_std: torch.Tensor, given: torch.Tensor | GivenGoal | None = None,
                 glimpse_at: torch.Tensor | None = None, glimpse_shift: torch.Tensor | None = None) -> GoalReading:
-        """``given`` (B, 3, normalised): the goals the FlowDiT is given in place of the ones read (a row of
-        NaN: the one read); the reading itself is the reader's either way. The glimpse that reads the height
-        is taken at ``glimpse_at`` (B, 2, image fractions; ``goal_reader_glimpse_at_goal``; None: the map's
-        expected pixel), moved by ``glimpse_shift`` (B, 2, pixels of ``frame``;
-        ``goal_reader_glimpse_jitter``; None: not moved); the goal is lifted from the expected pixel
-        either way."""
+        """``given`` (B, 3, normalised, or a :class:`~roboflow4d.model.keypoints.GivenGoal`): the goals the
+        FlowDiT is given in place of the ones read (a row of NaN: the one read; see
+        :func:`~roboflow4d.model.keypoints.shown_goal`); the reading itself is the reader's either way.
+        The glimpse that reads the height is taken at ``glimpse_at`` (B, 2, image fractions;
+        ``goal_reader_glimpse_at_goal``; None: the map's expected pixel), moved by ``glimpse_shift`` (B, 2,
+        pixels of ``frame``; ``goal_reader_glimpse_jitter``; None: not moved); the goal is lifted from the
+        expected pixel either way."""
         b, _, h, w = features.shape
         scale, shift = self.film(context)[:, :, None, None].chunk(2, dim=1)
         logits = self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1)  # (B, h w)
@@ -126,8 +129,7 @@ class GoalReader(nn.Module):
             found = lift_to_plane(uv, intrinsic, extrinsic, z)[:, 0]
         point = found + self.offset
         goal = COORD_BOUND * torch.tanh((point - position_mean) / position_std / COORD_BOUND)
-        shown = goal if given is None else torch.where(given.isnan(), goal, given)
-        embed = self.embed(fourier_features(shown / COORD_BOUND, BANDS))
+        embed = self.embed(fourier_features(shown_goal(goal, given) / COORD_BOUND, BANDS))
         return GoalReading(goal, embed, log_weights, None)
 
     def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None = None,

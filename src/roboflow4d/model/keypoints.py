@@ -197,6 +197,25 @@ class GoalReading(NamedTuple):
     # alone; goal_reader: None
 
 
+class GivenGoal(NamedTuple):
+    """Goals given to the FlowDiT in training (``diffusion.goal_teacher_error``): the true goals (B, 3,
+    normalised; a row of NaN: the one read) moved toward the goals read by ``error_scale`` (B,) times the
+    reading's own error."""
+    goal: torch.Tensor
+    error_scale: torch.Tensor
+
+
+def shown_goal(read: torch.Tensor, given: torch.Tensor | GivenGoal | None) -> torch.Tensor:
+    """The goal the FlowDiT is shown (B, 3, normalised): the one ``read``, or where ``given`` has a row (not
+    NaN) that one; a :class:`GivenGoal` row is its goal plus its scale times the reading's error, read minus
+    goal, with no gradient into the reading (0: the goal given, 1: the goal read)."""
+    if given is None:
+        return read
+    if isinstance(given, GivenGoal):
+        given = given.goal + given.error_scale[:, None] * (read.detach() - given.goal)
+    return torch.where(given.isnan(), read, given)
+
+
 class KeypointGoal(nn.Module):
     """The goal read from the keypoints: context (B, D) and keypoint positions (B, K, 3, normalised) ->
     a :class:`GoalReading`: the goal (a softmax-weighted keypoint plus an offset, both from the context),
@@ -209,16 +228,17 @@ class KeypointGoal(nn.Module):
         self.pointer = mlp(context_dim, c, k + 3)
         self.embed = mlp(3 * (1 + 2 * BANDS), c, c)
 
-    def forward(self, context: torch.Tensor, position: torch.Tensor, given: torch.Tensor | None = None) -> GoalReading:
-        """``given`` (B, 3, normalised): the goals the FlowDiT is given in place of the ones read (a row of
-        NaN: the one read); the reading itself, ``goal`` included, is the pointer's either way."""
+    def forward(self, context: torch.Tensor, position: torch.Tensor,
+                given: torch.Tensor | GivenGoal | None = None) -> GoalReading:
+        """``given`` (B, 3, normalised, or a :class:`GivenGoal`): the goals the FlowDiT is given in place of
+        the ones read (a row of NaN: the one read; see :func:`shown_goal`); the reading itself, ``goal``
+        included, is the pointer's either way."""
         out = self.pointer(context)
         k = position.shape[1]
         log_weights = torch.log_softmax(out[:, :k], dim=-1)
         offset = out[:, k:]
         goal = torch.einsum("bk,bkd->bd", log_weights.exp(), position) + offset
-        shown = goal if given is None else torch.where(given.isnan(), goal, given)
-        embed = self.embed(fourier_features(shown / COORD_BOUND, BANDS))
+        embed = self.embed(fourier_features(shown_goal(goal, given) / COORD_BOUND, BANDS))
         return GoalReading(goal, embed, log_weights, position + offset[:, None])
 
 

@@ -32,6 +32,7 @@ from roboflow4d.model.encoders import (
 from roboflow4d.model.flow_dit import FlowDiT
 from roboflow4d.model.goal_reader import GoalReader, height_loss, pixel_loss
 from roboflow4d.model.keypoints import (
+    GivenGoal,
     KeypointGoal,
     Keypoints,
     TableKeypoints,
@@ -338,6 +339,8 @@ class RoboFlow4D(nn.Module):
         if cfg.goal_teacher_forcing:  # the FlowDiT is given the true goal of these samples
             forced = bernoulli(cfg.goal_teacher_forcing)[:, None]
             given = torch.where(forced, goal_target, torch.full_like(goal_target, float("nan")))
+            if cfg.goal_teacher_error:  # ... moved toward the goal read by a share of its error
+                given = GivenGoal(given, torch.rand(b, generator=generator, device=device) * cfg.goal_teacher_error)
         goal_pixel = glimpse_at = shift = None
         if self.goal_reader is not None:  # where the goal is in the frame the reader reads
             camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
