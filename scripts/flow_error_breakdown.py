@@ -12,7 +12,10 @@ for the keypoints of a sample half the split away (another scene): whether a key
 with ``goal_from_keypoints``, also how far the goal read from the keypoints (given to the FlowDiT) is from
 the true goal centroid, in 3D. With ``--given-goal`` (``goal_from_keypoints`` models) every plan is given
 the true goal centroid in place of the goal the model reads: how good the plans would be, were the goal
-read exactly, for a FlowDiT trained on the goals it read.
+read exactly, for a FlowDiT trained on the goals it read. Each atomic task's samples are also grouped by
+how far into the task they start (:func:`task_progress`): a plan that starts near its task's end has
+little left to get wrong, so its error beside the static baseline's tells whether the model sees that it
+is nearly there.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
                                               [--given-goal]
@@ -43,7 +46,10 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     with h5py.File(flows) as f:
         episodes = f["episode"][()][dataset.indices]
         every_segment = f["segment"][()][dataset.indices]
-        ends = f["flow"][()][dataset.indices][:, :, -1].mean(1)  # each sample's goal centroid, (S, 3)
+        start_t = f["start_t"][()][dataset.indices]
+        flow = f["flow"][()][dataset.indices]
+    ends = flow[:, :, -1].mean(1)  # each sample's goal centroid, (S, 3)
+    progress = task_progress(episodes, every_segment, start_t, flow[:, :, 0].mean(1), ends)[chosen]
     segments = every_segment[chosen]
     # where each atomic task of each episode ends: every sample of it is cut at the same end
     segment_goal = {}
@@ -88,8 +94,14 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
     nearest = _nearest_keypoint(torch.cat(keypoints).numpy(), ends[chosen]) if keypoints else None
     read_error = (np.linalg.norm(torch.cat(read_goals).numpy() - ends[chosen], axis=-1) if read_goals else None)
     rows = []
-    for name, keep in [("all", np.ones_like(segments, dtype=bool))] + [
-            (f"segment {s}", segments == s) for s in np.unique(segments)]:
+    groups = [("all", np.ones_like(segments, dtype=bool))] + [
+        (f"segment {s}", segments == s) for s in np.unique(segments)]
+    for s in np.unique(segments):
+        for low, high in zip(PROGRESS_BINS[:-1], PROGRESS_BINS[1:], strict=True):
+            keep = (segments == s) & (progress >= low) & (progress < high)
+            if keep.any():
+                groups.append((f"segment {s}, progress {low:g}-{high:g}", keep))
+    for name, keep in groups:
         rows.append({"samples": name, "count": int(keep.sum()), "start_m": float(start[keep].mean()),
                      "horizon_l2_m": float(goal[keep].mean()),
                      "displacement_error_m": float(displacement[keep].mean()),
@@ -107,6 +119,24 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         if read_error is not None:
             rows[-1]["read_goal_error_m"] = float(read_error[keep].mean())
     return rows
+
+
+PROGRESS_BINS = (0.0, 0.1, 0.4, 0.7, np.inf)  # how far into its atomic task a sample starts
+
+
+def task_progress(episodes: np.ndarray, segments: np.ndarray, start_t: np.ndarray, starts: np.ndarray,
+                  ends: np.ndarray) -> np.ndarray:
+    """(S,) how far into its atomic task each sample starts: the distance its points' start centroid
+    (``starts``, (S, 3)) has moved from that of the task's first sample in the episode (the smallest
+    ``start_t`` among the samples given), over the distance from there to the sample's goal centroid
+    (``ends``); 0 at the task's start, about 1 at its end."""
+    progress = np.zeros(len(episodes))
+    for e, g in {(int(e), int(g)) for e, g in zip(episodes, segments, strict=True)}:
+        members = np.flatnonzero((episodes == e) & (segments == g))
+        first = starts[members[np.argmin(start_t[members])]]
+        whole = np.linalg.norm(ends[members] - first, axis=-1)
+        progress[members] = np.linalg.norm(starts[members] - first, axis=-1) / np.maximum(whole, 1e-6)
+    return progress
 
 
 def _nearest_keypoint(points: np.ndarray, goals: np.ndarray) -> dict[str, np.ndarray]:
@@ -164,6 +194,12 @@ def main() -> None:
         print(f"| {r['samples']} | {_cm(r['shape_error_m'])} | {r['seen_at_start']:.0%} | {r['seen_at_goal']:.0%} | "
               f"{_cm(r['start_m_seen'])} / {_cm(r['start_m_hidden'])} | "
               f"{_cm(r['horizon_l2_m_seen'])} / {_cm(r['horizon_l2_m_hidden'])} |")
+    print()
+    print("| samples | count | horizon L2 (cm) | static (cm) |")
+    print("| --- | --- | --- | --- |")
+    for r in rows:
+        if "progress" in r["samples"]:
+            print(f"| {r['samples']} | {r['count']} | {_cm(r['horizon_l2_m'])} | {_cm(r['static_horizon_l2_m'])} |")
     if "keypoint_to_goal_xy_m" in rows[0]:
         print()
         print("| samples | nearest keypoint to the goal, in the table plane (cm) "

@@ -115,6 +115,34 @@ def test_the_readers_map_follows_the_condition_once_its_modulation_is_trained():
     assert reading.goal.abs().max() <= COORD_BOUND
 
 
+def test_with_several_maps_the_condition_only_chooses_among_maps_of_the_frame():
+    model = _model_with_camera(READER_TINY.replace(goal_reader_maps=2)).eval()
+    reader = model.goal_reader
+    assert reader.film is None
+    features, contexts = torch.randn(2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
+    same = torch.stack([features[0], features[0]])
+    with torch.no_grad():
+        maps = torch.log_softmax(reader.to_map(reader.conv(same)).flatten(2), dim=-1)  # (2, 2, 256)
+        mixed = reader.map_log_weights(same, contexts)
+        torch.testing.assert_close(mixed.exp().sum(-1), torch.ones(2))
+        torch.testing.assert_close(mixed, (0.5 * maps.exp()).sum(1).log())  # no choice yet: an even mixture
+        # a condition that chooses map 0 for the first context and map 1 for the second
+        reader.choose.weight.zero_()
+        reader.choose.weight[0] = 50.0 * contexts[0] / contexts[0].norm()
+        reader.choose.weight[1] = 50.0 * contexts[1] / contexts[1].norm()
+        chosen = reader.map_log_weights(same, contexts)
+    choice = torch.softmax(reader.choose(contexts), -1).detach()
+    assert choice[0, 0] > 0.999 and choice[1, 1] > 0.999
+    torch.testing.assert_close(chosen[0], maps[0, 0], atol=1e-2, rtol=0)  # the frame's own maps, as they are
+    torch.testing.assert_close(chosen[1], maps[1, 1], atol=1e-2, rtol=0)
+    reading = reader(same, torch.rand(2, 3, 32, 32), *_camera(2), contexts, model.position_mean, model.position_std)
+    torch.testing.assert_close(reading.log_weights.flatten(1), chosen)
+    with pytest.raises(RoboFlow4DError, match="goal_reader_maps must be >= 0"):
+        READER_TINY.replace(goal_reader_maps=-1)
+    with pytest.raises(RoboFlow4DError, match="goal_reader_maps must be >= 0 .* needs goal_reader=true"):
+        GOAL_TINY.replace(goal_reader_maps=2)
+
+
 def test_the_pixel_loss_trains_the_readers_map_and_the_goal_loss_its_height():
     model = _model_with_camera(READER_TINY).train()
     batch = _batch()
@@ -136,9 +164,10 @@ def test_the_pixel_loss_trains_the_readers_map_and_the_goal_loss_its_height():
     assert model.goal_reader.height[-1].weight.grad.abs().sum() > 0
 
 
-def test_a_reader_trained_on_one_scene_finds_its_goals_pixel():
+@pytest.mark.parametrize("maps", [0, 2])
+def test_a_reader_trained_on_one_scene_finds_its_goals_pixel(maps):
     torch.manual_seed(0)
-    model = _model_with_camera(READER_TINY).train()
+    model = _model_with_camera(READER_TINY.replace(goal_reader_maps=maps)).train()
     batch = _batch(b=2)
     batch["images"][:] = 0.2
     goal = torch.tensor([0.05, -0.04, 0.08])  # metres, world; its pixel is where the scene is bright

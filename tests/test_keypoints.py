@@ -192,6 +192,20 @@ def test_training_with_keypoints_takes_the_flow_files_camera(push_flows, tmp_pat
     torch.testing.assert_close(points[..., 2], torch.full((1, 3), 0.02), atol=1e-5, rtol=0)
 
 
+def test_the_error_breakdown_measures_how_far_into_its_atomic_task_each_sample_starts():
+    from script_loader import load_script
+
+    script = load_script("flow_error_breakdown")
+    # episode 3, task 0 from (0, 0, 0) to (0.2, 0, 0), its samples out of order; task 1 from there up to z = 0.1
+    episodes = np.array([3, 3, 3, 3, 3])
+    segments = np.array([0, 0, 0, 1, 1])
+    start_t = np.array([4, 0, 2, 6, 8])
+    starts = np.array([[0.15, 0, 0], [0, 0, 0], [0.05, 0, 0], [0.2, 0, 0], [0.2, 0, 0.05]])
+    ends = np.array([[0.2, 0, 0]] * 3 + [[0.2, 0, 0.1]] * 2)
+    progress = script.task_progress(episodes, segments, start_t, starts, ends)
+    np.testing.assert_allclose(progress, [0.75, 0.0, 0.25, 0.0, 0.5], atol=1e-12)
+
+
 def test_the_error_breakdown_measures_the_nearest_keypoint_in_the_table_plane():
     import importlib.util
     from pathlib import Path

@@ -206,6 +206,11 @@ class ModelConfig:
     # with goal_reader, its glimpse head also reads the condition (which atomic task this is, and so which
     # object it measures: a cube on the table or a sphere in mid-air); off: the glimpse and its pixel alone
     goal_reader_height_context: bool = False
+    # with goal_reader, > 0 makes its map this many maps of the frame alone, mixed by weights the condition
+    # chooses (a softmax over them), instead of one map that the condition modulates: the condition can
+    # then only choose what to look for (a reach's cube, a carry's sphere), so every sample of one atomic
+    # task of one episode reads the same frame in the same way; 0: one map, modulated (FiLM) by the condition
+    goal_reader_maps: int = 0
     # with goal_reader, in training its glimpse is taken this many pixels (of the frame it reads) at most from
     # where it would be (see goal_reader_glimpse_at_goal), uniformly in x and y, so that the glimpse head
     # sees each of the few scenes from many places and reads the goal's height from what is there instead
@@ -271,6 +276,10 @@ class ModelConfig:
                                   f"{self.goal_reader_offset!r}")
         if any(self.goal_reader_offset) and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_offset is the goal reader's: it needs goal_reader=true")
+        if self.goal_reader_maps < 0 or (self.goal_reader_maps and not self.goal_reader):
+            raise RoboFlow4DError(f"goal_reader_maps must be >= 0 (0: one map, modulated) and needs "
+                                  f"goal_reader=true, got goal_reader_maps={self.goal_reader_maps}, "
+                                  f"goal_reader={self.goal_reader}")
         if self.goal_reader_height_context and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_height_context is the goal reader's: it needs goal_reader=true")
         if not (math.isfinite(self.goal_reader_glimpse_jitter) and self.goal_reader_glimpse_jitter >= 0):

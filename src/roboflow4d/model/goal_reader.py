@@ -4,7 +4,8 @@ The goal of a sample is where its gripper's points end: their mean at the last k
 fixed, so that point has a pixel in the frame the keypoint net reads, and training knows it. The reader
 makes one map over the keypoint net's features of that frame (:class:`~roboflow4d.model.keypoints.
 TableKeypoints`), modulated by the condition (which atomic task this is decides which object the goal is
-near: the cube for a reach, the goal sphere for a carry), and its softmax over the pixels is trained by
+near: the cube for a reach, the goal sphere for a carry; with ``goal_reader_maps``, several maps of the
+frame alone that the condition only chooses among), and its softmax over the pixels is trained by
 cross-entropy to the goal's pixel, spread bilinearly over the four nearest cells so that the expected pixel
 of a perfect map is the goal's own (:func:`pixel_target`). A glimpse of the frame at the expected pixel then
 reads the goal's height, and the goal is that pixel lifted along its ray to that height; the goal loss
@@ -89,10 +90,15 @@ class GoalReader(nn.Module):
         self.side = config.keypoint_glimpse
         self.conv = nn.Sequential(nn.Conv2d(HIDDEN, HIDDEN, 3, padding=DILATION, dilation=DILATION),
                                   nn.GroupNorm(4, HIDDEN), nn.GELU())
-        self.film = nn.Linear(context_dim, 2 * HIDDEN)  # zero: the same map for every condition at first
-        nn.init.zeros_(self.film.weight)
-        nn.init.zeros_(self.film.bias)
-        self.to_map = nn.Sequential(nn.GELU(), nn.Conv2d(HIDDEN, 1, 1))
+        maps = config.goal_reader_maps
+        # the condition modulates one map (FiLM), or with goal_reader_maps chooses among maps of the frame
+        # alone; zero either way: the same map for every condition at first
+        self.film = None if maps else nn.Linear(context_dim, 2 * HIDDEN)
+        self.choose = nn.Linear(context_dim, maps) if maps else None
+        condition = self.choose if maps else self.film
+        nn.init.zeros_(condition.weight)
+        nn.init.zeros_(condition.bias)
+        self.to_map = nn.Sequential(nn.GELU(), nn.Conv2d(HIDDEN, max(maps, 1), 1))
         self.height_context = config.goal_reader_height_context
         self.height_own_loss = config.diffusion.lambda_goal_height > 0
         self.height = mlp(3 * self.side ** 2 + 2 + (context_dim if self.height_context else 0), c, 1)
@@ -115,9 +121,7 @@ class GoalReader(nn.Module):
         pixels of ``frame``; ``goal_reader_glimpse_jitter``; None: not moved); the goal is lifted from the
         expected pixel either way."""
         b, _, h, w = features.shape
-        scale, shift = self.film(context)[:, :, None, None].chunk(2, dim=1)
-        logits = self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1)  # (B, h w)
-        log_weights = torch.log_softmax(logits, dim=-1).view(b, h, w)
+        log_weights = self.map_log_weights(features, context).view(b, h, w)
         uv = expected_pixel(log_weights.exp()[:, None])  # (B, 1, 2), image fractions
         at = uv if glimpse_at is None else glimpse_at[:, None]
         height = self.glimpse_height(frame, at, context if self.height_context else None, glimpse_shift)
@@ -131,6 +135,15 @@ class GoalReader(nn.Module):
         goal = COORD_BOUND * torch.tanh((point - position_mean) / position_std / COORD_BOUND)
         embed = self.embed(fourier_features(shown_goal(goal, given) / COORD_BOUND, BANDS))
         return GoalReading(goal, embed, log_weights, None)
+
+    def map_log_weights(self, features: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """(B, h w) the map's log-softmax over its cells: of one map modulated by the context, or with
+        ``goal_reader_maps`` of the mixture of the frame's maps, weighted by the context's choice."""
+        if self.choose is None:
+            scale, shift = self.film(context)[:, :, None, None].chunk(2, dim=1)
+            return torch.log_softmax(self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1), dim=-1)
+        maps = torch.log_softmax(self.to_map(self.conv(features)).flatten(2), dim=-1)  # (B, M, h w)
+        return torch.logsumexp(torch.log_softmax(self.choose(context), dim=-1)[:, :, None] + maps, dim=1)
 
     def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None = None,
                        shift: torch.Tensor | None = None) -> torch.Tensor:
