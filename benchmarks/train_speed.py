@@ -3,6 +3,7 @@
 usage: python benchmarks/train_speed.py --flows FILE.h5 [--preset cpu-tiny] [--batch-sizes 16 32]
                                         [--threads 1 2] [--steps 30] [--budget-min 45] [--out FILE.json]
                                         [--variants "" "table_keypoints=8,diffusion.lambda_goal=0.5"]
+                                        [--goal-views VIEWS.h5]
 
 Each row runs ``train_flow`` itself (the training loop of ``roboflow4d train-flow``, data loading included)
 for ``--steps`` steps in a scratch folder, at one batch size and one torch thread count, and times every
@@ -10,7 +11,8 @@ step from the run's own metrics log. The first 5 steps are warm-up and left out;
 and p90 seconds per step and how many steps the budget holds at the median. All rows run in the same
 process one after the other. Run it on a quiet machine: other load makes every row slower. ``--variants``
 times the preset with other options, side by side: each variant is a comma-separated list of the
-``train-flow --set`` assignments ("" is the preset as it is).
+``train-flow --set`` assignments ("" is the preset as it is); the item ``+goal_views`` in a variant trains
+it with the ``--goal-views`` file as well (``train-flow --goal-views``).
 """
 
 from __future__ import annotations
@@ -34,13 +36,18 @@ from roboflow4d.training import TrainConfig
 WARMUP_STEPS = 5
 
 
-def step_seconds(flows: Path, model: ModelConfig, batch_size: int, threads: int, steps: int) -> list[float]:
+GOAL_VIEWS_ITEM = "+goal_views"
+
+
+def step_seconds(flows: Path, model: ModelConfig, batch_size: int, threads: int, steps: int,
+                 goal_views: Path | None = None) -> list[float]:
     """Seconds of each training step after the warm-up, from the metrics log of a scratch run."""
     torch.set_num_threads(threads)
     config = TrainConfig(steps=10**6, batch_size=batch_size, log_every=1, eval_every=10**9, save_every=10**9,
                          seed=0)
     with tempfile.TemporaryDirectory() as scratch:
-        train_flow(flows, scratch, model, config, progress=False, stop_after=steps + WARMUP_STEPS)
+        train_flow(flows, scratch, model, config, goal_views=goal_views, progress=False,
+                   stop_after=steps + WARMUP_STEPS)
         log = [json.loads(line) for line in (Path(scratch) / "metrics.jsonl").read_text().splitlines()]
     clock = [record["seconds"] for record in log]
     return np.diff(clock)[WARMUP_STEPS - 1:].tolist()
@@ -57,14 +64,20 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--variants", nargs="+", default=[""],
                         help='comma-separated --set assignments per variant; "" is the preset as it is')
+    parser.add_argument("--goal-views", type=Path, default=None,
+                        help=f"the goal views file of the variants that list {GOAL_VIEWS_ITEM}")
     args = parser.parse_args()
 
     rows = []
     for variant in args.variants:
-        model = override(preset(args.preset), [a for a in variant.split(",") if a])
+        items = [a for a in variant.split(",") if a]
+        views = args.goal_views if GOAL_VIEWS_ITEM in items else None
+        if GOAL_VIEWS_ITEM in items and views is None:
+            parser.error(f"the variant {variant!r} lists {GOAL_VIEWS_ITEM}: give --goal-views")
+        model = override(preset(args.preset), [a for a in items if a != GOAL_VIEWS_ITEM])
         for batch_size in args.batch_sizes:
             for threads in args.threads:
-                seconds = step_seconds(args.flows, model, batch_size, threads, args.steps)
+                seconds = step_seconds(args.flows, model, batch_size, threads, args.steps, views)
                 median = statistics.median(seconds)
                 rows.append({"variant": variant or "preset", "batch_size": batch_size, "threads": threads,
                              "median_s": median,

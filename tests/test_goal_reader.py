@@ -403,3 +403,50 @@ def test_in_training_the_glimpse_can_be_taken_at_the_goals_own_pixel():
     torch.testing.assert_close(*reads, atol=0, rtol=0)  # planning reads at the expected pixel
     with pytest.raises(RoboFlow4DError, match="goal_reader_glimpse_at_goal places the goal reader's glimpse"):
         GOAL_TINY.replace(goal_reader_glimpse_at_goal=True)
+
+
+VIEWS_TINY = READER_TINY.replace(goal_reader_frame="oldest", goal_reader_glimpse_at_goal=True,
+                                 diffusion=dataclasses.replace(READER_TINY.diffusion, lambda_goal_height=1.0))
+
+
+def _with_views(batch: dict, moved: torch.Tensor, follows: list[bool]) -> dict:
+    """The batch with goal views of its own oldest frames, the marker moved by ``moved`` (B, 3)."""
+    marker = torch.tensor([0.05, -0.02, 0.2]).expand(len(follows), 3)
+    return {**batch, "view_image": batch["images"][:, 0].clone(), "marker": marker, "view_marker": marker + moved,
+            "goal_follows_marker": torch.tensor(follows)}
+
+
+def test_goal_views_are_read_with_the_samples_own_context_and_their_goals_move_with_the_marker():
+    model = _model_with_camera(VIEWS_TINY).train()
+    torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+    batch = _batch()
+    # the context the reader chose its map by is the one the condition hands on
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    features = model.keypoints.trunk(resize_images(batch["images"][:, 0], 32))
+    torch.testing.assert_close(model.goal_reader.map_log_weights(features, condition.reader_context).view(3, 16, 16),
+                               condition.goal_log_weights)
+    # a view that is the frame itself, the marker where it is: the reader's own losses, exactly
+    same = model.loss(_with_views(batch, torch.zeros(3, 3), [True] * 3), torch.Generator().manual_seed(0))
+    torch.testing.assert_close(same["view_pixel"], same["goal_pixel"])
+    torch.testing.assert_close(same["view_height"], same["goal_height"])
+    plain = model.loss(batch, torch.Generator().manual_seed(0))
+    assert "view_pixel" not in plain
+    torch.testing.assert_close(same["total"] - plain["total"],
+                               0.1 * same["view_pixel"] + 1.0 * same["view_height"])
+    # a goal that follows the marker moves with it; one that does not stays
+    target = model.normalise(batch["flow"][:, :, -1].mean(1))
+    moved = torch.tensor([[0.03, 0.01, 0.05], [0.03, 0.01, 0.05], [-0.02, 0.04, 0.1]])
+    follows = [True, False, True]
+    views = model.goal_view_losses(_with_views(batch, moved, follows), condition.reader_context, target)
+    shifted = target + moved * torch.tensor(follows, dtype=torch.float32)[:, None] / model.position_std
+    by_hand = model.goal_view_losses(_with_views(batch, torch.zeros(3, 3), follows), condition.reader_context,
+                                     shifted)
+    for key in ("view_pixel", "view_height"):
+        torch.testing.assert_close(views[key], by_hand[key])
+    unmoved = model.goal_view_losses(_with_views(batch, torch.zeros(3, 3), follows), condition.reader_context,
+                                     target)
+    assert (views["view_pixel"] - unmoved["view_pixel"]).abs() > 1e-4
+    with pytest.raises(RoboFlow4DError, match="goal views train a goal reader"):
+        _model_with_camera(GOAL_TINY).goal_view_losses(_with_views(batch, moved, follows), None, target)
+    with pytest.raises(RoboFlow4DError, match="lambda_goal_views must be >= 0"):
+        DiffusionConfig(lambda_goal_views=-1.0)

@@ -95,7 +95,15 @@ def _cmd_train_flow(args: argparse.Namespace) -> None:
     model_config = override(model_config, args.set)
     _set_threads(args)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
-    print(f"model in {train_flow(args.flows, args.out, model_config, config)}")
+    print(f"model in {train_flow(args.flows, args.out, model_config, config, goal_views=args.goal_views)}")
+
+
+def _cmd_goal_views(args: argparse.Namespace) -> None:
+    from roboflow4d.data.goal_views import GoalViewsConfig, make_goal_views
+
+    report = make_goal_views(args.flows, args.demos, args.out, GoalViewsConfig(views=args.views, seed=args.seed))
+    print(report.summary())
+    print(f"goal views in {args.out}")
 
 
 def _cmd_train_policy(args: argparse.Namespace) -> None:
@@ -329,6 +337,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("flows.png"))
     p.set_defaults(func=_cmd_show_flows)
 
+    p = sub.add_parser("goal-views", help="each training episode's first frame rendered with its goal marker "
+                                          "elsewhere, for a goal reader to learn from (train-flow --goal-views)")
+    p.add_argument("--flows", required=True, type=Path, help="a flow file made with make-flows --first-frame")
+    p.add_argument("--demos", required=True, nargs="+", type=Path, help="the demo folders make-flows read")
+    p.add_argument("--views", type=int, default=24, help="views per training episode")
+    p.add_argument("--seed", type=int, default=0, help="seed of the marker positions' draws")
+    p.add_argument("--out", required=True, type=Path)
+    p.set_defaults(func=_cmd_goal_views)
+
     p = sub.add_parser("train-flow", help="train the RoboFlow4D world model on a flow file")
     p.add_argument("--flows", required=True, type=Path)
     _training_arguments(p, batch_size=32)
@@ -337,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text-weights", default=None, help="SigLIP hub id or local folder (text + global image)")
     p.add_argument("--ablate", action="append", choices=sorted(ABLATIONS), default=[],
                    help="train without this module (repeatable): the paper's ablation")
+    p.add_argument("--goal-views", type=Path, default=None, metavar="VIEWS.h5",
+                   help="goal views of the training episodes (`roboflow4d goal-views`) that the goal reader "
+                        "also learns from")
     p.set_defaults(func=_cmd_train_flow)
 
     p = sub.add_parser("train-policy", help="train a diffusion policy (dp or dit), with or without flow plans")

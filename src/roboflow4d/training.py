@@ -91,6 +91,8 @@ def _batches(dataset: Dataset, config: TrainConfig, start_step: int):
     while True:
         epoch, offset = divmod(step, per_epoch)
         order = np.random.default_rng([config.seed, epoch]).permutation(len(dataset))
+        if hasattr(dataset, "set_epoch"):  # what an item holds may change with the epoch (seeded by it)
+            dataset.set_epoch(epoch)
         sampler = order[offset * config.batch_size:per_epoch * config.batch_size].tolist() or order.tolist()
         loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, collate_fn=collate_samples,
                             num_workers=config.num_workers, drop_last=len(dataset) >= config.batch_size)

@@ -18,20 +18,28 @@ _SAMPLE_KEYS = ("flow", "visibility", "query_uv", "keyframe_t", "history_t", "ep
 SPLITS = {"train": 0, "val": 1}
 
 
+def open_versioned(path: str | Path, what: str, schema_version: int, fix: str) -> h5py.File:
+    """Open an HDF5 file of ours (``what``: "flow", say) and check its schema version; errors name the file
+    and end with ``fix``, how to remake it."""
+    path = Path(path)
+    if not path.is_file():
+        raise RoboFlow4DError(f"{what} file {path} does not exist; {fix}")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise RoboFlow4DError(f"{path} is not a readable HDF5 {what} file ({err}); {fix}") from err
+    version = int(f.attrs.get("schema_version", -1))
+    if version != schema_version:
+        f.close()
+        raise RoboFlow4DError(f"{path}: {what} schema_version {version}, expected {schema_version}; {fix}")
+    return f
+
+
 def open_flow_file(path: str | Path) -> h5py.File:
     """Open and check a flow file; errors name the file and how to remake it."""
     path = Path(path)
     fix = f"remake it with `roboflow4d make-flows --out {path}`"
-    if not path.is_file():
-        raise RoboFlow4DError(f"flow file {path} does not exist; {fix}")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise RoboFlow4DError(f"{path} is not a readable HDF5 flow file ({err}); {fix}") from err
-    version = int(f.attrs.get("schema_version", -1))
-    if version != FLOW_SCHEMA_VERSION:
-        f.close()
-        raise RoboFlow4DError(f"{path}: flow schema_version {version}, expected {FLOW_SCHEMA_VERSION}; {fix}")
+    f = open_versioned(path, "flow", FLOW_SCHEMA_VERSION, fix)
     missing = [k for k in (*_SAMPLE_KEYS, "episode_names", "stats/position_mean") if k not in f]
     if missing:
         f.close()

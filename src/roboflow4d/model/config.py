@@ -87,6 +87,10 @@ class DiffusionConfig:
     # it), and the goal's x and y, which move along the ray with the height whenever the pixel is off,
     # no longer train the height (only the map); 0: the goal's 3D error trains the height alone
     lambda_goal_height: float = 0.0
+    # with goal_reader, trained on goal views (train-flow --goal-views), the weight of the reader's own
+    # losses on them (its map's cross-entropy and its height's or goal's error, each with its own weight as
+    # above) against those on the samples' own frames
+    lambda_goal_views: float = 1.0
 
     def __post_init__(self) -> None:
         if self.lambda_goal < 0:
@@ -99,6 +103,8 @@ class DiffusionConfig:
             raise RoboFlow4DError(f"lambda_goal_pixel must be >= 0, got {self.lambda_goal_pixel}")
         if self.lambda_goal_height < 0:
             raise RoboFlow4DError(f"lambda_goal_height must be >= 0, got {self.lambda_goal_height}")
+        if self.lambda_goal_views < 0:
+            raise RoboFlow4DError(f"lambda_goal_views must be >= 0, got {self.lambda_goal_views}")
         if not 0.0 <= self.goal_teacher_forcing <= 1.0:
             raise RoboFlow4DError(f"goal_teacher_forcing must be in [0, 1], got {self.goal_teacher_forcing}")
         if self.goal_teacher_error < 0:

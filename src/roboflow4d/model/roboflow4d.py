@@ -56,6 +56,7 @@ class Condition:
     goal: torch.Tensor | None = None  # (B, 3) the goal read from the keypoints (goal_from_keypoints), normalised
     goal_log_weights: torch.Tensor | None = None  # (B, K) the pointer's over the keypoints (GoalReading)
     goal_candidates: torch.Tensor | None = None  # (B, K, 3) each keypoint plus the offset (GoalReading)
+    reader_context: torch.Tensor | None = None  # (B, 3C) what a goal reader chose its map by (goal_reader)
 
     def select(self, keep: torch.Tensor, null: Condition) -> Condition:
         """Per sample, this condition where ``keep`` is True and ``null`` elsewhere (the losses' terms,
@@ -64,7 +65,7 @@ class Condition:
             return torch.where(keep.view(-1, *([1] * (a.dim() - 1))), a, b.expand_as(a))
         return Condition(mix(self.cond, null.cond), mix(self.memory, null.memory),
                          mix(self.point_embed, null.point_embed), self.aligned, self.goal, self.goal_log_weights,
-                         self.goal_candidates)
+                         self.goal_candidates, self.reader_context)
 
     def repeat(self, times: int) -> Condition:
         return Condition(*(None if x is None else x.repeat_interleave(times, 0)
@@ -240,8 +241,9 @@ class RoboFlow4D(nn.Module):
         tokens, with ``patch_memory`` the start frame's patch tokens, with ``table_keypoints`` the keypoint
         tokens, with ``goal_from_keypoints`` the goal's token), point embeddings, g(c_3D), the goal read
         from the keypoints, the pointer's log-weights and the candidates (:class:`GoalReading`; all None
-        without ``goal_from_keypoints``). ``crops``: the start frame's pixels around the query points for
-        ``point_crop`` (:func:`~roboflow4d.model.encoders.point_crops`);
+        without ``goal_from_keypoints``) and a goal reader's context (None without ``goal_reader``).
+        ``crops``: the start frame's pixels around the query points for ``point_crop``
+        (:func:`~roboflow4d.model.encoders.point_crops`);
         ``start_camera``: normalised intrinsics and extrinsics (:meth:`start_camera`) and
         ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``; ``given_goal`` (B, 3, normalised):
         the goal the FlowDiT is given instead of the one read (``goal_from_keypoints``); ``glimpse_at``,
@@ -267,7 +269,8 @@ class RoboFlow4D(nn.Module):
                                                glimpse_at, glimpse_shift)
                 memory.append(reading.embed[:, None])
                 t3d = t3d + reading.embed
-        goal_fields = (None,) * 3 if reading is None else (reading.goal, reading.log_weights, reading.candidates)
+        goal_fields = (None,) * 4 if reading is None else (reading.goal, reading.log_weights, reading.candidates,
+                                                           context if self.goal_reader is not None else None)
         return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, *goal_fields
 
     @torch.inference_mode()
@@ -388,7 +391,45 @@ class RoboFlow4D(nn.Module):
             if cfg.lambda_goal_height:
                 losses["goal_height"] = height_loss(goal, goal_target, self.position_std).mean()
                 total = total + cfg.lambda_goal_height * losses["goal_height"]
+        if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
+            views = self.goal_view_losses(batch, condition.reader_context, goal_target, generator)
+            losses.update(views)
+            weights = {"view_pixel": cfg.lambda_goal_pixel, "view_height": cfg.lambda_goal_height,
+                       "view_goal": cfg.lambda_goal}
+            total = total + cfg.lambda_goal_views * sum(weights[k] * v for k, v in views.items())
         losses["total"] = total
+        return losses
+
+    def goal_view_losses(self, batch: dict, context: torch.Tensor, goal_target: torch.Tensor,
+                         generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """The goal reader's losses on goal views (see :mod:`roboflow4d.data.goal_views`): the frame it
+        reads, rendered again with the goal marker elsewhere (``view_image`` (B, 3, H, W), the marker at
+        ``view_marker`` (B, 3) instead of ``marker``), read with each sample's own ``context`` (B, 3C;
+        :attr:`Condition.reader_context`). Where ``goal_follows_marker`` (B,) the sample's goal
+        (``goal_target``, B, 3, normalised) moves with the marker; elsewhere it stays. -> ``view_pixel``
+        (the map's cross-entropy) and ``view_height`` (with ``diffusion.lambda_goal_height``) or
+        ``view_goal`` (the read goal's squared error), each a mean over the batch."""
+        if self.goal_reader is None or context is None:
+            raise RoboFlow4DError("goal views train a goal reader: this model has none (goal_reader is off)")
+        image = batch["view_image"]
+        b, image_hw = image.shape[0], tuple(image.shape[-2:])
+        frame = resize_images(image[:, None], self.config.keypoint_image_size or self.config.image_size)[:, 0]
+        moved = (batch["view_marker"] - batch["marker"]) * batch["goal_follows_marker"].to(image.dtype)[:, None]
+        target = goal_target + moved / self.position_std
+        camera = self.start_camera(b, image_hw, None, image)
+        pixel, _ = flow_space.project_to_image(self.denormalise(target) - self.goal_reader.offset, *camera)
+        shift = None
+        if self.config.goal_reader_glimpse_jitter:
+            jitter = self.config.goal_reader_glimpse_jitter
+            shift = (torch.rand(b, 2, generator=generator, device=image.device) * 2 - 1) * jitter
+        glimpse_at = pixel if self.config.goal_reader_glimpse_at_goal else None
+        reading = self.goal_reader(self.keypoints.trunk(frame), frame, *camera, context, self.position_mean,
+                                   self.position_std, glimpse_at=glimpse_at, glimpse_shift=shift)
+        losses = {"view_pixel": pixel_loss(reading.log_weights, pixel).mean()}
+        if self.config.diffusion.lambda_goal_height:
+            losses["view_height"] = height_loss(reading.goal, target, self.position_std).mean()
+        else:
+            losses["view_goal"] = (reading.goal - target).square().sum(-1).mean()
         return losses
 
     # ---- planning ------------------------------------------------------------------------------------

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.data.goal_views import GoalViewDataset
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -74,16 +76,30 @@ def camera_space_statistics(dataset: FlowDataset) -> dict[str, torch.Tensor]:
 
 
 def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig, config: TrainConfig,
-               *, progress: bool = True, stop_after: int | None = None) -> Path:
-    """Train (or resume) into ``out``; returns the model folder. ``stop_after`` ends early (for tests)."""
+               *, goal_views: str | Path | None = None, progress: bool = True,
+               stop_after: int | None = None) -> Path:
+    """Train (or resume) into ``out``; returns the model folder. ``goal_views``: a file of
+    ``roboflow4d goal-views`` whose views of the training episodes the goal reader also learns from
+    (:mod:`roboflow4d.data.goal_views`). ``stop_after`` ends early (for tests)."""
     out = Path(out)
-    train_set, val_set = FlowDataset(flow_file, "train"), FlowDataset(flow_file, "val")
+    if goal_views is not None and not model_config.goal_reader:
+        raise RoboFlow4DError("--goal-views trains a goal reader: set goal_reader=true (and its options)")
+    if goal_views is not None and model_config.goal_reader_frame != "oldest":
+        raise RoboFlow4DError("goal views are renders of each episode's first frame: they need "
+                              "goal_reader_frame=oldest")
+    saved = out / "train_config.json"
+    if saved.exists() and json.loads(saved.read_text()).get("goal_views") != _path_or_none(goal_views):
+        raise RoboFlow4DError(f"{out} holds a run trained with other goal views: resume it with its own "
+                              "--goal-views, or use another --out")
+    train_set = (FlowDataset(flow_file, "train") if goal_views is None
+                 else GoalViewDataset(flow_file, goal_views, "train"))
+    val_set = FlowDataset(flow_file, "val")
     # The data decides N, K, n and the teacher's width; the preset decides everything else.
     model_config = model_config.replace(num_points=train_set.num_points, num_keyframes=train_set.num_keyframes,
                                         history=train_set.history, history_first_frame=train_set.first_frame,
                                         teacher_dim=train_set.teacher_dim)
     run = {"model": dataclasses.asdict(model_config), "train": dataclasses.asdict(config),
-           "flows": str(flow_file)}
+           "flows": str(flow_file), "goal_views": _path_or_none(goal_views)}
     record_run(out, run, "model", config)
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)
@@ -99,3 +115,7 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     model.set_statistics(mean, std, *teacher_statistics(train_set))
     return fit(model, train_set, val_set, out, config, desc="train-flow", progress=progress,
                stop_after=stop_after)
+
+
+def _path_or_none(path: str | Path | None) -> str | None:
+    return None if path is None else str(path)
