@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
 import statistics
 import tempfile
 import time
@@ -70,7 +71,7 @@ def main() -> None:
 
     rows = []
     for variant in args.variants:
-        items = [a for a in variant.split(",") if a]
+        items = [a for a in re.split(r",(?![^\[]*\])", variant) if a]  # not the commas of a [list]
         views = args.goal_views if GOAL_VIEWS_ITEM in items else None
         if GOAL_VIEWS_ITEM in items and views is None:
             parser.error(f"the variant {variant!r} lists {GOAL_VIEWS_ITEM}: give --goal-views")
