@@ -119,7 +119,7 @@ def test_goal_views_refuse_files_they_do_not_fit(pick_views, pick_demos, push_de
         GoalViewDataset(push, out, "train")
     with pytest.raises(RoboFlow4DError, match="does not exist"):
         GoalViewDataset(push, tmp_path / "none.h5", "train")
-    with pytest.raises(RoboFlow4DError, match="goal views schema_version .* make it with `roboflow4d goal-views"):
+    with pytest.raises(RoboFlow4DError, match="is not a goal views file .* make it with `roboflow4d goal-views"):
         GoalViewDataset(push, push, "train")  # a flow file is not a views file
     with pytest.raises(RoboFlow4DError, match="--views must be at least 1"):
         GoalViewsConfig(views=0)

@@ -9,12 +9,12 @@ a position drawn from the task's own prior: the env is reset with another seed a
 taken, then reset with the episode's seed (which gives the episode's first frame, checked against the flow
 file) and the marker moved there. The cube, the robot, the lighting and the camera stay the episode's.
 
-The views file holds, per training episode of the flow file (by its index there): ``rgb`` (V, H, W, 3)
-uint8, ``marker`` (V, 3) the marker's centre in each view (metres, world frame), and the attribute
-``marker``, its centre in the episode itself. The training loop (``train-flow --goal-views``) gives each
-sample one of its episode's views; a sample whose atomic task ends at the marker (the episode's last task,
-which the task's success condition puts there) has its goal moved with the marker, any other keeps its
-goal. Written atomically: a run that stops leaves no file.
+The views file (attribute ``kind`` "goal_views") holds, per training episode of the flow file (by its
+index there): ``rgb`` (V, H, W, 3) uint8, ``marker`` (V, 3) the marker's centre in each view (metres, world
+frame), and the attribute ``marker``, its centre in the episode itself. The training loop (``train-flow
+--goal-views``) gives each sample one of its episode's views; a sample whose atomic task ends at the
+marker (the episode's last task, which the task's success condition puts there) has its goal moved with
+the marker, any other keeps its goal. Written atomically: a run that stops leaves no file.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import atomic_path
 
 GOAL_VIEWS_SCHEMA_VERSION = 1
+KIND = "goal_views"  # the file's "kind" attribute: a flow file has the same schema version
 # A reset render may differ from the recorded first frame by rounding; a different scene differs by much more.
 MAX_CHANGED_SHARE = 0.01  # of the pixels, each by more than CHANGED_LEVEL
 CHANGED_LEVEL = 16
@@ -174,8 +175,8 @@ def make_goal_views(flows: str | Path, demo_dirs: list[str | Path], out: str | P
     scenes: dict[str, _MarkerScene] = {}
     try:
         with atomic_path(out) as tmp, h5py.File(tmp, "w") as f, open_flow_file(flows) as source:
-            f.attrs.update(schema_version=GOAL_VIEWS_SCHEMA_VERSION, config=json.dumps(dataclasses.asdict(config)),
-                           flows=flows.name)
+            f.attrs.update(schema_version=GOAL_VIEWS_SCHEMA_VERSION, kind=KIND,
+                           config=json.dumps(dataclasses.asdict(config)), flows=flows.name)
             for index, attrs in tqdm(train, desc="goal-views", unit="episode", disable=not progress):
                 name = str(attrs["name"])
                 episode = read_episode(demos[name], images=False)
@@ -211,8 +212,12 @@ def make_goal_views(flows: str | Path, demo_dirs: list[str | Path], out: str | P
 
 def open_goal_views(path: str | Path) -> h5py.File:
     """Open and check a goal views file; errors name the file and how to remake it."""
-    return open_versioned(path, "goal views", GOAL_VIEWS_SCHEMA_VERSION,
-                          f"make it with `roboflow4d goal-views --out {path}`")
+    fix = f"make it with `roboflow4d goal-views --out {path}`"
+    f = open_versioned(path, "goal views", GOAL_VIEWS_SCHEMA_VERSION, fix)
+    if f.attrs.get("kind") != KIND:
+        f.close()
+        raise RoboFlow4DError(f"{path} is not a goal views file (another kind of HDF5 file, a flow file say); {fix}")
+    return f
 
 
 class GoalViewDataset(FlowDataset):
