@@ -26,7 +26,8 @@ from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.model.flow_space import project_to_image
-from roboflow4d.model.keypoints import expected_pixel, lift_to_plane
+from roboflow4d.model.goal_reader import peak_pixel
+from roboflow4d.model.keypoints import lift_to_plane
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
@@ -44,7 +45,7 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
         target = goal - model.goal_reader.offset  # what the reader looks for; it adds the offset back
         camera = model.start_camera(len(goal), tuple(batch["images"].shape[-2:]), None, goal)
         weights = condition.goal_log_weights.exp()
-        uv = expected_pixel(weights[:, None])[:, 0]
+        uv = peak_pixel(weights, model.config.goal_reader_peak)  # the pixel the reader lifts
         target_uv = project_to_image(target, *camera)[0]
         pixel = uv * side
         read = model.denormalise(condition.goal)

@@ -1,6 +1,7 @@
 """The goal reader: the goal's pixel as a target, the cross-entropy to it, and a model that reads its goal so."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.config import DiffusionConfig
 from roboflow4d.model.encoders import point_crops, resize_images
 from roboflow4d.model.flow_space import project_to_image
-from roboflow4d.model.goal_reader import pixel_loss, pixel_target
+from roboflow4d.model.goal_reader import peak_pixel, pixel_loss, pixel_target
 from roboflow4d.model.keypoints import COORD_BOUND, HEIGHT_SCALE, expected_pixel, lift_to_plane
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.model.summary import parameter_table
@@ -450,3 +451,43 @@ def test_goal_views_are_read_with_the_samples_own_context_and_their_goals_move_w
         _model_with_camera(GOAL_TINY).goal_view_losses(_with_views(batch, moved, follows), None, target)
     with pytest.raises(RoboFlow4DError, match="lambda_goal_views must be >= 0"):
         DiffusionConfig(lambda_goal_views=-1.0)
+
+
+def test_the_peak_pixel_is_the_expected_pixel_near_the_maps_most_probable_cell():
+    weights = torch.zeros(2, 8, 16)
+    weights[0, 2, 3], weights[0, 6, 13] = 0.6, 0.4  # two modes far apart
+    weights[1] = torch.softmax(torch.randn(128, generator=torch.Generator().manual_seed(0)), 0).view(8, 16)
+    whole = expected_pixel(weights[:, None])[:, 0]
+    torch.testing.assert_close(peak_pixel(weights, 0), whole)
+    near = peak_pixel(weights, 1)
+    torch.testing.assert_close(near[0], torch.tensor([3.5 / 16, 2.5 / 8]))  # the stronger mode's centre
+    assert (whole[0] - near[0]).norm() > 0.2  # the whole map's pixel lies between the modes
+    # a window as large as the map is the whole map
+    torch.testing.assert_close(peak_pixel(weights, 16), whole)
+    # the gradient reaches the weights in the window, and only those
+    leaf = weights[:1].clone().requires_grad_(True)
+    peak_pixel(leaf, 1).sum().backward()
+    assert leaf.grad[0, 6, 13] == 0 and leaf.grad[0, 1:4, 2:5].abs().sum() > 0
+
+
+def test_the_reader_with_a_peak_lifts_the_pixel_near_its_maps_peak_and_is_checked(tmp_path):
+    with pytest.raises(RoboFlow4DError, match="goal_reader_peak must be >= 0 .* needs goal_reader=true"):
+        GOAL_TINY.replace(goal_reader_peak=2)
+    with pytest.raises(RoboFlow4DError, match="goal_reader_peak must be >= 0"):
+        READER_TINY.replace(goal_reader_peak=-1)
+    model = _model_with_camera(READER_TINY)
+    torch.nn.init.normal_(model.goal_reader.to_map[1].weight, std=2.0)  # a map with a peak and a spread
+    model.eval().save_pretrained(tmp_path / "whole")
+    batch = _batch()
+    args = batch["images"], batch["instruction"], batch["query_uv"]
+    whole = model.read_goal(*args)
+    # the same weights read with a peak: a change of the saved config alone
+    config = json.loads((tmp_path / "whole" / "config.json").read_text())
+    config["model"]["goal_reader_peak"] = 1
+    (tmp_path / "whole" / "config.json").write_text(json.dumps(config))
+    peaked = RoboFlow4D.from_pretrained(tmp_path / "whole")
+    condition = peaked.encode(*args)
+    uv = peak_pixel(condition.goal_log_weights.exp(), 1)[:, None]
+    on_plane = lift_to_plane(uv, *peaked.start_camera(3, (48, 48), None, uv), plane_z=READER_TINY.keypoint_plane_z)
+    torch.testing.assert_close(peaked.read_goal(*args), _bounded(peaked, on_plane[:, 0]), atol=1e-5, rtol=0)
+    assert (peaked.read_goal(*args) - whole).norm(dim=-1).max() > 1e-3

@@ -226,6 +226,11 @@ class ModelConfig:
     # toward) instead of the map's expected pixel, which is off and moves while the map learns, so that
     # the glimpse head learns the height from glimpses of the goal; planning takes it at the expected pixel
     goal_reader_glimpse_at_goal: bool = False
+    # with goal_reader, > 0: the pixel it finds is its map's expected pixel within this many cells of the
+    # map's most probable cell (the map renormalised there) instead of the whole map's, so that mass
+    # elsewhere (on a carry, what is left on the cube) does not pull the pixel off the goal, nor the glimpse
+    # taken there; it changes no weights, so a trained model may be read either way; 0: the whole map's
+    goal_reader_peak: int = 0
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -294,6 +299,10 @@ class ModelConfig:
         if self.goal_reader_glimpse_jitter and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_glimpse_jitter moves the goal reader's glimpse: it needs "
                                   "goal_reader=true")
+        if self.goal_reader_peak < 0 or (self.goal_reader_peak and not self.goal_reader):
+            raise RoboFlow4DError(f"goal_reader_peak must be >= 0 (cells of the reader's map; 0: the whole map) "
+                                  f"and needs goal_reader=true, got goal_reader_peak={self.goal_reader_peak}, "
+                                  f"goal_reader={self.goal_reader}")
         if self.goal_reader_glimpse_at_goal and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_glimpse_at_goal places the goal reader's glimpse: it needs "
                                   "goal_reader=true")

@@ -66,6 +66,23 @@ def pixel_target(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
     return target
 
 
+def peak_pixel(weights: torch.Tensor, radius: int) -> torch.Tensor:
+    """(B, h, w) a map's weights summing to one -> (B, 2) the expected pixel (image fractions) of the weights
+    within ``radius`` cells (in x and in y) of each map's most probable cell, renormalised there; radius 0:
+    of the whole map (:func:`~roboflow4d.model.keypoints.expected_pixel`). The gradient reaches the
+    weights in the window."""
+    if radius <= 0:
+        return expected_pixel(weights[:, None])[:, 0]
+    b, h, w = weights.shape
+    peak = weights.flatten(1).argmax(1)
+    rows = torch.arange(h, device=weights.device)[None, :, None]
+    cols = torch.arange(w, device=weights.device)[None, None, :]
+    near = (((rows - (peak // w)[:, None, None]).abs() <= radius)
+            & ((cols - (peak % w)[:, None, None]).abs() <= radius))
+    window = weights * near
+    return expected_pixel((window / window.flatten(1).sum(1)[:, None, None])[:, None])[:, 0]
+
+
 def glimpse_inputs(frame: torch.Tensor, uv: torch.Tensor, side: int,
                    shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """What the reader's glimpse head reads: the ``side`` x ``side`` crops (B, P, 3 side^2) of ``frame``
@@ -88,6 +105,7 @@ class GoalReader(nn.Module):
         c = config.dim
         self.plane_z = config.keypoint_plane_z
         self.side = config.keypoint_glimpse
+        self.peak = config.goal_reader_peak
         self.conv = nn.Sequential(nn.Conv2d(HIDDEN, HIDDEN, 3, padding=DILATION, dilation=DILATION),
                                   nn.GroupNorm(4, HIDDEN), nn.GELU())
         maps = config.goal_reader_maps
@@ -119,10 +137,11 @@ class GoalReader(nn.Module):
         The glimpse that reads the height is taken at ``glimpse_at`` (B, 2, image fractions;
         ``goal_reader_glimpse_at_goal``; None: the map's expected pixel), moved by ``glimpse_shift`` (B, 2,
         pixels of ``frame``; ``goal_reader_glimpse_jitter``; None: not moved); the goal is lifted from the
-        expected pixel either way."""
+        expected pixel either way
+        (with ``goal_reader_peak``, the expected pixel near the map's peak: :func:`peak_pixel`)."""
         b, _, h, w = features.shape
         log_weights = self.map_log_weights(features, context).view(b, h, w)
-        uv = expected_pixel(log_weights.exp()[:, None])  # (B, 1, 2), image fractions
+        uv = peak_pixel(log_weights.exp(), self.peak)[:, None]  # (B, 1, 2), image fractions
         at = uv if glimpse_at is None else glimpse_at[:, None]
         height = self.glimpse_height(frame, at, context if self.height_context else None, glimpse_shift)
         z = self.plane_z + HEIGHT_SCALE * height
