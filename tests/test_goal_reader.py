@@ -491,3 +491,30 @@ def test_the_reader_with_a_peak_lifts_the_pixel_near_its_maps_peak_and_is_checke
     on_plane = lift_to_plane(uv, *peaked.start_camera(3, (48, 48), None, uv), plane_z=READER_TINY.keypoint_plane_z)
     torch.testing.assert_close(peaked.read_goal(*args), _bounded(peaked, on_plane[:, 0]), atol=1e-5, rtol=0)
     assert (peaked.read_goal(*args) - whole).norm(dim=-1).max() > 1e-3
+
+
+def test_with_a_spread_planning_reads_the_height_as_the_mean_of_nine_shifted_glimpses():
+    with pytest.raises(RoboFlow4DError, match="goal_reader_glimpse_spread must be >= 0 .* needs goal_reader=true"):
+        GOAL_TINY.replace(goal_reader_glimpse_spread=1.0)
+    model = _model_with_camera(READER_TINY.replace(goal_reader_glimpse_spread=1.5))
+    reader = model.goal_reader
+    torch.nn.init.normal_(reader.height[-1].weight, std=0.5)  # a height that depends on the glimpse
+    features, frame, camera = torch.randn(2, 32, 16, 16), torch.rand(2, 3, 32, 32), _camera(2)
+    context, stats = torch.randn(2, 3 * READER_TINY.dim), (model.position_mean, model.position_std)
+    at = torch.tensor([[0.4, 0.55], [0.6, 0.3]])
+    with torch.no_grad():
+        reader.eval()
+        spread = reader(features, frame, *camera, context, *stats, glimpse_at=at).goal
+        shifted = [reader.glimpse_height(frame, at[:, None], None, torch.tensor([[dx, dy]]).expand(2, 2))
+                   for dx in (-1.5, 0.0, 1.5) for dy in (-1.5, 0.0, 1.5)]
+        one = reader.glimpse_height(frame, at[:, None])
+        reader.train()  # in training: one glimpse
+        trained = reader(features, frame, *camera, context, *stats, glimpse_at=at).goal
+    mean = torch.stack(shifted).mean(0)
+    assert (mean - one).abs().max() > 1e-3  # the glimpses differ
+    z = lambda goal: goal[:, 2] * model.position_std[2] + model.position_mean[2]  # noqa: E731
+    plane = READER_TINY.keypoint_plane_z + READER_TINY.goal_reader_offset[2]
+    for goal, height in ((spread, mean), (trained, one)):
+        expect = model.position_std[2] * COORD_BOUND * torch.tanh(
+            (plane + HEIGHT_SCALE * height[:, 0] - model.position_mean[2]) / model.position_std[2] / COORD_BOUND)
+        torch.testing.assert_close(z(goal), expect + model.position_mean[2], atol=1e-5, rtol=0)

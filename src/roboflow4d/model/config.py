@@ -231,6 +231,11 @@ class ModelConfig:
     # elsewhere (on a carry, what is left on the cube) does not pull the pixel off the goal, nor the glimpse
     # taken there; it changes no weights, so a trained model may be read either way; 0: the whole map's
     goal_reader_peak: int = 0
+    # with goal_reader, > 0: in planning (eval mode) its height is the mean of the heights read from nine
+    # glimpses, at the pixel and this many pixels (of the frame it reads) from it in x, in y or in both, so
+    # that a head trained on jittered glimpses (goal_reader_glimpse_jitter) is read about where it was
+    # trained rather than at one place; like goal_reader_peak it changes no weights; 0: one glimpse
+    goal_reader_glimpse_spread: float = 0.0
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -302,6 +307,11 @@ class ModelConfig:
         if self.goal_reader_peak < 0 or (self.goal_reader_peak and not self.goal_reader):
             raise RoboFlow4DError(f"goal_reader_peak must be >= 0 (cells of the reader's map; 0: the whole map) "
                                   f"and needs goal_reader=true, got goal_reader_peak={self.goal_reader_peak}, "
+                                  f"goal_reader={self.goal_reader}")
+        if not (math.isfinite(self.goal_reader_glimpse_spread) and self.goal_reader_glimpse_spread >= 0) or (
+                self.goal_reader_glimpse_spread and not self.goal_reader):
+            raise RoboFlow4DError(f"goal_reader_glimpse_spread must be >= 0 (pixels) and needs goal_reader=true, got "
+                                  f"goal_reader_glimpse_spread={self.goal_reader_glimpse_spread}, "
                                   f"goal_reader={self.goal_reader}")
         if self.goal_reader_glimpse_at_goal and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_glimpse_at_goal places the goal reader's glimpse: it needs "

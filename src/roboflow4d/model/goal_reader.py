@@ -106,6 +106,7 @@ class GoalReader(nn.Module):
         self.plane_z = config.keypoint_plane_z
         self.side = config.keypoint_glimpse
         self.peak = config.goal_reader_peak
+        self.spread = config.goal_reader_glimpse_spread
         self.conv = nn.Sequential(nn.Conv2d(HIDDEN, HIDDEN, 3, padding=DILATION, dilation=DILATION),
                                   nn.GroupNorm(4, HIDDEN), nn.GELU())
         maps = config.goal_reader_maps
@@ -138,12 +139,18 @@ class GoalReader(nn.Module):
         ``goal_reader_glimpse_at_goal``; None: the map's expected pixel), moved by ``glimpse_shift`` (B, 2,
         pixels of ``frame``; ``goal_reader_glimpse_jitter``; None: not moved); the goal is lifted from the
         expected pixel either way
-        (with ``goal_reader_peak``, the expected pixel near the map's peak: :func:`peak_pixel`)."""
+        (with ``goal_reader_peak``, the expected pixel near the map's peak: :func:`peak_pixel`). In
+        eval mode with ``goal_reader_glimpse_spread`` and no shift, the height is read from nine glimpses
+        about that place (:meth:`spread_height`)."""
         b, _, h, w = features.shape
         log_weights = self.map_log_weights(features, context).view(b, h, w)
         uv = peak_pixel(log_weights.exp(), self.peak)[:, None]  # (B, 1, 2), image fractions
         at = uv if glimpse_at is None else glimpse_at[:, None]
-        height = self.glimpse_height(frame, at, context if self.height_context else None, glimpse_shift)
+        height_context = context if self.height_context else None
+        if self.spread and not self.training and glimpse_shift is None:
+            height = self.spread_height(frame, at, height_context)
+        else:
+            height = self.glimpse_height(frame, at, height_context, glimpse_shift)
         z = self.plane_z + HEIGHT_SCALE * height
         if self.height_own_loss:  # the same point; its x, y reach the map but not the height
             found = lift_to_plane(uv, intrinsic, extrinsic, z.detach())[:, 0]
@@ -163,6 +170,17 @@ class GoalReader(nn.Module):
             return torch.log_softmax(self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1), dim=-1)
         maps = torch.log_softmax(self.to_map(self.conv(features)).flatten(2), dim=-1)  # (B, M, h w)
         return torch.logsumexp(torch.log_softmax(self.choose(context), dim=-1)[:, :, None] + maps, dim=1)
+
+    def spread_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
+        """(B, 1) the mean of the heights :meth:`glimpse_height` reads from nine glimpses of ``frame`` about
+        ``uv`` (B, 1, 2): at it and ``goal_reader_glimpse_spread`` pixels from it in x, y or both."""
+        b = frame.shape[0]
+        steps = torch.tensor([-1.0, 0.0, 1.0], device=frame.device, dtype=frame.dtype) * self.spread
+        shifts = torch.cartesian_prod(steps, steps)  # (9, 2)
+        frames, uvs = (x.repeat_interleave(len(shifts), 0) for x in (frame, uv))
+        contexts = None if context is None else context.repeat_interleave(len(shifts), 0)
+        heights = self.glimpse_height(frames, uvs, contexts, shifts.repeat(b, 1))
+        return heights.view(b, len(shifts), -1).mean(1)
 
     def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None = None,
                        shift: torch.Tensor | None = None) -> torch.Tensor:
