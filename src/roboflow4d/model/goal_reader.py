@@ -86,12 +86,12 @@ def peak_pixel(weights: torch.Tensor, radius: int) -> torch.Tensor:
 def glimpse_inputs(frame: torch.Tensor, uv: torch.Tensor, side: int,
                    shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """What the reader's glimpse head reads: the ``side`` x ``side`` crops (B, P, 3 side^2) of ``frame``
-    (B, 3, H, W) about the pixels ``uv`` (B, P, 2, image fractions) moved by ``shift`` (B, 2, pixels of
-    ``frame``) if given, and the unmoved pixels (B, P, 2) in [-1, 1]."""
+    (B, 3, H, W) about the pixels ``uv`` (B, P, 2, image fractions) moved by ``shift`` (B, 2, or B, P, 2
+    one per pixel; pixels of ``frame``) if given, and the unmoved pixels (B, P, 2) in [-1, 1]."""
     h, w = frame.shape[-2:]
     centre = uv * uv.new_tensor([w, h])
     if shift is not None:
-        centre = centre + shift[:, None]
+        centre = centre + (shift[:, None] if shift.dim() == 2 else shift)
     return point_crops(frame, centre, side), uv * 2 - 1
 
 
@@ -174,23 +174,21 @@ class GoalReader(nn.Module):
     def spread_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
         """(B, 1) the mean of the heights :meth:`glimpse_height` reads from nine glimpses of ``frame`` about
         ``uv`` (B, 1, 2): at it and ``goal_reader_glimpse_spread`` pixels from it in x, y or both."""
-        b = frame.shape[0]
         steps = torch.tensor([-1.0, 0.0, 1.0], device=frame.device, dtype=frame.dtype) * self.spread
         shifts = torch.cartesian_prod(steps, steps)  # (9, 2)
-        frames, uvs = (x.repeat_interleave(len(shifts), 0) for x in (frame, uv))
-        contexts = None if context is None else context.repeat_interleave(len(shifts), 0)
-        heights = self.glimpse_height(frames, uvs, contexts, shifts.repeat(b, 1))
-        return heights.view(b, len(shifts), -1).mean(1)
+        b, n = frame.shape[0], len(shifts)
+        heights = self.glimpse_height(frame, uv.expand(b, n, 2), context, shifts.expand(b, n, 2))  # (B, 9)
+        return heights.mean(1, keepdim=True)
 
     def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None = None,
                        shift: torch.Tensor | None = None) -> torch.Tensor:
         """The goal's height above the plane (B, 1, in units of HEIGHT_SCALE) read from the glimpse of
-        ``frame`` at ``uv`` (B, 1, 2, image fractions), moved by ``shift`` (B, 2, pixels) if given, and
-        with ``goal_reader_height_context`` from the ``context`` (B, D) too; the glimpse follows the pixel
-        but does not move it."""
+        ``frame`` at ``uv`` (B, 1, 2, image fractions; or B, P, 2: a height per pixel, B, P), moved by
+        ``shift`` (B, 2 or B, P, 2, pixels) if given, and with ``goal_reader_height_context`` from the
+        ``context`` (B, D) too; the glimpse follows the pixel but does not move it."""
         features = list(glimpse_inputs(frame, uv.detach(), self.side, shift))
         if context is not None:
-            features.append(context[:, None])
+            features.append(context[:, None].expand(-1, uv.shape[1], -1))
         return self.height(torch.cat(features, dim=-1)).squeeze(-1)
 
 
