@@ -2,15 +2,21 @@
 
 For each sample the reader is trained to find a pixel: the goal (the mean of the gripper's points at the
 last keyframe) minus the reader's offset (``goal_reader_offset``), projected with the training camera.
-This reports how far the reader's expected pixel is from it (pixels of the frame the reader reads), how far
-the height it reads is from that point's, the 3D error of the goal it reads, and how peaked its map is
-(the largest cell's probability), on a seeded random subset of a split. It also splits the 3D error in
-two: the goal lifted from the reader's pixel to the true height (the pixel's share alone) and from the
-true pixel to the reader's height (the height's share alone); a point far along an oblique ray moves
-more than its height does.
+This reports how far the reader's expected pixel is from it (pixels of the frame the reader reads), how
+far the height it reads is from that point's, the 3D error of the goal it reads, and how peaked its map
+is (the largest cell's probability), on a seeded random subset of a split; with
+``goal_reader_frame="either"``, of the reading its gate chooses, and how often that is the start frame's.
+It also splits the 3D error in two: the goal lifted from the reader's pixel to the true height (the
+pixel's share alone) and from the true pixel to the reader's height (the height's share alone); a point
+far along an oblique ray moves more than its height does.
+
+With ``--demos`` (the folders the flow file was made from, as for ``goal_visibility.py``) the samples of
+each atomic task are also grouped by whether the goal marker (PickCube's sphere, from the demos'
+segmentation) shows in the oldest history frame (with ``make-flows --first-frame`` the episode's first,
+what a reader of ``goal_reader_frame="oldest"`` reads), only in the start frame, or in neither.
 
 usage: python scripts/goal_reader_report.py --model DIR --flows FILE.h5 [--split val] [--samples 300]
-                                            [--out FILE.json]
+                                            [--demos DIR [DIR ...]] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -33,10 +39,11 @@ from roboflow4d.model.roboflow4d import RoboFlow4D
 
 @torch.inference_mode()
 def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -> np.ndarray:
-    """(S, 6) per chosen sample: the expected pixel's distance to the target pixel (pixels of the frame
+    """(S, 7) per chosen sample: the expected pixel's distance to the target pixel (pixels of the frame
     the reader reads), the height error of what it finds (metres), the read goal's 3D error (metres), the
-    map's largest cell probability, and the 3D errors (metres) of the goal lifted from the reader's pixel
-    at the true height and from the true pixel at the read height."""
+    map's largest cell probability, the 3D errors (metres) of the goal lifted from the reader's pixel
+    at the true height and from the true pixel at the read height, and 1 where the start frame's reading
+    is the one chosen (``goal_reader_frame="either"``; of its gate's choice, whose map the others are of)."""
     side = model.config.keypoint_image_size or model.config.image_size
     rows = []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=50, collate_fn=collate_samples):
@@ -44,7 +51,12 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
         goal = batch["flow"][:, :, -1].mean(1)
         target = goal - model.goal_reader.offset  # what the reader looks for; it adds the offset back
         camera = model.start_camera(len(goal), tuple(batch["images"].shape[-2:]), None, goal)
-        weights = condition.goal_log_weights.exp()
+        log_weights = condition.goal_log_weights
+        start_chosen = torch.zeros(len(goal))
+        if log_weights.dim() == 4:  # goal_reader_frame="either": the map of the reader its gate chose
+            start_chosen = (model.goal_reader.gate_logit(log_weights) > 0).float()
+            log_weights = model.goal_reader.chosen_map(log_weights)
+        weights = log_weights.exp()
         uv = peak_pixel(weights, model.config.goal_reader_peak)  # the pixel the reader lifts
         target_uv = project_to_image(target, *camera)[0]
         pixel = uv * side
@@ -58,11 +70,29 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
             (read - goal).norm(dim=-1),
             weights.flatten(1).max(1).values,
             (pixel_only - target).norm(dim=-1),
-            (height_only - target).norm(dim=-1)], dim=1))
+            (height_only - target).norm(dim=-1),
+            start_chosen], dim=1))
     return torch.cat(rows).numpy()
 
 
-def report(model_dir: str, flows: str, split: str, samples: int, seed: int) -> dict:
+def marker_shown(dataset: FlowDataset, chosen: np.ndarray, demos: list[str], env_id: str) -> np.ndarray:
+    """Per chosen sample: where the goal marker of ``env_id`` shows, "oldest" (in the oldest history frame),
+    "start" (only in the start frame) or "neither"."""
+    from goal_visibility import episode_files, goal_pixels, goal_segmentation_id
+
+    with h5py.File(dataset.path) as f:
+        episodes = f["episode"][()][dataset.indices][chosen]
+        start = f["start_t"][()][dataset.indices][chosen]
+        oldest = f["history_t"][()][dataset.indices][chosen, 0]
+    files = episode_files(dataset, demos)
+    goal_id = goal_segmentation_id(env_id)
+    counts = {e: goal_pixels(files[int(e)], goal_id) for e in np.unique(episodes)}
+    return np.array(["oldest" if counts[e][o] else "start" if counts[e][t] else "neither"
+                     for e, o, t in zip(episodes, oldest, start, strict=True)])
+
+
+def report(model_dir: str, flows: str, split: str, samples: int, seed: int, demos: list[str] | None = None,
+           env_id: str = "PickCube-v1") -> dict:
     model = RoboFlow4D.from_pretrained(model_dir).eval()
     if model.goal_reader is None:
         raise RoboFlow4DError(f"{model_dir} has no goal reader (goal_reader is off)")
@@ -71,15 +101,25 @@ def report(model_dir: str, flows: str, split: str, samples: int, seed: int) -> d
     with h5py.File(dataset.path) as f:
         segments = f["segment"][()][dataset.indices][chosen]
     errors = reader_errors(model, dataset, chosen)
+    groups = [("all", np.ones(len(chosen), dtype=bool))]
+    groups += [(f"segment {s}", segments == s) for s in np.unique(segments)]
+    if demos:
+        shown = marker_shown(dataset, chosen, demos, env_id)
+        labels = {"oldest": "marker in the oldest frame", "start": "marker in the start frame only",
+                  "neither": "marker in neither"}
+        groups += [(f"segment {s}, {label}", (segments == s) & (shown == where))
+                   for s in np.unique(segments) for where, label in labels.items()]
     rows = []
-    for name, keep in [("all", np.ones(len(chosen), dtype=bool))] + [
-            (f"segment {s}", segments == s) for s in np.unique(segments)]:
+    for name, keep in groups:
+        if not keep.any():
+            continue
         e = errors[keep]
         rows.append({"samples": name, "count": int(keep.sum()),
                      "pixel_error_px_median": float(np.median(e[:, 0])), "pixel_error_px_mean": float(e[:, 0].mean()),
                      "height_error_m": float(e[:, 1].mean()), "read_goal_error_m": float(e[:, 2].mean()),
                      "peak_probability": float(e[:, 3].mean()),
-                     "pixel_only_error_m": float(e[:, 4].mean()), "height_only_error_m": float(e[:, 5].mean())})
+                     "pixel_only_error_m": float(e[:, 4].mean()), "height_only_error_m": float(e[:, 5].mean()),
+                     "start_frame_chosen": float(e[:, 6].mean())})
     return {"model": model_dir, "flows": flows, "split": split, "seed": seed,
             "reader_frame": model.config.goal_reader_frame, "offset_m": list(model.config.goal_reader_offset),
             "rows": rows}
@@ -92,18 +132,22 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--samples", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--demos", nargs="+", default=None,
+                        help="the demo folders of the flow file: group the samples by where the goal marker shows")
+    parser.add_argument("--env-id", default="PickCube-v1", help="with --demos: the task whose goal marker to find")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     torch.manual_seed(args.seed)
-    result = report(args.model, args.flows, args.split, args.samples, args.seed)
+    result = report(args.model, args.flows, args.split, args.samples, args.seed, args.demos, args.env_id)
     print(f"{args.model} on {args.split} ({result['reader_frame']} frame)")
     print("| samples | count | pixel error, median / mean (px) | height error (cm) | read goal error (cm) | map peak | "
-          "3D error of the pixel alone / the height alone (cm) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+          "3D error of the pixel alone / the height alone (cm) | start frame's reading chosen |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in result["rows"]:
         print(f"| {r['samples']} | {r['count']} | {r['pixel_error_px_median']:.2f} / {r['pixel_error_px_mean']:.2f} | "
               f"{100 * r['height_error_m']:.2f} | {100 * r['read_goal_error_m']:.2f} | {r['peak_probability']:.3f} | "
-              f"{100 * r['pixel_only_error_m']:.2f} / {100 * r['height_only_error_m']:.2f} |")
+              f"{100 * r['pixel_only_error_m']:.2f} / {100 * r['height_only_error_m']:.2f} | "
+              f"{r['start_frame_chosen']:.2f} |")
     if args.out:
         write_json(args.out, result)
 

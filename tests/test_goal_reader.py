@@ -190,6 +190,63 @@ def test_a_reader_trained_on_one_scene_finds_its_goals_pixel(maps):
     assert (read - goal).norm(dim=-1).max() < 0.03, read
 
 
+@pytest.mark.parametrize("maps", [0, 2])
+def test_a_reader_of_two_frames_spreads_one_map_over_both_and_two_equal_frames_read_as_one(maps):
+    model = _model_with_camera(READER_TINY.replace(goal_reader_maps=maps, history=2,
+                                                   goal_reader_frame="both")).eval()
+    reader = model.goal_reader
+    torch.nn.init.normal_(reader.height[-1].weight, std=0.5)
+    torch.nn.init.normal_((reader.choose or reader.film).weight, std=0.5)
+    features, contexts = torch.randn(2, 2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
+    frames, camera = torch.rand(2, 2, 3, 32, 32), _camera(2)
+    stats = model.position_mean, model.position_std
+    with torch.no_grad():
+        joint = reader.map_log_weights(features, contexts)
+        assert joint.shape == (2, 2 * 256)
+        torch.testing.assert_close(joint.exp().sum(-1), torch.ones(2))  # one map over both frames' cells
+        # two equal frames: each cell's weight is half its weight in the frame alone, and the reading is the
+        # frame's own
+        twice = torch.stack([features[:, 0], features[:, 0]], 1)
+        alone = reader.map_log_weights(features[:, 0], contexts)
+        torch.testing.assert_close(reader.map_log_weights(twice, contexts),
+                                   torch.cat([alone, alone], -1) - torch.log(torch.tensor(2.0)))
+        one = reader(features[:, 0], frames[:, 0], *camera, contexts, *stats)
+        two = reader(twice, torch.stack([frames[:, 0], frames[:, 0]], 1), *camera, contexts, *stats)
+        torch.testing.assert_close(two.goal, one.goal)
+        torch.testing.assert_close(two.log_weights, one.log_weights)
+        # two frames: the pixel is of the map summed over them, the height each frame's glimpse's by its share
+        reading = reader(features, frames, *camera, contexts, *stats)
+        torch.testing.assert_close(reading.log_weights.flatten(1), torch.logsumexp(joint.view(2, 2, 256), 1))
+        share = joint.view(2, 2, 256).exp().sum(-1)
+        uv = expected_pixel(reading.log_weights.exp()[:, None])
+        heights = torch.cat([reader.glimpse_height(frames[:, i], uv) for i in (0, 1)], -1)
+        height = (share * heights).sum(-1, keepdim=True)
+        found = lift_to_plane(uv, *camera, model.config.keypoint_plane_z + HEIGHT_SCALE * height)[:, 0]
+        goal = COORD_BOUND * torch.tanh((found - stats[0]) / stats[1] / COORD_BOUND)
+        torch.testing.assert_close(reading.goal, goal, atol=1e-5, rtol=0)
+        assert (share - 0.5).abs().max() > 1e-3 and (heights[:, 0] - heights[:, 1]).abs().max() > 1e-3
+
+
+def test_a_reader_of_both_frames_reads_the_start_frame_and_the_oldest():
+    batch = _batch()
+    model = _model_with_camera(READER_TINY.replace(goal_reader_frame="both")).eval()
+    seen = {}
+    hook = model.goal_reader.register_forward_hook(lambda _m, i, _o: seen.update(features=i[0], frame=i[1]))
+    model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    hook.remove()
+    assert seen["features"].shape == (3, 2, 32, 16, 16)
+    torch.testing.assert_close(seen["frame"][:, 0], resize_images(batch["images"][:, -1], 32), atol=1e-5, rtol=0)
+    torch.testing.assert_close(seen["frame"][:, 1], resize_images(batch["images"][:, 0], 32), atol=1e-5, rtol=0)
+    # the oldest frame alone changes the goal it reads
+    torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+    changed = batch["images"].clone()
+    changed[:, 0] = torch.rand_like(changed[:, 0])
+    assert (model.read_goal(changed, batch["instruction"], batch["query_uv"])
+            - model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])).abs().max() > 1e-3
+    with pytest.raises(RoboFlow4DError, match="goal_reader_frame 'both' needs goal_reader=true and history >= 2"):
+        READER_TINY.replace(goal_reader_frame="both", history=1)
+
+
 def test_a_reader_of_the_oldest_frame_reads_that_frame_with_the_keypoint_nets_features():
     batch = _batch()
     oldest = resize_images(batch["images"][:, 0], 32)
@@ -211,7 +268,7 @@ def test_a_reader_of_the_oldest_frame_reads_that_frame_with_the_keypoint_nets_fe
         torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
         assert (model.read_goal(changed, batch["instruction"], batch["query_uv"])
                 - model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])).abs().max() > 1e-3
-    with pytest.raises(RoboFlow4DError, match="goal_reader_frame must be 'start' or 'oldest'"):
+    with pytest.raises(RoboFlow4DError, match="goal_reader_frame must be 'start', 'oldest', 'both' or 'either'"):
         READER_TINY.replace(goal_reader_frame="first")
     with pytest.raises(RoboFlow4DError, match="goal_reader_frame 'oldest' needs goal_reader=true"):
         GOAL_TINY.replace(goal_reader_frame="oldest")
@@ -518,3 +575,80 @@ def test_with_a_spread_planning_reads_the_height_as_the_mean_of_nine_shifted_gli
         expect = model.position_std[2] * COORD_BOUND * torch.tanh(
             (plane + HEIGHT_SCALE * height[:, 0] - model.position_mean[2]) / model.position_std[2] / COORD_BOUND)
         torch.testing.assert_close(z(goal), expect + model.position_mean[2], atol=1e-5, rtol=0)
+
+
+EITHER_TINY = READER_TINY.replace(goal_reader_frame="either",
+                                  diffusion=dataclasses.replace(READER_TINY.diffusion, lambda_goal_height=1.0))
+
+
+def test_an_either_reader_reads_each_frame_with_its_own_reader_and_gives_the_gated_one():
+    from roboflow4d.model.frame_choice import GATE_BIAS, EitherReader
+
+    model = _model_with_camera(EITHER_TINY).eval()
+    reader = model.goal_reader
+    assert isinstance(reader, EitherReader) and reader.offset is reader.oldest.offset
+    for head in (reader.oldest, reader.start):
+        torch.nn.init.normal_(head.height[-1].weight, std=0.5)
+    features, contexts = torch.randn(2, 2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
+    frames, camera = torch.rand(2, 2, 3, 32, 32), _camera(2)
+    rest = (*camera, contexts, model.position_mean, model.position_std)
+    with torch.no_grad():
+        old = reader.oldest(features[:, 1], frames[:, 1], *rest)
+        new = reader.start(features[:, 0], frames[:, 0], *rest)
+        reading = reader(features, frames, *rest)
+        torch.testing.assert_close(reading.log_weights, torch.stack([old.log_weights, new.log_weights], 1))
+        torch.testing.assert_close(reading.candidates, torch.stack([old.goal, new.goal], 1))
+        assert (old.goal - new.goal).abs().max() > 1e-3  # two readers, two readings
+        # at first the gate gives the oldest frame's reading, whatever the maps
+        assert reader.gate(torch.zeros(1, 2)).item() == GATE_BIAS
+        torch.testing.assert_close(reading.goal, old.goal)
+        torch.testing.assert_close(reading.embed, old.embed)
+        torch.testing.assert_close(reader.chosen_map(reading.log_weights), old.log_weights)
+        # a gate that trusts the start frame's map where the oldest's is flat gives the start frame's reading
+        flat = torch.stack([torch.zeros_like(features[0, 1]), features[1, 1]])  # a flat map for sample 0
+        reading = reader(torch.stack([features[:, 0], flat], 1), frames, *rest)
+        peaks = reading.log_weights[:, 0].flatten(1).max(-1).values
+        assert peaks[0] == pytest.approx(-float(torch.log(torch.tensor(256.0))), abs=1e-5) and peaks[1] > peaks[0]
+        reader.gate.weight.copy_(torch.tensor([[-10.0, 0.0]]))  # the start frame where the oldest's peak is low
+        reader.gate.bias.fill_(5.0 * float(peaks.sum()))
+        reading = reader(torch.stack([features[:, 0], flat], 1), frames, *rest)
+        chose = reader.gate_logit(reading.log_weights) > 0
+        assert chose.tolist() == [True, False]
+        torch.testing.assert_close(reading.goal[0], reading.candidates[0, 1])
+        torch.testing.assert_close(reading.goal[1], reading.candidates[1, 0])
+        # one frame is the oldest frame's (goal views)
+        torch.testing.assert_close(reader(features[:, 1], frames[:, 1], *rest).goal, old.goal)
+
+
+def test_an_either_reader_trains_both_readers_and_the_gate_toward_the_nearer_reading():
+    from roboflow4d.model.frame_choice import gate_loss
+
+    model = _model_with_camera(EITHER_TINY).train()
+    batch = _batch()
+    losses = model.loss(batch, torch.Generator().manual_seed(0))
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
+    camera = model.start_camera(3, (48, 48), None, target)
+    uv, _ = project_to_image(model.denormalise(target), *camera)
+    torch.testing.assert_close(losses["goal_pixel"], sum(pixel_loss(condition.goal_log_weights[:, i], uv).mean()
+                                                         for i in (0, 1)))
+    goals = condition.goal_candidates
+    torch.testing.assert_close(losses["goal"], sum((goals[:, i] - target).square().sum(-1).mean() for i in (0, 1)))
+    nearer = ((goals[:, 1] - target).norm(dim=-1) < (goals[:, 0] - target).norm(dim=-1)).float()
+    logit = model.goal_reader.gate_logit(condition.goal_log_weights)
+    torch.testing.assert_close(losses["goal_gate"], torch.nn.functional.binary_cross_entropy_with_logits(
+        logit, nearer))
+    torch.testing.assert_close(gate_loss(model.goal_reader, condition.goal_log_weights, goals, target).mean(),
+                               losses["goal_gate"])
+    expected = losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"] + 0.5 * losses["goal"] + \
+        0.1 * losses["goal_pixel"] + losses["goal_height"] + 0.5 * losses["goal_gate"]
+    torch.testing.assert_close(losses["total"], expected)
+    losses["total"].backward()
+    for head in (model.goal_reader.oldest, model.goal_reader.start):
+        assert head.to_map[-1].weight.grad.abs().sum() > 0 and head.height[-1].weight.grad.abs().sum() > 0
+    assert model.goal_reader.gate.bias.grad.abs() > 0
+    # the gate's loss does not reach the maps
+    model.zero_grad()
+    gate_loss(model.goal_reader, condition.goal_log_weights, goals, target).mean().backward(retain_graph=True)
+    assert model.goal_reader.oldest.to_map[-1].weight.grad is None or \
+        model.goal_reader.oldest.to_map[-1].weight.grad.abs().sum() == 0

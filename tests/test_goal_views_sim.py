@@ -144,6 +144,6 @@ def test_train_flow_learns_from_goal_views_and_keeps_to_them_on_resume(pick_view
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 4
     with pytest.raises(RoboFlow4DError, match="--goal-views trains a goal reader"):
         train_flow(pick_first_frame_flows, tmp_path / "b", TINY, config, goal_views=out, progress=False)
-    with pytest.raises(RoboFlow4DError, match="need goal_reader_frame=oldest"):
+    with pytest.raises(RoboFlow4DError, match="need goal_reader_frame=oldest or both"):
         train_flow(pick_first_frame_flows, tmp_path / "b", VIEWS_TINY.replace(goal_reader_frame="start"), config,
                    goal_views=out, progress=False)

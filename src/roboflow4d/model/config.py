@@ -202,7 +202,10 @@ class ModelConfig:
     goal_reader: bool = False
     # the frame the goal reader reads: "start", or "oldest", the oldest history frame (with flows made by
     # `make-flows --first-frame` the episode's first, which shows PickCube's goal sphere where the arm hides
-    # it later); the keypoint net's features of it are computed for the reader if it reads no keypoints there
+    # it later), or "both": one map over the cells of the two, so that it finds the goal in whichever shows
+    # it (PickCube's arm at rest hides the sphere in a third of first frames; measured worse), or "either": a
+    # reader of each and a gate that chooses between them by how sure their maps are (model/frame_choice.py);
+    # the keypoint net's features of the oldest are computed for the reader if it reads no keypoints there
     goal_reader_frame: str = "start"
     # with goal_reader, where the gripper's points end relative to what the reader finds, metres, world frame:
     # its map and glimpse are trained on the goal minus this offset (the point the tool centre goes to, on
@@ -282,10 +285,12 @@ class ModelConfig:
         if self.goal_reader and not (self.goal_from_keypoints and self.keypoint_glimpse):
             raise RoboFlow4DError("goal_reader reads the goal in place of goal_from_keypoints' pointer, with a "
                                   "glimpse: it needs goal_from_keypoints=true and keypoint_glimpse > 0")
-        if self.goal_reader_frame not in ("start", "oldest"):
-            raise RoboFlow4DError(f"goal_reader_frame must be 'start' or 'oldest', got {self.goal_reader_frame!r}")
-        if self.goal_reader_frame == "oldest" and not (self.goal_reader and self.history >= 2):
-            raise RoboFlow4DError(f"goal_reader_frame 'oldest' needs goal_reader=true and history >= 2, got "
+        if self.goal_reader_frame not in ("start", "oldest", "both", "either"):
+            raise RoboFlow4DError(f"goal_reader_frame must be 'start', 'oldest', 'both' or 'either', got "
+                                  f"{self.goal_reader_frame!r}")
+        if self.goal_reader_frame != "start" and not (self.goal_reader and self.history >= 2):
+            raise RoboFlow4DError(f"goal_reader_frame {self.goal_reader_frame!r} needs goal_reader=true and history "
+                                  f">= 2, got "
                                   f"goal_reader={self.goal_reader}, history={self.history}")
         if len(self.goal_reader_offset) != 3 or not all(math.isfinite(x) for x in self.goal_reader_offset):
             raise RoboFlow4DError(f"goal_reader_offset must be three finite numbers (metres), got "

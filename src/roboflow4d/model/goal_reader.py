@@ -132,7 +132,11 @@ class GoalReader(nn.Module):
                 extrinsic: torch.Tensor, context: torch.Tensor, position_mean: torch.Tensor,
                 position_std: torch.Tensor, given: torch.Tensor | GivenGoal | None = None,
                 glimpse_at: torch.Tensor | None = None, glimpse_shift: torch.Tensor | None = None) -> GoalReading:
-        """``given`` (B, 3, normalised, or a :class:`~roboflow4d.model.keypoints.GivenGoal`): the goals the
+        """``features`` (B, HIDDEN, h, w) and ``frame`` (B, 3, H, W) of one frame, or (B, F, HIDDEN, h, w)
+        and (B, F, 3, H, W) of F frames of one fixed camera (``goal_reader_frame="both"``): then one map
+        spans all their cells, so it can find the goal in whichever frame shows it, and the height is the
+        mean of each frame's glimpse's, weighted by the map's share in that frame.
+        ``given`` (B, 3, normalised, or a :class:`~roboflow4d.model.keypoints.GivenGoal`): the goals the
         FlowDiT is given in place of the ones read (a row of NaN: the one read; see
         :func:`~roboflow4d.model.keypoints.shown_goal`); the reading itself is the reader's either way.
         The glimpse that reads the height is taken at ``glimpse_at`` (B, 2, image fractions;
@@ -141,16 +145,25 @@ class GoalReader(nn.Module):
         expected pixel either way
         (with ``goal_reader_peak``, the expected pixel near the map's peak: :func:`peak_pixel`). In
         eval mode with ``goal_reader_glimpse_spread`` and no shift, the height is read from nine glimpses
-        about that place (:meth:`spread_height`)."""
-        b, _, h, w = features.shape
-        log_weights = self.map_log_weights(features, context).view(b, h, w)
+        about that place (:meth:`spread_height`). The reading's log-weights are the map's over the pixels,
+        (B, h, w), summed over the frames."""
+        if features.dim() == 4:
+            features, frame = features[:, None], frame[:, None]
+        b, f, _, h, w = features.shape
+        joint = self.map_log_weights(features, context).view(b, f, h, w)
+        log_weights = torch.logsumexp(joint, dim=1)  # over the pixels, whichever frame
         uv = peak_pixel(log_weights.exp(), self.peak)[:, None]  # (B, 1, 2), image fractions
         at = uv if glimpse_at is None else glimpse_at[:, None]
         height_context = context if self.height_context else None
-        if self.spread and not self.training and glimpse_shift is None:
-            height = self.spread_height(frame, at, height_context)
-        else:
-            height = self.glimpse_height(frame, at, height_context, glimpse_shift)
+        spread = self.spread and not self.training and glimpse_shift is None
+        heights = torch.stack([  # (B, F): each frame's glimpse's
+            (self.spread_height(frame[:, i], at, height_context) if spread
+             else self.glimpse_height(frame[:, i], at, height_context, glimpse_shift)).squeeze(-1)
+            for i in range(f)], dim=-1)
+        if f == 1:
+            height = heights
+        else:  # each frame's height, by the map's share in it
+            height = (torch.logsumexp(joint.flatten(2), dim=-1).exp() * heights).sum(-1, keepdim=True)
         z = self.plane_z + HEIGHT_SCALE * height
         if self.height_own_loss:  # the same point; its x, y reach the map but not the height
             found = lift_to_plane(uv, intrinsic, extrinsic, z.detach())[:, 0]
@@ -163,12 +176,21 @@ class GoalReader(nn.Module):
         return GoalReading(goal, embed, log_weights, None)
 
     def map_log_weights(self, features: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """(B, h w) the map's log-softmax over its cells: of one map modulated by the context, or with
-        ``goal_reader_maps`` of the mixture of the frame's maps, weighted by the context's choice."""
+        """(B, h w) the map's log-softmax over the cells of one frame's features (B, HIDDEN, h, w), or
+        (B, F h w) over all the cells of F frames' (B, F, HIDDEN, h, w): of one map modulated by the
+        context, or with ``goal_reader_maps`` of the mixture of the frames' maps, weighted by the context's
+        choice."""
+        if features.dim() == 4:
+            features = features[:, None]
+        b, f = features.shape[:2]
+        hidden = self.conv(features.flatten(0, 1))  # (B F, HIDDEN, h, w)
         if self.choose is None:
-            scale, shift = self.film(context)[:, :, None, None].chunk(2, dim=1)
-            return torch.log_softmax(self.to_map(self.conv(features) * (1 + scale) + shift).flatten(1), dim=-1)
-        maps = torch.log_softmax(self.to_map(self.conv(features)).flatten(2), dim=-1)  # (B, M, h w)
+            scale, shift = self.film(context)[:, :, None, None].repeat_interleave(f, 0).chunk(2, dim=1)
+            logits = self.to_map(hidden * (1 + scale) + shift).view(b, -1)
+            return torch.log_softmax(logits, dim=-1)
+        maps = self.to_map(hidden)  # (B F, M, h, w)
+        maps = maps.view(b, f, maps.shape[1], -1).transpose(1, 2).flatten(2)  # (B, M, F h w)
+        maps = torch.log_softmax(maps, dim=-1)
         return torch.logsumexp(torch.log_softmax(self.choose(context), dim=-1)[:, :, None] + maps, dim=1)
 
     def spread_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:

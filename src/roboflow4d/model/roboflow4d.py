@@ -30,6 +30,7 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
+from roboflow4d.model.frame_choice import EitherReader, gate_loss
 from roboflow4d.model.goal_reader import GoalReader, height_loss, pixel_loss
 from roboflow4d.model.keypoints import (
     GivenGoal,
@@ -92,7 +93,8 @@ class RoboFlow4D(nn.Module):
         self.keypoints = TableKeypoints(config) if config.table_keypoints else None
         pointer = config.goal_from_keypoints and not config.goal_reader
         self.keypoint_goal = KeypointGoal(config, 3 * c) if pointer else None
-        self.goal_reader = GoalReader(config, 3 * c) if config.goal_reader else None
+        reader = EitherReader if config.goal_reader_frame == "either" else GoalReader
+        self.goal_reader = reader(config, 3 * c) if config.goal_reader else None
         wants_goal_head = config.diffusion.lambda_goal > 0 and not config.goal_from_keypoints
         self.goal_head = mlp(4 * c, c, 3) if wants_goal_head else None
         num_memory = config.num_local if config.use_context_tokens else config.history
@@ -214,20 +216,29 @@ class RoboFlow4D(nn.Module):
     def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
         """The frames of images (B, n, 3, H, W) the keypoint net reads, as it sees them
         (``keypoint_image_size``): (B, F, 3, h, w), the start frame first, then with
-        ``keypoint_oldest_frame`` or a goal reader of the oldest frame (``goal_reader_frame``) the oldest
-        history frame."""
-        oldest = self.config.keypoint_oldest_frame or self.config.goal_reader_frame == "oldest"
+        ``keypoint_oldest_frame`` or a goal reader of the oldest frame (``goal_reader_frame`` "oldest" or
+        "both") the oldest history frame."""
+        oldest = self.config.keypoint_oldest_frame or self.config.goal_reader_frame != "start"
         frames = images[:, [-1, 0]] if oldest else images[:, -1:]
         return resize_images(frames, self.config.keypoint_image_size or self.config.image_size)
 
     def reader_view(self, keypoints: Keypoints, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The keypoint net's features (B, HIDDEN, h, w) of the frame the goal reader reads, and that frame
-        (B, 3, H, W), from the keypoint frames (:meth:`keypoint_frame`) and their :class:`Keypoints`."""
+        (B, 3, H, W), from the keypoint frames (:meth:`keypoint_frame`) and their :class:`Keypoints`; with
+        ``goal_reader_frame`` "both" or "either" of the start frame and the oldest, (B, 2, HIDDEN, h, w) and
+        (B, 2, 3, H, W)."""
+        if self.config.goal_reader_frame in ("both", "either"):
+            features = [self._frame_features(keypoints, frames, i) for i in (0, 1)]
+            return torch.stack(features, 1), frames[:, :2]
         index = 0 if self.config.goal_reader_frame == "start" else 1
-        frame = frames[:, index]
+        return self._frame_features(keypoints, frames, index), frames[:, index]
+
+    def _frame_features(self, keypoints: Keypoints, frames: torch.Tensor, index: int) -> torch.Tensor:
+        """The keypoint net's features of keypoint frame ``index``: those it found keypoints with, or its
+        trunk's for a frame it finds no keypoints in."""
         if index < keypoints.features.shape[1]:
-            return keypoints.features[:, index], frame
-        return self.keypoints.trunk(frame), frame  # a frame the keypoint net finds no keypoints in
+            return keypoints.features[:, index]
+        return self.keypoints.trunk(frames[:, index])
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int], crops: torch.Tensor | None = None,
@@ -373,8 +384,10 @@ class RoboFlow4D(nn.Module):
             teacher = (batch["teacher"] - self.teacher_mean) / self.teacher_std
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
+        either = isinstance(self.goal_reader, EitherReader)
+        goals = condition.goal_candidates.unbind(1) if either else [goal]  # each reader's, or the one goal
         if cfg.lambda_goal > 0:
-            losses["goal"] = (goal - goal_target).square().sum(-1).mean()
+            losses["goal"] = sum((g - goal_target).square().sum(-1).mean() for g in goals)
             goal_term = losses["goal"]
             if cfg.goal_spread:
                 losses["goal_spread"] = pointer_spread(condition.goal_log_weights, condition.goal_candidates).mean()
@@ -386,11 +399,16 @@ class RoboFlow4D(nn.Module):
                 goal_term = losses["goal_assigned"] + losses["goal_choice"]
             total = total + cfg.lambda_goal * goal_term
         if self.goal_reader is not None:  # the reader's map is told the goal's pixel in the frame it reads
-            losses["goal_pixel"] = pixel_loss(condition.goal_log_weights, goal_pixel).mean()
+            maps = condition.goal_log_weights.unbind(1) if either else [condition.goal_log_weights]
+            losses["goal_pixel"] = sum(pixel_loss(m, goal_pixel).mean() for m in maps)
             total = total + cfg.lambda_goal_pixel * losses["goal_pixel"]
             if cfg.lambda_goal_height:
-                losses["goal_height"] = height_loss(goal, goal_target, self.position_std).mean()
+                losses["goal_height"] = sum(height_loss(g, goal_target, self.position_std).mean() for g in goals)
                 total = total + cfg.lambda_goal_height * losses["goal_height"]
+            if either:  # which reading the FlowDiT gets
+                losses["goal_gate"] = gate_loss(self.goal_reader, condition.goal_log_weights,
+                                                condition.goal_candidates, goal_target).mean()
+                total = total + cfg.lambda_goal * losses["goal_gate"]
         if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
             views = self.goal_view_losses(batch, condition.reader_context, goal_target, generator)
             losses.update(views)

@@ -84,9 +84,9 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     out = Path(out)
     if goal_views is not None and not model_config.goal_reader:
         raise RoboFlow4DError("--goal-views trains a goal reader: set goal_reader=true (and its options)")
-    if goal_views is not None and model_config.goal_reader_frame != "oldest":
+    if goal_views is not None and model_config.goal_reader_frame == "start":
         raise RoboFlow4DError("goal views are renders of each episode's first frame: they need "
-                              "goal_reader_frame=oldest")
+                              "goal_reader_frame=oldest or both")
     saved = out / "train_config.json"
     if saved.exists() and json.loads(saved.read_text()).get("goal_views") != _path_or_none(goal_views):
         raise RoboFlow4DError(f"{out} holds a run trained with other goal views: resume it with its own "
