@@ -15,8 +15,11 @@ each atomic task are also grouped by whether the goal marker (PickCube's sphere,
 segmentation) shows in the oldest history frame (with ``make-flows --first-frame`` the episode's first,
 what a reader of ``goal_reader_frame="oldest"`` reads), only in the start frame, or in neither.
 
+With ``--force-frame oldest|start`` a reader of either frame is reported as if its gate always chose
+that frame's reader (the weights on disk are not changed).
+
 usage: python scripts/goal_reader_report.py --model DIR --flows FILE.h5 [--split val] [--samples 300]
-                                            [--demos DIR [DIR ...]] [--out FILE.json]
+                                            [--demos DIR [DIR ...]] [--force-frame F] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -91,11 +94,23 @@ def marker_shown(dataset: FlowDataset, chosen: np.ndarray, demos: list[str], env
                      for e, o, t in zip(episodes, oldest, start, strict=True)])
 
 
+def force_frame(model: RoboFlow4D, frame: str) -> None:
+    """Make a ``goal_reader_frame="either"`` model's gate choose ``frame`` ("oldest" or "start") always."""
+    if model.config.goal_reader_frame != "either":
+        raise RoboFlow4DError(f"--force-frame is for a reader of either frame; this one reads "
+                              f"goal_reader_frame={model.config.goal_reader_frame!r}")
+    with torch.no_grad():
+        model.goal_reader.gate.weight.zero_()
+        model.goal_reader.gate.bias.fill_(100.0 if frame == "start" else -100.0)
+
+
 def report(model_dir: str, flows: str, split: str, samples: int, seed: int, demos: list[str] | None = None,
-           env_id: str = "PickCube-v1") -> dict:
+           env_id: str = "PickCube-v1", frame: str | None = None) -> dict:
     model = RoboFlow4D.from_pretrained(model_dir).eval()
     if model.goal_reader is None:
         raise RoboFlow4DError(f"{model_dir} has no goal reader (goal_reader is off)")
+    if frame:
+        force_frame(model, frame)
     dataset = FlowDataset(flows, split)
     chosen = np.sort(np.random.default_rng(seed).permutation(len(dataset))[:samples])
     with h5py.File(dataset.path) as f:
@@ -121,7 +136,8 @@ def report(model_dir: str, flows: str, split: str, samples: int, seed: int, demo
                      "pixel_only_error_m": float(e[:, 4].mean()), "height_only_error_m": float(e[:, 5].mean()),
                      "start_frame_chosen": float(e[:, 6].mean())})
     return {"model": model_dir, "flows": flows, "split": split, "seed": seed,
-            "reader_frame": model.config.goal_reader_frame, "offset_m": list(model.config.goal_reader_offset),
+            "reader_frame": model.config.goal_reader_frame, "forced_frame": frame,
+            "offset_m": list(model.config.goal_reader_offset),
             "rows": rows}
 
 
@@ -135,10 +151,13 @@ def main() -> None:
     parser.add_argument("--demos", nargs="+", default=None,
                         help="the demo folders of the flow file: group the samples by where the goal marker shows")
     parser.add_argument("--env-id", default="PickCube-v1", help="with --demos: the task whose goal marker to find")
+    parser.add_argument("--force-frame", choices=("oldest", "start"), default=None,
+                        help='goal_reader_frame="either": report the reading of this frame\'s reader, not the gate\'s')
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     torch.manual_seed(args.seed)
-    result = report(args.model, args.flows, args.split, args.samples, args.seed, args.demos, args.env_id)
+    result = report(args.model, args.flows, args.split, args.samples, args.seed, args.demos, args.env_id,
+                    args.force_frame)
     print(f"{args.model} on {args.split} ({result['reader_frame']} frame)")
     print("| samples | count | pixel error, median / mean (px) | height error (cm) | read goal error (cm) | map peak | "
           "3D error of the pixel alone / the height alone (cm) | start frame's reading chosen |")

@@ -652,3 +652,43 @@ def test_an_either_reader_trains_both_readers_and_the_gate_toward_the_nearer_rea
     gate_loss(model.goal_reader, condition.goal_log_weights, goals, target).mean().backward(retain_graph=True)
     assert model.goal_reader.oldest.to_map[-1].weight.grad is None or \
         model.goal_reader.oldest.to_map[-1].weight.grad.abs().sum() == 0
+
+
+def test_the_reader_report_of_an_either_reader_is_of_the_reading_its_gate_chose():
+    from script_loader import load_script
+
+    script = load_script("goal_reader_report")
+    model = _model_with_camera(EITHER_TINY.replace(image_size=32)).eval()
+    batch = _batch()
+    items = [{key: value[i] for key, value in batch.items()} for i in range(3)]
+    with torch.no_grad():
+        model.goal_reader.gate.bias.fill_(100.0)  # the start frame's reading, always
+        condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    errors = script.reader_errors(model, items, np.arange(3))
+    np.testing.assert_array_equal(errors[:, 6], np.ones(3))
+    goal = batch["flow"][:, :, -1].mean(1)
+    camera = model.start_camera(3, (48, 48), None, goal)
+    pixel = expected_pixel(condition.goal_log_weights[:, 1].exp()[:, None])[:, 0]  # the start frame's map
+    np.testing.assert_allclose(errors[:, 0], ((pixel - project_to_image(goal, *camera)[0]) * 32).norm(dim=-1),
+                               rtol=1e-5)
+    read = model.denormalise(condition.goal_candidates[:, 1])
+    np.testing.assert_allclose(errors[:, 2], (read - goal).norm(dim=-1), rtol=1e-5)
+
+
+def test_the_glimpse_probe_points_from_a_glimpse_back_to_the_pixel():
+    from script_loader import load_script
+
+    script = load_script("glimpse_probe")
+    generator = torch.Generator().manual_seed(0)
+    uv = 0.3 + 0.4 * torch.rand(128, 2, generator=generator)
+    frames = torch.zeros(128, 3, 32, 32)
+    for i in range(128):  # a bright 3x3 patch centred on the pixel
+        x, y = (uv[i] * 32).long()
+        uv[i] = (torch.stack([x, y]) + 0.5) / 32
+        frames[i, :, y - 1:y + 2, x - 1:x + 2] = 1.0
+    found = uv + (torch.rand(128, 2, generator=generator) * 2 - 1) * 3 / 32  # a reader up to 3 px off
+    data = frames.half(), uv, torch.zeros(128), found
+    train, val = (tuple(x[:96] for x in data), tuple(x[96:] for x in data))
+    row = script.probe_offset(train, val, 9, "conv", 3.0, 300, 0)
+    assert row["val_pass0_mean_px"] > 1.0 and row["val_pass1_mean_px"] < 0.5 * row["val_pass0_mean_px"]
+    assert row["head"] == "conv offset" and row["side"] == 9

@@ -34,3 +34,22 @@ def test_the_goal_is_the_green_sphere_and_its_fractions_are_of_the_episodes_most
         start = f["start_t"][()]
     np.testing.assert_allclose(at_start, counts[start] / counts.max())
     assert (at_best >= at_start).all() and at_best.max() <= 1.0
+
+
+@pytest.mark.sim
+def test_the_reader_report_groups_samples_by_where_the_goal_marker_shows(pick_demos, tmp_path):
+    script, report = _script(), load_script("goal_reader_report")
+    goal_id = script.goal_segmentation_id("PickCube-v1")
+    demo = sorted(Path(pick_demos).glob("*.h5"))[0]
+    counts = script.goal_pixels(demo, goal_id)
+    flows = tmp_path / "pick.h5"
+    make_flows([pick_demos], flows, FlowConfig(val_fraction=0.0, first_frame=True), progress=False)
+    dataset = FlowDataset(flows, "train")
+    chosen = np.arange(len(dataset))
+    shown = report.marker_shown(dataset, chosen, [str(pick_demos)], "PickCube-v1")
+    with h5py.File(flows) as f:
+        start, oldest = f["start_t"][()], f["history_t"][()][:, 0]
+    assert (oldest == 0).all()  # the episode's first frame
+    expected = np.where(counts[oldest] > 0, "oldest", np.where(counts[start] > 0, "start", "neither"))
+    np.testing.assert_array_equal(shown, expected)
+    assert set(shown) <= {"oldest", "start", "neither"}
