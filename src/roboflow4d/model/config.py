@@ -204,7 +204,8 @@ class ModelConfig:
     # `make-flows --first-frame` the episode's first, which shows PickCube's goal sphere where the arm hides
     # it later), or "both": one map over the cells of the two, so that it finds the goal in whichever shows
     # it (PickCube's arm at rest hides the sphere in a third of first frames; measured worse), or "either": a
-    # reader of each and a gate that chooses between them by how sure their maps are (model/frame_choice.py);
+    # reader of each and a gate that chooses between them by how sure their maps are (model/frame_choice.py;
+    # measured worse too);
     # the keypoint net's features of the oldest are computed for the reader if it reads no keypoints there
     goal_reader_frame: str = "start"
     # with goal_reader, where the gripper's points end relative to what the reader finds, metres, world frame:

@@ -14,6 +14,10 @@ goal. Its inputs are detached: the gate learns to trust the maps, not to change 
 
 Goal views (``train-flow --goal-views``) are renders of the first frame: they train the oldest frame's
 reader only.
+
+Measured worse on PickCube too (docs/results/flow_model.md): the gate came to choose the start frame's
+reading nearly always, and the oldest frame's reader, trained beside the other, read worse than a single
+reader does.
 """
 
 from __future__ import annotations
