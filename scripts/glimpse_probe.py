@@ -56,7 +56,7 @@ def reader_glimpse_data(model: RoboFlow4D, flows: str, split: str, segment: int,
     chosen = chosen[segments[chosen] == segment]
     if not len(chosen):
         raise RoboFlow4DError(f"{flows} has no samples of segment {segment} in its {split} split")
-    index = 0 if model.config.goal_reader_frame == "start" else 1
+    index = 0 if model.config.goal_reader_frame == "start" else 1  # "both", "either": the oldest frame
     frames, pixels, heights, found = [], [], [], []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=64, collate_fn=collate_samples):
         target = batch["flow"][:, :, -1].mean(1) - model.goal_reader.offset
@@ -65,8 +65,10 @@ def reader_glimpse_data(model: RoboFlow4D, flows: str, split: str, segment: int,
         pixels.append(project_to_image(target, *camera)[0])
         heights.append((target[:, 2] - model.config.keypoint_plane_z) / HEIGHT_SCALE)
         if read:
-            weights = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal_log_weights.exp()
-            found.append(peak_pixel(weights, model.config.goal_reader_peak))
+            log_weights = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal_log_weights
+            if log_weights.dim() == 4:  # goal_reader_frame="either": the map of the reader its gate chose
+                log_weights = model.goal_reader.chosen_map(log_weights)
+            found.append(peak_pixel(log_weights.exp(), model.config.goal_reader_peak))
     data = (torch.cat(frames), torch.cat(pixels), torch.cat(heights))
     return (*data, torch.cat(found)) if read else data
 
