@@ -37,6 +37,7 @@ from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.model.flow_space import project_to_image
+from roboflow4d.model.frame_choice import read_map
 from roboflow4d.model.goal_reader import glimpse_inputs, peak_pixel
 from roboflow4d.model.keypoints import HEIGHT_SCALE
 from roboflow4d.model.layers import mlp
@@ -66,9 +67,7 @@ def reader_glimpse_data(model: RoboFlow4D, flows: str, split: str, segment: int,
         heights.append((target[:, 2] - model.config.keypoint_plane_z) / HEIGHT_SCALE)
         if read:
             log_weights = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal_log_weights
-            if log_weights.dim() == 4:  # goal_reader_frame="either": the map of the reader its gate chose
-                log_weights = model.goal_reader.chosen_map(log_weights)
-            found.append(peak_pixel(log_weights.exp(), model.config.goal_reader_peak))
+            found.append(peak_pixel(read_map(model.goal_reader, log_weights).exp(), model.config.goal_reader_peak))
     data = (torch.cat(frames), torch.cat(pixels), torch.cat(heights))
     return (*data, torch.cat(found)) if read else data
 
@@ -155,7 +154,8 @@ class PointerHead(nn.Module):
 
 def probe_offset(train: tuple, val: tuple, side: int, head_kind: str, jitter: float, steps: int, seed: int,
                  passes: int = 3) -> dict:
-    """Train an MLP head to point from a glimpse's centre to the pixel looked for (the glimpse taken up to
+    """Train a head (``head_kind``: "mlp" or "conv", :class:`PointerHead`) to point from a glimpse's
+    centre to the pixel looked for (the glimpse taken up to
     ``jitter`` px from it, uniformly in x and y; the target is the shift undone, in pixels), then move each
     held-out (and training) sample's pixel from where the model's reader finds it by what the head reads
     there, ``passes`` times: the mean and median pixel error (px) before and after each pass."""
@@ -194,6 +194,18 @@ def probe_offset(train: tuple, val: tuple, side: int, head_kind: str, jitter: fl
     return row
 
 
+def print_offset_rows(rows: list[dict]) -> None:
+    """:func:`probe_offset`'s rows as a markdown table: per training jitter and split, the pixel error
+    before and after each pass."""
+    print("| training jitter (px) | split | the reader's pixel error, mean / median (px) | after 1 pass | 2 | 3 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        for name in ("val", "train"):
+            cells = " | ".join(f"{r[f'{name}_pass{k}_mean_px']:.2f} / {r[f'{name}_pass{k}_median_px']:.2f}"
+                               f" ({100 * r[f'{name}_pass{k}_over_5px']:.0f}% > 5 px)" for k in range(4))
+            print(f"| {r['jitter_px']:g} | {name} | {cells} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", required=True, help="a goal_reader model: its frame, camera and offset")
@@ -221,14 +233,7 @@ def main() -> None:
         side = args.side or side
         rows = [probe_offset(train, val, side, args.head, j, args.steps, args.seed) for j in args.jitter]
         print(f"segment {args.segment}: {len(train[0])} training samples, {len(val[0])} held out; {side} px glimpses")
-        print("| training jitter (px) | split | the reader's pixel error, mean / median (px) | after 1 pass | 2 | 3 |")
-        print("| --- | --- | --- | --- | --- | --- |")
-        for r in rows:
-            for name in ("val", "train"):
-                cells = " | ".join(f"{r[f'{name}_pass{k}_mean_px']:.2f} / {r[f'{name}_pass{k}_median_px']:.2f}"
-                                   f" ({100 * r[f'{name}_pass{k}_over_5px']:.0f}% > 5 px)"
-                                   for k in range(4))
-                print(f"| {r['jitter_px']:g} | {name} | {cells} |")
+        print_offset_rows(rows)
         if args.out:
             write_json(args.out, {"model": args.model, "flows": args.flows, "segment": args.segment,
                                   "target": "offset", "steps": args.steps, "every": args.every, "seed": args.seed,

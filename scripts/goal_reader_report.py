@@ -35,6 +35,7 @@ from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.model.flow_space import project_to_image
+from roboflow4d.model.frame_choice import EitherReader, read_map
 from roboflow4d.model.goal_reader import peak_pixel
 from roboflow4d.model.keypoints import lift_to_plane
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -54,12 +55,10 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
         goal = batch["flow"][:, :, -1].mean(1)
         target = goal - model.goal_reader.offset  # what the reader looks for; it adds the offset back
         camera = model.start_camera(len(goal), tuple(batch["images"].shape[-2:]), None, goal)
-        log_weights = condition.goal_log_weights
         start_chosen = torch.zeros(len(goal))
-        if log_weights.dim() == 4:  # goal_reader_frame="either": the map of the reader its gate chose
-            start_chosen = (model.goal_reader.gate_logit(log_weights) > 0).float()
-            log_weights = model.goal_reader.chosen_map(log_weights)
-        weights = log_weights.exp()
+        if isinstance(model.goal_reader, EitherReader):  # which reader its gate chose
+            start_chosen = (model.goal_reader.gate_logit(condition.goal_log_weights) > 0).float()
+        weights = read_map(model.goal_reader, condition.goal_log_weights).exp()
         uv = peak_pixel(weights, model.config.goal_reader_peak)  # the pixel the reader lifts
         target_uv = project_to_image(target, *camera)[0]
         pixel = uv * side

@@ -14,6 +14,7 @@ from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.config import DiffusionConfig
 from roboflow4d.model.encoders import point_crops, resize_images
 from roboflow4d.model.flow_space import project_to_image
+from roboflow4d.model.goal_losses import goal_view_losses
 from roboflow4d.model.goal_reader import peak_pixel, pixel_loss, pixel_target
 from roboflow4d.model.keypoints import COORD_BOUND, HEIGHT_SCALE, expected_pixel, lift_to_plane
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -495,17 +496,17 @@ def test_goal_views_are_read_with_the_samples_own_context_and_their_goals_move_w
     target = model.normalise(batch["flow"][:, :, -1].mean(1))
     moved = torch.tensor([[0.03, 0.01, 0.05], [0.03, 0.01, 0.05], [-0.02, 0.04, 0.1]])
     follows = [True, False, True]
-    views = model.goal_view_losses(_with_views(batch, moved, follows), condition.reader_context, target)
+    views = goal_view_losses(model, _with_views(batch, moved, follows), condition.reader_context, target)
     shifted = target + moved * torch.tensor(follows, dtype=torch.float32)[:, None] / model.position_std
-    by_hand = model.goal_view_losses(_with_views(batch, torch.zeros(3, 3), follows), condition.reader_context,
-                                     shifted)
+    by_hand = goal_view_losses(model, _with_views(batch, torch.zeros(3, 3), follows), condition.reader_context,
+                               shifted)
     for key in ("view_pixel", "view_height"):
         torch.testing.assert_close(views[key], by_hand[key])
-    unmoved = model.goal_view_losses(_with_views(batch, torch.zeros(3, 3), follows), condition.reader_context,
-                                     target)
+    unmoved = goal_view_losses(model, _with_views(batch, torch.zeros(3, 3), follows), condition.reader_context,
+                               target)
     assert (views["view_pixel"] - unmoved["view_pixel"]).abs() > 1e-4
     with pytest.raises(RoboFlow4DError, match="goal views train a goal reader"):
-        _model_with_camera(GOAL_TINY).goal_view_losses(_with_views(batch, moved, follows), None, target)
+        goal_view_losses(_model_with_camera(GOAL_TINY), _with_views(batch, moved, follows), None, target)
     with pytest.raises(RoboFlow4DError, match="lambda_goal_views must be >= 0"):
         DiffusionConfig(lambda_goal_views=-1.0)
 

@@ -76,6 +76,12 @@ class EitherReader(nn.Module):
         return log_weights[torch.arange(len(log_weights)), use_start]
 
 
+def read_map(reader: nn.Module, log_weights: torch.Tensor) -> torch.Tensor:
+    """(B, h, w) the log-weights of the map whose reading a goal reader gives: its own, or an
+    :class:`EitherReader`'s chosen one of both (B, 2, h, w)."""
+    return reader.chosen_map(log_weights) if isinstance(reader, EitherReader) else log_weights
+
+
 def gate_loss(reader: EitherReader, log_weights: torch.Tensor, goals: torch.Tensor,
               target: torch.Tensor) -> torch.Tensor:
     """(B,) the gate's cross-entropy toward the reading nearer the true goal: both maps' log-weights

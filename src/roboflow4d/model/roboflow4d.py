@@ -30,16 +30,10 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.frame_choice import EitherReader, gate_loss
-from roboflow4d.model.goal_reader import GoalReader, height_loss, pixel_loss
-from roboflow4d.model.keypoints import (
-    GivenGoal,
-    KeypointGoal,
-    Keypoints,
-    TableKeypoints,
-    goal_assignment_loss,
-    pointer_spread,
-)
+from roboflow4d.model.frame_choice import EitherReader
+from roboflow4d.model.goal_losses import glimpse_shift, goal_losses, goal_view_losses, goal_views_total, reader_pixel
+from roboflow4d.model.goal_reader import GoalReader
+from roboflow4d.model.keypoints import GivenGoal, KeypointGoal, Keypoints, TableKeypoints
 from roboflow4d.model.layers import mlp, timestep_embedding
 
 CONFIG_NAME = "config.json"
@@ -216,8 +210,8 @@ class RoboFlow4D(nn.Module):
     def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
         """The frames of images (B, n, 3, H, W) the keypoint net reads, as it sees them
         (``keypoint_image_size``): (B, F, 3, h, w), the start frame first, then with
-        ``keypoint_oldest_frame`` or a goal reader of the oldest frame (``goal_reader_frame`` "oldest" or
-        "both") the oldest history frame."""
+        ``keypoint_oldest_frame`` or a goal reader of the oldest frame (``goal_reader_frame`` other than
+        "start") the oldest history frame."""
         oldest = self.config.keypoint_oldest_frame or self.config.goal_reader_frame != "start"
         frames = images[:, [-1, 0]] if oldest else images[:, -1:]
         return resize_images(frames, self.config.keypoint_image_size or self.config.image_size)
@@ -355,16 +349,12 @@ class RoboFlow4D(nn.Module):
             given = torch.where(forced, goal_target, torch.full_like(goal_target, float("nan")))
             if cfg.goal_teacher_error:  # ... moved toward the goal read by a share of its error
                 given = GivenGoal(given, torch.rand(b, generator=generator, device=device) * cfg.goal_teacher_error)
-        goal_pixel = glimpse_at = shift = None
+        goal_pixel = glimpse_at = None
         if self.goal_reader is not None:  # where the goal is in the frame the reader reads
-            camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
-            goal_pixel, _ = flow_space.project_to_image(self.denormalise(goal_target) - self.goal_reader.offset,
-                                                        *camera)
+            goal_pixel = reader_pixel(self, goal_target, self.start_camera(b, tuple(images.shape[-2:]), None, flow))
             if self.config.goal_reader_glimpse_at_goal:
                 glimpse_at = goal_pixel
-        if self.config.goal_reader_glimpse_jitter:  # the reader's glimpse, taken about its centre
-            jitter = self.config.goal_reader_glimpse_jitter
-            shift = (torch.rand(b, 2, generator=generator, device=device) * 2 - 1) * jitter
+        shift = glimpse_shift(self, b, generator, device)  # the reader's glimpse, taken about its centre
         condition = self.encode(images, batch["instruction"], query_uv, has_points, normalised_goal=given,
                                 glimpse_at=glimpse_at, glimpse_shift=shift)
         goal = condition.goal if self.goal_head is None else self.goal_head(condition.cond)
@@ -384,70 +374,13 @@ class RoboFlow4D(nn.Module):
             teacher = (batch["teacher"] - self.teacher_mean) / self.teacher_std
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
-        either = isinstance(self.goal_reader, EitherReader)
-        goals = condition.goal_candidates.unbind(1) if either else [goal]  # each reader's, or the one goal
-        if cfg.lambda_goal > 0:
-            losses["goal"] = sum((g - goal_target).square().sum(-1).mean() for g in goals)
-            goal_term = losses["goal"]
-            if cfg.goal_spread:
-                losses["goal_spread"] = pointer_spread(condition.goal_log_weights, condition.goal_candidates).mean()
-                goal_term = losses["goal"] = losses["goal"] + cfg.goal_spread * losses["goal_spread"]
-            if cfg.goal_assign_sigma:  # replaces the goal's error by an assignment to the keypoints
-                error, choice = goal_assignment_loss(condition.goal_log_weights, condition.goal_candidates,
-                                                     goal_target, self.position_std, cfg.goal_assign_sigma)
-                losses["goal_assigned"], losses["goal_choice"] = error.mean(), choice.mean()
-                goal_term = losses["goal_assigned"] + losses["goal_choice"]
-            total = total + cfg.lambda_goal * goal_term
-        if self.goal_reader is not None:  # the reader's map is told the goal's pixel in the frame it reads
-            maps = condition.goal_log_weights.unbind(1) if either else [condition.goal_log_weights]
-            losses["goal_pixel"] = sum(pixel_loss(m, goal_pixel).mean() for m in maps)
-            total = total + cfg.lambda_goal_pixel * losses["goal_pixel"]
-            if cfg.lambda_goal_height:
-                losses["goal_height"] = sum(height_loss(g, goal_target, self.position_std).mean() for g in goals)
-                total = total + cfg.lambda_goal_height * losses["goal_height"]
-            if either:  # which reading the FlowDiT gets
-                losses["goal_gate"] = gate_loss(self.goal_reader, condition.goal_log_weights,
-                                                condition.goal_candidates, goal_target).mean()
-                total = total + cfg.lambda_goal * losses["goal_gate"]
+        goal_terms, total = goal_losses(self, condition, goal, goal_target, goal_pixel, total)
+        losses.update(goal_terms)
         if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
-            views = self.goal_view_losses(batch, condition.reader_context, goal_target, generator)
+            views = goal_view_losses(self, batch, condition.reader_context, goal_target, generator)
             losses.update(views)
-            weights = {"view_pixel": cfg.lambda_goal_pixel, "view_height": cfg.lambda_goal_height,
-                       "view_goal": cfg.lambda_goal}
-            total = total + cfg.lambda_goal_views * sum(weights[k] * v for k, v in views.items())
+            total = total + goal_views_total(self, views)
         losses["total"] = total
-        return losses
-
-    def goal_view_losses(self, batch: dict, context: torch.Tensor, goal_target: torch.Tensor,
-                         generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """The goal reader's losses on goal views (see :mod:`roboflow4d.data.goal_views`): the frame it
-        reads, rendered again with the goal marker elsewhere (``view_image`` (B, 3, H, W), the marker at
-        ``view_marker`` (B, 3) instead of ``marker``), read with each sample's own ``context`` (B, 3C;
-        :attr:`Condition.reader_context`). Where ``goal_follows_marker`` (B,) the sample's goal
-        (``goal_target``, B, 3, normalised) moves with the marker; elsewhere it stays. -> ``view_pixel``
-        (the map's cross-entropy) and ``view_height`` (with ``diffusion.lambda_goal_height``) or
-        ``view_goal`` (the read goal's squared error), each a mean over the batch."""
-        if self.goal_reader is None or context is None:
-            raise RoboFlow4DError("goal views train a goal reader: this model has none (goal_reader is off)")
-        image = batch["view_image"]
-        b, image_hw = image.shape[0], tuple(image.shape[-2:])
-        frame = resize_images(image[:, None], self.config.keypoint_image_size or self.config.image_size)[:, 0]
-        moved = (batch["view_marker"] - batch["marker"]) * batch["goal_follows_marker"].to(image.dtype)[:, None]
-        target = goal_target + moved / self.position_std
-        camera = self.start_camera(b, image_hw, None, image)
-        pixel, _ = flow_space.project_to_image(self.denormalise(target) - self.goal_reader.offset, *camera)
-        shift = None
-        if self.config.goal_reader_glimpse_jitter:
-            jitter = self.config.goal_reader_glimpse_jitter
-            shift = (torch.rand(b, 2, generator=generator, device=image.device) * 2 - 1) * jitter
-        glimpse_at = pixel if self.config.goal_reader_glimpse_at_goal else None
-        reading = self.goal_reader(self.keypoints.trunk(frame), frame, *camera, context, self.position_mean,
-                                   self.position_std, glimpse_at=glimpse_at, glimpse_shift=shift)
-        losses = {"view_pixel": pixel_loss(reading.log_weights, pixel).mean()}
-        if self.config.diffusion.lambda_goal_height:
-            losses["view_height"] = height_loss(reading.goal, target, self.position_std).mean()
-        else:
-            losses["view_goal"] = (reading.goal - target).square().sum(-1).mean()
         return losses
 
     # ---- planning ------------------------------------------------------------------------------------

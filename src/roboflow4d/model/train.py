@@ -86,7 +86,7 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
         raise RoboFlow4DError("--goal-views trains a goal reader: set goal_reader=true (and its options)")
     if goal_views is not None and model_config.goal_reader_frame == "start":
         raise RoboFlow4DError("goal views are renders of each episode's first frame: they need "
-                              "goal_reader_frame=oldest or both")
+                              "goal_reader_frame=oldest or both or either (a reader of the first frame)")
     saved = out / "train_config.json"
     if saved.exists() and json.loads(saved.read_text()).get("goal_views") != _path_or_none(goal_views):
         raise RoboFlow4DError(f"{out} holds a run trained with other goal views: resume it with its own "
