@@ -5,7 +5,8 @@ last keyframe) minus the reader's offset (``goal_reader_offset``), projected wit
 This reports how far the reader's expected pixel is from it (pixels of the frame the reader reads), how
 far the height it reads is from that point's, the 3D error of the goal it reads, and how peaked its map
 is (the largest cell's probability), on a seeded random subset of a split; with
-``goal_reader_frame="either"``, of the reading its gate chooses, and how often that is the start frame's.
+``goal_reader_frame="either"`` (or with ``goal_reader_fallback_peak``), of the reading its gate (or
+its fallback rule) chooses, and how often that is the start frame's.
 It also splits the 3D error in two: the goal lifted from the reader's pixel to the true height (the
 pixel's share alone) and from the true pixel to the reader's height (the height's share alone); a point
 far along an oblique ray moves more than its height does.
@@ -35,7 +36,7 @@ from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.model.flow_space import project_to_image
-from roboflow4d.model.frame_choice import EitherReader, read_map
+from roboflow4d.model.frame_choice import read_map, start_chosen
 from roboflow4d.model.goal_reader import peak_pixel
 from roboflow4d.model.keypoints import lift_to_plane
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -47,7 +48,8 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
     the reader reads), the height error of what it finds (metres), the read goal's 3D error (metres), the
     map's largest cell probability, the 3D errors (metres) of the goal lifted from the reader's pixel
     at the true height and from the true pixel at the read height, and 1 where the start frame's reading
-    is the one chosen (``goal_reader_frame="either"``; of its gate's choice, whose map the others are of)."""
+    is the one chosen (``goal_reader_frame="either"`` or ``goal_reader_fallback_peak``; of that choice,
+    whose map the others are of)."""
     side = model.config.keypoint_image_size or model.config.image_size
     rows = []
     for batch in DataLoader(Subset(dataset, chosen.tolist()), batch_size=50, collate_fn=collate_samples):
@@ -55,9 +57,7 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
         goal = batch["flow"][:, :, -1].mean(1)
         target = goal - model.goal_reader.offset  # what the reader looks for; it adds the offset back
         camera = model.start_camera(len(goal), tuple(batch["images"].shape[-2:]), None, goal)
-        start_chosen = torch.zeros(len(goal))
-        if isinstance(model.goal_reader, EitherReader):  # which reader its gate chose
-            start_chosen = (model.goal_reader.gate_logit(condition.goal_log_weights) > 0).float()
+        chosen_start = start_chosen(model.goal_reader, condition.goal_log_weights).float()
         weights = read_map(model.goal_reader, condition.goal_log_weights).exp()
         uv = peak_pixel(weights, model.config.goal_reader_peak)  # the pixel the reader lifts
         target_uv = project_to_image(target, *camera)[0]
@@ -73,7 +73,7 @@ def reader_errors(model: RoboFlow4D, dataset: FlowDataset, chosen: np.ndarray) -
             weights.flatten(1).max(1).values,
             (pixel_only - target).norm(dim=-1),
             (height_only - target).norm(dim=-1),
-            start_chosen], dim=1))
+            chosen_start], dim=1))
     return torch.cat(rows).numpy()
 
 

@@ -583,7 +583,7 @@ EITHER_TINY = READER_TINY.replace(goal_reader_frame="either",
 
 
 def test_an_either_reader_reads_each_frame_with_its_own_reader_and_gives_the_gated_one():
-    from roboflow4d.model.frame_choice import GATE_BIAS, EitherReader
+    from roboflow4d.model.frame_choice import GATE_BIAS, EitherReader, read_map
 
     model = _model_with_camera(EITHER_TINY).eval()
     reader = model.goal_reader
@@ -604,7 +604,7 @@ def test_an_either_reader_reads_each_frame_with_its_own_reader_and_gives_the_gat
         assert reader.gate(torch.zeros(1, 2)).item() == GATE_BIAS
         torch.testing.assert_close(reading.goal, old.goal)
         torch.testing.assert_close(reading.embed, old.embed)
-        torch.testing.assert_close(reader.chosen_map(reading.log_weights), old.log_weights)
+        torch.testing.assert_close(read_map(reader, reading.log_weights), old.log_weights)
         # a gate that trusts the start frame's map where the oldest's is flat gives the start frame's reading
         flat = torch.stack([torch.zeros_like(features[0, 1]), features[1, 1]])  # a flat map for sample 0
         reading = reader(torch.stack([features[:, 0], flat], 1), frames, *rest)
@@ -653,6 +653,119 @@ def test_an_either_reader_trains_both_readers_and_the_gate_toward_the_nearer_rea
     gate_loss(model.goal_reader, condition.goal_log_weights, goals, target).mean().backward(retain_graph=True)
     assert model.goal_reader.oldest.to_map[-1].weight.grad is None or \
         model.goal_reader.oldest.to_map[-1].weight.grad.abs().sum() == 0
+
+
+FALLBACK_TINY = READER_TINY.replace(goal_reader_frame="oldest", goal_reader_fallback_peak=0.5)
+
+
+def test_a_reader_that_falls_back_reads_the_start_frame_where_the_oldest_frames_map_is_flat():
+    from roboflow4d.model.frame_choice import read_map, read_oldest_or_start, start_chosen
+
+    model = _model_with_camera(FALLBACK_TINY).eval()
+    reader = model.goal_reader
+    torch.nn.init.normal_(reader.height[-1].weight, std=0.5)
+    features, contexts = torch.randn(2, 2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
+    features[0, 1] = 0.0  # sample 0's oldest frame gives a flat map
+    frames, camera = torch.rand(2, 2, 3, 32, 32), _camera(2)
+    rest = (*camera, contexts, model.position_mean, model.position_std)
+    with torch.no_grad():
+        old = reader(features[:, 1], frames[:, 1], *rest)
+        new = reader(features[:, 0], frames[:, 0], *rest)
+        peaks = torch.stack([old.log_weights, new.log_weights], 1).flatten(2).max(-1).values.exp()
+        assert peaks[0, 0] == pytest.approx(1 / 256, abs=1e-6) and peaks[0, 1] > peaks[0, 0]
+        assert peaks[1, 0] > peaks[0, 0] and (old.goal - new.goal).abs().max() > 1e-3
+        reader.fallback_peak = float(peaks[0, 0] + peaks[1, 0]) / 2  # flat for sample 0 alone
+        reading = read_oldest_or_start(reader, features, frames, *rest)
+        torch.testing.assert_close(reading.log_weights, torch.stack([old.log_weights, new.log_weights], 1))
+        torch.testing.assert_close(reading.candidates, torch.stack([old.goal, new.goal], 1))
+        assert start_chosen(reader, reading.log_weights).tolist() == [True, False]
+        torch.testing.assert_close(reading.goal, torch.stack([new.goal[0], old.goal[1]]))
+        torch.testing.assert_close(reading.embed, torch.stack([new.embed[0], old.embed[1]]))
+        torch.testing.assert_close(read_map(reader, reading.log_weights),
+                                   torch.stack([new.log_weights[0], old.log_weights[1]]))
+        # a start frame less peaked than the flat oldest map is not fallen back on
+        flat_start = features.clone()
+        flat_start[0, 0] = 0.0
+        assert not start_chosen(reader, read_oldest_or_start(reader, flat_start, frames, *rest).log_weights).any()
+        reader.fallback_peak = 1e-9  # no map is that flat: the oldest frame's reading everywhere
+        torch.testing.assert_close(read_oldest_or_start(reader, features, frames, *rest).goal, old.goal)
+
+
+def test_a_model_that_falls_back_reads_both_frames_in_planning_alone_and_changes_no_weight():
+    batch = _batch()
+    model = _model_with_camera(FALLBACK_TINY.replace(goal_reader_fallback_peak=0.999)).eval()
+    torch.nn.init.normal_(model.goal_reader.height[-1].weight, std=0.5)
+    plain = _model_with_camera(FALLBACK_TINY.replace(goal_reader_fallback_peak=0.0)).eval()
+    plain.load_state_dict(model.state_dict())
+    assert set(model.state_dict()) == set(plain.state_dict())
+    with torch.no_grad():
+        condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+        alone = plain.encode(batch["images"], batch["instruction"], batch["query_uv"])
+        assert condition.goal_log_weights.shape == (3, 2, 16, 16) and alone.goal_log_weights.shape == (3, 16, 16)
+        # the oldest frame's reading is the plain model's; the goal is the more peaked map's
+        torch.testing.assert_close(condition.goal_candidates[:, 0], alone.goal)
+        torch.testing.assert_close(condition.goal_log_weights[:, 0], alone.goal_log_weights)
+        peaks = condition.goal_log_weights.flatten(2).max(-1).values
+        start = peaks[:, 1] > peaks[:, 0]
+        torch.testing.assert_close(condition.goal, torch.where(start[:, None], condition.goal_candidates[:, 1],
+                                                               condition.goal_candidates[:, 0]))
+        model.train()  # training reads the oldest frame alone, as the plain model does
+        assert model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal_log_weights.dim() == 3
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(RoboFlow4DError, match="goal_reader_fallback_peak must be in \\[0, 1\\)"):
+            FALLBACK_TINY.replace(goal_reader_fallback_peak=bad)
+    with pytest.raises(RoboFlow4DError, match="needs goal_reader=true with goal_reader_frame='oldest'"):
+        READER_TINY.replace(goal_reader_fallback_peak=0.2)
+
+
+START_HEIGHT_TINY = FALLBACK_TINY.replace(goal_reader_start_height=True, diffusion=dataclasses.replace(
+    READER_TINY.diffusion, lambda_goal_height=1.0))
+
+
+def test_the_start_frames_glimpse_head_is_trained_on_the_start_frame_alone_and_reads_its_height():
+    from roboflow4d.model.frame_choice import read_oldest_or_start
+    from roboflow4d.model.goal_losses import glimpse_shift, reader_pixel, start_height_loss
+
+    plain = _model_with_camera(START_HEIGHT_TINY.replace(goal_reader_start_height=False))
+    model = _model_with_camera(START_HEIGHT_TINY).train()
+    own = {k for k in model.state_dict() if ".start_height." in k}
+    assert own and set(model.state_dict()) - own == set(plain.state_dict())
+    for key, value in plain.state_dict().items():  # the other weights start as they would without it
+        torch.testing.assert_close(model.state_dict()[key], value)
+    torch.nn.init.normal_(model.goal_reader.start_height[-1].weight, std=0.5)
+    batch = _batch()
+    losses = model.loss(batch, torch.Generator().manual_seed(0))
+    # by hand: the start frame's glimpse at the goal's pixel, moved
+    target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
+    camera = model.start_camera(3, (48, 48), None, target)
+    pixel = reader_pixel(model, target, camera)
+    start = resize_images(batch["images"][:, -1], 32)
+    shift = glimpse_shift(model, 3, torch.Generator().manual_seed(1), "cpu")
+    height = model.goal_reader.glimpse_height(start, pixel[:, None], None, shift, model.goal_reader.start_height)
+    goal_z = batch["flow"][:, :, -1].mean(1)[:, 2] - START_HEIGHT_TINY.goal_reader_offset[2]
+    expect = (height[:, 0] - (goal_z - START_HEIGHT_TINY.keypoint_plane_z) / HEIGHT_SCALE).square()
+    torch.testing.assert_close(start_height_loss(model, batch["images"], target, pixel, shift, None), expect)
+    assert "goal_start_height" in losses and losses["goal_start_height"] > 0
+    # its loss reaches its own head alone
+    model.zero_grad()
+    start_height_loss(model, batch["images"], target, pixel, shift, None).mean().backward()
+    reached = {name for name, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert reached and all(".start_height." in name for name in reached)
+    assert model.goal_reader.start_height[-1].weight.grad.abs().sum() > 0
+    # planning reads the start frame's height with it, the oldest frame's with the reader's own
+    model.eval()
+    features, contexts = torch.randn(2, 2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
+    frames, camera = torch.rand(2, 2, 3, 32, 32), _camera(2)
+    rest = (*camera, contexts, model.position_mean, model.position_std)
+    with torch.no_grad():
+        reading = read_oldest_or_start(model.goal_reader, features, frames, *rest)
+        old = model.goal_reader(features[:, 1], frames[:, 1], *rest)
+        new = model.goal_reader(features[:, 0], frames[:, 0], *rest, start_frame=True)
+        other_head = model.goal_reader(features[:, 0], frames[:, 0], *rest)
+    torch.testing.assert_close(reading.candidates, torch.stack([old.goal, new.goal], 1))
+    assert (new.goal[:, 2] - other_head.goal[:, 2]).abs().min() > 1e-4
+    with pytest.raises(RoboFlow4DError, match="goal_reader_start_height trains a glimpse head of the start frame"):
+        FALLBACK_TINY.replace(goal_reader_start_height=True)  # no height loss of its own
 
 
 def test_the_reader_report_of_an_either_reader_is_of_the_reading_its_gate_chose():

@@ -205,7 +205,7 @@ class ModelConfig:
     # it later), or "both": one map over the cells of the two, so that it finds the goal in whichever shows
     # it (PickCube's arm at rest hides the sphere in a third of first frames; measured worse), or "either": a
     # reader of each and a gate that chooses between them by how sure their maps are (model/frame_choice.py;
-    # measured worse too);
+    # measured worse too); "oldest" may fall back on the start frame in planning (goal_reader_fallback_peak);
     # the keypoint net's features of the oldest are computed for the reader if it reads no keypoints there
     goal_reader_frame: str = "start"
     # with goal_reader, where the gripper's points end relative to what the reader finds, metres, world frame:
@@ -240,6 +240,18 @@ class ModelConfig:
     # that a head trained on jittered glimpses (goal_reader_glimpse_jitter) is read about where it was
     # trained rather than at one place; like goal_reader_peak it changes no weights; 0: one glimpse
     goal_reader_glimpse_spread: float = 0.0
+    # with goal_reader_frame="oldest", > 0: in planning (eval mode) the same reader reads the start frame
+    # too, and where the oldest frame's map is flat (its largest cell's probability below this) and the
+    # start frame's map is more peaked, the goal is the start frame's reading (model/frame_choice.py): on
+    # PickCube the arm at rest hides the goal sphere in a third of first frames, and a map that does not
+    # find the sphere is flat; like goal_reader_peak it changes no weights; 0: the oldest frame alone
+    goal_reader_fallback_peak: float = 0.0
+    # with goal_reader_frame="oldest" and diffusion.lambda_goal_height, a second glimpse head reads the
+    # height of the goal found in the start frame (for goal_reader_fallback_peak), trained on the start
+    # frame's glimpses at the goal's pixel (moved as the reader's are) by that weight times its squared
+    # height error: the reader's own head, trained on the oldest frame, misreads the start frame's height.
+    # It reads pixels, not the keypoint net's features, so its loss reaches it alone
+    goal_reader_start_height: bool = False
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -319,6 +331,19 @@ class ModelConfig:
             raise RoboFlow4DError(f"goal_reader_glimpse_spread must be >= 0 (pixels) and needs goal_reader=true, got "
                                   f"goal_reader_glimpse_spread={self.goal_reader_glimpse_spread}, "
                                   f"goal_reader={self.goal_reader}")
+        if not 0 <= self.goal_reader_fallback_peak < 1 or (
+                self.goal_reader_fallback_peak and not (self.goal_reader and self.goal_reader_frame == "oldest")):
+            raise RoboFlow4DError(f"goal_reader_fallback_peak must be in [0, 1) (a probability of the map's largest "
+                                  f"cell) and needs goal_reader=true with goal_reader_frame='oldest', got "
+                                  f"goal_reader_fallback_peak={self.goal_reader_fallback_peak}, goal_reader="
+                                  f"{self.goal_reader}, goal_reader_frame={self.goal_reader_frame!r}")
+        if self.goal_reader_start_height and not (self.goal_reader and self.goal_reader_frame == "oldest"
+                                                   and self.diffusion.lambda_goal_height > 0):
+            raise RoboFlow4DError(f"goal_reader_start_height trains a glimpse head of the start frame by the height's "
+                                  f"own error: it needs goal_reader=true, goal_reader_frame='oldest' and "
+                                  f"diffusion.lambda_goal_height > 0, got goal_reader={self.goal_reader}, "
+                                  f"goal_reader_frame={self.goal_reader_frame!r}, diffusion.lambda_goal_height="
+                                  f"{self.diffusion.lambda_goal_height}")
         if self.goal_reader_glimpse_at_goal and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_glimpse_at_goal places the goal reader's glimpse: it needs "
                                   "goal_reader=true")

@@ -1,5 +1,7 @@
-"""A goal reader for each of two frames, and a gate that chooses between them
-(``goal_reader_frame="either"``).
+"""Goal readings of two frames, and which one the FlowDiT gets: a reader for each and a gate
+(``goal_reader_frame="either"``), or one reader of the oldest frame that falls back on the start frame
+where its map is flat (``goal_reader_fallback_peak``, with ``goal_reader_start_height`` a glimpse head of
+the start frame's own).
 
 PickCube's goal sphere is seen best in the episode's first frame (the oldest history frame of flows made
 by ``make-flows --first-frame``), but there the arm at rest hides it in about a third of episodes, and a
@@ -18,6 +20,13 @@ reader only.
 Measured worse on PickCube too (docs/results/flow_model.md): the gate came to choose the start frame's
 reading nearly always, and the oldest frame's reader, trained beside the other, read worse than a single
 reader does.
+
+The fallback (:func:`read_oldest_or_start`) changes nothing in training: the reader reads the oldest frame
+as before, and in planning reads the start frame too, with the same map. Where the oldest frame's map is
+flat (its largest cell below the threshold) and the start frame's is more peaked, the start frame's
+reading is the goal. On held-out PickCube carries that map finds the sphere in the start frame (within
+about a pixel where only that frame shows it), but a glimpse head trained on first frames misreads the
+start frame's height, hence ``goal_reader_start_height``.
 """
 
 from __future__ import annotations
@@ -70,16 +79,50 @@ class EitherReader(nn.Module):
         the oldest frame's first), which it does not train."""
         return self.gate(log_weights.detach().flatten(2).max(-1).values).squeeze(-1)
 
-    def chosen_map(self, log_weights: torch.Tensor) -> torch.Tensor:
-        """(B, h, w) the log-weights of the chosen reader's map, from both (B, 2, h, w)."""
-        use_start = (self.gate_logit(log_weights) > 0).long()
-        return log_weights[torch.arange(len(log_weights)), use_start]
+
+def read_oldest_or_start(reader: GoalReader, features: torch.Tensor, frame: torch.Tensor,
+                         *rest) -> GoalReading:
+    """A reader of the oldest frame that falls back on the start frame (``goal_reader_fallback_peak``):
+    the keypoint net's features of the start frame and the oldest (B, 2, HIDDEN, h, w, in that order),
+    those frames (B, 2, 3, H, W) and the rest of :meth:`GoalReader.forward`'s arguments -> a
+    :class:`GoalReading` whose goal and embedding are the start frame's reading where
+    :func:`falls_back` says so and the oldest frame's elsewhere; its log-weights are both maps (B, 2, h,
+    w) and its candidates both goals (B, 2, 3), the oldest frame's first, as an :class:`EitherReader`'s.
+    The same map reads both frames; the start frame's height is read by its own glimpse head where
+    there is one (``goal_reader_start_height``)."""
+    old = reader(features[:, 1], frame[:, 1], *rest)
+    new = reader(features[:, 0], frame[:, 0], *rest, start_frame=True)
+    log_weights = torch.stack([old.log_weights, new.log_weights], 1)
+    use_start = falls_back(log_weights, reader.fallback_peak)[:, None]
+    return GoalReading(torch.where(use_start, new.goal, old.goal), torch.where(use_start, new.embed, old.embed),
+                       log_weights, torch.stack([old.goal, new.goal], 1))
+
+
+def falls_back(log_weights: torch.Tensor, threshold: float) -> torch.Tensor:
+    """(B,) True where the start frame's reading replaces the oldest frame's: the oldest frame's map
+    (``log_weights[:, 0]``, of both maps' (B, 2, h, w)) is flat, its largest cell's probability below
+    ``threshold``, and the start frame's is more peaked."""
+    peak = log_weights.flatten(2).max(-1).values.exp()  # (B, 2)
+    return (peak[:, 0] < threshold) & (peak[:, 1] > peak[:, 0])
+
+
+def start_chosen(reader: nn.Module, log_weights: torch.Tensor) -> torch.Tensor:
+    """(B,) True where a goal reader's reading is the start frame's, from its log-weights: both maps'
+    (B, 2, h, w) of an :class:`EitherReader` (its gate's choice) or of a reader that falls back on the
+    start frame (:func:`falls_back`); one map's (B, h, w): of one frame, never chosen between."""
+    if log_weights.dim() == 3:
+        return torch.zeros(len(log_weights), dtype=torch.bool, device=log_weights.device)
+    if isinstance(reader, EitherReader):
+        return reader.gate_logit(log_weights) > 0
+    return falls_back(log_weights, reader.fallback_peak)
 
 
 def read_map(reader: nn.Module, log_weights: torch.Tensor) -> torch.Tensor:
-    """(B, h, w) the log-weights of the map whose reading a goal reader gives: its own, or an
-    :class:`EitherReader`'s chosen one of both (B, 2, h, w)."""
-    return reader.chosen_map(log_weights) if isinstance(reader, EitherReader) else log_weights
+    """(B, h, w) the log-weights of the map whose reading a goal reader gives: its own, or the chosen one
+    of both (B, 2, h, w; :func:`start_chosen`)."""
+    if log_weights.dim() == 3:
+        return log_weights
+    return log_weights[torch.arange(len(log_weights)), start_chosen(reader, log_weights).long()]
 
 
 def gate_loss(reader: EitherReader, log_weights: torch.Tensor, goals: torch.Tensor,

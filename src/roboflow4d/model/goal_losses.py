@@ -2,8 +2,9 @@
 
 - the goal's error (``diffusion.lambda_goal``), with the pointer's spread or assignment where set (see
   :mod:`roboflow4d.model.keypoints`);
-- a goal reader's map cross-entropy to the goal's pixel, its height's own error, and with
-  ``goal_reader_frame="either"`` each reader's and the gate's (:mod:`roboflow4d.model.frame_choice`);
+- a goal reader's map cross-entropy to the goal's pixel, its height's own error, with
+  ``goal_reader_frame="either"`` each reader's and the gate's (:mod:`roboflow4d.model.frame_choice`),
+  and with ``goal_reader_start_height`` the start frame's glimpse head's height error;
 - the reader's losses on goal views (``train-flow --goal-views``, :mod:`roboflow4d.data.goal_views`).
 
 Each function takes the model whose parts it trains and returns its losses by name, so that
@@ -21,7 +22,7 @@ from roboflow4d.model import flow_space
 from roboflow4d.model.encoders import resize_images
 from roboflow4d.model.frame_choice import EitherReader, gate_loss
 from roboflow4d.model.goal_reader import height_loss, pixel_loss
-from roboflow4d.model.keypoints import goal_assignment_loss, pointer_spread
+from roboflow4d.model.keypoints import HEIGHT_SCALE, goal_assignment_loss, pointer_spread
 
 if TYPE_CHECKING:
     from roboflow4d.model.roboflow4d import Condition, RoboFlow4D
@@ -78,6 +79,21 @@ def goal_losses(model: RoboFlow4D, condition: Condition, goal: torch.Tensor, goa
                                         goal_target).mean()
         total = total + cfg.lambda_goal * losses["goal_gate"]
     return losses, total
+
+
+def start_height_loss(model: RoboFlow4D, images: torch.Tensor, goal_target: torch.Tensor, goal_pixel: torch.Tensor,
+                      shift: torch.Tensor | None, context: torch.Tensor | None) -> torch.Tensor:
+    """(B,) the squared height error (in units of HEIGHT_SCALE) of the start frame's glimpse head
+    (``goal_reader_start_height``) read at the goal's pixel ``goal_pixel`` (B, 2; the camera is fixed, so
+    the oldest frame's is the start frame's) of the start frames of ``images`` (B, n, 3, H, W), moved by
+    ``shift`` (:func:`glimpse_shift`), with the reader's ``context`` where its heights read one: the
+    height that would lift that pixel to the goal ``goal_target`` (B, 3, normalised) minus the offset."""
+    reader = model.goal_reader
+    frame = model.keypoint_frame(images)[:, 0]
+    height = reader.glimpse_height(frame, goal_pixel[:, None], context if reader.height_context else None, shift,
+                                   reader.start_height)[:, 0]
+    z = model.denormalise(goal_target)[:, 2] - reader.offset[2]
+    return (height - (z - reader.plane_z) / HEIGHT_SCALE).square()
 
 
 def goal_view_losses(model: RoboFlow4D, batch: dict, context: torch.Tensor, goal_target: torch.Tensor,

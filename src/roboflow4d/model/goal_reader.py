@@ -107,6 +107,7 @@ class GoalReader(nn.Module):
         self.side = config.keypoint_glimpse
         self.peak = config.goal_reader_peak
         self.spread = config.goal_reader_glimpse_spread
+        self.fallback_peak = config.goal_reader_fallback_peak  # read by model/frame_choice.py
         self.conv = nn.Sequential(nn.Conv2d(HIDDEN, HIDDEN, 3, padding=DILATION, dilation=DILATION),
                                   nn.GroupNorm(4, HIDDEN), nn.GELU())
         maps = config.goal_reader_maps
@@ -127,11 +128,20 @@ class GoalReader(nn.Module):
         # where the goal is from what the map and glimpse find (goal_reader_offset): part of the config, not
         # of the weights
         self.register_buffer("offset", torch.tensor(config.goal_reader_offset), persistent=False)
+        # goal_reader_start_height: a glimpse head of its own for the start frame, made without drawing from
+        # the global generator, so that every other weight of the model starts as it would without it
+        self.start_height = None
+        if config.goal_reader_start_height:
+            with torch.random.fork_rng(devices=[]):
+                self.start_height = mlp(self.height[0].in_features, c, 1)
+            nn.init.zeros_(self.start_height[-1].weight)
+            nn.init.zeros_(self.start_height[-1].bias)
 
     def forward(self, features: torch.Tensor, frame: torch.Tensor, intrinsic: torch.Tensor,
                 extrinsic: torch.Tensor, context: torch.Tensor, position_mean: torch.Tensor,
                 position_std: torch.Tensor, given: torch.Tensor | GivenGoal | None = None,
-                glimpse_at: torch.Tensor | None = None, glimpse_shift: torch.Tensor | None = None) -> GoalReading:
+                glimpse_at: torch.Tensor | None = None, glimpse_shift: torch.Tensor | None = None,
+                start_frame: bool = False) -> GoalReading:
         """``features`` (B, HIDDEN, h, w) and ``frame`` (B, 3, H, W) of one frame, or (B, F, HIDDEN, h, w)
         and (B, F, 3, H, W) of F frames of one fixed camera (``goal_reader_frame="both"``): then one map
         spans all their cells, so it can find the goal in whichever frame shows it, and the height is the
@@ -146,7 +156,8 @@ class GoalReader(nn.Module):
         (with ``goal_reader_peak``, the expected pixel near the map's peak: :func:`peak_pixel`). In
         eval mode with ``goal_reader_glimpse_spread`` and no shift, the height is read from nine glimpses
         about that place (:meth:`spread_height`). The reading's log-weights are the map's over the pixels,
-        (B, h, w), summed over the frames."""
+        (B, h, w), summed over the frames. ``start_frame``: the frame is the start frame, whose height
+        the start frame's own glimpse head reads where there is one (``goal_reader_start_height``)."""
         if features.dim() == 4:
             features, frame = features[:, None], frame[:, None]
         b, f, _, h, w = features.shape
@@ -156,9 +167,10 @@ class GoalReader(nn.Module):
         at = uv if glimpse_at is None else glimpse_at[:, None]
         height_context = context if self.height_context else None
         spread = self.spread and not self.training and glimpse_shift is None
+        head = self.start_height if start_frame and self.start_height is not None else self.height
         heights = torch.stack([  # (B, F): each frame's glimpse's
-            (self.spread_height(frame[:, i], at, height_context) if spread
-             else self.glimpse_height(frame[:, i], at, height_context, glimpse_shift)).squeeze(-1)
+            (self.spread_height(frame[:, i], at, height_context, head) if spread
+             else self.glimpse_height(frame[:, i], at, height_context, glimpse_shift, head)).squeeze(-1)
             for i in range(f)], dim=-1)
         if f == 1:
             height = heights
@@ -193,25 +205,28 @@ class GoalReader(nn.Module):
         maps = torch.log_softmax(maps, dim=-1)
         return torch.logsumexp(torch.log_softmax(self.choose(context), dim=-1)[:, :, None] + maps, dim=1)
 
-    def spread_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
-        """(B, 1) the mean of the heights :meth:`glimpse_height` reads from nine glimpses of ``frame`` about
-        ``uv`` (B, 1, 2): at it and ``goal_reader_glimpse_spread`` pixels from it in x, y or both."""
+    def spread_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None,
+                      head: nn.Module | None = None) -> torch.Tensor:
+        """(B, 1) the mean of the heights :meth:`glimpse_height` reads (with ``head``) from nine glimpses of
+        ``frame`` about ``uv`` (B, 1, 2): at it and ``goal_reader_glimpse_spread`` pixels from it in x, y or
+        both."""
         steps = torch.tensor([-1.0, 0.0, 1.0], device=frame.device, dtype=frame.dtype) * self.spread
         shifts = torch.cartesian_prod(steps, steps)  # (9, 2)
         b, n = frame.shape[0], len(shifts)
-        heights = self.glimpse_height(frame, uv.expand(b, n, 2), context, shifts.expand(b, n, 2))  # (B, 9)
+        heights = self.glimpse_height(frame, uv.expand(b, n, 2), context, shifts.expand(b, n, 2), head)  # (B, 9)
         return heights.mean(1, keepdim=True)
 
     def glimpse_height(self, frame: torch.Tensor, uv: torch.Tensor, context: torch.Tensor | None = None,
-                       shift: torch.Tensor | None = None) -> torch.Tensor:
+                       shift: torch.Tensor | None = None, head: nn.Module | None = None) -> torch.Tensor:
         """The goal's height above the plane (B, 1, in units of HEIGHT_SCALE) read from the glimpse of
         ``frame`` at ``uv`` (B, 1, 2, image fractions; or B, P, 2: a height per pixel, B, P), moved by
         ``shift`` (B, 2 or B, P, 2, pixels) if given, and with ``goal_reader_height_context`` from the
-        ``context`` (B, D) too; the glimpse follows the pixel but does not move it."""
+        ``context`` (B, D) too, by ``head`` (None: the reader's own glimpse head); the glimpse follows the
+        pixel but does not move it."""
         features = list(glimpse_inputs(frame, uv.detach(), self.side, shift))
         if context is not None:
             features.append(context[:, None].expand(-1, uv.shape[1], -1))
-        return self.height(torch.cat(features, dim=-1)).squeeze(-1)
+        return (self.height if head is None else head)(torch.cat(features, dim=-1)).squeeze(-1)
 
 
 def pixel_loss(log_weights: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -30,8 +31,15 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.frame_choice import EitherReader
-from roboflow4d.model.goal_losses import glimpse_shift, goal_losses, goal_view_losses, goal_views_total, reader_pixel
+from roboflow4d.model.frame_choice import EitherReader, read_oldest_or_start
+from roboflow4d.model.goal_losses import (
+    glimpse_shift,
+    goal_losses,
+    goal_view_losses,
+    goal_views_total,
+    reader_pixel,
+    start_height_loss,
+)
 from roboflow4d.model.goal_reader import GoalReader
 from roboflow4d.model.keypoints import GivenGoal, KeypointGoal, Keypoints, TableKeypoints
 from roboflow4d.model.layers import mlp, timestep_embedding
@@ -216,12 +224,18 @@ class RoboFlow4D(nn.Module):
         frames = images[:, [-1, 0]] if oldest else images[:, -1:]
         return resize_images(frames, self.config.keypoint_image_size or self.config.image_size)
 
+    @property
+    def falls_back(self) -> bool:
+        """Whether the goal reader reads the start frame too, to fall back on where the oldest frame's map
+        is flat (``goal_reader_fallback_peak``; planning only)."""
+        return bool(self.config.goal_reader_fallback_peak) and not self.training
+
     def reader_view(self, keypoints: Keypoints, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The keypoint net's features (B, HIDDEN, h, w) of the frame the goal reader reads, and that frame
         (B, 3, H, W), from the keypoint frames (:meth:`keypoint_frame`) and their :class:`Keypoints`; with
-        ``goal_reader_frame`` "both" or "either" of the start frame and the oldest, (B, 2, HIDDEN, h, w) and
-        (B, 2, 3, H, W)."""
-        if self.config.goal_reader_frame in ("both", "either"):
+        ``goal_reader_frame`` "both" or "either", or a reader that falls back on the start frame
+        (:attr:`falls_back`), of the start frame and the oldest, (B, 2, HIDDEN, h, w) and (B, 2, 3, H, W)."""
+        if self.config.goal_reader_frame in ("both", "either") or self.falls_back:
             features = [self._frame_features(keypoints, frames, i) for i in (0, 1)]
             return torch.stack(features, 1), frames[:, :2]
         index = 0 if self.config.goal_reader_frame == "start" else 1
@@ -269,9 +283,9 @@ class RoboFlow4D(nn.Module):
                 if self.keypoint_goal is not None:
                     reading = self.keypoint_goal(context, keypoints.position, given_goal)
                 else:
-                    reading = self.goal_reader(*self.reader_view(keypoints, keypoint_frame), *start_camera,
-                                               context, self.position_mean, self.position_std, given_goal,
-                                               glimpse_at, glimpse_shift)
+                    read = partial(read_oldest_or_start, self.goal_reader) if self.falls_back else self.goal_reader
+                    reading = read(*self.reader_view(keypoints, keypoint_frame), *start_camera, context,
+                                   self.position_mean, self.position_std, given_goal, glimpse_at, glimpse_shift)
                 memory.append(reading.embed[:, None])
                 t3d = t3d + reading.embed
         goal_fields = (None,) * 4 if reading is None else (reading.goal, reading.log_weights, reading.candidates,
@@ -376,6 +390,10 @@ class RoboFlow4D(nn.Module):
             total = total + cfg.lambda_align * losses["align"]
         goal_terms, total = goal_losses(self, condition, goal, goal_target, goal_pixel, total)
         losses.update(goal_terms)
+        if self.config.goal_reader_start_height:
+            losses["goal_start_height"] = start_height_loss(self, images, goal_target, goal_pixel, shift,
+                                                            condition.reader_context).mean()
+            total = total + cfg.lambda_goal_height * losses["goal_start_height"]
         if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
             views = goal_view_losses(self, batch, condition.reader_context, goal_target, generator)
             losses.update(views)
