@@ -768,6 +768,22 @@ def test_the_start_frames_glimpse_head_is_trained_on_the_start_frame_alone_and_r
         FALLBACK_TINY.replace(goal_reader_start_height=True)  # no height loss of its own
 
 
+def test_the_start_frames_glimpse_head_may_read_a_wider_glimpse():
+    model = _model_with_camera(START_HEIGHT_TINY.replace(goal_reader_start_glimpse=9)).eval()
+    reader = model.goal_reader
+    assert reader.height[0].in_features == 3 * 5 ** 2 + 2 and reader.start_height[0].in_features == 3 * 9 ** 2 + 2
+    torch.nn.init.normal_(reader.start_height[-1].weight, std=0.5)
+    frame, uv = torch.rand(2, 3, 32, 32), torch.tensor([[[0.4, 0.6]], [[0.5, 0.5]]])
+    wide = reader.glimpse_height(frame, uv, head=reader.start_height)
+    changed = frame.clone()  # a pixel 4 from the centre: in the 9 px glimpse, not in the 5 px one
+    centre = (uv[0, 0] * 32).long()
+    changed[0, :, centre[1] + 4, centre[0]] += 0.5
+    assert (reader.glimpse_height(changed, uv, head=reader.start_height) - wide)[0].abs() > 1e-5
+    torch.testing.assert_close(reader.glimpse_height(changed, uv), reader.glimpse_height(frame, uv))
+    with pytest.raises(RoboFlow4DError, match="goal_reader_start_glimpse must be >= 0"):
+        FALLBACK_TINY.replace(goal_reader_start_glimpse=9)
+
+
 def test_the_reader_report_of_an_either_reader_is_of_the_reading_its_gate_chose():
     from script_loader import load_script
 

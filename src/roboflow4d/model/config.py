@@ -252,6 +252,9 @@ class ModelConfig:
     # height error: the reader's own head, trained on the oldest frame, misreads the start frame's height.
     # It reads pixels, not the keypoint net's features, so its loss reaches it alone
     goal_reader_start_height: bool = False
+    # with goal_reader_start_height, > 0: that head's glimpse is this many pixels wide (of the frame the
+    # reader reads), so that it sees past the gripper and cube beside the goal; 0: keypoint_glimpse
+    goal_reader_start_glimpse: int = 0
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -344,6 +347,11 @@ class ModelConfig:
                                   f"diffusion.lambda_goal_height > 0, got goal_reader={self.goal_reader}, "
                                   f"goal_reader_frame={self.goal_reader_frame!r}, diffusion.lambda_goal_height="
                                   f"{self.diffusion.lambda_goal_height}")
+        if self.goal_reader_start_glimpse < 0 or (self.goal_reader_start_glimpse and not self.goal_reader_start_height):
+            raise RoboFlow4DError(f"goal_reader_start_glimpse must be >= 0 (pixels; 0: keypoint_glimpse) and needs "
+                                  f"goal_reader_start_height=true, got goal_reader_start_glimpse="
+                                  f"{self.goal_reader_start_glimpse}, goal_reader_start_height="
+                                  f"{self.goal_reader_start_height}")
         if self.goal_reader_glimpse_at_goal and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_glimpse_at_goal places the goal reader's glimpse: it needs "
                                   "goal_reader=true")

@@ -130,10 +130,11 @@ class GoalReader(nn.Module):
         self.register_buffer("offset", torch.tensor(config.goal_reader_offset), persistent=False)
         # goal_reader_start_height: a glimpse head of its own for the start frame, made without drawing from
         # the global generator, so that every other weight of the model starts as it would without it
-        self.start_height = None
+        self.start_height, self.start_side = None, config.goal_reader_start_glimpse or self.side
         if config.goal_reader_start_height:
             with torch.random.fork_rng(devices=[]):
-                self.start_height = mlp(self.height[0].in_features, c, 1)
+                inputs = self.height[0].in_features - 3 * self.side ** 2 + 3 * self.start_side ** 2
+                self.start_height = mlp(inputs, c, 1)
             nn.init.zeros_(self.start_height[-1].weight)
             nn.init.zeros_(self.start_height[-1].bias)
 
@@ -221,9 +222,11 @@ class GoalReader(nn.Module):
         """The goal's height above the plane (B, 1, in units of HEIGHT_SCALE) read from the glimpse of
         ``frame`` at ``uv`` (B, 1, 2, image fractions; or B, P, 2: a height per pixel, B, P), moved by
         ``shift`` (B, 2 or B, P, 2, pixels) if given, and with ``goal_reader_height_context`` from the
-        ``context`` (B, D) too, by ``head`` (None: the reader's own glimpse head); the glimpse follows the
-        pixel but does not move it."""
-        features = list(glimpse_inputs(frame, uv.detach(), self.side, shift))
+        ``context`` (B, D) too, by ``head`` (None: the reader's own glimpse head; the start frame's head's
+        glimpse is ``goal_reader_start_glimpse`` pixels wide); the glimpse follows the pixel but does not
+        move it."""
+        side = self.start_side if head is not None and head is self.start_height else self.side
+        features = list(glimpse_inputs(frame, uv.detach(), side, shift))
         if context is not None:
             features.append(context[:, None].expand(-1, uv.shape[1], -1))
         return (self.height if head is None else head)(torch.cat(features, dim=-1)).squeeze(-1)
