@@ -253,7 +253,8 @@ class ModelConfig:
     # It reads pixels, not the keypoint net's features, so its loss reaches it alone
     goal_reader_start_height: bool = False
     # with goal_reader_start_height, > 0: that head's glimpse is this many pixels wide (of the frame the
-    # reader reads), so that it sees past the gripper and cube beside the goal; 0: keypoint_glimpse
+    # reader reads), so that it sees past the gripper and cube beside the goal (21 measured no better on
+    # PickCube than 15); 0: keypoint_glimpse
     goal_reader_start_glimpse: int = 0
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
