@@ -70,9 +70,7 @@ class EitherReader(nn.Module):
         old = self.oldest(features[:, 1], frame[:, 1], *rest)
         new = self.start(features[:, 0], frame[:, 0], *rest)
         log_weights = torch.stack([old.log_weights, new.log_weights], 1)
-        use_start = (self.gate_logit(log_weights) > 0)[:, None]
-        return GoalReading(torch.where(use_start, new.goal, old.goal), torch.where(use_start, new.embed, old.embed),
-                           log_weights, torch.stack([old.goal, new.goal], 1))
+        return chosen_reading(old, new, log_weights, self.gate_logit(log_weights) > 0)
 
     def gate_logit(self, log_weights: torch.Tensor) -> torch.Tensor:
         """(B,) > 0 where the start frame's reading is chosen, from both maps' log-weights (B, 2, h, w;
@@ -93,7 +91,15 @@ def read_oldest_or_start(reader: GoalReader, features: torch.Tensor, frame: torc
     old = reader(features[:, 1], frame[:, 1], *rest)
     new = reader(features[:, 0], frame[:, 0], *rest, start_frame=True)
     log_weights = torch.stack([old.log_weights, new.log_weights], 1)
-    use_start = falls_back(log_weights, reader.fallback_peak)[:, None]
+    return chosen_reading(old, new, log_weights, falls_back(log_weights, reader.fallback_peak))
+
+
+def chosen_reading(old: GoalReading, new: GoalReading, log_weights: torch.Tensor,
+                   use_start: torch.Tensor) -> GoalReading:
+    """One reading of the oldest frame's (``old``) and the start frame's (``new``): the goal and embedding
+    of ``new`` where ``use_start`` (B,) and of ``old`` elsewhere, both maps' ``log_weights`` (B, 2, h, w)
+    and both goals as candidates (B, 2, 3), the oldest frame's first."""
+    use_start = use_start[:, None]
     return GoalReading(torch.where(use_start, new.goal, old.goal), torch.where(use_start, new.embed, old.embed),
                        log_weights, torch.stack([old.goal, new.goal], 1))
 

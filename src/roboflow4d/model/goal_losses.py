@@ -45,10 +45,13 @@ def glimpse_shift(model: RoboFlow4D, b: int, generator: torch.Generator | None,
 
 
 def goal_losses(model: RoboFlow4D, condition: Condition, goal: torch.Tensor, goal_target: torch.Tensor,
-                goal_pixel: torch.Tensor | None, total: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+                goal_pixel: torch.Tensor | None, total: torch.Tensor, images: torch.Tensor | None = None,
+                shift: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """The goal's and a goal reader's losses of one batch: ``goal`` (B, 3) the goal read (or the goal
     head's), ``goal_target`` (B, 3) the true one, both normalised, ``goal_pixel`` (:func:`reader_pixel`
-    of it; with a reader) -> the losses by name, and ``total`` with each added, weighted, in turn."""
+    of it; with a reader) -> the losses by name, and ``total`` with each added, weighted, in turn.
+    ``images`` (B, n, 3, H, W) and the reader's glimpse ``shift`` (:func:`glimpse_shift`): for
+    ``goal_reader_start_height`` (:func:`start_height_loss`)."""
     cfg = model.config.diffusion
     losses = {}
     either = isinstance(model.goal_reader, EitherReader)
@@ -78,6 +81,10 @@ def goal_losses(model: RoboFlow4D, condition: Condition, goal: torch.Tensor, goa
         losses["goal_gate"] = gate_loss(model.goal_reader, condition.goal_log_weights, condition.goal_candidates,
                                         goal_target).mean()
         total = total + cfg.lambda_goal * losses["goal_gate"]
+    if model.config.goal_reader_start_height:
+        losses["goal_start_height"] = start_height_loss(model, images, goal_target, goal_pixel, shift,
+                                                        condition.reader_context).mean()
+        total = total + cfg.lambda_goal_height * losses["goal_start_height"]
     return losses, total
 
 
@@ -89,7 +96,7 @@ def start_height_loss(model: RoboFlow4D, images: torch.Tensor, goal_target: torc
     ``shift`` (:func:`glimpse_shift`), with the reader's ``context`` where its heights read one: the
     height that would lift that pixel to the goal ``goal_target`` (B, 3, normalised) minus the offset."""
     reader = model.goal_reader
-    frame = model.keypoint_frame(images)[:, 0]
+    frame = resize_images(images[:, -1:], model.config.keypoint_image_size or model.config.image_size)[:, 0]
     height = reader.glimpse_height(frame, goal_pixel[:, None], context if reader.height_context else None, shift,
                                    reader.start_height)[:, 0]
     z = model.denormalise(goal_target)[:, 2] - reader.offset[2]

@@ -38,7 +38,6 @@ from roboflow4d.model.goal_losses import (
     goal_view_losses,
     goal_views_total,
     reader_pixel,
-    start_height_loss,
 )
 from roboflow4d.model.goal_reader import GoalReader
 from roboflow4d.model.keypoints import GivenGoal, KeypointGoal, Keypoints, TableKeypoints
@@ -388,12 +387,8 @@ class RoboFlow4D(nn.Module):
             teacher = (batch["teacher"] - self.teacher_mean) / self.teacher_std
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
-        goal_terms, total = goal_losses(self, condition, goal, goal_target, goal_pixel, total)
+        goal_terms, total = goal_losses(self, condition, goal, goal_target, goal_pixel, total, images, shift)
         losses.update(goal_terms)
-        if self.config.goal_reader_start_height:
-            losses["goal_start_height"] = start_height_loss(self, images, goal_target, goal_pixel, shift,
-                                                            condition.reader_context).mean()
-            total = total + cfg.lambda_goal_height * losses["goal_start_height"]
         if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
             views = goal_view_losses(self, batch, condition.reader_context, goal_target, generator)
             losses.update(views)
