@@ -784,6 +784,37 @@ def test_the_start_frames_glimpse_head_may_read_a_wider_glimpse():
         FALLBACK_TINY.replace(goal_reader_start_glimpse=9)
 
 
+def test_the_start_frames_glimpse_head_may_be_trained_on_goal_views_too():
+    config = START_HEIGHT_TINY.replace(goal_reader_glimpse_at_goal=True)
+    model = _model_with_camera(config.replace(goal_reader_start_views=True)).train()
+    torch.nn.init.normal_(model.goal_reader.start_height[-1].weight, std=0.5)
+    batch = _batch()
+    # a view that is the start frame itself, the marker where it is: the head's own start-frame loss, exactly
+    start_view = {**_with_views(batch, torch.zeros(3, 3), [True] * 3), "view_image": batch["images"][:, -1].clone()}
+    losses = model.loss(start_view, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(losses["view_start_height"], losses["goal_start_height"])
+    without = _model_with_camera(config)
+    without.load_state_dict(model.state_dict())
+    plain = without.train().loss(start_view, torch.Generator().manual_seed(0))
+    assert "view_start_height" not in plain
+    torch.testing.assert_close(losses["total"] - plain["total"],
+                               config.diffusion.lambda_goal_views * 1.0 * losses["view_start_height"])
+    # a view whose goal moved up: the head is asked for that height, and its loss reaches it alone
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    target = model.normalise(batch["flow"][:, :, -1].mean(1))
+    up = torch.tensor([[0.0, 0.0, 0.1]]).expand(3, 3)
+    views = goal_view_losses(model, _with_views(batch, up, [True] * 3), condition.reader_context, target)
+    still = goal_view_losses(model, _with_views(batch, torch.zeros(3, 3), [True] * 3), condition.reader_context,
+                             target)
+    assert (views["view_start_height"] - still["view_start_height"]).abs() > 1e-4
+    model.zero_grad()
+    views["view_start_height"].backward()
+    reached = {name for name, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert reached and all(".start_height." in name for name in reached)
+    with pytest.raises(RoboFlow4DError, match="goal_reader_start_views trains the start frame's glimpse head"):
+        FALLBACK_TINY.replace(goal_reader_start_views=True)
+
+
 def test_the_reader_report_of_an_either_reader_is_of_the_reading_its_gate_chose():
     from script_loader import load_script
 

@@ -256,6 +256,10 @@ class ModelConfig:
     # reader reads), so that it sees past the gripper and cube beside the goal (21 measured no better on
     # PickCube than 15); 0: keypoint_glimpse
     goal_reader_start_glimpse: int = 0
+    # with goal_reader_start_height and goal views (train-flow --goal-views), that head is trained on the
+    # views too, at the view's goal, by the same weight: a flow file shows one goal sphere per episode, the
+    # views many more heights of it
+    goal_reader_start_views: bool = False
     # training only: each sample's losses (the validation losses too) see a random subset of this many of
     # its N points, drawn anew every step; the FlowDiT attends across points, so a step's cost falls with
     # it. Planning still predicts all N. 0 (or >= N): every point
@@ -353,6 +357,9 @@ class ModelConfig:
                                   f"goal_reader_start_height=true, got goal_reader_start_glimpse="
                                   f"{self.goal_reader_start_glimpse}, goal_reader_start_height="
                                   f"{self.goal_reader_start_height}")
+        if self.goal_reader_start_views and not self.goal_reader_start_height:
+            raise RoboFlow4DError("goal_reader_start_views trains the start frame's glimpse head on goal views: it "
+                                  "needs goal_reader_start_height=true")
         if self.goal_reader_glimpse_at_goal and not self.goal_reader:
             raise RoboFlow4DError("goal_reader_glimpse_at_goal places the goal reader's glimpse: it needs "
                                   "goal_reader=true")

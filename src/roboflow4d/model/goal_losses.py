@@ -93,10 +93,19 @@ def start_height_loss(model: RoboFlow4D, images: torch.Tensor, goal_target: torc
     """(B,) the squared height error (in units of HEIGHT_SCALE) of the start frame's glimpse head
     (``goal_reader_start_height``) read at the goal's pixel ``goal_pixel`` (B, 2; the camera is fixed, so
     the oldest frame's is the start frame's) of the start frames of ``images`` (B, n, 3, H, W), moved by
-    ``shift`` (:func:`glimpse_shift`), with the reader's ``context`` where its heights read one: the
-    height that would lift that pixel to the goal ``goal_target`` (B, 3, normalised) minus the offset."""
-    reader = model.goal_reader
+    ``shift`` (:func:`glimpse_shift`), with the reader's ``context`` where its heights read one
+    (:func:`start_head_loss`)."""
     frame = resize_images(images[:, -1:], model.config.keypoint_image_size or model.config.image_size)[:, 0]
+    return start_head_loss(model, frame, goal_target, goal_pixel, shift, context)
+
+
+def start_head_loss(model: RoboFlow4D, frame: torch.Tensor, goal_target: torch.Tensor, goal_pixel: torch.Tensor,
+                    shift: torch.Tensor | None, context: torch.Tensor | None) -> torch.Tensor:
+    """(B,) the squared height error (in units of HEIGHT_SCALE) of the start frame's glimpse head read
+    from ``frame`` (B, 3, h, w, the reader's size) at ``goal_pixel`` (B, 2, image fractions), moved by
+    ``shift``: against the height that would lift that pixel to the goal ``goal_target`` (B, 3,
+    normalised) minus the offset."""
+    reader = model.goal_reader
     height = reader.glimpse_height(frame, goal_pixel[:, None], context if reader.height_context else None, shift,
                                    reader.start_height)[:, 0]
     z = model.denormalise(goal_target)[:, 2] - reader.offset[2]
@@ -110,8 +119,9 @@ def goal_view_losses(model: RoboFlow4D, batch: dict, context: torch.Tensor, goal
     ``view_marker`` (B, 3) instead of ``marker``), read with each sample's own ``context`` (B, 3C;
     :attr:`Condition.reader_context`). Where ``goal_follows_marker`` (B,) the sample's goal
     (``goal_target``, B, 3, normalised) moves with the marker; elsewhere it stays. -> ``view_pixel``
-    (the map's cross-entropy) and ``view_height`` (with ``diffusion.lambda_goal_height``) or
-    ``view_goal`` (the read goal's squared error), each a mean over the batch."""
+    (the map's cross-entropy) and ``view_height`` (with ``diffusion.lambda_goal_height``; and with
+    ``goal_reader_start_views`` ``view_start_height``, the start frame's head's, :func:`start_head_loss`)
+    or ``view_goal`` (the read goal's squared error), each a mean over the batch."""
     if model.goal_reader is None or context is None:
         raise RoboFlow4DError("goal views train a goal reader: this model has none (goal_reader is off)")
     config = model.config
@@ -129,6 +139,8 @@ def goal_view_losses(model: RoboFlow4D, batch: dict, context: torch.Tensor, goal
     losses = {"view_pixel": pixel_loss(reading.log_weights, pixel).mean()}
     if config.diffusion.lambda_goal_height:
         losses["view_height"] = height_loss(reading.goal, target, model.position_std).mean()
+        if config.goal_reader_start_views:  # the start frame's head reads these heights too
+            losses["view_start_height"] = start_head_loss(model, frame, target, pixel, shift, context).mean()
     else:
         losses["view_goal"] = (reading.goal - target).square().sum(-1).mean()
     return losses
@@ -138,5 +150,6 @@ def goal_views_total(model: RoboFlow4D, views: dict[str, torch.Tensor]) -> torch
     """The weighted sum of :func:`goal_view_losses`' losses: each by its own loss's weight, all by
     ``diffusion.lambda_goal_views``."""
     cfg = model.config.diffusion
-    weights = {"view_pixel": cfg.lambda_goal_pixel, "view_height": cfg.lambda_goal_height, "view_goal": cfg.lambda_goal}
+    weights = {"view_pixel": cfg.lambda_goal_pixel, "view_height": cfg.lambda_goal_height,
+               "view_start_height": cfg.lambda_goal_height, "view_goal": cfg.lambda_goal}
     return cfg.lambda_goal_views * sum(weights[k] * v for k, v in views.items())
