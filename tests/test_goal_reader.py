@@ -815,6 +815,35 @@ def test_the_start_frames_glimpse_head_may_be_trained_on_goal_views_too():
         FALLBACK_TINY.replace(goal_reader_start_views=True)
 
 
+def test_carry_views_train_the_start_frames_head_on_the_samples_whose_goal_follows_the_marker():
+    from roboflow4d.model.goal_losses import reader_pixel, start_height_loss, start_view_loss
+
+    model = _model_with_camera(START_HEIGHT_TINY.replace(goal_reader_glimpse_at_goal=True)).train()
+    torch.nn.init.normal_(model.goal_reader.start_height[-1].weight, std=0.5)
+    batch = _with_views(_batch(), torch.zeros(3, 3), [True, False, True])
+    target = model.normalise(batch["flow"][:, :, -1].mean(1))
+    camera = model.start_camera(3, (48, 48), None, target)
+    # a carry view that is the start frame itself, the marker where it is: the start-frame loss of the
+    # samples that follow the marker, averaged over them
+    same = {**batch, "start_view_image": batch["images"][:, -1].clone(), "start_view_marker": batch["marker"].clone()}
+    errors = start_height_loss(model, batch["images"], target, reader_pixel(model, target, camera), None, None)
+    torch.testing.assert_close(start_view_loss(model, same, target, camera, None), (errors[0] + errors[2]) / 2)
+    # the sample whose goal stays (the reach's cube) adds nothing, wherever its view's marker is
+    elsewhere = same["start_view_marker"].clone()
+    elsewhere[1] += torch.tensor([0.05, 0.0, 0.1])
+    torch.testing.assert_close(start_view_loss(model, {**same, "start_view_marker": elsewhere}, target, camera, None),
+                               start_view_loss(model, same, target, camera, None))
+    elsewhere[0] += torch.tensor([0.0, 0.0, 0.1])
+    moved = start_view_loss(model, {**same, "start_view_marker": elsewhere}, target, camera, None)
+    assert (moved - start_view_loss(model, same, target, camera, None)).abs() > 1e-4
+    # it is one of the goal views' losses, weighted by the height's weight
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    views = goal_view_losses(model, same, condition.reader_context, target)
+    torch.testing.assert_close(views["start_view_height"], start_view_loss(model, same, target, camera, None))
+    with pytest.raises(RoboFlow4DError, match="carry views train the start frame's glimpse head"):
+        start_view_loss(_model_with_camera(VIEWS_TINY), same, target, camera, None)
+
+
 def test_the_reader_report_of_an_either_reader_is_of_the_reading_its_gate_chose():
     from script_loader import load_script
 

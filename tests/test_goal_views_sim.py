@@ -12,7 +12,14 @@ import torch
 from roboflow4d.config import FlowConfig
 from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.data.flows import make_flows
-from roboflow4d.data.goal_views import GoalViewDataset, GoalViewsConfig, draw_seeds, make_goal_views
+from roboflow4d.data.goal_views import (
+    GoalViewDataset,
+    GoalViewsConfig,
+    carry_frames,
+    draw_frames,
+    draw_seeds,
+    make_goal_views,
+)
 from roboflow4d.errors import RoboFlow4DError
 
 
@@ -53,12 +60,13 @@ def pick_views(pick_first_frame_flows, pick_demos, pick_more_demos):
 def test_a_goal_view_is_the_first_frame_with_only_the_sphere_moved(pick_views, pick_first_frame_flows):
     out, report = pick_views
     assert (report.episodes, report.views) == (1, 3)
-    assert report.first_frame_max_diff <= 2  # the reset renders the recorded first frame
+    assert report.recorded_max_diff <= 2  # the reset renders the recorded first frame
     episode = _train_episode(pick_first_frame_flows)
     with h5py.File(out) as f, h5py.File(pick_first_frame_flows) as flows:
         assert list(f["episodes"]) == [episode]  # the held-out episode has none
         group = f[f"episodes/{episode}"]
         views, markers, own = group["rgb"][()], group["marker"][()], group.attrs["marker"]
+        assert (group["frame_t"][()] == 0).all()
         first = flows[f"episodes/{episode}/rgb"][0]
         assert group.attrs["name"] == flows[f"episodes/{episode}"].attrs["name"]
     assert views.shape == (3, *first.shape) and views.dtype == np.uint8
@@ -73,6 +81,43 @@ def test_a_goal_view_is_the_first_frame_with_only_the_sphere_moved(pick_views, p
     np.testing.assert_array_equal(draw_seeds(GoalViewsConfig(views=3, seed=0), 5),
                                   draw_seeds(GoalViewsConfig(views=3, seed=0), 5))
     assert (draw_seeds(GoalViewsConfig(views=3, seed=1), 5) != draw_seeds(GoalViewsConfig(views=3, seed=0), 5)).any()
+
+
+@pytest.fixture(scope="module")
+def pick_carry_views(pick_first_frame_flows, pick_demos, pick_more_demos):
+    out = pick_first_frame_flows.with_name("carry_views.h5")
+    report = make_goal_views(pick_first_frame_flows, [pick_demos, pick_more_demos], out,
+                             GoalViewsConfig(views=3, seed=0, frame="carry"), progress=False)
+    return out, report
+
+
+def test_a_carry_view_is_a_replayed_frame_of_the_last_task_with_only_the_sphere_moved(pick_carry_views,
+                                                                                      pick_first_frame_flows):
+    out, report = pick_carry_views
+    assert (report.episodes, report.views) == (1, 3)
+    assert report.recorded_max_diff <= 2  # the replay renders the recorded frames
+    episode = _train_episode(pick_first_frame_flows)
+    with h5py.File(out) as f, h5py.File(pick_first_frame_flows) as flows:
+        assert json.loads(f.attrs["config"])["frame"] == "carry"
+        group = f[f"episodes/{episode}"]
+        views, markers, frame_t, seed = group["rgb"][()], group["marker"][()], group["frame_t"][()], group.attrs["seed"]
+        assert np.linalg.norm(markers - group.attrs["marker"], axis=1).min() > 1e-3
+        recorded = flows[f"episodes/{episode}/rgb"][()]
+        columns = flows["episode"][()], flows["segment"][()], flows["start_t"][()]
+        mine = columns[0] == int(episode)
+        carry = carry_frames(*columns, int(episode))
+    # the start frames of the episode's samples of its last task, the grasp and carry
+    assert len(carry) > 3 and set(carry) == set(columns[2][mine & (columns[1] == 1)])
+    assert set(frame_t) <= set(carry) and (frame_t > 0).all()
+    np.testing.assert_array_equal(frame_t, draw_frames(GoalViewsConfig(views=3, seed=0, frame="carry"), seed, carry))
+    moved = []
+    for view, t in zip(views, frame_t, strict=True):
+        changed = (np.abs(view.astype(int) - recorded[t]).max(-1) > 0).sum()
+        assert changed < 0.05 * view[..., 0].size  # the sphere alone moves
+        moved.append(changed)
+    assert max(moved) > 10
+    with pytest.raises(RoboFlow4DError, match="--frame must be one of first, carry"):
+        GoalViewsConfig(frame="last")
 
 
 def test_each_sample_gets_a_view_of_its_episode_and_the_carry_follows_the_sphere(pick_views, pick_first_frame_flows):
@@ -100,6 +145,28 @@ def test_each_sample_gets_a_view_of_its_episode_and_the_carry_follows_the_sphere
     dataset.set_epoch(1)
     later = [int(np.flatnonzero((markers == dataset[i]["view_marker"].numpy()).all(1))[0]) for i in range(len(dataset))]
     assert later != chosen
+
+
+def test_with_carry_views_a_sample_also_gets_one_of_its_episodes_carry_frames(pick_views, pick_carry_views,
+                                                                             pick_first_frame_flows):
+    (views, _), (carry, _) = pick_views, pick_carry_views
+    dataset = GoalViewDataset(pick_first_frame_flows, views, "train", carry)
+    plain = GoalViewDataset(pick_first_frame_flows, views, "train")
+    episode = _train_episode(pick_first_frame_flows)
+    with h5py.File(carry) as f:
+        images, markers = f[f"episodes/{episode}/rgb"][()], f[f"episodes/{episode}/marker"][()]
+    chosen = []
+    for item in range(len(dataset)):
+        sample = dataset[item]
+        torch.testing.assert_close(sample["view_image"], plain[item]["view_image"])  # the same first-frame view
+        index = int(np.flatnonzero((markers == sample["start_view_marker"].numpy()).all(1))[0])
+        torch.testing.assert_close(sample["start_view_image"], torch.from_numpy(images[index]).permute(2, 0, 1) / 255.0)
+        chosen.append(index)
+    assert len(set(chosen)) > 1
+    with pytest.raises(RoboFlow4DError, match="holds views of the 'carry' frames, not of the 'first' ones"):
+        GoalViewDataset(pick_first_frame_flows, carry, "train")
+    with pytest.raises(RoboFlow4DError, match="holds views of the 'first' frames, not of the 'carry' ones"):
+        GoalViewDataset(pick_first_frame_flows, views, "train", views)
 
 
 def test_goal_views_refuse_files_they_do_not_fit(pick_views, pick_demos, push_demos, tmp_path):
@@ -147,3 +214,26 @@ def test_train_flow_learns_from_goal_views_and_keeps_to_them_on_resume(pick_view
     with pytest.raises(RoboFlow4DError, match="need goal_reader_frame=oldest or both"):
         train_flow(pick_first_frame_flows, tmp_path / "b", VIEWS_TINY.replace(goal_reader_frame="start"), config,
                    goal_views=out, progress=False)
+
+
+def test_train_flow_trains_the_start_frames_head_on_carry_views(pick_views, pick_carry_views, pick_first_frame_flows,
+                                                                tmp_path):
+    from test_goal_reader import START_HEIGHT_TINY, VIEWS_TINY
+
+    from roboflow4d.model.train import TrainConfig, train_flow
+
+    (views, _), (carry, _) = pick_views, pick_carry_views
+    model_config = START_HEIGHT_TINY.replace(goal_reader_glimpse_at_goal=True)
+    config = TrainConfig(steps=2, batch_size=8, warmup=1, save_every=2, eval_every=2, log_every=1)
+    run = tmp_path / "run"
+    train_flow(pick_first_frame_flows, run, model_config, config, goal_views=views, start_views=carry, progress=False)
+    first = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+    assert first["start_view_height"] > 0 and first["view_height"] >= 0
+    assert json.loads((run / "train_config.json").read_text())["start_views"] == str(carry)
+    with pytest.raises(RoboFlow4DError, match="other goal views"):
+        train_flow(pick_first_frame_flows, run, model_config, config, goal_views=views, progress=False)
+    with pytest.raises(RoboFlow4DError, match="--start-views trains the start frame's glimpse head"):
+        train_flow(pick_first_frame_flows, tmp_path / "b", VIEWS_TINY, config, goal_views=views, start_views=carry,
+                   progress=False)
+    with pytest.raises(RoboFlow4DError, match="it needs --goal-views"):
+        train_flow(pick_first_frame_flows, tmp_path / "b", model_config, config, start_views=carry, progress=False)

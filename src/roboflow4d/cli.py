@@ -95,13 +95,16 @@ def _cmd_train_flow(args: argparse.Namespace) -> None:
     model_config = override(model_config, args.set)
     _set_threads(args)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
-    print(f"model in {train_flow(args.flows, args.out, model_config, config, goal_views=args.goal_views)}")
+    folder = train_flow(args.flows, args.out, model_config, config, goal_views=args.goal_views,
+                        start_views=args.start_views)
+    print(f"model in {folder}")
 
 
 def _cmd_goal_views(args: argparse.Namespace) -> None:
     from roboflow4d.data.goal_views import GoalViewsConfig, make_goal_views
 
-    report = make_goal_views(args.flows, args.demos, args.out, GoalViewsConfig(views=args.views, seed=args.seed))
+    report = make_goal_views(args.flows, args.demos, args.out, GoalViewsConfig(views=args.views, seed=args.seed,
+                                                                                 frame=args.frame))
     print(report.summary())
     print(f"goal views in {args.out}")
 
@@ -343,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos", required=True, nargs="+", type=Path, help="the demo folders make-flows read")
     p.add_argument("--views", type=int, default=24, help="views per training episode")
     p.add_argument("--seed", type=int, default=0, help="seed of the marker positions' draws")
+    p.add_argument("--frame", default="first", help="first: each episode's first frame (for --goal-views); carry: "
+                                                    "frames of its last atomic task, replayed (for --start-views)")
     p.add_argument("--out", required=True, type=Path)
     p.set_defaults(func=_cmd_goal_views)
 
@@ -357,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-views", type=Path, default=None, metavar="VIEWS.h5",
                    help="goal views of the training episodes (`roboflow4d goal-views`) that the goal reader "
                         "also learns from")
+    p.add_argument("--start-views", type=Path, default=None, metavar="VIEWS.h5",
+                   help="carry views (`roboflow4d goal-views --frame carry`) that the start frame's glimpse head "
+                        "(goal_reader_start_height) also learns from; with --goal-views")
     p.set_defaults(func=_cmd_train_flow)
 
     p = sub.add_parser("train-policy", help="train a diffusion policy (dp or dit), with or without flow plans")

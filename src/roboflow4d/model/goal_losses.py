@@ -121,7 +121,8 @@ def goal_view_losses(model: RoboFlow4D, batch: dict, context: torch.Tensor, goal
     (``goal_target``, B, 3, normalised) moves with the marker; elsewhere it stays. -> ``view_pixel``
     (the map's cross-entropy) and ``view_height`` (with ``diffusion.lambda_goal_height``; and with
     ``goal_reader_start_views`` ``view_start_height``, the start frame's head's, :func:`start_head_loss`)
-    or ``view_goal`` (the read goal's squared error), each a mean over the batch."""
+    or ``view_goal`` (the read goal's squared error), each a mean over the batch; and with carry views in
+    the batch, ``start_view_height`` (:func:`start_view_loss`)."""
     if model.goal_reader is None or context is None:
         raise RoboFlow4DError("goal views train a goal reader: this model has none (goal_reader is off)")
     config = model.config
@@ -143,7 +144,29 @@ def goal_view_losses(model: RoboFlow4D, batch: dict, context: torch.Tensor, goal
             losses["view_start_height"] = start_head_loss(model, frame, target, pixel, shift, context).mean()
     else:
         losses["view_goal"] = (reading.goal - target).square().sum(-1).mean()
+    if "start_view_image" in batch:
+        losses["start_view_height"] = start_view_loss(model, batch, goal_target, camera, context, generator)
     return losses
+
+
+def start_view_loss(model: RoboFlow4D, batch: dict, goal_target: torch.Tensor, camera: tuple, context: torch.Tensor,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """The start frame's glimpse head's squared height error (:func:`start_head_loss`) on carry views
+    (``train-flow --start-views``: ``start_view_image`` (B, 3, H, W), a frame of the episode's last atomic
+    task with the marker at ``start_view_marker`` (B, 3)), averaged over the samples whose goal follows
+    the marker (``goal_follows_marker``): their goal moves with it. Another sample's goal, the cube say, is
+    not where it was in that frame, so it adds nothing. ``camera``: the fixed camera's
+    (:meth:`RoboFlow4D.start_camera`)."""
+    if model.goal_reader is None or model.goal_reader.start_height is None:
+        raise RoboFlow4DError("carry views train the start frame's glimpse head: set goal_reader_start_height=true")
+    size = model.config.keypoint_image_size or model.config.image_size
+    frame = resize_images(batch["start_view_image"][:, None], size)[:, 0]
+    target = goal_target + (batch["start_view_marker"] - batch["marker"]) / model.position_std
+    pixel = reader_pixel(model, target, camera)
+    shift = glimpse_shift(model, len(frame), generator, frame.device)
+    follows = batch["goal_follows_marker"].to(frame.dtype)
+    errors = start_head_loss(model, frame, target, pixel, shift, context)
+    return (errors * follows).sum() / follows.sum().clamp(min=1.0)
 
 
 def goal_views_total(model: RoboFlow4D, views: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -151,5 +174,6 @@ def goal_views_total(model: RoboFlow4D, views: dict[str, torch.Tensor]) -> torch
     ``diffusion.lambda_goal_views``."""
     cfg = model.config.diffusion
     weights = {"view_pixel": cfg.lambda_goal_pixel, "view_height": cfg.lambda_goal_height,
-               "view_start_height": cfg.lambda_goal_height, "view_goal": cfg.lambda_goal}
+               "view_start_height": cfg.lambda_goal_height, "start_view_height": cfg.lambda_goal_height,
+               "view_goal": cfg.lambda_goal}
     return cfg.lambda_goal_views * sum(weights[k] * v for k, v in views.items())

@@ -76,30 +76,38 @@ def camera_space_statistics(dataset: FlowDataset) -> dict[str, torch.Tensor]:
 
 
 def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig, config: TrainConfig,
-               *, goal_views: str | Path | None = None, progress: bool = True,
-               stop_after: int | None = None) -> Path:
+               *, goal_views: str | Path | None = None, start_views: str | Path | None = None,
+               progress: bool = True, stop_after: int | None = None) -> Path:
     """Train (or resume) into ``out``; returns the model folder. ``goal_views``: a file of
     ``roboflow4d goal-views`` whose views of the training episodes the goal reader also learns from
-    (:mod:`roboflow4d.data.goal_views`). ``stop_after`` ends early (for tests)."""
+    (:mod:`roboflow4d.data.goal_views`); ``start_views``: one of ``goal-views --frame carry``, whose
+    views the start frame's glimpse head (``goal_reader_start_height``) also learns from. ``stop_after``
+    ends early (for tests)."""
     out = Path(out)
+    if start_views is not None and (goal_views is None or not model_config.goal_reader_start_height):
+        raise RoboFlow4DError("--start-views trains the start frame's glimpse head beside the goal views: it needs "
+                              "--goal-views and --set goal_reader_start_height=true")
     if goal_views is not None and not model_config.goal_reader:
         raise RoboFlow4DError("--goal-views trains a goal reader: set goal_reader=true (and its options)")
     if goal_views is not None and model_config.goal_reader_frame == "start":
         raise RoboFlow4DError("goal views are renders of each episode's first frame: they need "
                               "goal_reader_frame=oldest or both or either (a reader of the first frame)")
     saved = out / "train_config.json"
-    if saved.exists() and json.loads(saved.read_text()).get("goal_views") != _path_or_none(goal_views):
-        raise RoboFlow4DError(f"{out} holds a run trained with other goal views: resume it with its own "
-                              "--goal-views, or use another --out")
+    views = {"goal_views": _path_or_none(goal_views), "start_views": _path_or_none(start_views)}
+    if saved.exists():
+        before = json.loads(saved.read_text())
+        if any(before.get(key) != path for key, path in views.items()):
+            raise RoboFlow4DError(f"{out} holds a run trained with other goal views: resume it with its own "
+                                  "--goal-views and --start-views, or use another --out")
     train_set = (FlowDataset(flow_file, "train") if goal_views is None
-                 else GoalViewDataset(flow_file, goal_views, "train"))
+                 else GoalViewDataset(flow_file, goal_views, "train", start_views))
     val_set = FlowDataset(flow_file, "val")
     # The data decides N, K, n and the teacher's width; the preset decides everything else.
     model_config = model_config.replace(num_points=train_set.num_points, num_keyframes=train_set.num_keyframes,
                                         history=train_set.history, history_first_frame=train_set.first_frame,
                                         teacher_dim=train_set.teacher_dim)
     run = {"model": dataclasses.asdict(model_config), "train": dataclasses.asdict(config),
-           "flows": str(flow_file), "goal_views": _path_or_none(goal_views)}
+           "flows": str(flow_file), **views}
     record_run(out, run, "model", config)
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)
