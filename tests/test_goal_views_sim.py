@@ -44,6 +44,11 @@ def pick_first_frame_flows(pick_demos, pick_more_demos, tmp_path_factory):
     return out
 
 
+def _view_index(markers: np.ndarray, marker: torch.Tensor) -> int:
+    """Which of an episode's views (by their ``markers``, V, 3) has this ``marker``."""
+    return int(np.flatnonzero((markers == marker.numpy()).all(1))[0])
+
+
 def _train_episode(flows) -> str:
     with h5py.File(flows) as f:
         return next(k for k, g in f["episodes"].items() if g.attrs["split"] == "train")
@@ -134,16 +139,16 @@ def test_each_sample_gets_a_view_of_its_episode_and_the_carry_follows_the_sphere
     for item in range(len(dataset)):
         sample = dataset[item]
         assert bool(sample["goal_follows_marker"]) == (segment[item] == 1)  # the last task ends at the sphere
-        index = int(np.flatnonzero((markers == sample["view_marker"].numpy()).all(1))[0])
+        index = _view_index(markers, sample["view_marker"])
         torch.testing.assert_close(sample["view_image"], torch.from_numpy(views[index]).permute(2, 0, 1) / 255.0)
         torch.testing.assert_close(sample["flow"], plain[item]["flow"])
         chosen.append(index)
     assert len(set(chosen)) > 1
     # the same epoch gives the same views, another epoch others
-    again = [int(np.flatnonzero((markers == dataset[i]["view_marker"].numpy()).all(1))[0]) for i in range(len(dataset))]
+    again = [_view_index(markers, dataset[i]["view_marker"]) for i in range(len(dataset))]
     assert again == chosen
     dataset.set_epoch(1)
-    later = [int(np.flatnonzero((markers == dataset[i]["view_marker"].numpy()).all(1))[0]) for i in range(len(dataset))]
+    later = [_view_index(markers, dataset[i]["view_marker"]) for i in range(len(dataset))]
     assert later != chosen
 
 
@@ -159,7 +164,7 @@ def test_with_carry_views_a_sample_also_gets_one_of_its_episodes_carry_frames(pi
     for item in range(len(dataset)):
         sample = dataset[item]
         torch.testing.assert_close(sample["view_image"], plain[item]["view_image"])  # the same first-frame view
-        index = int(np.flatnonzero((markers == sample["start_view_marker"].numpy()).all(1))[0])
+        index = _view_index(markers, sample["start_view_marker"])
         torch.testing.assert_close(sample["start_view_image"], torch.from_numpy(images[index]).permute(2, 0, 1) / 255.0)
         chosen.append(index)
     assert len(set(chosen)) > 1
