@@ -709,6 +709,10 @@ def test_a_model_that_falls_back_reads_both_frames_in_planning_alone_and_changes
         start = peaks[:, 1] > peaks[:, 0]
         torch.testing.assert_close(condition.goal, torch.where(start[:, None], condition.goal_candidates[:, 1],
                                                                condition.goal_candidates[:, 0]))
+        # the losses read as trained, in eval mode too (validation): the plain model's, exactly
+        for key, value in plain.loss(batch, torch.Generator().manual_seed(0)).items():
+            torch.testing.assert_close(model.loss(batch, torch.Generator().manual_seed(0))[key], value)
+        assert model.falls_back  # and planning still falls back afterwards
         model.train()  # training reads the oldest frame alone, as the plain model does
         assert model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal_log_weights.dim() == 3
     for bad in (1.0, -0.1, float("nan")):

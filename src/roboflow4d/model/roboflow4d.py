@@ -84,6 +84,7 @@ class Condition:
 class RoboFlow4D(nn.Module):
     def __init__(self, config: ModelConfig, *, hf_configs: dict | None = None, tokenizer=None):
         super().__init__()
+        self._in_loss = False  # True while :meth:`loss` encodes: it reads as in training, in eval mode too
         self.config = config
         c = config.dim
         self.observation = ObservationEncoder(config, hf_configs, tokenizer)
@@ -226,8 +227,9 @@ class RoboFlow4D(nn.Module):
     @property
     def falls_back(self) -> bool:
         """Whether the goal reader reads the start frame too, to fall back on where the oldest frame's map
-        is flat (``goal_reader_fallback_peak``; planning only)."""
-        return bool(self.config.goal_reader_fallback_peak) and not self.training
+        is flat (``goal_reader_fallback_peak``; planning only: not in training, nor in the losses that
+        validation computes in eval mode)."""
+        return bool(self.config.goal_reader_fallback_peak) and not self.training and not self._in_loss
 
     def reader_view(self, keypoints: Keypoints, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The keypoint net's features (B, HIDDEN, h, w) of the frame the goal reader reads, and that frame
@@ -368,8 +370,12 @@ class RoboFlow4D(nn.Module):
             if self.config.goal_reader_glimpse_at_goal:
                 glimpse_at = goal_pixel
         shift = glimpse_shift(self, b, generator, device)  # the reader's glimpse, taken about its centre
-        condition = self.encode(images, batch["instruction"], query_uv, has_points, normalised_goal=given,
-                                glimpse_at=glimpse_at, glimpse_shift=shift)
+        self._in_loss = True
+        try:
+            condition = self.encode(images, batch["instruction"], query_uv, has_points, normalised_goal=given,
+                                    glimpse_at=glimpse_at, glimpse_shift=shift)
+        finally:
+            self._in_loss = False
         goal = condition.goal if self.goal_head is None else self.goal_head(condition.cond)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
         noise = torch.randn(x0.shape, generator=generator, device=device)
