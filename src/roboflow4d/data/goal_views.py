@@ -10,8 +10,8 @@ taken, then reset with the episode's seed (which gives the episode's first frame
 file) and the marker moved there. The cube, the robot, the lighting and the camera stay the episode's.
 With ``--frame carry`` the views are of frames of the episode's last atomic task instead (the start frames
 a start frame's glimpse head reads, ``goal_reader_start_height``), reached by replaying the demo's actions
-from that reset, each checked against the flow file too; the marker is moved between two steps and put
-back before the next, so the replay stays the episode's.
+from that reset, each checked against the flow file too; the marker is moved only in the rendering env,
+never in the one that steps, so the replay stays the episode's.
 
 The views file (attribute ``kind`` "goal_views") holds, per training episode of the flow file (by its
 index there): ``rgb`` (V, H, W, 3) uint8, ``marker`` (V, 3) the marker's centre in each view (metres, world
@@ -163,7 +163,8 @@ class _MarkerScene:
         """The episode reset with its seed and replayed by its ``actions`` (T, A) as far as the latest of the
         times ``frame_t`` (V,; all 0: the first frame alone, no step): its frames at those times by time,
         the marker's own position (3,), and view v, frame ``frame_t[v]`` with the marker at ``markers[v]``
-        (V, H, W, 3). The marker is moved only between steps and put back before the next, so the replay is
+        (V, H, W, 3). The steps run in the env that does not render, whose state the rendering env takes at
+        each of those times; the marker is moved in the rendering env alone and put back, so the replay is
         the episode's."""
         import torch
         from mani_skill.utils.structs.pose import Pose
