@@ -7,7 +7,8 @@ TORCH_VERSION := 2.13.0
 STAMP := $(VENV)/.roboflow4d-installed
 LIBERO_STAMP := $(VENV)/.roboflow4d-libero
 
-.PHONY: setup setup-libero demo test lint bench reproduce-maniskill clean-venv
+.PHONY: setup setup-libero demo test test-fast lint bench recipe-push recipe-stack recipe-pick reproduce-maniskill \
+	clean-venv
 
 setup: $(STAMP) $(VENV)/lavapipe/.checked
 
@@ -40,11 +41,26 @@ test: setup-libero
 	$(BIN)/ruff check src tests benchmarks scripts
 	$(BIN)/python -m pytest -q
 
+# everything but the simulator tests (marked `sim`): a couple of minutes
+test-fast: setup
+	$(BIN)/ruff check src tests benchmarks scripts
+	$(BIN)/python -m pytest -q -m "not sim"
+
 lint: setup
 	$(BIN)/ruff check src tests benchmarks scripts
 
 bench: setup
 	$(BIN)/python benchmarks/plan_latency.py --out outputs/bench/plan_latency.json
+
+# The named recipes of docs/recipes.md, from demos to their records in docs/results/recipes/; re-run to continue.
+recipe-push: setup
+	BIN=$(BIN) bash scripts/recipe.sh push
+
+recipe-stack: setup
+	BIN=$(BIN) bash scripts/recipe.sh stack-goal
+
+recipe-pick: setup
+	BIN=$(BIN) bash scripts/recipe.sh pick-goal
 
 # The paper's ManiSkill3 table, stage by stage: re-run to continue; finished stages are recorded (small JSON)
 # in docs/results/maniskill/ and skipped, on this machine or another. ARGS passes options, e.g.

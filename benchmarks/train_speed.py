@@ -2,7 +2,7 @@
 
 usage: python benchmarks/train_speed.py --flows FILE.h5 [--preset cpu-tiny] [--batch-sizes 16 32]
                                         [--threads 1 2] [--steps 30] [--budget-min 45] [--out FILE.json]
-                                        [--variants "" "table_keypoints=8,diffusion.lambda_goal=0.5"]
+                                        [--variants "" "goal={},goal.image_size=128"]
                                         [--goal-views VIEWS.h5]
 
 Each row runs ``train_flow`` itself (the training loop of ``roboflow4d train-flow``, data loading included)

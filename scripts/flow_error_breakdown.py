@@ -9,8 +9,8 @@ from confusion: where the predicted goal centroid lies on the line from the true
 the episode's next atomic task (1), median over the samples that have one. For a model with table
 keypoints, the distance in the table plane from the goal centroid to the nearest keypoint, beside the same
 for the keypoints of a sample half the split away (another scene): whether a keypoint follows the goal;
-with ``goal_from_keypoints``, also how far the goal read from the keypoints (given to the FlowDiT) is from
-the true goal centroid, in 3D. With ``--given-goal`` (``goal_from_keypoints`` models) every plan is given
+with a goal (``ModelConfig.goal``), also how far the goal read from the keypoints (given to the FlowDiT) is from
+the true goal centroid, in 3D. With ``--given-goal`` (models with a goal) every plan is given
 the true goal centroid in place of the goal the model reads: how good the plans would be, were the goal
 read exactly, for a FlowDiT trained on the goals it read. Each atomic task's samples are also grouped by
 how far into the task they start (:func:`task_progress`): a plan that starts near its task's end has
@@ -77,9 +77,8 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
         seen_goal.append(batch["visibility"][:, :, -1] > 0.5)
         about = [x[:, :, -1] - x[:, :, -1].mean(1, keepdim=True) for x in (pred, true)]  # about the centroid
         shapes.append(torch.linalg.norm(about[0] - about[1], dim=-1).mean(-1))
-        if model.keypoints is not None:
+        if model.goal is not None:
             keypoints.append(model.locate_keypoints(batch["images"])[0])
-        if model.config.goal_from_keypoints:
             read_goals.append(model.read_goal(batch["images"], batch["instruction"], batch["query_uv"]))
     start, goal, displacement, static, centroid, shape = (
         torch.cat(x).numpy() for x in (starts, goals, displacements, statics, centroids, shapes))
@@ -174,7 +173,7 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--max-samples", type=int, default=400)
     parser.add_argument("--given-goal", action="store_true",
-                        help="give every plan the true goal centroid (goal_from_keypoints models)")
+                        help="give every plan the true goal centroid (models with a goal)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     rows = breakdown(args.model, args.flows, args.split, args.max_samples, given_goal=args.given_goal)

@@ -13,13 +13,30 @@ The demos are the folders the flow file was made from (their proprio/tcp_pose is
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import h5py
 import numpy as np
-from goal_visibility import episode_files
 
 from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
+
+
+def episode_files(dataset: FlowDataset, demos: list[str]) -> dict[int, Path]:
+    """The demo file of each episode of ``dataset``, by episode index: its name ("folder/episode") is
+    matched to the ``demos`` folder of that name."""
+    folders = {Path(d).name: Path(d) for d in demos}
+    with h5py.File(dataset.path) as f:
+        episodes = np.unique(f["episode"][()][dataset.indices])
+    files = {}
+    for e in episodes:
+        folder, episode = dataset.episode_names[e].split("/")
+        if folder not in folders:
+            raise RoboFlow4DError(f"episode {dataset.episode_names[e]} of {dataset.path} is in no --demos "
+                                  f"folder named {folder!r}")
+        files[int(e)] = folders[folder] / f"{episode}.h5"
+    return files
 
 
 def goal_offsets(dataset: FlowDataset, demos: list[str]) -> tuple[np.ndarray, np.ndarray]:

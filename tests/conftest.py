@@ -11,6 +11,16 @@ from roboflow4d.config import CollectConfig
 # Every tensor in the suite is tiny: extra threads only add synchronisation (10x slower on a busy machine).
 torch.set_num_threads(1)
 
+# The fixtures below run the real simulator: a test that uses one (directly or through another fixture) is a
+# simulator test, and carries the `sim` marker whatever its file says (`make test-fast` leaves them out).
+SIM_FIXTURES = {"push_demos", "pick_demos", "push_flows"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if SIM_FIXTURES & set(getattr(item, "fixturenames", ())) and not item.get_closest_marker("sim"):
+            item.add_marker(pytest.mark.sim)
+
 
 @pytest.fixture(scope="session")
 def push_demos(tmp_path_factory):

@@ -8,8 +8,8 @@ import pytest
 
 from roboflow4d.cli import main
 from roboflow4d.config import CollectConfig
-from roboflow4d.data.collect import MANIFEST, collect, episode_files
-from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.collect import MANIFEST, collect
+from roboflow4d.data.episodes import episode_files, read_episode
 from roboflow4d.errors import RoboFlow4DError
 
 pytestmark = pytest.mark.sim

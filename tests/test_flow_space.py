@@ -9,8 +9,8 @@ import torch
 from test_model import TINY, _batch
 
 from roboflow4d.data.dataset import FlowDataset
-from roboflow4d.data.geometry import project
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.geometry import project
 from roboflow4d.model.config import ModelConfig, preset
 from roboflow4d.model.flow_space import camera_space_to_world, normalised_intrinsic, world_to_camera_space
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -143,7 +143,7 @@ def test_patch_memory_tokens_carry_their_patch_centres_row_major():
 
 
 def test_the_loop_planner_gives_a_camera_space_model_its_frame_camera():
-    from roboflow4d.loop.maniskill import WorldModelPlanner
+    from roboflow4d.loop.adapters import WorldModelPlanner
 
     frame = {"intrinsic": INTRINSIC, "extrinsic": EXTRINSIC}
     camera = WorldModelPlanner(RoboFlow4D(CAMERA_TINY), "push", np.array([1])).camera(frame)

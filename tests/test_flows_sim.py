@@ -9,12 +9,11 @@ import torch
 
 from roboflow4d.cli import main
 from roboflow4d.config import FlowConfig, TrackConfig
-from roboflow4d.data.collect import episode_files
 from roboflow4d.data.dataset import FlowDataset
-from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.episodes import episode_files, read_episode
 from roboflow4d.data.flows import make_flows
-from roboflow4d.data.geometry import project
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.geometry import project
 
 pytestmark = pytest.mark.sim
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from roboflow4d.data.geometry import backproject, invert_pose, pixel_index, project, transform
+from roboflow4d.geometry import backproject, invert_pose, pixel_index, project, transform
 
 
 def _pose(rng):

@@ -22,6 +22,8 @@ from roboflow4d.data.goal_views import (
 )
 from roboflow4d.errors import RoboFlow4DError
 
+pytestmark = pytest.mark.sim
+
 
 @pytest.fixture(scope="module")
 def pick_more_demos(tmp_path_factory):
@@ -198,7 +200,7 @@ def test_goal_views_refuse_files_they_do_not_fit(pick_views, pick_demos, push_de
 
 
 def test_train_flow_learns_from_goal_views_and_keeps_to_them_on_resume(pick_views, pick_first_frame_flows, tmp_path):
-    from test_goal_reader import VIEWS_TINY
+    from test_goal_reader import READER_TINY as VIEWS_TINY
     from test_model import TINY
 
     from roboflow4d.model.train import TrainConfig, train_flow
@@ -216,19 +218,17 @@ def test_train_flow_learns_from_goal_views_and_keeps_to_them_on_resume(pick_view
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 4
     with pytest.raises(RoboFlow4DError, match="--goal-views trains a goal reader"):
         train_flow(pick_first_frame_flows, tmp_path / "b", TINY, config, goal_views=out, progress=False)
-    with pytest.raises(RoboFlow4DError, match="need goal_reader_frame=oldest or both"):
-        train_flow(pick_first_frame_flows, tmp_path / "b", VIEWS_TINY.replace(goal_reader_frame="start"), config,
-                   goal_views=out, progress=False)
 
 
 def test_train_flow_trains_the_start_frames_head_on_carry_views(pick_views, pick_carry_views, pick_first_frame_flows,
                                                                 tmp_path):
-    from test_goal_reader import START_HEIGHT_TINY, VIEWS_TINY
+    from test_goal_reader import READER_TINY as VIEWS_TINY
+    from test_goal_reader import START_TINY
 
     from roboflow4d.model.train import TrainConfig, train_flow
 
     (views, _), (carry, _) = pick_views, pick_carry_views
-    model_config = START_HEIGHT_TINY.replace(goal_reader_glimpse_at_goal=True)
+    model_config = START_TINY
     config = TrainConfig(steps=2, batch_size=8, warmup=1, save_every=2, eval_every=2, log_every=1)
     run = tmp_path / "run"
     train_flow(pick_first_frame_flows, run, model_config, config, goal_views=views, start_views=carry, progress=False)

@@ -1,4 +1,4 @@
-"""Table keypoints: the spatial soft-argmax, the lift to the table plane, and models that use them."""
+"""Table keypoints, the lift to the table plane, and the goal read from them by a pointer (model/goal/)."""
 
 import dataclasses
 import json
@@ -10,32 +10,35 @@ from test_flow_space import EXTRINSIC, INTRINSIC, _camera
 from test_model import TINY, _batch
 
 from roboflow4d.data.dataset import FlowDataset
-from roboflow4d.data.geometry import project
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.model.config import DiffusionConfig, ModelConfig
-from roboflow4d.model.encoders import point_crops
+from roboflow4d.geometry import project
+from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.flow_space import normalised_intrinsic
-from roboflow4d.model.keypoints import (
+from roboflow4d.model.goal.config import GoalConfig
+from roboflow4d.model.goal.keypoints import (
     BANDS,
     COORD_BOUND,
     MAX_RAY_DEPTH,
     MIN_RAY_DEPTH,
     GivenGoal,
-    KeypointGoal,
-    goal_assignment_loss,
-    goal_responsibilities,
+    expected_pixel,
+    heatmap_weights,
     lift_to_plane,
-    pointer_spread,
     shown_goal,
-    spatial_soft_argmax,
 )
+from roboflow4d.model.goal.module import GoalDraw
 from roboflow4d.model.layers import fourier_features
 from roboflow4d.model.planning import plan_from_files
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.model.summary import parameter_table
 from roboflow4d.model.train import TrainConfig, train_flow
 
-KEYPOINT_TINY = TINY.replace(table_keypoints=3, patch_memory=True)
+GOAL_TINY = TINY.replace(patch_memory=True, point_drop_prob=0.0,
+                         goal=GoalConfig(keypoints=3, image_size=32, lambda_goal=0.5))
+
+
+def spatial_soft_argmax(heatmaps, temperature):
+    return expected_pixel(heatmap_weights(heatmaps, temperature))
 
 
 def test_soft_argmax_of_a_sharp_peak_is_that_pixels_centre_and_of_a_flat_map_the_image_centre():
@@ -75,14 +78,6 @@ def test_rays_that_miss_the_plane_stop_at_the_depth_bounds():
     assert MIN_RAY_DEPTH < depth[1] < MAX_RAY_DEPTH
 
 
-def test_table_keypoints_are_checked():
-    with pytest.raises(RoboFlow4DError, match="table_keypoints needs flow_space 'world'"):
-        ModelConfig(table_keypoints=4, flow_space="camera")
-    with pytest.raises(RoboFlow4DError, match="table_keypoints must be >= 0"):
-        ModelConfig(table_keypoints=-1)
-    assert ModelConfig(table_keypoints=4).uses_camera and not ModelConfig().uses_camera
-
-
 def _model_with_camera(config: ModelConfig) -> RoboFlow4D:
     """A model of config (seed 0) given the test camera and flow statistics, as training would."""
     torch.manual_seed(0)
@@ -101,16 +96,11 @@ def _open_gates(model: RoboFlow4D) -> RoboFlow4D:
     return model.eval()
 
 
-def _keypoint_model():
-    """A keypoint model with its zero-initialised gates opened."""
-    return _open_gates(_model_with_camera(KEYPOINT_TINY))
-
-
 def test_a_keypoint_model_puts_its_keypoints_on_the_plane_and_uses_the_camera(tmp_path):
-    model = _keypoint_model()
+    model = _open_gates(_model_with_camera(GOAL_TINY))
     batch = _batch()
     memory = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).memory
-    assert memory.shape == (3, 4 + 16 + 3, 32)  # context, the 4 x 4 patches, the 3 keypoints
+    assert memory.shape == (3, 4 + 16 + 3 + 1, 32)  # context, the 4 x 4 patches, the 3 keypoints, the goal
     points, uv = model.locate_keypoints(batch["images"])
     assert points.shape == (3, 3, 3) and uv.shape == (3, 3, 2)
     torch.testing.assert_close(points[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)
@@ -134,62 +124,209 @@ def test_a_keypoint_model_puts_its_keypoints_on_the_plane_and_uses_the_camera(tm
     model.save_pretrained(tmp_path / "m")
     loaded = RoboFlow4D.from_pretrained(tmp_path / "m")
     torch.testing.assert_close(plan(loaded), a, atol=0, rtol=0)
-    assert ("table keypoints", sum(p.numel() for p in model.keypoints.parameters())) in parameter_table(model)
+    assert ("goal: table keypoints", sum(p.numel() for p in model.goal.keypoints.parameters())) in \
+        parameter_table(model)
+    assert ModelConfig(goal=GoalConfig()).uses_camera and not ModelConfig().uses_camera
+    with pytest.raises(RoboFlow4DError, match="no keypoints"):
+        RoboFlow4D(TINY).locate_keypoints(batch["images"])
 
 
-def test_the_loss_reaches_the_keypoint_net():
-    model = _keypoint_model().train()
+def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_through_them(tmp_path):
+    model = _model_with_camera(GOAL_TINY)
     batch = _batch()
-    model.loss(batch, torch.Generator().manual_seed(0))["total"].backward()
-    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
-    assert model.keypoints.log_temperature.grad.abs().sum() > 0
-
-
-def test_the_goal_head_reaches_the_keypoints_while_the_dit_gates_are_still_closed():
-    model = _model_with_camera(KEYPOINT_TINY.replace(point_drop_prob=0.0,
-                                                     diffusion=DiffusionConfig(sample_steps=4, lambda_goal=0.5)))
-    batch = _batch()
-    losses = model.loss(batch, torch.Generator().manual_seed(0))
-    # the target: the points' mean at the last keyframe, normalised; the head reads the undropped condition
-    cond = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).cond
-    target = ((batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std)
-    expected = (model.goal_head(cond) - target).square().sum(-1).mean()
-    torch.testing.assert_close(losses["goal"], expected)
-    parts = losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"] + 0.5 * losses["goal"]
-    torch.testing.assert_close(losses["total"], parts)
-    # at initialisation the DiT's zero gates hide the keypoints from the diffusion loss; the goal does not
+    # the keypoint net sees the start frame at keypoint_image_size, whatever the input size
+    seen = []
+    hook = model.goal.keypoints.net[0].register_forward_hook(lambda _m, inputs, _o: seen.append(inputs[0].shape))
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    hook.remove()
+    assert seen == [(3, 3, 32, 32)] and batch["images"].shape[-1] == 48
+    assert condition.memory.shape == (3, 4 + 16 + 3 + 1, 32)  # + the goal's token
+    # point hard at keypoint 1 with no offset: the goal is that keypoint's normalised position
+    last = model.goal.pointer.pointer[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.0, 60.0, 0.0, 0.0, 0.0, 0.0]))
+    frame = model.goal.frames(batch["images"], 32)
+    start_camera = model.start_camera(3, (48, 48), None, frame)
+    position = model.goal.keypoints(frame, *start_camera, model.position_mean, model.position_std).position
+    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    torch.testing.assert_close(condition.goal.reading.goal, position[:, 1], atol=1e-6, rtol=0)
+    losses = model.train().loss(batch, torch.Generator().manual_seed(0))
+    target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
+    torch.testing.assert_close(losses["goal"], (position[:, 1] - target).square().sum(-1).mean())
+    # the DiT's zero gates hide the keypoints from the diffusion loss; the goal loss reaches them
     losses["diff"].backward(retain_graph=True)
-    grad = model.keypoints.net[0].weight.grad
+    grad = model.goal.keypoints.net[0].weight.grad
     assert grad is None or grad.abs().sum() == 0
     losses["goal"].backward()
-    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
-    with pytest.raises(RoboFlow4DError, match="lambda_goal must be >= 0"):
-        DiffusionConfig(lambda_goal=-1.0)
-    assert RoboFlow4D(TINY).goal_head is None
+    assert model.goal.keypoints.net[0].weight.grad.abs().sum() > 0
+    # rebuilt exactly, and the goal's module is counted
+    model.eval().save_pretrained(tmp_path / "m")
+    loaded = RoboFlow4D.from_pretrained(tmp_path / "m")
+    again = loaded.encode(batch["images"], batch["instruction"], batch["query_uv"])
+    torch.testing.assert_close(again.goal.reading.goal, condition.goal.reading.goal, atol=0, rtol=0)
+    assert ("goal: pointer", sum(p.numel() for p in model.goal.pointer.parameters())) in parameter_table(model)
 
 
-def test_a_locate_keypoints_call_on_a_model_without_them_is_refused():
-    with pytest.raises(RoboFlow4DError, match="no table keypoints"):
-        RoboFlow4D(TINY).locate_keypoints(torch.rand(1, 2, 3, 32, 32))
+def test_a_plan_can_be_given_its_goal_and_given_its_own_reading_it_is_unchanged():
+    model = _open_gates(_model_with_camera(GOAL_TINY))
+    batch = _batch()
+    images, instruction, uv = batch["images"], batch["instruction"], batch["query_uv"]
+
+    def plan(goal=None):
+        return model.plan(images, instruction, uv, generator=torch.Generator().manual_seed(0), goal=goal)
+
+    read = model.read_goal(images, instruction, uv)
+    torch.testing.assert_close(plan(read), plan(), atol=1e-5, rtol=0)
+    elsewhere = read + torch.tensor([0.2, -0.1, 0.1])
+    assert (plan(elsewhere) - plan()).abs().max() > 1e-3
+    # the reading stays the model's own; only what the FlowDiT is given changes, sample by sample
+    given = model.encode(images, instruction, uv, goal=elsewhere)
+    torch.testing.assert_close(model.denormalise(given.goal.reading.goal), read, atol=1e-5, rtol=0)
+    own = model.encode(images, instruction, uv)
+    partly = elsewhere.clone()
+    partly[1] = float("nan")  # sample 1 keeps the goal it reads
+    mixed = model.encode(images, instruction, uv, draw=GoalDraw(model.normalise(partly), None, None))
+    torch.testing.assert_close(mixed.memory[1], own.memory[1])
+    torch.testing.assert_close(mixed.memory[[0, 2]], given.memory[[0, 2]])
+    with pytest.raises(RoboFlow4DError, match="its config has no goal"):
+        RoboFlow4D(TINY).plan(images, instruction, uv, goal=read)
 
 
-@pytest.mark.sim
-def test_training_with_keypoints_takes_the_flow_files_camera(push_flows, tmp_path):
-    config = TrainConfig(steps=2, batch_size=4, warmup=1, save_every=2, eval_every=2, log_every=1)
-    folder = train_flow(push_flows, tmp_path / "run", KEYPOINT_TINY, config, progress=False)
-    model = RoboFlow4D.from_pretrained(folder)
-    dataset = FlowDataset(push_flows, "train")
-    import h5py
+def test_roboflow4d_plan_takes_a_goal_and_refuses_a_malformed_one(tmp_path, capsys):
+    from PIL import Image
 
-    with h5py.File(push_flows) as f:
-        intrinsic, extrinsic = f["episodes/0/intrinsic"][0], f["episodes/0/extrinsic"][0]
-        hw = f["episodes/0/rgb"].shape[1:3]
-    torch.testing.assert_close(model.camera_intrinsic, normalised_intrinsic(torch.from_numpy(intrinsic), hw))
-    torch.testing.assert_close(model.camera_extrinsic, torch.from_numpy(extrinsic))
-    item = dataset[0]
-    points, _ = model.locate_keypoints(item["images"][None])
-    assert points.shape == (1, 3, 3)
-    torch.testing.assert_close(points[..., 2], torch.full((1, 3), 0.02), atol=1e-5, rtol=0)
+    from roboflow4d.cli import main
+
+    model = _open_gates(_model_with_camera(GOAL_TINY))
+    model.save_pretrained(tmp_path / "m")
+    batch = _batch()
+    for i, frame in enumerate(batch["images"][0]):
+        Image.fromarray((frame.permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(tmp_path / f"f{i}.png")
+    args = ["plan", "--model", str(tmp_path / "m"), "--image", str(tmp_path / "f1.png"), "--history",
+            str(tmp_path / "f0.png"), "--instruction", "pick up the cube", "--out", str(tmp_path / "p.json")]
+    plans = {}
+    for goal in (None, ["0.1", "-0.1", "0.2"]):
+        assert main([*args, *(["--goal", *goal] if goal else [])]) == 0
+        plans[goal is None] = json.loads((tmp_path / "p.json").read_text())
+    assert plans[False]["goal"] == pytest.approx([0.1, -0.1, 0.2]) and plans[True]["goal"] is None
+    assert np.abs(np.array(plans[False]["flow"]) - np.array(plans[True]["flow"])).max() > 1e-3
+    with pytest.raises(RoboFlow4DError, match="a goal is three numbers"):
+        plan_from_files(tmp_path / "m", tmp_path / "f1.png", "pick up the cube", goal=[0.1, 0.2])
+
+
+def test_teacher_forcing_gives_the_flowdit_the_true_goal_while_the_goal_loss_trains_the_reading():
+    batch = _batch()
+    target = (batch["flow"][:, :, -1].mean(1) - torch.tensor([0.0, 0.0, 0.05])) / torch.tensor([0.1, 0.1, 0.05])
+    seen = {}
+    for forcing in (0.0, 1.0):
+        config = GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, teacher_forcing=forcing))
+        model = _model_with_camera(config).train()
+        hook = model.goal.pointer.embed.register_forward_hook(lambda _m, i, _o, f=forcing: seen.update({f: i[0]}))
+        losses = model.loss(batch, torch.Generator().manual_seed(0))
+        hook.remove()
+        seen[forcing, "goal"] = losses["goal"]
+    torch.testing.assert_close(seen[1.0], fourier_features(target / COORD_BOUND, BANDS))
+    assert (seen[0.0] - seen[1.0]).abs().max() > 1e-3  # without it, the goal read
+    torch.testing.assert_close(seen[1.0, "goal"], seen[0.0, "goal"])  # the goal loss is the reading's
+    with pytest.raises(RoboFlow4DError, match=r"teacher_forcing must be in \[0, 1\]"):
+        GoalConfig(teacher_forcing=1.5)
+
+
+def test_a_given_goal_moves_toward_the_goal_read_by_its_share_of_the_readings_error():
+    read = torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.5], [-1.0, 0.0, 1.0]], requires_grad=True)
+    true = torch.tensor([[0.0, 0.0, 0.0], [float("nan")] * 3, [1.0, 1.0, 1.0]])
+    shown = shown_goal(read, GivenGoal(true, torch.tensor([0.25, 0.7, 0.0])))
+    torch.testing.assert_close(shown[0], torch.tensor([0.25, 0.5, 0.75]))  # a quarter of the way to the read
+    torch.testing.assert_close(shown[1], read[1].detach())  # a row of NaN: the goal read
+    torch.testing.assert_close(shown[2], true[2])  # share 0: the true goal
+    shown.sum().backward()
+    torch.testing.assert_close(read.grad, torch.tensor([[0.0] * 3, [1.0] * 3, [0.0] * 3]))  # only the read row
+    torch.testing.assert_close(shown_goal(read, true), torch.where(true.isnan(), read, true))
+    assert shown_goal(read, None) is read
+
+
+def test_teacher_error_shows_the_flowdit_goals_between_the_true_and_the_read_and_is_refused_alone():
+    batch = _batch()
+    seen = {}
+    for error in (0.0, 1.0):
+        goal = dataclasses.replace(GOAL_TINY.goal, teacher_forcing=1.0, teacher_error=error)
+        torch.manual_seed(0)
+        model = _model_with_camera(GOAL_TINY.replace(goal=goal)).train()
+        hook = model.goal.pointer.embed.register_forward_hook(lambda _m, i, _o, e=error: seen.update({e: i[0]}))
+        goals = model.goal.pointer.register_forward_hook(lambda _m, _i, o, e=error: seen.update({(e, "read"): o.goal}))
+        model.loss(batch, torch.Generator().manual_seed(0))
+        hook.remove()
+        goals.remove()
+    read = seen[0.0, "read"]
+    torch.testing.assert_close(seen[1.0, "read"], read)  # the reading is the same
+    true = seen[0.0]  # forced without the error: the true goal's features
+    assert (seen[1.0] - true).abs().max() > 1e-3
+    # each shown goal lies between the true and the read: its features are those of some point true + s (read - true)
+    target = (batch["flow"][:, :, -1].mean(1) - torch.tensor([0.0, 0.0, 0.05])) / torch.tensor([0.1, 0.1, 0.05])
+    shown = seen[1.0][:, :3] * COORD_BOUND  # fourier_features starts with the coordinates themselves
+    step = (shown - target) / (read - target)
+    assert torch.all(step > -1e-4) and torch.all(step < 1 + 1e-4)
+    torch.testing.assert_close(step, step[:, :1].expand_as(step), atol=1e-4, rtol=0)  # one share per sample
+    with pytest.raises(RoboFlow4DError, match="teacher_error must be >= 0"):
+        GoalConfig(teacher_error=-0.5, teacher_forcing=1.0)
+    with pytest.raises(RoboFlow4DError, match="moves the goals teacher_forcing gives"):
+        GoalConfig(teacher_error=1.0)
+
+
+def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one():
+    model = _model_with_camera(GOAL_TINY).eval()
+    batch = _batch()
+    goal = model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+    normalised = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal.reading.goal
+    torch.testing.assert_close(goal, normalised * model.position_std + model.position_mean)
+    with pytest.raises(RoboFlow4DError, match="reads no goal"):
+        RoboFlow4D(TINY).read_goal(batch["images"], batch["instruction"], batch["query_uv"])
+
+
+def test_keypoint_heights_lift_each_keypoint_to_its_own_height_along_the_same_ray():
+    model = _model_with_camera(GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, keypoint_heights=True)))
+    model.eval()
+    batch = _batch()
+    flat, flat_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
+    last = model.goal.keypoints.net[-1]
+    with torch.no_grad():
+        last.bias[3:] = torch.tensor([0.0, 1.0, 2.5])  # height maps of 0, 1 and 2.5 everywhere
+    raised, raised_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(raised[..., 2], torch.tensor([0.02, 0.12, 0.27]).expand(3, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(raised_uv, flat_uv)  # the same pixels: along the same rays
+    pixel_k = INTRINSIC * np.array([48 / 128, 48 / 96, 1.0], np.float32)[:, None]
+    reprojected, _ = project(raised.numpy().reshape(-1, 3), pixel_k, EXTRINSIC)
+    np.testing.assert_allclose(reprojected, raised_uv.numpy().reshape(-1, 2), atol=1e-3)
+
+
+def test_keypoint_glimpses_lift_along_the_same_rays_and_read_only_the_pixels_around_each_keypoint():
+    model = _model_with_camera(GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, glimpse=5))).eval()
+    batch = _batch()
+    flat, flat_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
+    with torch.no_grad():
+        model.goal.keypoints.glimpse[-1].bias.fill_(1.5)
+    raised, raised_uv = model.locate_keypoints(batch["images"])
+    torch.testing.assert_close(raised[..., 2], torch.full((3, 3), 0.17), atol=1e-5, rtol=0)
+    torch.testing.assert_close(raised_uv, flat_uv)
+
+    net = model.goal.keypoints
+    torch.nn.init.normal_(net.glimpse[-1].weight)
+    frame = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    uv = torch.tensor([[[0.25, 0.25], [0.75, 0.5]]], requires_grad=True)  # pixels (8, 8) and (24, 16)
+    height = net.glimpse_height(frame, uv)
+    changed = frame.clone()
+    changed[..., 20:, :6] = 0.0  # outside both 5x5 glimpses
+    torch.testing.assert_close(net.glimpse_height(changed, uv), height)
+    changed[..., 16, 24] = 1.0 - changed[..., 16, 24]  # inside the second one only
+    moved = net.glimpse_height(changed, uv)
+    assert moved[0, 0] == height[0, 0] and moved[0, 1] != height[0, 1]
+    height.sum().backward()
+    assert uv.grad is None or not uv.grad.any()  # the glimpse reads the keypoint's pixel, it does not move it
+    with pytest.raises(RoboFlow4DError, match="image_size and glimpse >= 0"):
+        GoalConfig(glimpse=-1)
 
 
 def test_the_error_breakdown_measures_how_far_into_its_atomic_task_each_sample_starts():
@@ -228,368 +365,30 @@ def test_the_error_breakdown_measures_the_nearest_keypoint_in_the_table_plane():
                                atol=1e-12)
 
 
-GOAL_TINY = KEYPOINT_TINY.replace(goal_from_keypoints=True, keypoint_image_size=32, point_drop_prob=0.0,
-                                  diffusion=DiffusionConfig(sample_steps=4, lambda_goal=0.5))
+
+@pytest.mark.sim
+def test_training_with_keypoints_takes_the_flow_files_camera(push_flows, tmp_path):
+    config = TrainConfig(steps=2, batch_size=4, warmup=1, save_every=2, eval_every=2, log_every=1)
+    folder = train_flow(push_flows, tmp_path / "run", GOAL_TINY, config, progress=False)
+    model = RoboFlow4D.from_pretrained(folder)
+    dataset = FlowDataset(push_flows, "train")
+    import h5py
+
+    with h5py.File(push_flows) as f:
+        intrinsic, extrinsic = f["episodes/0/intrinsic"][0], f["episodes/0/extrinsic"][0]
+        hw = f["episodes/0/rgb"].shape[1:3]
+    torch.testing.assert_close(model.camera_intrinsic, normalised_intrinsic(torch.from_numpy(intrinsic), hw))
+    torch.testing.assert_close(model.camera_extrinsic, torch.from_numpy(extrinsic))
+    item = dataset[0]
+    points, _ = model.locate_keypoints(item["images"][None])
+    assert points.shape == (1, 3, 3)
+    torch.testing.assert_close(points[..., 2], torch.full((1, 3), 0.02), atol=1e-5, rtol=0)
 
 
-def test_goal_from_keypoints_is_checked():
-    with pytest.raises(RoboFlow4DError, match="goal_from_keypoints needs table_keypoints > 0"):
-        ModelConfig(goal_from_keypoints=True, diffusion=DiffusionConfig(lambda_goal=0.5))
-    with pytest.raises(RoboFlow4DError, match="diffusion.lambda_goal > 0"):
-        ModelConfig(goal_from_keypoints=True, table_keypoints=4)
-    with pytest.raises(RoboFlow4DError, match="keypoint_image_size must be >= 0"):
-        ModelConfig(keypoint_image_size=-1)
-
-
-def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_through_them(tmp_path):
-    model = _model_with_camera(GOAL_TINY)
-    assert model.goal_head is None
-    batch = _batch()
-    # the keypoint net sees the start frame at keypoint_image_size, whatever the input size
-    seen = []
-    hook = model.keypoints.net[0].register_forward_hook(lambda _m, inputs, _o: seen.append(inputs[0].shape))
-    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
-    hook.remove()
-    assert seen == [(3, 3, 32, 32)] and batch["images"].shape[-1] == 48
-    assert condition.memory.shape == (3, 4 + 16 + 3 + 1, 32)  # + the goal's token
-    # point hard at keypoint 1 with no offset: the goal is that keypoint's normalised position
-    last = model.keypoint_goal.pointer[-1]
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.copy_(torch.tensor([0.0, 60.0, 0.0, 0.0, 0.0, 0.0]))
-    frame = model.keypoint_frame(batch["images"])
-    start_camera = model.start_camera(3, (48, 48), None, frame)
-    position = model.keypoints(frame, *start_camera, model.position_mean, model.position_std).position
-    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
-    torch.testing.assert_close(condition.goal, position[:, 1], atol=1e-6, rtol=0)
-    losses = model.train().loss(batch, torch.Generator().manual_seed(0))
-    target = (batch["flow"][:, :, -1].mean(1) - model.position_mean) / model.position_std
-    torch.testing.assert_close(losses["goal"], (position[:, 1] - target).square().sum(-1).mean())
-    # the DiT's zero gates hide the keypoints from the diffusion loss; the goal loss reaches them
-    losses["diff"].backward(retain_graph=True)
-    grad = model.keypoints.net[0].weight.grad
-    assert grad is None or grad.abs().sum() == 0
-    losses["goal"].backward()
-    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
-    # rebuilt exactly, and the goal's module is counted
-    model.eval().save_pretrained(tmp_path / "m")
-    loaded = RoboFlow4D.from_pretrained(tmp_path / "m")
-    again = loaded.encode(batch["images"], batch["instruction"], batch["query_uv"])
-    torch.testing.assert_close(again.goal, condition.goal, atol=0, rtol=0)
-    assert ("goal from the keypoints", sum(p.numel() for p in model.keypoint_goal.parameters())) in \
-        parameter_table(model)
-
-
-def test_the_goal_loss_with_the_pointers_spread_is_its_expected_error_over_the_keypoints():
-    torch.manual_seed(0)
-    head = KeypointGoal(GOAL_TINY, context_dim=12)
-    context, position, target = torch.randn(5, 12), torch.randn(5, 3, 3), torch.randn(5, 3)
-    with torch.no_grad():
-        head.pointer[-1].weight.normal_()  # a pointer that spreads its weight unevenly
-    reading = head(context, position)
-    out = head.pointer(context)
-    weights, offset = torch.softmax(out[:, :3], -1), out[:, 3:]
-    expected = (weights * (position + offset[:, None] - target[:, None]).square().sum(-1)).sum(-1)
-    spread = pointer_spread(reading.log_weights, reading.candidates)
-    torch.testing.assert_close((reading.goal - target).square().sum(-1) + spread, expected)
-    assert spread.min() > 0
-    # the spread trains the pointer only: through it no keypoint is pulled (they would collapse onto one)
-    position.requires_grad_(True)
-    again = head(context, position)
-    pointer_spread(again.log_weights, again.candidates).sum().backward()
-    assert position.grad is None and head.pointer[-1].weight.grad.abs().sum() > 0
-    # pointing at one keypoint leaves no spread
-    with torch.no_grad():
-        head.pointer[-1].weight.zero_()
-        head.pointer[-1].bias.copy_(torch.tensor([0.0, 60.0, 0.0, 0.0, 0.0, 0.0]))
-    pointed = head(context, position)
-    torch.testing.assert_close(pointer_spread(pointed.log_weights, pointed.candidates), torch.zeros(5), atol=1e-6,
-                               rtol=0)
-
-
-def test_the_goal_loss_counts_the_spread_by_its_weight_and_the_spread_needs_a_keypoint_goal():
-    batch = _batch()
-    losses = []
-    for spread in (0.0, 2.0):
-        config = GOAL_TINY.replace(diffusion=dataclasses.replace(GOAL_TINY.diffusion, goal_spread=spread))
-        torch.manual_seed(0)
-        losses.append(_model_with_camera(config).train().loss(batch, torch.Generator().manual_seed(0)))
-    plain, spread = losses
-    assert "goal_spread" not in plain and spread["goal_spread"] > 0
-    torch.testing.assert_close(spread["goal"], plain["goal"] + 2.0 * spread["goal_spread"])
-    torch.testing.assert_close(spread["diff"], plain["diff"])
-    with pytest.raises(RoboFlow4DError, match="goal_spread must be >= 0"):
-        DiffusionConfig(goal_spread=-1.0)
-    with pytest.raises(RoboFlow4DError, match="it needs goal_from_keypoints=true"):
-        KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_spread=1.0))
-
-
-def test_each_goal_is_answered_by_the_keypoints_near_it_and_the_pointer_learns_which():
-    scale = torch.tensor([0.1, 0.1, 0.05])  # metres per normalised unit, anisotropic as the flows' are
-    target = torch.zeros(2, 3)
-    # keypoint 1 is 1 cm from the goal, keypoints 0 and 2 are 10 cm off; the pointer prefers keypoint 0
-    candidates = torch.tensor([[1.0, 0, 0], [0.1, 0, 0], [0, 0, 2.0]]).expand(2, 3, 3).clone().requires_grad_(True)
-    logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]], requires_grad=True)
-    log_weights = torch.log_softmax(logits, -1)
-    resp = goal_responsibilities(log_weights, candidates, target, scale, sigma=0.02)
-    assert not resp.requires_grad
-    torch.testing.assert_close(resp.sum(-1), torch.ones(2))
-    # the near keypoint answers, whatever the pointer prefers: the far ones' errors are 12.4 nats worse
-    assert resp[:, 1].min() > 0.999
-    # a wide Gaussian leaves the answer to the pointer
-    torch.testing.assert_close(goal_responsibilities(log_weights, candidates, target, scale, sigma=100.0),
-                               log_weights.exp().detach(), atol=1e-4, rtol=0)
-    error, choice = goal_assignment_loss(log_weights, candidates, target, scale, sigma=0.02)
-    torch.testing.assert_close(error, (resp * candidates.square().sum(-1)).sum(-1))
-    torch.testing.assert_close(choice, -(resp * log_weights).sum(-1))
-    (error + choice).sum().backward()
-    # only the keypoint that answers is pulled toward the goal; the pointer learns toward the answer
-    near, far = candidates.grad[:, 1].abs().max(), candidates.grad[:, [0, 2]].abs().max()
-    assert near > 0.1 and far < 1e-3 * near
-    torch.testing.assert_close(logits.grad, log_weights.exp().detach() - resp)
-    assert logits.grad[:, 1].max() < 0  # the answering keypoint's logit rises
-
-
-def test_the_goal_loss_by_assignment_replaces_the_goals_error_and_is_checked():
-    batch = _batch()
-    config = GOAL_TINY.replace(diffusion=dataclasses.replace(GOAL_TINY.diffusion, goal_assign_sigma=0.02))
-    torch.manual_seed(0)
-    model = _model_with_camera(config).train()
-    losses = model.loss(batch, torch.Generator().manual_seed(0))
-    assert "goal_spread" not in losses and losses["goal_assigned"] > 0 and losses["goal_choice"] > 0
-    expected = losses["diff"] + 1e-3 * losses["smooth"] + 0.5 * losses["align"] + \
-        0.5 * (losses["goal_assigned"] + losses["goal_choice"])
-    torch.testing.assert_close(losses["total"], expected)
-    # the goal's error is still reported, for comparison, but no longer trained
-    losses["total"].backward()
-    assert model.keypoints.net[0].weight.grad.abs().sum() > 0
-    with pytest.raises(RoboFlow4DError, match="goal_assign_sigma must be >= 0"):
-        DiffusionConfig(goal_assign_sigma=-0.01)
-    with pytest.raises(RoboFlow4DError, match="set one of them, not both"):
-        DiffusionConfig(goal_assign_sigma=0.02, goal_spread=1.0)
-    with pytest.raises(RoboFlow4DError, match="goal_assign_sigma assigns .* it needs goal_from_keypoints=true"):
-        KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_assign_sigma=0.02))
-
-
-def test_a_plan_can_be_given_its_goal_and_given_its_own_reading_it_is_unchanged():
-    model = _open_gates(_model_with_camera(GOAL_TINY))
-    batch = _batch()
-    images, instruction, uv = batch["images"], batch["instruction"], batch["query_uv"]
-
-    def plan(goal=None):
-        return model.plan(images, instruction, uv, generator=torch.Generator().manual_seed(0), goal=goal)
-
-    read = model.read_goal(images, instruction, uv)
-    torch.testing.assert_close(plan(read), plan(), atol=1e-5, rtol=0)
-    elsewhere = read + torch.tensor([0.2, -0.1, 0.1])
-    assert (plan(elsewhere) - plan()).abs().max() > 1e-3
-    # the reading stays the model's own; only what the FlowDiT is given changes, sample by sample
-    given = model.encode(images, instruction, uv, goal=elsewhere)
-    torch.testing.assert_close(model.denormalise(given.goal), read, atol=1e-5, rtol=0)
-    own = model.encode(images, instruction, uv)
-    partly = elsewhere.clone()
-    partly[1] = float("nan")  # sample 1 keeps the goal it reads
-    mixed = model.encode(images, instruction, uv, normalised_goal=model.normalise(partly))
-    torch.testing.assert_close(mixed.memory[1], own.memory[1])
-    torch.testing.assert_close(mixed.memory[[0, 2]], given.memory[[0, 2]])
-    with pytest.raises(RoboFlow4DError, match="goal_from_keypoints is off"):
-        _model_with_camera(KEYPOINT_TINY).plan(images, instruction, uv, goal=read)
-
-
-def test_roboflow4d_plan_takes_a_goal_and_refuses_a_malformed_one(tmp_path, capsys):
-    from PIL import Image
-
-    from roboflow4d.cli import main
-
-    model = _open_gates(_model_with_camera(GOAL_TINY))
-    model.save_pretrained(tmp_path / "m")
-    batch = _batch()
-    for i, frame in enumerate(batch["images"][0]):
-        Image.fromarray((frame.permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(tmp_path / f"f{i}.png")
-    args = ["plan", "--model", str(tmp_path / "m"), "--image", str(tmp_path / "f1.png"), "--history",
-            str(tmp_path / "f0.png"), "--instruction", "pick up the cube", "--out", str(tmp_path / "p.json")]
-    plans = {}
-    for goal in (None, ["0.1", "-0.1", "0.2"]):
-        assert main([*args, *(["--goal", *goal] if goal else [])]) == 0
-        plans[goal is None] = json.loads((tmp_path / "p.json").read_text())
-    assert plans[False]["goal"] == pytest.approx([0.1, -0.1, 0.2]) and plans[True]["goal"] is None
-    assert np.abs(np.array(plans[False]["flow"]) - np.array(plans[True]["flow"])).max() > 1e-3
-    with pytest.raises(RoboFlow4DError, match="a goal is three numbers"):
-        plan_from_files(tmp_path / "m", tmp_path / "f1.png", "pick up the cube", goal=[0.1, 0.2])
-
-
-def test_teacher_forcing_gives_the_flowdit_the_true_goal_while_the_goal_loss_trains_the_reading():
-    batch = _batch()
-    target = (batch["flow"][:, :, -1].mean(1) - torch.tensor([0.0, 0.0, 0.05])) / torch.tensor([0.1, 0.1, 0.05])
-    seen = {}
-    for forcing in (0.0, 1.0):
-        config = GOAL_TINY.replace(diffusion=dataclasses.replace(GOAL_TINY.diffusion, goal_teacher_forcing=forcing))
-        model = _model_with_camera(config).train()
-        hook = model.keypoint_goal.embed.register_forward_hook(lambda _m, i, _o, f=forcing: seen.update({f: i[0]}))
-        losses = model.loss(batch, torch.Generator().manual_seed(0))
-        hook.remove()
-        seen[forcing, "goal"] = losses["goal"]
-    torch.testing.assert_close(seen[1.0], fourier_features(target / COORD_BOUND, BANDS))
-    assert (seen[0.0] - seen[1.0]).abs().max() > 1e-3  # without it, the goal read
-    torch.testing.assert_close(seen[1.0, "goal"], seen[0.0, "goal"])  # the goal loss is the reading's
-    with pytest.raises(RoboFlow4DError, match=r"goal_teacher_forcing must be in \[0, 1\]"):
-        DiffusionConfig(goal_teacher_forcing=1.5)
-    with pytest.raises(RoboFlow4DError, match="goal_teacher_forcing gives .* it needs goal_from_keypoints=true"):
-        KEYPOINT_TINY.replace(diffusion=DiffusionConfig(lambda_goal=0.5, goal_teacher_forcing=1.0))
-
-
-def test_a_given_goal_moves_toward_the_goal_read_by_its_share_of_the_readings_error():
-    read = torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.5], [-1.0, 0.0, 1.0]], requires_grad=True)
-    true = torch.tensor([[0.0, 0.0, 0.0], [float("nan")] * 3, [1.0, 1.0, 1.0]])
-    shown = shown_goal(read, GivenGoal(true, torch.tensor([0.25, 0.7, 0.0])))
-    torch.testing.assert_close(shown[0], torch.tensor([0.25, 0.5, 0.75]))  # a quarter of the way to the read
-    torch.testing.assert_close(shown[1], read[1].detach())  # a row of NaN: the goal read
-    torch.testing.assert_close(shown[2], true[2])  # share 0: the true goal
-    shown.sum().backward()
-    torch.testing.assert_close(read.grad, torch.tensor([[0.0] * 3, [1.0] * 3, [0.0] * 3]))  # only the read row
-    torch.testing.assert_close(shown_goal(read, true), torch.where(true.isnan(), read, true))
-    assert shown_goal(read, None) is read
-
-
-def test_teacher_error_shows_the_flowdit_goals_between_the_true_and_the_read_and_is_refused_alone():
-    batch = _batch()
-    seen = {}
-    for error in (0.0, 1.0):
-        diffusion = dataclasses.replace(GOAL_TINY.diffusion, goal_teacher_forcing=1.0, goal_teacher_error=error)
-        torch.manual_seed(0)
-        model = _model_with_camera(GOAL_TINY.replace(diffusion=diffusion)).train()
-        hook = model.keypoint_goal.embed.register_forward_hook(lambda _m, i, _o, e=error: seen.update({e: i[0]}))
-        goals = model.keypoint_goal.register_forward_hook(lambda _m, _i, o, e=error: seen.update({(e, "read"): o.goal}))
-        model.loss(batch, torch.Generator().manual_seed(0))
-        hook.remove()
-        goals.remove()
-    read = seen[0.0, "read"]
-    torch.testing.assert_close(seen[1.0, "read"], read)  # the reading is the same
-    true = seen[0.0]  # forced without the error: the true goal's features
-    assert (seen[1.0] - true).abs().max() > 1e-3
-    # each shown goal lies between the true and the read: its features are those of some point true + s (read - true)
-    target = (batch["flow"][:, :, -1].mean(1) - torch.tensor([0.0, 0.0, 0.05])) / torch.tensor([0.1, 0.1, 0.05])
-    shown = seen[1.0][:, :3] * COORD_BOUND  # fourier_features starts with the coordinates themselves
-    step = (shown - target) / (read - target)
-    assert torch.all(step > -1e-4) and torch.all(step < 1 + 1e-4)
-    torch.testing.assert_close(step, step[:, :1].expand_as(step), atol=1e-4, rtol=0)  # one share per sample
-    with pytest.raises(RoboFlow4DError, match="goal_teacher_error must be >= 0"):
-        DiffusionConfig(goal_teacher_error=-0.5, goal_teacher_forcing=1.0)
-    with pytest.raises(RoboFlow4DError, match="goal_teacher_error moves the goals goal_teacher_forcing gives"):
-        DiffusionConfig(goal_teacher_error=1.0)
-
-
-def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one():
-    model = _model_with_camera(GOAL_TINY).eval()
-    batch = _batch()
-    goal = model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])
-    normalised = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal
-    torch.testing.assert_close(goal, normalised * model.position_std + model.position_mean)
-    with pytest.raises(RoboFlow4DError, match="goal_from_keypoints is off"):
-        _keypoint_model().read_goal(batch["images"], batch["instruction"], batch["query_uv"])
-
-
-def test_keypoint_heights_lift_each_keypoint_to_its_own_height_along_the_same_ray():
-    model = _model_with_camera(KEYPOINT_TINY.replace(keypoint_heights=True)).eval()
-    batch = _batch()
-    flat, flat_uv = model.locate_keypoints(batch["images"])
-    torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
-    last = model.keypoints.net[-1]
-    with torch.no_grad():
-        last.bias[3:] = torch.tensor([0.0, 1.0, 2.5])  # height maps of 0, 1 and 2.5 everywhere
-    raised, raised_uv = model.locate_keypoints(batch["images"])
-    torch.testing.assert_close(raised[..., 2], torch.tensor([0.02, 0.12, 0.27]).expand(3, 3), atol=1e-5, rtol=0)
-    torch.testing.assert_close(raised_uv, flat_uv)  # the same pixels: along the same rays
-    pixel_k = INTRINSIC * np.array([48 / 128, 48 / 96, 1.0], np.float32)[:, None]
-    reprojected, _ = project(raised.numpy().reshape(-1, 3), pixel_k, EXTRINSIC)
-    np.testing.assert_allclose(reprojected, raised_uv.numpy().reshape(-1, 2), atol=1e-3)
-
-
-def test_keypoint_glimpses_lift_along_the_same_rays_and_read_only_the_pixels_around_each_keypoint():
-    model = _model_with_camera(KEYPOINT_TINY.replace(keypoint_glimpse=5)).eval()
-    batch = _batch()
-    flat, flat_uv = model.locate_keypoints(batch["images"])
-    torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
-    with torch.no_grad():
-        model.keypoints.glimpse[-1].bias.fill_(1.5)
-    raised, raised_uv = model.locate_keypoints(batch["images"])
-    torch.testing.assert_close(raised[..., 2], torch.full((3, 3), 0.17), atol=1e-5, rtol=0)
-    torch.testing.assert_close(raised_uv, flat_uv)
-
-    net = model.keypoints
-    torch.nn.init.normal_(net.glimpse[-1].weight)
-    frame = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(0))
-    uv = torch.tensor([[[0.25, 0.25], [0.75, 0.5]]], requires_grad=True)  # pixels (8, 8) and (24, 16)
-    height = net.glimpse_height(frame, uv)
-    changed = frame.clone()
-    changed[..., 20:, :6] = 0.0  # outside both 5x5 glimpses
-    torch.testing.assert_close(net.glimpse_height(changed, uv), height)
-    changed[..., 16, 24] = 1.0 - changed[..., 16, 24]  # inside the second one only
-    moved = net.glimpse_height(changed, uv)
-    assert moved[0, 0] == height[0, 0] and moved[0, 1] != height[0, 1]
-    height.sum().backward()
-    assert uv.grad is None or not uv.grad.any()  # the glimpse reads the keypoint's pixel, it does not move it
-    with pytest.raises(RoboFlow4DError, match="keypoint_glimpse must be >= 0 and needs table_keypoints > 0"):
-        TINY.replace(keypoint_glimpse=5)
-
-
-def _green_square(side: int, top: int, left: int) -> torch.Tensor:
-    """A 32x32 grey frame with a green side x side square whose top-left pixel is (top, left)."""
-    frame = torch.full((1, 3, 32, 32), 0.5)
-    frame[0, :, top:top + side, left:left + side] = torch.tensor([0.0, 1.0, 0.0])[:, None, None]
-    return frame
-
-
-def test_glimpse_masks_measure_an_objects_apparent_width_wherever_it_lies_in_the_glimpse():
-    model = _model_with_camera(KEYPOINT_TINY.replace(keypoint_glimpse=7, keypoint_glimpse_masks=2)).eval()
-    net = model.keypoints
-    first, second = net.masks[0], net.masks[-1]
-    with torch.no_grad():  # mask 0: a sharp classifier of green; mask 1: nothing
-        first.weight.zero_()
-        first.bias.fill_(-5.0)
-        first.weight[0] = torch.tensor([-20.0, 20.0, -20.0])
-        second.weight.zero_()
-        second.weight[0, 0] = 1.0
-        second.bias[:] = torch.tensor([-16.0, -30.0])
-    uv = torch.tensor([[[16.5 / 32, 16.5 / 32]]])  # the centre of pixel (16, 16): a 7x7 glimpse spans 13..19
-    for side, top, left in [(3, 15, 15), (3, 13, 17), (5, 14, 13), (1, 19, 19)]:
-        pixels = point_crops(_green_square(side, top, left), uv * 32, 7)
-        width, inverse = net.mask_widths(pixels)
-        torch.testing.assert_close(width[0, 0], torch.tensor([side / 7, 0.0]), atol=2e-3, rtol=0)
-        torch.testing.assert_close(inverse[0, 0], torch.tensor([1 / (1 + side), 1.0]), atol=2e-3, rtol=0)
-    outside = point_crops(_green_square(3, 2, 2), uv * 32, 7)  # a square outside the glimpse is not seen
-    torch.testing.assert_close(net.mask_widths(outside)[0][0, 0], torch.zeros(2), atol=2e-3, rtol=0)
-    with torch.no_grad():  # the widths reach the height: a glimpse MLP that reads only them
-        net.glimpse[0].weight.zero_()
-        net.glimpse[-1].weight.zero_()
-        net.glimpse[0].weight[0, -4] = 1.0  # mask 0's width
-        net.glimpse[-1].weight[0, 0] = 1.0
-    small, large = (net.glimpse_height(_green_square(s, 15, 15), uv) for s in (1, 5))
-    assert large.item() > small.item() + 0.3
-    with pytest.raises(RoboFlow4DError, match="keypoint_glimpse_masks must be >= 0 and needs keypoint_glimpse > 0"):
-        KEYPOINT_TINY.replace(keypoint_glimpse_masks=2)
-
-
-def test_keypoints_of_the_oldest_frame_follow_the_start_frames_and_come_from_that_frame_alone():
-    config = KEYPOINT_TINY.replace(keypoint_oldest_frame=True, diffusion=DiffusionConfig(lambda_goal=0.5),
-                                   goal_from_keypoints=True)
-    model = _model_with_camera(config).eval()
-    images = _batch()["images"]  # (3, 2, ...): the oldest frame, then the start frame
-    points, uv = model.locate_keypoints(images)
-    assert points.shape == (3, 6, 3) and uv.shape == (3, 6, 2)
-    swapped, swapped_uv = model.locate_keypoints(images.flip(1))  # the same net reads each frame
-    torch.testing.assert_close(swapped[:, :3], points[:, 3:])
-    torch.testing.assert_close(swapped_uv[:, 3:], uv[:, :3])
-    other = images.clone()
-    other[:, 0] = torch.rand(other[:, 0].shape, generator=torch.Generator().manual_seed(1))
-    moved, _ = model.locate_keypoints(other)  # a new oldest frame moves only its own keypoints
-    torch.testing.assert_close(moved[:, :3], points[:, :3])
-    assert (moved[:, 3:] - points[:, 3:]).abs().amax() > 1e-3
-    batch = _batch()
-    condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
-    assert condition.memory.shape == (3, 4 + 16 + 6 + 1, 32)  # context, patches, both frames' keypoints, the goal
-    assert model.keypoint_goal.pointer[-1].out_features == 6 + 3
-    losses = model.train().loss(batch, torch.Generator().manual_seed(0))
-    assert all(torch.isfinite(v) for v in losses.values())
-    with pytest.raises(RoboFlow4DError, match="keypoint_oldest_frame needs table_keypoints > 0 and history >= 2"):
-        KEYPOINT_TINY.replace(keypoint_oldest_frame=True, history=1)
+def test_a_goal_is_checked_where_it_is_configured():
+    with pytest.raises(RoboFlow4DError, match="a goal .* needs flow_space 'world'"):
+        ModelConfig(goal=GoalConfig(), flow_space="camera")
+    with pytest.raises(RoboFlow4DError, match="goal keypoints must be >= 1"):
+        GoalConfig(keypoints=0)
+    with pytest.raises(RoboFlow4DError, match="lambda_goal must be > 0"):
+        GoalConfig(lambda_goal=0.0)

@@ -8,8 +8,8 @@ import pytest
 
 pytest.importorskip("libero", reason="LIBERO is an extra: make setup-libero")
 
-from roboflow4d.data.geometry import project, transform_each  # noqa: E402
 from roboflow4d.errors import RoboFlow4DError  # noqa: E402
+from roboflow4d.geometry import project, transform_each  # noqa: E402
 
 pytestmark = pytest.mark.sim
 ENV = "libero_object/0"

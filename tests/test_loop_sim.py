@@ -34,7 +34,8 @@ def trained(push_demos, push_flows, tmp_path_factory):
 
 
 def test_query_points_for_the_planner_lie_on_the_gripper():
-    from roboflow4d.loop.maniskill import ManiSkillLoopEnv, WorldModelPlanner
+    from roboflow4d.loop.adapters import WorldModelPlanner
+    from roboflow4d.loop.maniskill import ManiSkillLoopEnv
 
     env = ManiSkillLoopEnv("PushCube-v1", max_steps=5)
     try:
@@ -134,7 +135,7 @@ def test_oracle_plan_starts_at_the_gripper_and_follows_the_expert():
         plan = oracle.plan([obs])
         assert plan.shape == (1, 16, 6, 3) and np.isfinite(plan).all()
         # at reset the robot is where the expert starts: the plan's first keyframe is the points themselves
-        from roboflow4d.data.geometry import project
+        from roboflow4d.geometry import project
 
         uv, z = project(plan[0, :, 0], obs["intrinsic"], obs["extrinsic"])
         cols, rows = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)

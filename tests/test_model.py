@@ -10,6 +10,7 @@ from roboflow4d.config import override
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion
 from roboflow4d.model.config import DiffusionConfig, EncoderSize, ModelConfig, preset
+from roboflow4d.model.goal.config import GoalConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 TINY = ModelConfig(dim=32, depth=2, heads=2, num_points=6, num_keyframes=5, history=2, image_size=32,
@@ -178,17 +179,20 @@ def test_paper_preset_encoders_have_the_published_sizes(capsys):
 def test_info_counts_the_options_set(capsys):
     from roboflow4d.cli import main
 
-    options = ["table_keypoints=8", "diffusion.lambda_goal=0.5", "goal_from_keypoints=true"]
+    options = ["goal={}", "goal.keypoints=4"]
     assert main(["info", *(x for o in options for x in ("--set", o))]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("preset cpu-tiny --set table_keypoints=8")
+    assert out.startswith("preset cpu-tiny --set goal={} --set goal.keypoints=4")
     rows = {line[:34].strip(): float(line[34:].split()[0]) for line in out.splitlines() if line.endswith(" M")}
     model = RoboFlow4D(override(preset("cpu-tiny"), options))
-    assert rows["goal from the keypoints"] == pytest.approx(
-        sum(p.numel() for p in model.keypoint_goal.parameters()) / 1e6, abs=0.005)
+    assert model.config.goal.keypoints == 4
+    assert rows["goal: pointer"] == pytest.approx(
+        sum(p.numel() for p in model.goal.pointer.parameters()) / 1e6, abs=0.005)
     assert rows["total"] == pytest.approx(sum(p.numel() for p in model.parameters()) / 1e6, abs=0.01)
     assert main(["info", "--set", "no_such=1"]) == 2
     assert "no such option" in capsys.readouterr().err
+    assert main(["info", "--set", "goal.keypoints=4"]) == 2
+    assert "'goal' is off (null): turn it on first with --set goal={}" in capsys.readouterr().err
 
 
 def test_fourier_features_keep_the_coordinates_and_add_two_per_band():
@@ -283,9 +287,10 @@ def test_training_timesteps_start_at_train_t_min(model, monkeypatch):
 
 
 def test_train_points_trains_on_a_fresh_subset_and_the_goal_on_all_points(monkeypatch):
-    config = TINY.replace(train_points=3, diffusion=dataclasses.replace(TINY.diffusion, lambda_goal=0.5))
+    config = TINY.replace(train_points=3, goal=GoalConfig(keypoints=2))
     torch.manual_seed(0)
     model = RoboFlow4D(config)
+    model.set_camera(torch.eye(3), torch.eye(3, 4) + torch.tensor([0.0, 0.0, 0.0, 1.0]), torch.full((2,), 0.5))
     batch = _batch(b=4)
     codes = torch.arange(1, 7) / 10  # each point's visibility tells which points the diffusion loss saw
     batch["visibility"] = codes.view(1, 6, 1).expand(4, 6, 5).clone()
@@ -293,7 +298,7 @@ def test_train_points_trains_on_a_fresh_subset_and_the_goal_on_all_points(monkey
     original = diffusion.weighted_v_loss
     monkeypatch.setattr(diffusion, "weighted_v_loss",
                         lambda v_pred, v_target, weight: seen.append(weight) or original(v_pred, v_target, weight))
-    model.goal_head.register_forward_hook(lambda module, args, out: goals.append(out))
+    model.goal.pointer.register_forward_hook(lambda module, args, out: goals.append(out.goal))
     losses = [model.loss(batch, generator=torch.Generator().manual_seed(s)) for s in range(2)]
     kept = [torch.round(w[:, :, 0] * 10).long() - 1 for w in seen]  # (B, 3) point indices
     for index in kept:

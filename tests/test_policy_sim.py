@@ -7,8 +7,7 @@ import torch
 from test_policy import TINY as TINY_POLICY
 
 from roboflow4d.cli import main
-from roboflow4d.data.collect import episode_files
-from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.episodes import episode_files, read_episode
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.train import evaluate_policy, train_policy

@@ -18,9 +18,9 @@ import h5py
 import numpy as np
 import pytest
 
-from roboflow4d import reproduce as rp
-from roboflow4d import reproduce_report as rr
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.reproduce import driver as rp
+from roboflow4d.reproduce import report as rr
 
 CONFIG = rp.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4,
                             ratios=(2, 1))
@@ -367,7 +367,7 @@ def test_two_drivers_side_by_side_run_a_shared_stage_once(tmp_path, monkeypatch)
 def test_a_driver_stopped_by_sigterm_stops_the_stage_it_runs(tmp_path):
     pid_file = tmp_path / "child.pid"
     child = f"import os, pathlib, time; pathlib.Path({str(pid_file)!r}).write_text(str(os.getpid())); time.sleep(60)"
-    driver = ("import sys; from roboflow4d import reproduce as rp\n"
+    driver = ("import sys; from roboflow4d.reproduce import driver as rp\n"
               f"with rp.sigterm_exits():\n    rp.run_child([sys.executable, '-c', {child!r}], grace_s=5)")
     process = subprocess.Popen([sys.executable, "-c", driver])
     deadline = time.time() + 30

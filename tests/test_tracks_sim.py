@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 
 from roboflow4d.config import FilterConfig, TrackConfig
-from roboflow4d.data.collect import episode_files
-from roboflow4d.data.episodes import read_episode
-from roboflow4d.data.geometry import pixel_index, project
+from roboflow4d.data.episodes import episode_files, read_episode
 from roboflow4d.data.tracks import gripper_tracks, track_points
+from roboflow4d.geometry import pixel_index, project
 
 pytestmark = pytest.mark.sim
 

@@ -41,9 +41,13 @@ def read_model_meta(folder: str | Path, *, weights_name: str, config_name: str, 
         raise RoboFlow4DError(f"{folder / config_name} is not valid JSON ({err}); save the {what} again") from err
 
 
-def load_weights_strict(model: torch.nn.Module, weights: Path, config_name: str = "config.json") -> None:
-    """Load ``weights`` into ``model``; refuse, naming the keys, when they do not match the model exactly."""
+def load_weights_strict(model: torch.nn.Module, weights: Path, config_name: str = "config.json",
+                        rename=None) -> None:
+    """Load ``weights`` into ``model``; refuse, naming the keys, when they do not match the model exactly.
+    ``rename``: a function of the state dict that gives older files' tensors their current names."""
     state = load_file(str(weights))
+    if rename is not None:
+        state = rename(state)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))

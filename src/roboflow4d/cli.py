@@ -175,7 +175,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
     evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=seed,
                          loop=_loop_config(args, args.env), out=out, video_dir=args.video,
                          video_episodes=args.video_episodes, compile=args.compile, workers=args.workers,
-                         sim_backend=args.sim_backend)
+                         sim_backend=args.sim_backend, readout=args.readout)
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 
@@ -191,13 +191,14 @@ def _cmd_eval_suite(args: argparse.Namespace) -> None:
 
 def _cmd_eval_flow(args: argparse.Namespace) -> None:
     from roboflow4d.evaluate.flow_metrics import evaluate_flow
-    from roboflow4d.fileio import write_json
+    from roboflow4d.fileio import provenance, write_json
 
     result = evaluate_flow(args.model, args.flows, split=args.split, steps=args.steps, seed=args.seed,
-                           max_samples=args.max_samples)
+                           max_samples=args.max_samples, readout=args.readout)
     print(json.dumps(result, indent=2))
     out = args.out or Path(args.model) / f"eval_{args.split}.json"
-    write_json(out, {**result, "model": str(args.model), "flows": str(args.flows)})
+    write_json(out, {**result, "model": str(args.model), "flows": str(args.flows),
+                     **provenance(args.argv)})
     print(f"saved {out}")
 
 
@@ -206,7 +207,7 @@ def _cmd_plan(args: argparse.Namespace) -> None:
 
     result = plan_from_files(args.model, args.image, args.instruction, history=args.history, points=args.points,
                              steps=args.steps, num_samples=args.num_samples, seed=args.seed, goal=args.goal,
-                             out=args.out)
+                             out=args.out, readout=args.readout)
     print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
 
 
@@ -242,7 +243,7 @@ def _cmd_demo(args: argparse.Namespace) -> None:
 
 def _cmd_reproduce(args: argparse.Namespace) -> None:
     from roboflow4d.reproduce import ReproduceConfig, reproduce
-    from roboflow4d.reproduce_report import write_report
+    from roboflow4d.reproduce.report import write_report
 
     config = ReproduceConfig(tasks=tuple(args.tasks), episodes=args.episodes, policy_steps=args.policy_steps,
                              world_steps=args.world_steps, threads=args.threads, workers=args.workers)
@@ -255,7 +256,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
 
 def _training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
     """The options every training command shares."""
-    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny (default) or paper")
+    p.add_argument("--preset", default="cpu-tiny", help="cpu-tiny (default) or paper; train-flow also takes "
+                   "the recipes stack-goal and pick-goal (docs/recipes.md)")
     p.add_argument("--out", required=True, type=Path, help="run folder (re-run the command to resume)")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=batch_size)
@@ -364,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "also learns from")
     p.add_argument("--start-views", type=Path, default=None, metavar="VIEWS.h5",
                    help="carry views (`roboflow4d goal-views --frame carry`) that the start frame's glimpse head "
-                        "(goal_reader_start_height) also learns from; with --goal-views")
+                        "(goal.reader.start_head) also learns from; with --goal-views")
     p.set_defaults(func=_cmd_train_flow)
 
     p = sub.add_parser("train-policy", help="train a diffusion policy (dp or dit), with or without flow plans")
@@ -407,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ManiSkill's physics: cpu (the default, as every recorded result), gpu, or auto (GPU when "
                         "one is visible); other physics give other episodes, so the results file records it")
     p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
+    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
+                   help="how the goal reader is read, e.g. glimpse_spread=1.5 or fallback_peak=0.25 (no retraining)")
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("eval-suite", help="closed-loop evaluation over a LIBERO suite, in the paper's table layout")
@@ -429,6 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
+                   help="how the goal reader is read, e.g. glimpse_spread=1.5 or fallback_peak=0.25 (no retraining)")
     p.set_defaults(func=_cmd_eval_flow)
 
     p = sub.add_parser("plan", help="one flow plan for one observation")
@@ -442,9 +448,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--num-samples", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
+                   help="how the goal reader is read, e.g. glimpse_spread=1.5 or fallback_peak=0.25 (no retraining)")
     p.add_argument("--goal", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="metres, world frame: where the gripper's points are to end around, in place of the goal "
-                        "the model reads (a model trained with goal_from_keypoints)")
+                        "the model reads (a model with a goal)")
     p.add_argument("--out", type=Path, default=Path("plan.json"))
     p.set_defaults(func=_cmd_plan)
 
@@ -487,6 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = ["roboflow4d", *(sys.argv[1:] if argv is None else argv)]  # for the records a command writes
     try:
         args.func(args)
     except RoboFlow4DError as err:

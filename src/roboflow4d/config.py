@@ -22,21 +22,49 @@ def _require(condition: bool, message: str) -> None:
         raise RoboFlow4DError(message)
 
 
-def config_from_dict(cls: type[T], data: dict[str, Any]) -> T:
-    """Rebuild a (possibly nested) config dataclass from :func:`dataclasses.asdict` output."""
+def config_from_dict(cls: type[T], data: dict[str, Any], migrations: dict | None = None) -> T:
+    """Rebuild a (possibly nested) config dataclass from :func:`dataclasses.asdict` output. A config with a
+    ``config_version`` field is first brought to the current version by ``migrations`` (version -> a function
+    of the dict; a dict without the key is version 1). An option the class does not know is refused."""
+    data = dict(data)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    if "config_version" in fields:
+        data = _migrated(cls, data, fields["config_version"].default, migrations or {})
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise RoboFlow4DError(f"{cls.__name__}: unknown option(s) {', '.join(unknown)}; known: {', '.join(fields)}")
     kwargs = {}
     hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-        if f.name not in data:
-            continue
-        value = data[f.name]
-        sub = hints[f.name]
-        if dataclasses.is_dataclass(sub) and isinstance(value, dict):
+    for name, value in data.items():
+        sub = _dataclass_of(hints[name])
+        if sub is not None and isinstance(value, dict):
             value = config_from_dict(sub, value)
         elif isinstance(value, list):
             value = tuple(value)
-        kwargs[f.name] = value
+        kwargs[name] = value
     return cls(**kwargs)
+
+
+def _migrated(cls: type, data: dict, current: int, migrations: dict) -> dict:
+    version = data.get("config_version", 1)
+    if not isinstance(version, int) or version > current:
+        raise RoboFlow4DError(f"{cls.__name__} config_version {version!r} is newer than this roboflow4d's "
+                              f"({current}): upgrade roboflow4d")
+    while version < current:
+        if version not in migrations:
+            raise RoboFlow4DError(f"{cls.__name__} config_version {version} cannot be read by this roboflow4d")
+        data = migrations[version](data)
+        version += 1
+    data["config_version"] = current
+    return data
+
+
+def _dataclass_of(hint) -> type | None:
+    """The dataclass a field's type names, alone or as ``X | None``; else None."""
+    if dataclasses.is_dataclass(hint):
+        return hint
+    subs = [a for a in typing.get_args(hint) if dataclasses.is_dataclass(a)]
+    return subs[0] if len(subs) == 1 else None
 
 
 def override(config: T, assignments: list[str]) -> T:
@@ -50,6 +78,8 @@ def override(config: T, assignments: list[str]) -> T:
         *parents, leaf = key.split(".")
         target = data
         for part in parents:
+            if part in target and target[part] is None:
+                raise RoboFlow4DError(f"--set {key}: {part!r} is off (null): turn it on first with --set {part}={{}}")
             if not isinstance(target.get(part), dict):
                 raise RoboFlow4DError(f"--set {key}: {part!r} is not a group of options")
             target = target[part]
@@ -59,6 +89,8 @@ def override(config: T, assignments: list[str]) -> T:
             target[leaf] = json.loads(text)
         except json.JSONDecodeError:
             target[leaf] = text
+        if isinstance(target[leaf], dict):  # a group turned on (e.g. goal={}): its options, with their defaults
+            data = dataclasses.asdict(config_from_dict(type(config), data))
     return config_from_dict(type(config), data)
 
 

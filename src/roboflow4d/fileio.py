@@ -48,3 +48,25 @@ def to_jsonable(value: Any) -> Any:
     if hasattr(value, "tolist"):
         return value.tolist()
     return value
+
+
+def provenance(command: list[str]) -> dict:
+    """What a record says of how it was made: the command, the machine (CPU model and cores, GPU if any) and
+    the date and time (UTC)."""
+    import datetime
+    import platform
+    import shlex
+
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        names = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                 if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    machine = f"{cpu}, {os.cpu_count()} cores"
+    with contextlib.suppress(ImportError):
+        import torch
+
+        if torch.cuda.is_available():
+            machine += f", {torch.cuda.get_device_name()}"
+    return {"command": shlex.join(command), "machine": machine,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}

@@ -18,28 +18,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 from roboflow4d.config import CollectConfig
-from roboflow4d.data.episodes import Episode, stack_frames, write_episode
+from roboflow4d.data.episodes import Episode, episode_path, stack_frames, write_episode
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import TMP_SUFFIX, write_json
 
 MANIFEST = "collect.json"
 # Settings that must match for a folder to be resumed (num_demos and max_attempts may grow).
 _FIXED = ("env_id", "seed", "resolution", "control_mode", "mesh_points_per_link", "robot")
-
-
-def episode_path(out_dir: Path, seed: int) -> Path:
-    return out_dir / f"episode_{seed:06d}.h5"
-
-
-def episode_files(demo_dir: str | Path) -> list[Path]:
-    """The finished episode files of a demo folder, in seed order."""
-    demo_dir = Path(demo_dir)
-    if not demo_dir.is_dir():
-        raise RoboFlow4DError(f"demo folder {demo_dir} does not exist: run `roboflow4d collect --out {demo_dir}`")
-    files = sorted(demo_dir.glob("episode_*.h5"))
-    if not files:
-        raise RoboFlow4DError(f"no episode_*.h5 files in {demo_dir}: run `roboflow4d collect --out {demo_dir}`")
-    return files
 
 
 @dataclass

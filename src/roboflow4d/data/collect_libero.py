@@ -75,7 +75,7 @@ class LiberoSource:
                         self.mesh_points)
 
     def finish(self, out_dir: Path, report) -> None:
-        from roboflow4d.data.collect import episode_path
+        from roboflow4d.data.episodes import episode_path
 
         write_official_file(out_dir, self.scene.task, [episode_path(out_dir, s) for s in sorted(report.kept)])
 
@@ -168,7 +168,7 @@ def import_libero_file(path: str | Path, env_id: str, out_dir: str | Path, *, re
             success = np.zeros(len(demo), bool)
             success[-1] = scene.success()
             episode = _episode(scene, config, i, np.asarray(demo.actions), states, success, mesh_points)
-            from roboflow4d.data.collect import episode_path
+            from roboflow4d.data.episodes import episode_path
 
             written.append(episode_path(out_dir, i))
             write_episode(written[-1], episode)

@@ -1,4 +1,4 @@
-"""A PyTorch Dataset over a flow file (schema in :mod:`roboflow4d.data.flows`)."""
+"""A PyTorch Dataset over a flow file (schema in :mod:`roboflow4d.data.flow_file`)."""
 
 from __future__ import annotations
 
@@ -10,50 +10,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from roboflow4d.data.flows import FLOW_SCHEMA_VERSION
+from roboflow4d.data.flow_file import SPLITS, open_flow_file
 from roboflow4d.errors import RoboFlow4DError
-
-_SAMPLE_KEYS = ("flow", "visibility", "query_uv", "keyframe_t", "history_t", "episode", "start_t", "split",
-                "instruction")
-SPLITS = {"train": 0, "val": 1}
-
-
-def open_versioned(path: str | Path, what: str, schema_version: int, fix: str) -> h5py.File:
-    """Open an HDF5 file of ours (``what``: "flow", say) and check its schema version; errors name the file
-    and end with ``fix``, how to remake it."""
-    path = Path(path)
-    if not path.is_file():
-        raise RoboFlow4DError(f"{what} file {path} does not exist; {fix}")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise RoboFlow4DError(f"{path} is not a readable HDF5 {what} file ({err}); {fix}") from err
-    version = int(f.attrs.get("schema_version", -1))
-    if version != schema_version:
-        f.close()
-        raise RoboFlow4DError(f"{path}: {what} schema_version {version}, expected {schema_version}; {fix}")
-    return f
-
-
-def open_flow_file(path: str | Path) -> h5py.File:
-    """Open and check a flow file; errors name the file and how to remake it."""
-    path = Path(path)
-    fix = f"remake it with `roboflow4d make-flows --out {path}`"
-    f = open_versioned(path, "flow", FLOW_SCHEMA_VERSION, fix)
-    missing = [k for k in (*_SAMPLE_KEYS, "episode_names", "stats/position_mean") if k not in f]
-    if missing:
-        f.close()
-        raise RoboFlow4DError(f"{path} lacks {', '.join(missing)}; {fix}")
-    s, n, k, three = f["flow"].shape
-    expected = {"visibility": (s, n, k), "query_uv": (s, n, 2), "keyframe_t": (s, k), "episode": (s,),
-                "start_t": (s,), "split": (s,), "instruction": (s,)}
-    wrong = [f"{key} {f[key].shape} != {shape}" for key, shape in expected.items() if f[key].shape != shape]
-    if three != 3 or f["history_t"].shape[0] != s:
-        wrong.append(f"flow {f['flow'].shape} / history_t {f['history_t'].shape}")
-    if wrong:
-        f.close()
-        raise RoboFlow4DError(f"{path}: inconsistent shapes: {'; '.join(wrong)}; {fix}")
-    return f
 
 
 def collate_samples(items: list[dict]) -> dict:

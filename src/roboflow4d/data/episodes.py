@@ -177,3 +177,18 @@ def _validate(ep: Episode, path: Path, fix: str) -> None:
         raise RoboFlow4DError(f"{path}: inconsistent lengths in {', '.join(bad)} (truncated?); {fix}")
     if not np.isfinite(ep.frames["link_poses"]).all():
         raise RoboFlow4DError(f"{path}: non-finite link poses; {fix}")
+
+
+def episode_path(out_dir: Path, seed: int) -> Path:
+    return out_dir / f"episode_{seed:06d}.h5"
+
+
+def episode_files(demo_dir: str | Path) -> list[Path]:
+    """The finished episode files of a demo folder, in seed order."""
+    demo_dir = Path(demo_dir)
+    if not demo_dir.is_dir():
+        raise RoboFlow4DError(f"demo folder {demo_dir} does not exist: run `roboflow4d collect --out {demo_dir}`")
+    files = sorted(demo_dir.glob("episode_*.h5"))
+    if not files:
+        raise RoboFlow4DError(f"no episode_*.h5 files in {demo_dir}: run `roboflow4d collect --out {demo_dir}`")
+    return files

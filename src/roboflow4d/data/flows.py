@@ -1,39 +1,5 @@
-"""``roboflow4d make-flows``: tracked demonstrations -> goal-oriented flow samples in one HDF5 file.
-
-Flow-file schema (``schema_version`` 1). S samples, N points, K keyframes, n history frames, E episodes:
-
-=========================  ==================  ==============================================================
-dataset                    shape, dtype        meaning
-=========================  ==================  ==============================================================
-``flow``                   (S, N, K, 3) f32    point positions at the keyframes, world frame, metres
-``visibility``             (S, N, K) f32       1 where the camera sees the point at that keyframe, else 0
-``query_uv``               (S, N, 2) f32       the points' pixel coordinates at the start frame
-``keyframe_t``             (S, K) int32        frame index of each keyframe (t_0 = start, t_{K-1} = goal)
-``history_t``              (S, n) int32        image history frames, oldest first, ending at the start frame
-                                               (with ``first_frame`` the oldest is frame 0)
-``episode``                (S,) int32          index into ``episode_names``
-``segment``                (S,) int32          atomic segment index within the episode
-``start_t``                (S,) int32          start frame
-``split``                  (S,) uint8          0 train, 1 validation (split by episode)
-``instruction``            (S,) str            the task instruction
-``episode_names``          (E,) str            e.g. ``PushCube-v1/episode_000003``
-``episodes/<i>/rgb``       (T+1, H, W, 3) u8   the episode's images, stored once (samples refer to them)
-``episodes/<i>/intrinsic`` (T+1, 3, 3) f32     camera intrinsics (OpenCV)
-``episodes/<i>/extrinsic`` (T+1, 3, 4) f32     world -> camera
-``episodes/<i>/teacher``   (T+1, D) f32        3D teacher feature per frame (see roboflow4d.data.teacher)
-``stats/*``                                    normalisation statistics over the training samples:
-                                               ``position_mean``/``position_std`` (3,),
-                                               ``displacement_mean``/``displacement_std`` (K, 3) of
-                                               flow[:, :, k] - flow[:, :, 0]
-=========================  ==================  ==============================================================
-
-Episode groups carry attributes ``name``, ``seed``, ``instruction``, ``split``, ``track_source`` (how
-the points were chosen: ``mask``, ``mesh`` or ``mesh_fallback``; with ``query_frame="start"`` every way used
-by its samples, comma-separated), ``filter_counts`` (JSON, of the first frame's choice) and ``segments``
-(JSON list of [s, e]). The file carries ``schema_version``,
-``config`` (the FlowConfig as JSON), ``teacher`` (which teacher made the features) and ``split_from`` (the
-flow file whose held-out episodes were kept, ``--val-from``; empty for a seeded random split).
-"""
+"""``roboflow4d make-flows``: tracked demonstrations -> goal-oriented flow samples in one HDF5 file (its schema:
+:mod:`roboflow4d.data.flow_file`)."""
 
 from __future__ import annotations
 
@@ -49,15 +15,14 @@ import numpy as np
 from tqdm import tqdm
 
 from roboflow4d.config import FlowConfig
-from roboflow4d.data.collect import episode_files
-from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.episodes import episode_files, read_episode
+from roboflow4d.data.flow_file import FLOW_SCHEMA_VERSION, open_flow_file
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times, start_frames
 from roboflow4d.data.teacher import geometric_teacher, imported_teacher
 from roboflow4d.data.tracks import gripper_tracks
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import atomic_path
 
-FLOW_SCHEMA_VERSION = 1
 _STR = h5py.string_dtype()
 
 
@@ -93,8 +58,6 @@ def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> np.ndar
 
 def held_out_episodes(flow_file: str | Path) -> dict[int, str]:
     """The validation episodes of an existing flow file, as seed -> instruction."""
-    from roboflow4d.data.dataset import open_flow_file  # the dataset module imports this one
-
     with open_flow_file(flow_file) as f:
         return {int(g.attrs["seed"]): str(g.attrs["instruction"]) for g in f["episodes"].values()
                 if g.attrs["split"] == "val"}

@@ -36,9 +36,9 @@ import torch
 from tqdm import tqdm
 
 from roboflow4d.config import CollectConfig
-from roboflow4d.data.collect import episode_files
-from roboflow4d.data.dataset import FlowDataset, open_flow_file, open_versioned
-from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.dataset import FlowDataset
+from roboflow4d.data.episodes import episode_files, read_episode
+from roboflow4d.data.flow_file import open_flow_file, open_versioned
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import atomic_path
 

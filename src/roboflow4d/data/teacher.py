@@ -19,8 +19,8 @@ import h5py
 import numpy as np
 
 from roboflow4d.data.episodes import Episode
-from roboflow4d.data.geometry import backproject
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.geometry import backproject
 
 
 def geometric_teacher(episode: Episode, grid: int) -> np.ndarray:

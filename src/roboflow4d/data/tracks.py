@@ -24,8 +24,8 @@ import numpy as np
 from roboflow4d.config import FilterConfig, TrackConfig
 from roboflow4d.data.episodes import Episode
 from roboflow4d.data.filters import filter_tracks
-from roboflow4d.data.geometry import backproject, invert_pose, pixel_index, project, transform_each
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.geometry import backproject, invert_pose, pixel_index, project, transform_each
 
 
 @dataclass

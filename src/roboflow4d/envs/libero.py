@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from roboflow4d.data.geometry import surface_samples
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.geometry import surface_samples
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 # Step budgets of the standard protocol, as in the published LIBERO evaluation scripts (OpenVLA and its

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from roboflow4d.data.geometry import surface_samples
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.geometry import surface_samples
 from roboflow4d.rendering import configure_vulkan
 
 CAMERA = "base_camera"

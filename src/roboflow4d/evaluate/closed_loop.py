@@ -149,11 +149,14 @@ class EvalJob:
     video_dir: str | None = None
     video_episodes: int = 2
     sim_backend: str = "cpu"  # "cpu" or "gpu", as resolved by loop_sim_backend
+    readout: tuple[str, ...] = ()  # key=value: how the planner's goal reader is read (--readout)
 
     def meta(self) -> dict:
         meta = {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
                 "loop": dataclasses.asdict(self.loop), "compiled": self.compile}
         # another simulator gives other episodes; the CPU one is left unsaid, as in results made before the option
+        if self.readout:
+            meta["readout"] = list(self.readout)
         return meta if self.sim_backend == "cpu" else {**meta, "sim_backend": self.sim_backend}
 
 
@@ -200,7 +203,7 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
     """Run the episodes of ``seeds``, adding each to ``done`` and rewriting ``out`` after it."""
     import torch
 
-    from roboflow4d.loop.maniskill import PolicyExecutor, WorldModelPlanner
+    from roboflow4d.loop.adapters import PolicyExecutor, WorldModelPlanner
     from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
     from roboflow4d.model.roboflow4d import RoboFlow4D
     from roboflow4d.policy.policy import FlowPolicy
@@ -213,7 +216,7 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
         print("note: a flow policy without --planner acts on its no-plan token throughout")
     model = None  # loaded before the simulator starts: a bad folder is refused at once
     if job.planner is not None and job.planner != ORACLE:
-        model = RoboFlow4D.from_pretrained(_model_folder(Path(job.planner), "config.json"))
+        model = RoboFlow4D.from_pretrained(_model_folder(Path(job.planner), "config.json"), readout=list(job.readout))
     env = make_loop_env(job.env_id, episodes=max(seeds) - job.seed + 1, seed=job.seed, planner=job.planner,
                         max_steps=job.loop.max_steps, sim_backend=job.sim_backend)
     executor = PolicyExecutor(fl_policy)
@@ -278,20 +281,21 @@ def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, pro
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False,
-                         workers: int = 1, sim_backend: str = "cpu") -> dict:
+                         workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None) -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
     rounding, a minute or two of compilation before the first episode). ``workers`` > 1 runs the episodes
     in that many processes, each a contiguous block of seeds with its own simulator (every episode is
     seeded on its own, so sync-mode results do not depend on the count); each process writes a part file
     beside ``out`` after every episode, merged into ``out`` at the end (and on a re-run after a kill).
-    ``sim_backend``: see :func:`loop_sim_backend`."""
+    ``sim_backend``: see :func:`loop_sim_backend`; ``readout``: ``key=value`` changes to how the planner's goal
+    reader is read."""
     if workers < 1:
         raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
     sim_backend = loop_sim_backend(env_id, sim_backend)
     out = Path(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
-                  None if video_dir is None else str(video_dir), video_episodes, sim_backend)
+                  None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()))
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first

@@ -57,8 +57,8 @@ def sample_errors(model: RoboFlow4D, dataset: FlowDataset, mean_displacement: to
 
 def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = "val", steps: int | None = None,
                   cfg_scale: float | None = None, batch_size: int = 32, seed: int = 0,
-                  max_samples: int | None = None, progress: bool = True) -> dict:
-    model = RoboFlow4D.from_pretrained(model_dir)
+                  max_samples: int | None = None, progress: bool = True, readout: list[str] | None = None) -> dict:
+    model = RoboFlow4D.from_pretrained(model_dir, readout=readout)
     mean_disp = FlowDataset(flow_file, "train").stats["displacement_mean"]  # (K, 3)
     errors, seconds = sample_errors(model, FlowDataset(flow_file, split), mean_disp, steps=steps,
                                     cfg_scale=cfg_scale, batch_size=batch_size, seed=seed,
@@ -72,6 +72,6 @@ def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = 
         "mean_motion": {"horizon_l2": result["mean_motion/horizon_l2"], "ade": result["mean_motion/ade"]},
         "samples": count, "split": split, "steps": steps or model.config.diffusion.sample_steps,
         "cfg_scale": model.config.diffusion.cfg_scale if cfg_scale is None else cfg_scale,
-        "seconds_per_sample": seconds / max(count, 1), "seed": seed,
+        "seconds_per_sample": seconds / max(count, 1), "seed": seed, "readout": readout or [],
     }
     return summary

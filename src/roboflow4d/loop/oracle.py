@@ -25,11 +25,11 @@ from __future__ import annotations
 import numpy as np
 
 from roboflow4d.config import FlowConfig
-from roboflow4d.data.geometry import backproject, invert_pose, transform_each
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times
 from roboflow4d.envs.maniskill import _np, link_poses, make_env, plan_demo
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.loop.maniskill import frame_query_points
+from roboflow4d.geometry import backproject, invert_pose, transform_each
+from roboflow4d.loop.adapters import frame_query_points
 
 
 class ExpertReplay:

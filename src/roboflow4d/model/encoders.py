@@ -48,7 +48,10 @@ def _siglip(config: ModelConfig, hf_config: dict | None = None):
     from transformers import SiglipConfig, SiglipModel
 
     if hf_config is not None:
-        return SiglipModel(SiglipConfig.from_dict(hf_config))
+        # built from its two towers' configs: SiglipConfig.from_dict validates a default text config first, whose
+        # token ids (49406, 49407) lie outside a 32000-token vocabulary, and warns about it on every load
+        return SiglipModel(SiglipConfig(text_config=hf_config["text_config"], vision_config=hf_config["vision_config"],
+                                        initializer_factor=hf_config.get("initializer_factor", 1.0)))
     if config.text_weights:
         return SiglipModel.from_pretrained(config.text_weights)
     s = config.siglip

@@ -51,10 +51,11 @@ def model_history(frames: list, n: int, first_frame: bool = False) -> list:
 
 def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, *, history: list | None = None,
                     points: str | Path | None = None, steps: int | None = None, num_samples: int = 1,
-                    seed: int = 0, goal: list[float] | None = None, out: str | Path | None = None) -> dict:
+                    seed: int = 0, goal: list[float] | None = None, out: str | Path | None = None,
+                    readout: list[str] | None = None) -> dict:
     """``goal``: (x, y, z) metres, world frame, for a model that reads its goal from keypoints: where the
     gripper's points are to end around, in place of the goal it reads."""
-    model = RoboFlow4D.from_pretrained(model_dir)
+    model = RoboFlow4D.from_pretrained(model_dir, readout=readout)
     if goal is not None and len(goal) != 3:
         raise RoboFlow4DError(f"a goal is three numbers (x y z, metres, world frame), got {len(goal)}")
     frames = [load_image(p) for p in [*(history or []), image]]

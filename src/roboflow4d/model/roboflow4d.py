@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from roboflow4d.checkpoint import load_weights_strict, read_model_meta, save_model_folder
+from roboflow4d.config import override
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion, flow_space
 from roboflow4d.model.config import ModelConfig
@@ -31,17 +31,10 @@ from roboflow4d.model.encoders import (
     resize_images,
 )
 from roboflow4d.model.flow_dit import FlowDiT
-from roboflow4d.model.frame_choice import EitherReader, read_oldest_or_start
-from roboflow4d.model.goal_losses import (
-    glimpse_shift,
-    goal_losses,
-    goal_view_losses,
-    goal_views_total,
-    reader_pixel,
-)
-from roboflow4d.model.goal_reader import GoalReader
-from roboflow4d.model.keypoints import GivenGoal, KeypointGoal, Keypoints, TableKeypoints
-from roboflow4d.model.layers import mlp, timestep_embedding
+from roboflow4d.model.goal.config import ReadoutConfig
+from roboflow4d.model.goal.module import Goal, GoalDraw, GoalEncoding
+from roboflow4d.model.layers import timestep_embedding
+from roboflow4d.model.migrations import rename_v1_weights
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -55,10 +48,7 @@ class Condition:
     memory: torch.Tensor  # (B, M, C) context tokens for cross-attention
     point_embed: torch.Tensor  # (B, N, C) per-point query embeddings (zero without points)
     aligned: torch.Tensor  # (B, D) g(c_3D), for the alignment loss
-    goal: torch.Tensor | None = None  # (B, 3) the goal read from the keypoints (goal_from_keypoints), normalised
-    goal_log_weights: torch.Tensor | None = None  # (B, K) the pointer's over the keypoints (GoalReading)
-    goal_candidates: torch.Tensor | None = None  # (B, K, 3) each keypoint plus the offset (GoalReading)
-    reader_context: torch.Tensor | None = None  # (B, 3C) what a goal reader chose its map by (goal_reader)
+    goal: GoalEncoding | None = None  # a model with a goal: the goal read (model/goal/), for its losses
 
     def select(self, keep: torch.Tensor, null: Condition) -> Condition:
         """Per sample, this condition where ``keep`` is True and ``null`` elsewhere (the losses' terms,
@@ -66,19 +56,18 @@ class Condition:
         def mix(a, b):
             return torch.where(keep.view(-1, *([1] * (a.dim() - 1))), a, b.expand_as(a))
         return Condition(mix(self.cond, null.cond), mix(self.memory, null.memory),
-                         mix(self.point_embed, null.point_embed), self.aligned, self.goal, self.goal_log_weights,
-                         self.goal_candidates, self.reader_context)
+                         mix(self.point_embed, null.point_embed), self.aligned, self.goal)
 
     def repeat(self, times: int) -> Condition:
-        return Condition(*(None if x is None else x.repeat_interleave(times, 0)
-                           for x in dataclasses.astuple(self)))
+        """Each sample ``times`` times over (what the FlowDiT reads; not the goal's terms)."""
+        return Condition(*(x.repeat_interleave(times, 0) for x in (self.cond, self.memory, self.point_embed,
+                                                                    self.aligned)))
 
     def cat(self, other: Condition) -> Condition:
-        """This condition's samples, then ``other``'s (broadcast to as many); ``goal`` only where both have one."""
-        def join(a, b):
-            return None if a is None or b is None else torch.cat([a, b.expand_as(a)])
-        return Condition(*(join(a, b) for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other),
-                                                        strict=True)))
+        """This condition's samples, then ``other``'s (broadcast to as many; not the goal's terms)."""
+        return Condition(*(torch.cat([a, b.expand_as(a)]) for a, b in (
+            (self.cond, other.cond), (self.memory, other.memory), (self.point_embed, other.point_embed),
+            (self.aligned, other.aligned))))
 
 
 class RoboFlow4D(nn.Module):
@@ -92,17 +81,12 @@ class RoboFlow4D(nn.Module):
         self.perceiver = Perceiver3D(config)
         self.dit = FlowDiT(config)
         self.patch_memory = PatchMemory(config) if config.patch_memory else None
-        self.keypoints = TableKeypoints(config) if config.table_keypoints else None
-        pointer = config.goal_from_keypoints and not config.goal_reader
-        self.keypoint_goal = KeypointGoal(config, 3 * c) if pointer else None
-        reader = EitherReader if config.goal_reader_frame == "either" else GoalReader
-        self.goal_reader = reader(config, 3 * c) if config.goal_reader else None
-        wants_goal_head = config.diffusion.lambda_goal > 0 and not config.goal_from_keypoints
-        self.goal_head = mlp(4 * c, c, 3) if wants_goal_head else None
+        self.goal = Goal(config.goal, c, 3 * c) if config.goal is not None else None
         num_memory = config.num_local if config.use_context_tokens else config.history
         if config.patch_memory:
             num_memory += (config.image_size // self.observation.dinov2.config.patch_size) ** 2
-        num_memory += config.keypoint_count + int(config.goal_from_keypoints)
+        if self.goal is not None:
+            num_memory += self.goal.memory_tokens
         self.null_cond = nn.Parameter(torch.zeros(1, 4 * c))
         self.null_memory = nn.Parameter(torch.randn(1, num_memory, c) * 0.02)
         self.register_buffer("position_mean", torch.zeros(3))
@@ -186,135 +170,88 @@ class RoboFlow4D(nn.Module):
     # ---- the network ---------------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
                has_points: torch.Tensor | None = None, camera: tuple | None = None,
-               goal: torch.Tensor | None = None, normalised_goal: torch.Tensor | None = None,
-               glimpse_at: torch.Tensor | None = None, glimpse_shift: torch.Tensor | None = None) -> Condition:
+               goal: torch.Tensor | None = None, draw: GoalDraw | None = None) -> Condition:
         """Encode an observation: images (B, n, 3, H, W) in [0, 1], B instructions, query points (B, N, 2);
-        ``camera`` as in :meth:`plan` (used by a model that uses one, see ``ModelConfig.uses_camera``);
-        ``goal`` as in :meth:`plan`, or ``normalised_goal`` (B, 3) in the network's space, where a row of
-        NaN leaves that sample the goal it reads; a goal reader's glimpse (training) is taken at
-        ``glimpse_at`` (B, 2, image fractions; ``goal_reader_glimpse_at_goal``) instead of its map's
-        expected pixel, and moved by ``glimpse_shift`` (B, 2, pixels; ``goal_reader_glimpse_jitter``)."""
+        ``camera`` and ``goal`` as in :meth:`plan`; ``draw``: training's goal inputs (:meth:`Goal.draw`)."""
         b = images.shape[0]
         query_uv, has_points = self._query_points(query_uv, has_points, b, images.device)
         image_hw = tuple(images.shape[-2:])  # the query points' pixel frame
         crops = point_crops(images[:, -1], query_uv, self.config.point_crop) if self.config.point_crop else None
-        start_camera = keypoint_frame = None
-        if self.keypoints is not None:
+        start_camera = goal_frames = None
+        if self.goal is not None:
             start_camera = self.start_camera(b, image_hw, camera, images)
-            keypoint_frame = self.keypoint_frame(images)
+            goal_frames = self.goal.frames(images, self.config.image_size)
+        if goal is not None:
+            if self.goal is None:
+                raise RoboFlow4DError("a goal can only be given to a model that reads one (its config has no goal)")
+            draw = GoalDraw(self.normalise(goal), None, None)
         images = resize_images(images, self.config.image_size)
-        if goal is not None or normalised_goal is not None:
-            if not self.config.goal_from_keypoints:
-                raise RoboFlow4DError("a goal can only be given to a model that reads its goal from keypoints "
-                                      "(goal_from_keypoints is off)")
-            goal = self.normalise(goal) if goal is not None else normalised_goal
-        glob, t3d, pooled_points, memory, point_embed, aligned, *reading = self.encode_visual(
-            images, query_uv, has_points, image_hw, crops, start_camera, keypoint_frame, goal, glimpse_at,
-            glimpse_shift)
+        glob, t3d, pooled_points, memory, point_embed, aligned, goal_encoding = self.encode_visual(
+            images, query_uv, has_points, image_hw, crops, start_camera, goal_frames, draw)
         text = self.encode_text(instructions, images.device)
         return Condition(torch.cat([glob, t3d, pooled_points, text], dim=-1), memory, point_embed, aligned,
-                         *reading)
-
-    def keypoint_frame(self, images: torch.Tensor) -> torch.Tensor:
-        """The frames of images (B, n, 3, H, W) the keypoint net reads, as it sees them
-        (``keypoint_image_size``): (B, F, 3, h, w), the start frame first, then with
-        ``keypoint_oldest_frame`` or a goal reader of the oldest frame (``goal_reader_frame`` other than
-        "start") the oldest history frame."""
-        oldest = self.config.keypoint_oldest_frame or self.config.goal_reader_frame != "start"
-        frames = images[:, [-1, 0]] if oldest else images[:, -1:]
-        return resize_images(frames, self.config.keypoint_image_size or self.config.image_size)
+                         goal_encoding)
 
     @property
     def falls_back(self) -> bool:
         """Whether the goal reader reads the start frame too, to fall back on where the oldest frame's map
-        is flat (``goal_reader_fallback_peak``; planning only: not in training, nor in the losses that
+        is flat (``readout.fallback_peak``; planning only: not in training, nor in the losses that
         validation computes in eval mode)."""
-        return bool(self.config.goal_reader_fallback_peak) and not self.training and not self._in_loss
+        return (self.goal is not None and self.goal.reader is not None
+                and bool(self.goal.reader.readout.fallback_peak) and not self.training and not self._in_loss)
 
-    def reader_view(self, keypoints: Keypoints, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The keypoint net's features (B, HIDDEN, h, w) of the frame the goal reader reads, and that frame
-        (B, 3, H, W), from the keypoint frames (:meth:`keypoint_frame`) and their :class:`Keypoints`; with
-        ``goal_reader_frame`` "both" or "either", or a reader that falls back on the start frame
-        (:attr:`falls_back`), of the start frame and the oldest, (B, 2, HIDDEN, h, w) and (B, 2, 3, H, W)."""
-        if self.config.goal_reader_frame in ("both", "either") or self.falls_back:
-            features = [self._frame_features(keypoints, frames, i) for i in (0, 1)]
-            return torch.stack(features, 1), frames[:, :2]
-        index = 0 if self.config.goal_reader_frame == "start" else 1
-        return self._frame_features(keypoints, frames, index), frames[:, index]
-
-    def _frame_features(self, keypoints: Keypoints, frames: torch.Tensor, index: int) -> torch.Tensor:
-        """The keypoint net's features of keypoint frame ``index``: those it found keypoints with, or its
-        trunk's for a frame it finds no keypoints in."""
-        if index < keypoints.features.shape[1]:
-            return keypoints.features[:, index]
-        return self.keypoints.trunk(frames[:, index])
+    def set_readout(self, readout: ReadoutConfig) -> None:
+        """Read this model's goal reader another way from now on (``--readout``; no weights change)."""
+        if self.goal is None:
+            raise RoboFlow4DError("--readout sets how a goal reader is read: this model has no goal")
+        self.goal.set_readout(readout)
+        reader = dataclasses.replace(self.config.goal.reader, readout=readout)
+        self.config = self.config.replace(goal=dataclasses.replace(self.config.goal, reader=reader))
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int], crops: torch.Tensor | None = None,
                       start_camera: tuple[torch.Tensor, torch.Tensor] | None = None,
-                      keypoint_frame: torch.Tensor | None = None,
-                      given_goal: torch.Tensor | None = None,
-                      glimpse_at: torch.Tensor | None = None,
-                      glimpse_shift: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
+                      goal_frames: torch.Tensor | None = None,
+                      draw: GoalDraw | None = None) -> tuple:
         """The tensor-only part of :meth:`encode` (images at the model's size, points in pixels of
         ``image_hw``; no text), so it can be compiled whole: -> G, T_3D, Q, the FlowDiT's memory (context
-        tokens, with ``patch_memory`` the start frame's patch tokens, with ``table_keypoints`` the keypoint
-        tokens, with ``goal_from_keypoints`` the goal's token), point embeddings, g(c_3D), the goal read
-        from the keypoints, the pointer's log-weights and the candidates (:class:`GoalReading`; all None
-        without ``goal_from_keypoints``) and a goal reader's context (None without ``goal_reader``).
-        ``crops``: the start frame's pixels around the query points for ``point_crop``
-        (:func:`~roboflow4d.model.encoders.point_crops`);
-        ``start_camera``: normalised intrinsics and extrinsics (:meth:`start_camera`) and
-        ``keypoint_frame`` (:meth:`keypoint_frame`) for ``table_keypoints``; ``given_goal`` (B, 3, normalised):
-        the goal the FlowDiT is given instead of the one read (``goal_from_keypoints``); ``glimpse_at``,
-        ``glimpse_shift``: see :meth:`encode`."""
+        tokens, with ``patch_memory`` the start frame's patch tokens, with a goal its tokens), point
+        embeddings, g(c_3D) and the goal's encoding (None without a goal). ``crops``: the start frame's
+        pixels around the query points for ``point_crop``; ``start_camera`` (normalised intrinsics and
+        extrinsics, :meth:`start_camera`), ``goal_frames`` (:meth:`Goal.frames`) and ``draw``: the goal's."""
         glob, context, start_grid = self.observation.encode_images(images)
         pooled_points, point_embed = self.points(query_uv, image_hw, has_points, start_grid, crops)
         t3d, aligned = self.perceiver(context)
-        memory, reading = [context], None
+        memory, goal = [context], None
         if self.patch_memory is not None:
             memory.append(self.patch_memory(start_grid))
-        if self.keypoints is not None:
-            keypoints = self.keypoints(keypoint_frame[:, :self.config.keypoint_frames], *start_camera,
-                                       self.position_mean, self.position_std)
-            memory.append(keypoints.tokens)
-            t3d = t3d + keypoints.condition
-            if self.config.goal_from_keypoints:
-                context = torch.cat([glob, t3d, pooled_points], -1)
-                if self.keypoint_goal is not None:
-                    reading = self.keypoint_goal(context, keypoints.position, given_goal)
-                else:
-                    read = partial(read_oldest_or_start, self.goal_reader) if self.falls_back else self.goal_reader
-                    reading = read(*self.reader_view(keypoints, keypoint_frame), *start_camera, context,
-                                   self.position_mean, self.position_std, given_goal, glimpse_at, glimpse_shift)
-                memory.append(reading.embed[:, None])
-                t3d = t3d + reading.embed
-        goal_fields = (None,) * 4 if reading is None else (reading.goal, reading.log_weights, reading.candidates,
-                                                           context if self.goal_reader is not None else None)
-        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, *goal_fields
+        if self.goal is not None:
+            goal = self.goal.encode(goal_frames, start_camera, glob, t3d, pooled_points, self.position_mean,
+                                    self.position_std, draw, self.falls_back)
+            memory.append(goal.tokens)
+            t3d = goal.t3d
+        return glob, t3d, pooled_points, torch.cat(memory, 1), point_embed, aligned, goal
 
     @torch.inference_mode()
     def locate_keypoints(self, images: torch.Tensor, camera: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """A ``table_keypoints`` model's keypoints of the start frames of images (B, n, 3, H, W): world
-        points (B, K, 3, metres) and pixels (B, K, 2, in pixels of the input images); with
-        ``keypoint_oldest_frame`` the oldest frame's K follow the start frame's."""
-        if self.keypoints is None:
-            raise RoboFlow4DError("this model has no table keypoints (table_keypoints is 0)")
+        """A goal model's keypoints of the start frames of images (B, n, 3, H, W): world points (B, K, 3,
+        metres) and pixels (B, K, 2, in pixels of the input images)."""
+        if self.goal is None:
+            raise RoboFlow4DError("this model has no keypoints (its config has no goal)")
         b, image_hw = images.shape[0], tuple(images.shape[-2:])
         start_camera = self.start_camera(b, image_hw, camera, images)
-        frames = self.keypoint_frame(images)[:, :self.config.keypoint_frames]
-        keypoints = self.keypoints(frames, *start_camera, self.position_mean,
-                                   self.position_std)
+        frames = self.goal.frames(images, self.config.image_size)[:, :1]
+        keypoints = self.goal.keypoints(frames, *start_camera, self.position_mean, self.position_std)
         return keypoints.points, keypoints.uv * keypoints.uv.new_tensor([image_hw[1], image_hw[0]])
 
     @torch.inference_mode()
     def read_goal(self, images: torch.Tensor, instructions: list[str], query_uv: torch.Tensor | None = None,
                   camera: tuple | None = None) -> torch.Tensor:
-        """A ``goal_from_keypoints`` model's goal for observations as in :meth:`plan`: (B, 3), metres, world
-        frame; the point its FlowDiT is told the gripper's points end around."""
-        if not self.config.goal_from_keypoints:
-            raise RoboFlow4DError("this model reads no goal from keypoints (goal_from_keypoints is off)")
-        return self.denormalise(self.encode(images, instructions, query_uv, camera=camera).goal)
+        """A goal model's goal for observations as in :meth:`plan`: (B, 3), metres, world frame; the point
+        its FlowDiT is told the gripper's points end around."""
+        if self.goal is None:
+            raise RoboFlow4DError("this model reads no goal (its config has no goal)")
+        return self.denormalise(self.encode(images, instructions, query_uv, camera=camera).goal.reading.goal)
 
     def encode_text(self, instructions: list[str], device) -> torch.Tensor:
         """T_text (B, C); with :meth:`cache_text` on, each instruction's features are computed once."""
@@ -342,7 +279,8 @@ class RoboFlow4D(nn.Module):
 
     # ---- training ------------------------------------------------------------------------------------
     def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """L = L_diff + λ_align L_align + λ_smooth L_smooth (+ λ_goal L_goal) on a batch from FlowDataset."""
+        """L = L_diff + λ_align L_align + λ_smooth L_smooth on a batch from FlowDataset (+ the goal's losses,
+        :meth:`Goal.losses`, for a model with a goal)."""
         cfg = self.config.diffusion
         images, flow = batch["images"], batch["flow"]
         b, device = flow.shape[0], flow.device
@@ -358,25 +296,15 @@ class RoboFlow4D(nn.Module):
         keep = training_points(b, x0.shape[1], self.config.train_points, generator, device)
         if keep is not None:
             query_uv, x0, visibility = (take_points(x, keep) for x in (query_uv, x0, visibility))
-        given = None
-        if cfg.goal_teacher_forcing:  # the FlowDiT is given the true goal of these samples
-            forced = bernoulli(cfg.goal_teacher_forcing)[:, None]
-            given = torch.where(forced, goal_target, torch.full_like(goal_target, float("nan")))
-            if cfg.goal_teacher_error:  # ... moved toward the goal read by a share of its error
-                given = GivenGoal(given, torch.rand(b, generator=generator, device=device) * cfg.goal_teacher_error)
-        goal_pixel = glimpse_at = None
-        if self.goal_reader is not None:  # where the goal is in the frame the reader reads
-            goal_pixel = reader_pixel(self, goal_target, self.start_camera(b, tuple(images.shape[-2:]), None, flow))
-            if self.config.goal_reader_glimpse_at_goal:
-                glimpse_at = goal_pixel
-        shift = glimpse_shift(self, b, generator, device)  # the reader's glimpse, taken about its centre
+        draw = None
+        if self.goal is not None:  # what the goal is trained with: given goals, where the reader looks
+            camera = self.start_camera(b, tuple(images.shape[-2:]), None, flow)
+            draw = self.goal.draw(goal_target, camera, self.position_mean, self.position_std, generator)
         self._in_loss = True
         try:
-            condition = self.encode(images, batch["instruction"], query_uv, has_points, normalised_goal=given,
-                                    glimpse_at=glimpse_at, glimpse_shift=shift)
+            condition = self.encode(images, batch["instruction"], query_uv, has_points, draw=draw)
         finally:
             self._in_loss = False
-        goal = condition.goal if self.goal_head is None else self.goal_head(condition.cond)
         condition = condition.select(~bernoulli(cfg.p_uncond), self.null_condition(condition))
         noise = torch.randn(x0.shape, generator=generator, device=device)
         t = torch.randint(int(cfg.train_t_min * cfg.train_timesteps), cfg.train_timesteps, (b,), generator=generator,
@@ -393,12 +321,16 @@ class RoboFlow4D(nn.Module):
             teacher = (batch["teacher"] - self.teacher_mean) / self.teacher_std
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
-        goal_terms, total = goal_losses(self, condition, goal, goal_target, goal_pixel, total, images, shift)
-        losses.update(goal_terms)
-        if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
-            views = goal_view_losses(self, batch, condition.reader_context, goal_target, generator)
-            losses.update(views)
-            total = total + goal_views_total(self, views)
+        if self.goal is not None:
+            goal_terms, total = self.goal.losses(condition.goal, goal_target, draw, images, self.position_mean,
+                                                 self.position_std, total, self.config.image_size)
+            losses.update(goal_terms)
+            if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
+                views, views_total = self.goal.view_losses(batch, condition.goal, goal_target, camera,
+                                                           self.position_mean, self.position_std, generator,
+                                                           self.config.image_size)
+                losses.update(views)
+                total = total + views_total
         losses["total"] = total
         return losses
 
@@ -470,21 +402,29 @@ class RoboFlow4D(nn.Module):
         save_model_folder(folder, self, meta, weights_name=WEIGHTS_NAME, config_name=CONFIG_NAME)
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu") -> RoboFlow4D:
-        """Rebuild a saved model exactly; a folder whose config and tensors disagree is refused."""
+    def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu",
+                        readout: list[str] | None = None) -> RoboFlow4D:
+        """Rebuild a saved model exactly; a folder whose config and tensors disagree is refused.
+        ``readout``: ``key=value`` changes to how its goal reader is read (``--readout``; no weight changes)."""
         folder = Path(folder)
         meta = read_model_meta(folder, weights_name=WEIGHTS_NAME, config_name=CONFIG_NAME, what="RoboFlow4D model")
         try:
             config = ModelConfig.from_dict(meta["model"])
-        except (KeyError, TypeError) as err:
-            raise RoboFlow4DError(f"{folder / CONFIG_NAME} is not a RoboFlow4D config: {err}") from err
+        except (KeyError, TypeError, RoboFlow4DError) as err:
+            raise RoboFlow4DError(f"{folder / CONFIG_NAME} is not a RoboFlow4D config this version reads: "
+                                  f"{err}") from err
         tokenizer = None
         if config.text_weights:
             from transformers import AutoTokenizer
 
             tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer")
         model = cls(config, hf_configs=meta.get("transformers"), tokenizer=tokenizer)
-        load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME)
+        rename = rename_v1_weights if meta["model"].get("config_version", 1) == 1 else None
+        load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME, rename)
+        if readout:
+            if config.goal is None or config.goal.reader is None:
+                raise RoboFlow4DError(f"--readout sets how a goal reader is read: {folder} has none")
+            model.set_readout(override(config.goal.reader.readout, readout))
         return model.to(device).eval()
 
 

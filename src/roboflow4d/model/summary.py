@@ -28,14 +28,11 @@ def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
          - count_parameters(model.dit.out_modulation)),
         ("null condition", model.null_cond.numel() + model.null_memory.numel()),
     ]
-    if model.goal_head is not None:
-        rows.append(("goal head (training only)", count_parameters(model.goal_head)))
     if model.patch_memory is not None:
         rows.insert(4, ("patch memory (positions)", count_parameters(model.patch_memory)))
-    if model.keypoints is not None:
-        if model.keypoint_goal is not None:
-            rows.insert(4, ("goal from the keypoints", count_parameters(model.keypoint_goal)))
-        if model.goal_reader is not None:
-            rows.insert(4, ("goal reader", count_parameters(model.goal_reader)))
-        rows.insert(4, ("table keypoints", count_parameters(model.keypoints)))
+    if model.goal is not None:
+        reading = model.goal.pointer if model.goal.pointer is not None else model.goal.reader
+        rows.insert(4, ("goal: " + ("pointer" if model.goal.pointer is not None else "reader"),
+                        count_parameters(reading)))
+        rows.insert(4, ("goal: table keypoints", count_parameters(model.goal.keypoints)))
     return rows

@@ -42,8 +42,8 @@ def training_camera(dataset: FlowDataset) -> tuple[np.ndarray, np.ndarray, tuple
     spread = max(np.ptp(intrinsic, 0).max() / max(abs(intrinsic[0, 0, 0]), 1e-9), np.ptp(extrinsic, 0).max())
     if spread > 1e-4:
         raise RoboFlow4DError(f"{dataset.path}: the camera moves between frames (relative spread {spread:.2g}); "
-                              "flow_space 'camera' and table_keypoints need one fixed camera: train with "
-                              "`--set flow_space=world` and no table_keypoints")
+                              "flow_space 'camera' and a goal's keypoints need one fixed camera: train with "
+                              "`--set flow_space=world` and no goal")
     return intrinsic[0], extrinsic[0], image_hw
 
 
@@ -81,17 +81,15 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     """Train (or resume) into ``out``; returns the model folder. ``goal_views``: a file of
     ``roboflow4d goal-views`` whose views of the training episodes the goal reader also learns from
     (:mod:`roboflow4d.data.goal_views`); ``start_views``: one of ``goal-views --frame carry``, whose
-    views the start frame's glimpse head (``goal_reader_start_height``) also learns from. ``stop_after``
+    views the start frame's glimpse head (``goal.reader.start_head``) also learns from. ``stop_after``
     ends early (for tests)."""
     out = Path(out)
-    if start_views is not None and (goal_views is None or not model_config.goal_reader_start_height):
+    reader = model_config.goal.reader if model_config.goal is not None else None
+    if goal_views is not None and reader is None:
+        raise RoboFlow4DError("--goal-views trains a goal reader: use --preset pick-goal, or set goal.reader")
+    if start_views is not None and (goal_views is None or not reader.start_head):
         raise RoboFlow4DError("--start-views trains the start frame's glimpse head beside the goal views: it needs "
-                              "--goal-views and --set goal_reader_start_height=true")
-    if goal_views is not None and not model_config.goal_reader:
-        raise RoboFlow4DError("--goal-views trains a goal reader: set goal_reader=true (and its options)")
-    if goal_views is not None and model_config.goal_reader_frame == "start":
-        raise RoboFlow4DError("goal views are renders of each episode's first frame: they need "
-                              "goal_reader_frame=oldest or both or either (a reader of the first frame)")
+                              "--goal-views and goal.reader.start_head=true (--preset pick-goal has both)")
     saved = out / "train_config.json"
     views = {"goal_views": _path_or_none(goal_views), "start_views": _path_or_none(start_views)}
     if saved.exists():

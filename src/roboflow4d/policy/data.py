@@ -22,9 +22,8 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from roboflow4d.data.collect import episode_files
-from roboflow4d.data.dataset import SPLITS, open_flow_file
-from roboflow4d.data.episodes import read_episode
+from roboflow4d.data.episodes import episode_files, read_episode
+from roboflow4d.data.flow_file import SPLITS, open_flow_file
 from roboflow4d.data.flows import split_episodes
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.policy.config import PolicyConfig

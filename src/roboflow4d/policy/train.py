@@ -58,8 +58,7 @@ def policy_datasets(demos: Path, config: PolicyConfig, source: FlowSource, flows
 
 
 def _demo_action_dim(demos: Path) -> int:
-    from roboflow4d.data.collect import episode_files
-    from roboflow4d.data.episodes import read_episode
+    from roboflow4d.data.episodes import episode_files, read_episode
 
     return int(read_episode(episode_files(demos)[0], images=False).actions.shape[1])
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from roboflow4d.data.dataset import open_flow_file
-from roboflow4d.data.geometry import project
+from roboflow4d.data.flow_file import open_flow_file
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import atomic_path
+from roboflow4d.geometry import project
 
 
 def draw_flow_sample(flow_file: str | Path, index: int, out: str | Path) -> Path:

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from roboflow4d.data.geometry import project
 from roboflow4d.fileio import atomic_path
+from roboflow4d.geometry import project
 
 
 def _keyframe_colours(k: int) -> list[tuple[int, int, int]]:

@@ -1,48 +1,17 @@
-"""``roboflow4d reproduce``: the paper's ManiSkill3 table, trained and evaluated here, stage by stage.
+"""The reproduction's stages: the commands of each, their settings, and their records (see the package's
+docstring)."""
 
-For each task the stages are, in order (each one a ``roboflow4d`` command, run as a subprocess):
-
-    collect -> flows -> world (train-flow, eval-flow) -> policy-P-F (train-policy, eval-policy) -> eval-P-F
-
-for every policy P in {dp, dit} and flow source F in {none, model, oracle}. ``model``: plans of the task's
-own world model, at training time from the cached flow samples and in the loop from the planner.
-``oracle``: the ground-truth flows at training time, and in the loop the expert's own future flow from a
-privileged motion-planning rollout of the same seed (:mod:`roboflow4d.loop.oracle`), the upper bound.
-On PushCube the fast/slow ratio r is also ablated (dp with model plans, a plan every r = 4, 2, 1 action
-chunks). A finished stage writes a small JSON record into the results folder
-(``docs/results/maniskill/TASK/STAGE.json``, committed with the project): the exact commands, the
-settings, the result summary, wall time, machine and date. Re-run the command and recorded stages are
-skipped, so the reproduction continues where it stopped, on this machine or another. A stage whose
-settings changed (or those of a stage it depends on) runs again. The large artifacts (demos, flow files,
-checkpoints) live in the work folder; when a stage must run and the artifacts of a recorded stage it
-depends on are missing (a fresh machine), that stage runs again first, with the same seed; when it gets
-the very same result its record stays, listing the rebuild under ``rebuilt``.
-
-``roboflow4d reproduce --report`` (and every run, at its end) writes ``docs/results/maniskill.md`` from
-the records (:mod:`roboflow4d.reproduce_report`).
-
-Several drivers may run side by side on one work folder (e.g. ``--only`` with disjoint stages, one per
-core). A stage runs under a lock file beside its output; a driver that needs a stage another one is
-running waits for it and then uses its record instead of running it again. Until a stage finishes, a
-marker beside its output says so: a recorded stage whose artifacts are being remade (or were left half-made)
-is not used until its run is over.
-"""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import platform
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.model.config import preset
-from roboflow4d.processes import exclusive, run_child, sigterm_exits
 
 # the step budget of an episode: ManiSkill's baselines give 100 steps to end-effector-delta policies; our
 # demonstrations use joint-position control and take up to 80 / 99 / 131 steps, so Pick and Stack get more
@@ -264,84 +233,3 @@ def claim_output(stage: Stage, work: Path, log=print) -> None:
     write_json(marker, settings)
 
 
-def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False, log=print) -> None:
-    log(f"[{stage.task}] {stage.name}: " + " ; ".join("roboflow4d " + " ".join(c) for c in stage.commands))
-    if dry_run:
-        return
-    claim_output(stage, work, log)
-    start = time.time()
-    for command in stage.commands:
-        returncode = run_child([sys.executable, "-m", "roboflow4d.cli", *command])
-        if returncode != 0:
-            raise RoboFlow4DError(f"stage {stage.task}/{stage.name} failed (exit {returncode}): "
-                                  f"roboflow4d {' '.join(command)}; fix it and re-run, finished stages are kept")
-    if stage.name == "flows":
-        _flows_summary(stage.artifact, stage.result_file)
-    run = {"seconds": time.time() - start, "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
-           "date": time.strftime("%Y-%m-%d")}
-    result = _portable(_small(json.loads(stage.result_file.read_text())), work)
-    earlier = current_record(results, stage, work)
-    if earlier is not None and earlier.get("result") == result:  # both as read from JSON
-        # rebuilt (a fresh machine) to the very same result: the record keeps its first run and lists this one
-        record = {**earlier, "rebuilt": [*earlier.get("rebuilt", []), run]}
-    else:
-        record = {"task": stage.task, "stage": stage.name, "settings": stage.settings(work), "result": result, **run}
-    write_json(record_path(results, stage), record)
-    if stage.output is not None:
-        _marker(stage.output).unlink(missing_ok=True)
-
-
-def _cores() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
-def ensure(stage: Stage, results: Path, work: Path, *, need_artifact: bool, dry_run: bool, ran: set[str],
-           log=print) -> None:
-    """Make ``stage`` recorded (and, when ``need_artifact``, its outputs present), running what is missing;
-    ``ran`` holds the stages run (or, in a dry run, listed) by this invocation."""
-    key = f"{stage.task}/{stage.name}"
-
-    def done() -> bool:
-        recorded = current_record(results, stage, work) is not None
-        present = stage.artifact.exists() and not _unfinished(stage)  # e.g. demos still being collected
-        return key in ran or recorded and (not need_artifact or present)
-
-    if done():
-        return
-    for dep in stage.needs:
-        ensure(dep, results, work, need_artifact=True, dry_run=dry_run, ran=ran, log=log)
-    with _stage_lock(stage, log, dry_run=dry_run):
-        if done():  # another driver ran it while this one waited
-            return
-        run_stage(stage, results, work, dry_run=dry_run, log=log)
-    ran.add(key)
-
-
-@contextlib.contextmanager
-def _stage_lock(stage: Stage, log=print, *, dry_run: bool = False):
-    """Held while a driver runs ``stage``: a lock file beside its output (none for a dry run or a stage
-    without output). Taking it waits, with a word, for another driver running the same stage."""
-    if dry_run or stage.output is None:
-        yield
-        return
-    with exclusive(stage.output.with_name(stage.output.name + ".lock"),
-                   lambda: log(f"[{stage.task}] {stage.name}: another driver is running this stage; waiting for it")):
-        yield
-
-
-def reproduce(config: ReproduceConfig, work: Path, results: Path, *, only: list[str] | None = None,
-              dry_run: bool = False, log=print) -> Path:
-    """Run every missing stage (``only``: stage names or TASK/STAGE to restrict to), then the report."""
-    work, results = Path(work).resolve(), Path(results)
-    ran: set[str] = set()
-    with sigterm_exits():
-        for task in config.tasks:
-            for stage in plan_stages(config, task, work):
-                if only and stage.name not in only and f"{task}/{stage.name}" not in only and task not in only:
-                    continue
-                ensure(stage, results, work, need_artifact=False, dry_run=dry_run, ran=ran, log=log)
-    from roboflow4d.reproduce_report import write_report
-
-    return write_report(config, work, results)

@@ -10,7 +10,14 @@ import dataclasses
 import json
 from pathlib import Path
 
-from roboflow4d.reproduce import STEP_BUDGETS, ReproduceConfig, current_record, plan_stages, record_path, same_settings
+from roboflow4d.reproduce.stages import (
+    STEP_BUDGETS,
+    ReproduceConfig,
+    current_record,
+    plan_stages,
+    record_path,
+    same_settings,
+)
 
 PAPER = {  # the paper's ManiSkill3 table, success %
     ("dp", "none"): {"PushCube-v1": 31, "PickCube-v1": 3, "StackCube-v1": 3},

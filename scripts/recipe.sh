@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# One named recipe of docs/recipes.md, from demos to its held-out record: bash scripts/recipe.sh push|stack-goal|pick-goal
+# Re-run to continue: demos are collected where they stopped, files already made are kept, training resumes.
+# DATA (default data/) and RUNS (default runs/recipes/) say where; the record goes to docs/results/recipes/NAME/.
+set -euo pipefail
+name=${1:?usage: scripts/recipe.sh push|stack-goal|pick-goal}
+bin=${BIN:-.venv/bin}
+data=${DATA:-data}
+run=${RUNS:-runs/recipes}/$name
+record=docs/results/recipes/$name
+rf() { "$bin/roboflow4d" "$@"; }
+made() { [[ -e "$1" ]] && echo "kept $1"; }
+views=()
+case $name in
+  push)
+    env=PushCube-v1 demos=400 steps=3000 preset=cpu-tiny flows_args=() ;;
+  stack-goal)
+    env=StackCube-v1 demos=100 steps=3000 preset=stack-goal flows_args=() ;;
+  pick-goal)
+    env=PickCube-v1 demos=300 steps=3200 preset=pick-goal flows_args=(--query-frame first --first-frame) ;;
+  *) echo "unknown recipe $name: choose push, stack-goal or pick-goal" >&2; exit 2 ;;
+esac
+demo_dir=$data/$env-$demos
+flows=$data/${name}_flows.h5
+rf collect --env "$env" --num-demos "$demos" --seed 0 --out "$demo_dir"
+made "$flows" || rf make-flows --demos "$demo_dir" --out "$flows" "${flows_args[@]}"
+if [[ $name == pick-goal ]]; then
+  made "$data/${name}_views.h5" || rf goal-views --flows "$flows" --demos "$demo_dir" --views 24 --seed 0 \
+    --out "$data/${name}_views.h5"
+  made "$data/${name}_carry_views.h5" || rf goal-views --flows "$flows" --demos "$demo_dir" --views 16 --seed 0 \
+    --frame carry --out "$data/${name}_carry_views.h5"
+  views=(--goal-views "$data/${name}_views.h5" --start-views "$data/${name}_carry_views.h5")
+fi
+rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size 16 --threads 2 "${views[@]}" --out "$run"
+mkdir -p "$record"
+cp "$run/train_config.json" "$run/metrics.jsonl" "$record/"
+rf eval-flow --model "$run/model" --flows "$flows" --split val --out "$record/eval_val.json"

@@ -1,0 +1,50 @@
+"""The shipped checkpoints give the outputs they were shipped with, on a stored real observation.
+
+The reference (``tests/data/shipped_reference.safetensors``, made by ``scripts/shipped_reference.py``): two
+history frames of a PushCube-v1 episode, the policy's state there, the world model's plan (sampling seed 0)
+and the policy's action chunk on that plan (seed 0). A change to the model code that changes what a
+shipped checkpoint computes fails here.
+"""
+
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+
+from roboflow4d.model.roboflow4d import RoboFlow4D
+from roboflow4d.policy.policy import FlowPolicy
+
+ROOT = Path(__file__).parents[1]
+REFERENCE = load_file(str(Path(__file__).parent / "data" / "shipped_reference.safetensors"))
+TOLERANCE = 1e-4  # metres for the plan (0.1 mm), action units for the chunk: float rounding across CPUs
+
+
+def _observation() -> tuple[torch.Tensor, list[str]]:
+    images = REFERENCE["rgb"].permute(0, 3, 1, 2)[None].float() / 255.0
+    return images, [bytes(REFERENCE["instruction"].tolist()).decode()]
+
+
+def test_the_shipped_world_model_plans_as_it_was_shipped():
+    model = RoboFlow4D.from_pretrained(ROOT / "checkpoints" / "pushcube-cpu-tiny")
+    images, instruction = _observation()
+    plan = model.plan(images, instruction, generator=torch.Generator().manual_seed(0))[0, 0]
+    torch.testing.assert_close(plan, REFERENCE["plan"], atol=TOLERANCE, rtol=0)
+    # the plan moves the points: a reference of a model that plans nothing would pass the line above too
+    assert (plan[:, -1] - plan[:, 0]).norm(dim=-1).mean() > 0.01
+
+
+def test_the_shipped_policy_acts_as_it_was_shipped():
+    policy = FlowPolicy.from_pretrained(ROOT / "checkpoints" / "pushcube-dp-cpu-tiny")
+    images, _ = _observation()
+    chunk = policy.act({"images": images, "state": REFERENCE["state"][None]}, REFERENCE["plan"][None],
+                       generator=torch.Generator().manual_seed(0))[0]
+    torch.testing.assert_close(chunk, REFERENCE["chunk"], atol=TOLERANCE, rtol=0)
+    other = policy.act({"images": images, "state": REFERENCE["state"][None]}, REFERENCE["plan"][None] + 0.05,
+                       generator=torch.Generator().manual_seed(0))[0]
+    assert (other - chunk).abs().max() > 10 * TOLERANCE  # the chunk follows the plan
+
+
+def test_loading_a_model_warns_of_nothing(capfd):
+    RoboFlow4D.from_pretrained(ROOT / "checkpoints" / "pushcube-cpu-tiny")
+    err = capfd.readouterr().err
+    assert "token_id" not in err and "Warning" not in err, err
