@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import torch
-from test_model import TINY, _batch
-from test_policy import TINY as TINY_POLICY
-from test_policy import _obs, _plan
+from tiny import TINY, TINY_POLICY, policy_obs, policy_plan, tiny_batch
 
 from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -26,7 +24,7 @@ def _plan_of(model: RoboFlow4D, batch: dict) -> torch.Tensor:
 
 
 def test_text_cache_runs_the_text_tower_once_per_instruction_and_changes_nothing(monkeypatch):
-    model, batch = _model(), _batch(b=3)
+    model, batch = _model(), tiny_batch(b=3)
     batch["instruction"] = ["push the cube", "pick the cube", "push the cube"]
     expected = _plan_of(model, batch)
     calls = []
@@ -46,7 +44,7 @@ def test_text_cache_runs_the_text_tower_once_per_instruction_and_changes_nothing
 
 
 def test_compiled_planner_matches_eager_and_saves_the_same_weights(tmp_path):
-    model, batch = _model(), _batch(b=1)
+    model, batch = _model(), tiny_batch(b=1)
     expected = _plan_of(model, batch)
     keys = list(model.state_dict())
     optimise_for_planning(model)
@@ -61,7 +59,7 @@ def test_compiled_planner_matches_eager_and_saves_the_same_weights(tmp_path):
 def test_compiled_policy_matches_eager():
     torch.manual_seed(0)
     policy = FlowPolicy(TINY_POLICY.replace(denoiser="dp", use_flow=True)).eval()
-    obs, plan = _obs(b=1), _plan(b=1)
+    obs, plan = policy_obs(b=1), policy_plan(b=1)
 
     def act():
         return policy.act(obs, plan, generator=torch.Generator().manual_seed(5))

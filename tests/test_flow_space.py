@@ -6,47 +6,39 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from test_model import TINY, _batch
+from tiny import EXTRINSIC, INTRINSIC, TINY, camera_pair, tiny_batch
 
 from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.geometry import project
 from roboflow4d.model.config import ModelConfig, preset
-from roboflow4d.model.flow_space import camera_space_to_world, normalised_intrinsic, world_to_camera_space
+from roboflow4d.model.flow_space import camera_space_to_world, world_to_camera_space
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.model.train import camera_space_statistics, training_camera
-
-INTRINSIC = np.array([[64.0, 0, 64], [0, 60, 50], [0, 0, 1]], np.float32)  # a 128 x 96 image
-EXTRINSIC = np.array([[0, 1, 0, 0], [0.78086877, 0, -0.62469506, 0.14055645],
-                      [-0.62469506, 0, -0.78086877, 0.6559298]], np.float32)
-CAMERA_TINY = TINY.replace(flow_space="camera", patch_memory=True)
 
 
 def _flows(b=2, n=5, k=4, seed=0):
     g = torch.Generator().manual_seed(seed)
     return torch.randn(b, n, k, 3, generator=g) * 0.05 + torch.tensor([0.05, 0.0, 0.1])
 
-
-def _camera(b):
-    k = normalised_intrinsic(torch.from_numpy(INTRINSIC), (96, 128))
-    return k.expand(b, 3, 3), torch.from_numpy(EXTRINSIC).expand(b, 3, 4)
+CAMERA_TINY = TINY.replace(flow_space="camera", patch_memory=True)
 
 
 def test_camera_space_agrees_with_the_pinhole_projection_and_inverts_exactly():
     flow = _flows()
     reference = torch.rand(2, 5, 2, generator=torch.Generator().manual_seed(1))
-    x = world_to_camera_space(flow, reference, *_camera(2))
+    x = world_to_camera_space(flow, reference, *camera_pair(2))
     uv, z = project(flow.numpy().reshape(-1, 3), INTRINSIC, EXTRINSIC)
     fractions = uv / np.array([128, 96])  # width, height
     np.testing.assert_allclose((x[..., :2] + reference[:, :, None]).reshape(-1, 2).numpy(), fractions, atol=1e-5)
     np.testing.assert_allclose(x[..., 2].exp().reshape(-1).numpy(), z, rtol=1e-5)
-    torch.testing.assert_close(camera_space_to_world(x, reference, *_camera(2)), flow, atol=1e-6, rtol=0)
+    torch.testing.assert_close(camera_space_to_world(x, reference, *camera_pair(2)), flow, atol=1e-6, rtol=0)
 
 
 def test_a_zero_pixel_offset_puts_the_point_on_its_reference_ray():
     reference = torch.tensor([[[0.25, 0.75]]])
     x = torch.tensor([[[[0.0, 0.0, float(np.log(0.6))]]]])
-    world = camera_space_to_world(x, reference, *_camera(1))
+    world = camera_space_to_world(x, reference, *camera_pair(1))
     uv, z = project(world.numpy().reshape(-1, 3), INTRINSIC, EXTRINSIC)
     np.testing.assert_allclose(uv[0], [32.0, 72.0], atol=1e-4)
     np.testing.assert_allclose(z, [0.6], rtol=1e-6)
@@ -62,10 +54,10 @@ def test_flow_space_is_checked():
 def test_a_camera_space_model_maps_flows_both_ways_and_takes_an_explicit_camera(tmp_path):
     torch.manual_seed(0)
     model = RoboFlow4D(CAMERA_TINY)
-    k, e = _camera(1)
+    k, e = camera_pair(1)
     model.set_camera(k[0], e[0], torch.tensor([0.5, 0.4]))
     model.set_statistics(torch.tensor([0.0, 0.05, -0.6]), torch.tensor([0.03, 0.05, 0.1]))
-    batch = _batch()
+    batch = tiny_batch()
     batch["flow"] = _flows(3, 6, 5)
     memory = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).memory
     assert memory.shape == (3, 4 + 16, 32)  # 4 context tokens + the 4 x 4 patches of the 32 px start frame

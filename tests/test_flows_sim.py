@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from tiny import TINY
 
 from roboflow4d.cli import main
 from roboflow4d.config import FlowConfig, TrackConfig
@@ -207,7 +208,6 @@ def test_query_frame_start_chooses_each_samples_points_among_those_seen_at_its_s
 
 
 def test_first_frame_flows_begin_each_history_at_the_episodes_first_frame(push_demos, push_flows, tmp_path):
-    from test_model import TINY
 
     from roboflow4d.model.roboflow4d import RoboFlow4D
     from roboflow4d.model.train import TrainConfig, train_flow

@@ -1,12 +1,9 @@
 """The goal reader: the goal's pixel as a target, the cross-entropy to it, and a model that reads its goal so."""
 
-import dataclasses
 
 import pytest
 import torch
-from test_flow_space import _camera
-from test_keypoints import GOAL_TINY, _model_with_camera
-from test_model import _batch
+from tiny import GOAL_TINY, READER_TINY, START_TINY, camera_pair, model_with_camera, reader_config, tiny_batch
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.encoders import point_crops, resize_images
@@ -17,16 +14,6 @@ from roboflow4d.model.goal.module import GoalDraw
 from roboflow4d.model.goal.reader import falls_back, pixel_loss, pixel_target, read_oldest_or_start
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.model.summary import parameter_table
-
-# glimpses taken exactly at the goal's pixel in training (no jitter), so that losses can be checked by hand
-READER_TINY = GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, glimpse=5,
-                                                         reader=ReaderConfig(glimpse_jitter=0.0)))
-
-
-def _reader(**changes) -> "ModelConfig":  # noqa: F821
-    """READER_TINY with its reader's options changed."""
-    return READER_TINY.replace(goal=dataclasses.replace(
-        READER_TINY.goal, reader=dataclasses.replace(READER_TINY.goal.reader, **changes)))
 
 
 def _target(model: RoboFlow4D, batch: dict) -> torch.Tensor:
@@ -58,8 +45,8 @@ def test_the_goal_reader_is_checked():
 
 def test_projecting_a_lifted_pixel_gives_the_pixel_back():
     uv = torch.tensor([[[0.3, 0.6]], [[0.55, 0.45]]])
-    points = lift_to_plane(uv, *_camera(2), plane_z=torch.tensor([[0.02], [0.2]]))
-    torch.testing.assert_close(project_to_image(points[:, 0], *_camera(2))[0], uv[:, 0], atol=1e-6, rtol=0)
+    points = lift_to_plane(uv, *camera_pair(2), plane_z=torch.tensor([[0.02], [0.2]]))
+    torch.testing.assert_close(project_to_image(points[:, 0], *camera_pair(2))[0], uv[:, 0], atol=1e-6, rtol=0)
 
 
 def test_a_pixels_target_sums_to_one_over_four_cells_and_its_expected_pixel_is_the_pixel():
@@ -97,9 +84,9 @@ def _unbounded(model: RoboFlow4D, point: torch.Tensor) -> torch.Tensor:
 
 
 def test_the_reader_lifts_its_expected_pixel_to_the_height_its_glimpse_reads(tmp_path):
-    model = _model_with_camera(READER_TINY)
+    model = model_with_camera(READER_TINY)
     assert model.goal.pointer is None
-    batch = _batch()
+    batch = tiny_batch()
     condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
     log_weights = condition.goal.reading.log_weights
     assert log_weights.shape == (3, 16, 16) and condition.goal.reading.candidates is None
@@ -127,7 +114,7 @@ def test_the_reader_lifts_its_expected_pixel_to_the_height_its_glimpse_reads(tmp
 
 
 def test_with_several_maps_the_condition_only_chooses_among_maps_of_the_frame():
-    model = _model_with_camera(READER_TINY).eval()
+    model = model_with_camera(READER_TINY).eval()
     reader = model.goal.reader
     features, contexts = torch.randn(2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
     same = torch.stack([features[0], features[0]])
@@ -145,10 +132,10 @@ def test_with_several_maps_the_condition_only_chooses_among_maps_of_the_frame():
     assert choice[0, 0] > 0.999 and choice[1, 1] > 0.999
     torch.testing.assert_close(chosen[0], maps[0, 0], atol=1e-2, rtol=0)  # the frame's own maps, as they are
     torch.testing.assert_close(chosen[1], maps[1, 1], atol=1e-2, rtol=0)
-    reading = reader(same, torch.rand(2, 3, 32, 32), *_camera(2), contexts, model.position_mean, model.position_std)
+    reading = reader(same, torch.rand(2, 3, 32, 32), *camera_pair(2), contexts, model.position_mean, model.position_std)
     torch.testing.assert_close(reading.log_weights.flatten(1), chosen)
     # a given goal changes what the FlowDiT is told, not the reading
-    given = reader(same, torch.rand(2, 3, 32, 32), *_camera(2), contexts, model.position_mean, model.position_std,
+    given = reader(same, torch.rand(2, 3, 32, 32), *camera_pair(2), contexts, model.position_mean, model.position_std,
                    torch.full((2, 3), 0.3))
     torch.testing.assert_close(given.goal, reading.goal)
     assert (given.embed - reading.embed).abs().max() > 1e-3
@@ -156,8 +143,8 @@ def test_with_several_maps_the_condition_only_chooses_among_maps_of_the_frame():
 
 def test_a_reader_trained_on_one_scene_finds_its_goals_pixel():
     torch.manual_seed(0)
-    model = _model_with_camera(READER_TINY).train()
-    batch = _batch(b=2)
+    model = model_with_camera(READER_TINY).train()
+    batch = tiny_batch(b=2)
     batch["images"][:] = 0.2
     goal = torch.tensor([0.05, -0.04, 0.08])  # metres, world; its pixel is where the scene is bright
     camera = model.start_camera(2, (48, 48), None, goal)
@@ -180,9 +167,9 @@ def test_a_reader_trained_on_one_scene_finds_its_goals_pixel():
 
 def test_with_an_offset_the_reader_looks_for_the_goal_minus_it_and_adds_it_back():
     offset = (0.01, -0.02, 0.07)
-    model = _model_with_camera(_reader(offset=offset)).train()
-    plain = _model_with_camera(READER_TINY).train()  # the same weights (seed 0), no offset
-    batch = _batch()
+    model = model_with_camera(reader_config(offset=offset)).train()
+    plain = model_with_camera(READER_TINY).train()  # the same weights (seed 0), no offset
+    batch = tiny_batch()
     target = batch["flow"][:, :, -1].mean(1)
     camera = model.start_camera(3, (48, 48), None, target)
     losses = model.loss(batch, torch.Generator().manual_seed(0))
@@ -198,11 +185,11 @@ def test_with_an_offset_the_reader_looks_for_the_goal_minus_it_and_adds_it_back(
 
 
 def test_the_height_is_trained_by_its_own_error_and_the_goals_x_y_train_only_the_map():
-    model = _model_with_camera(_reader(lambda_height=2.0)).train()
+    model = model_with_camera(reader_config(lambda_height=2.0)).train()
     reader = model.goal.reader
     torch.nn.init.normal_(reader.height[-1].weight, std=0.5)
     features = torch.randn(3, 32, 16, 16)
-    frame, camera, contexts = torch.rand(3, 3, 32, 32), _camera(3), torch.randn(3, 3 * READER_TINY.dim)
+    frame, camera, contexts = torch.rand(3, 3, 32, 32), camera_pair(3), torch.randn(3, 3 * READER_TINY.dim)
     stats = model.position_mean, model.position_std
     reader(features, frame, *camera, contexts, *stats).goal[:, :2].sum().backward()
     assert reader.height[-1].weight.grad.abs().max() == 0  # exactly
@@ -212,7 +199,7 @@ def test_the_height_is_trained_by_its_own_error_and_the_goals_x_y_train_only_the
     assert reader.height[-1].weight.grad.abs().sum() > 0
     # the losses: the map's cross-entropy to the goal's pixel, the height's squared error in units of
     # HEIGHT_SCALE, each by its weight
-    batch = _batch()
+    batch = tiny_batch()
     losses = model.loss(batch, torch.Generator().manual_seed(0))
     target = _target(model, batch)
     uv, _ = project_to_image(model.denormalise(target), *model.start_camera(3, (48, 48), None, target))
@@ -232,7 +219,7 @@ def test_the_height_is_trained_by_its_own_error_and_the_goals_x_y_train_only_the
 
 
 def test_in_training_the_glimpse_is_taken_at_the_goals_pixel_jittered_and_planning_takes_it_at_the_map():
-    model = _model_with_camera(_reader(glimpse_jitter=3.0)).train()
+    model = model_with_camera(reader_config(glimpse_jitter=3.0)).train()
     reader = model.goal.reader
     torch.nn.init.normal_(reader.height[-1].weight, std=0.5)
     frame, uv = torch.rand(2, 3, 32, 32), torch.tensor([[[0.4, 0.5]], [[0.6, 0.3]]])
@@ -243,7 +230,7 @@ def test_in_training_the_glimpse_is_taken_at_the_goals_pixel_jittered_and_planni
     torch.testing.assert_close(reader.glimpse_height(frame, uv, shift=shift), by_hand)
     assert (by_hand - reader.glimpse_height(frame, uv)).abs().max() > 1e-4
     # the height from the glimpse at a given pixel; the goal lifted from the map's expected pixel to it
-    features, camera = torch.randn(2, 32, 16, 16), _camera(2)
+    features, camera = torch.randn(2, 32, 16, 16), camera_pair(2)
     contexts, stats = torch.randn(2, 3 * READER_TINY.dim), (model.position_mean, model.position_std)
     reading = reader(features, frame, *camera, contexts, *stats)
     expected = expected_pixel(reading.log_weights.exp()[:, None])[:, 0]
@@ -255,9 +242,9 @@ def test_in_training_the_glimpse_is_taken_at_the_goals_pixel_jittered_and_planni
     torch.testing.assert_close(placed.goal, by_hand, atol=1e-5, rtol=0)
     assert (placed.goal - reading.goal).abs().max() > 1e-4
     # the jitter changes the training goal, not the map's loss, and planning is the same
-    plain = _model_with_camera(READER_TINY).train()
+    plain = model_with_camera(READER_TINY).train()
     plain.load_state_dict(model.state_dict())
-    batch = _batch()
+    batch = tiny_batch()
     jittered, still = (m.loss(batch, torch.Generator().manual_seed(0)) for m in (model, plain))
     assert (jittered["goal_height"] - still["goal_height"]).abs() > 1e-6
     torch.testing.assert_close(jittered["goal_pixel"], still["goal_pixel"])
@@ -267,8 +254,8 @@ def test_in_training_the_glimpse_is_taken_at_the_goals_pixel_jittered_and_planni
 
 
 def test_the_reader_reads_the_oldest_frame_with_the_keypoint_nets_features():
-    model = _model_with_camera(READER_TINY).eval()
-    batch = _batch()
+    model = model_with_camera(READER_TINY).eval()
+    batch = tiny_batch()
     seen = {}
     hook = model.goal.reader.register_forward_hook(lambda _m, i, _o: seen.update(frame=i[1]))
     model.encode(batch["images"], batch["instruction"], batch["query_uv"])
@@ -296,9 +283,9 @@ def _view_losses(model: RoboFlow4D, batch: dict, target: torch.Tensor) -> dict:
 
 
 def test_goal_views_are_read_with_the_samples_own_context_and_their_goals_move_with_the_marker():
-    model = _model_with_camera(READER_TINY).train()
+    model = model_with_camera(READER_TINY).train()
     torch.nn.init.normal_(model.goal.reader.height[-1].weight, std=0.5)
-    batch = _batch()
+    batch = tiny_batch()
     # the context the reader chose its map by is the one the encoding hands on
     condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
     features = model.goal.keypoints.trunk(resize_images(batch["images"][:, 0], 32))
@@ -323,15 +310,15 @@ def test_goal_views_are_read_with_the_samples_own_context_and_their_goals_move_w
     unmoved = _view_losses(model, _with_views(batch, torch.zeros(3, 3), follows), target)
     assert (views["view_pixel"] - unmoved["view_pixel"]).abs() > 1e-4
     with pytest.raises(RoboFlow4DError, match="goal views train a goal reader"):
-        _model_with_camera(GOAL_TINY).goal.view_losses(_with_views(batch, moved, follows), None, target, None,
+        model_with_camera(GOAL_TINY).goal.view_losses(_with_views(batch, moved, follows), None, target, None,
                                                        None, None, None, 32)
 
 
 def test_with_a_spread_planning_reads_the_height_as_the_mean_of_nine_shifted_glimpses():
-    model = _model_with_camera(_reader(readout=ReadoutConfig(glimpse_spread=1.5)))
+    model = model_with_camera(reader_config(readout=ReadoutConfig(glimpse_spread=1.5)))
     reader = model.goal.reader
     torch.nn.init.normal_(reader.height[-1].weight, std=0.5)  # a height that depends on the glimpse
-    features, frame, camera = torch.randn(2, 32, 16, 16), torch.rand(2, 3, 32, 32), _camera(2)
+    features, frame, camera = torch.randn(2, 32, 16, 16), torch.rand(2, 3, 32, 32), camera_pair(2)
     context, stats = torch.randn(2, 3 * READER_TINY.dim), (model.position_mean, model.position_std)
     at = torch.tensor([[0.4, 0.55], [0.6, 0.3]])
     with torch.no_grad():
@@ -352,16 +339,13 @@ def test_with_a_spread_planning_reads_the_height_as_the_mean_of_nine_shifted_gli
         torch.testing.assert_close(z(goal), expect + model.position_mean[2], atol=1e-5, rtol=0)
 
 
-START_TINY = _reader(start_head=True)
-
-
 def test_a_reader_that_falls_back_reads_the_start_frame_where_the_oldest_frames_map_is_flat():
-    model = _model_with_camera(START_TINY).eval()
+    model = model_with_camera(START_TINY).eval()
     reader = model.goal.reader
     torch.nn.init.normal_(reader.height[-1].weight, std=0.5)
     features, contexts = torch.randn(2, 2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
     features[0, 1] = 0.0  # sample 0's oldest frame gives a flat map
-    frames, camera = torch.rand(2, 2, 3, 32, 32), _camera(2)
+    frames, camera = torch.rand(2, 2, 3, 32, 32), camera_pair(2)
     rest = (*camera, contexts, model.position_mean, model.position_std)
     with torch.no_grad():
         old = reader(features[:, 1], frames[:, 1], *rest)
@@ -386,10 +370,10 @@ def test_a_reader_that_falls_back_reads_the_start_frame_where_the_oldest_frames_
 
 
 def test_a_model_that_falls_back_reads_both_frames_in_planning_alone_and_changes_no_weight(tmp_path):
-    batch = _batch()
-    model = _model_with_camera(_reader(start_head=True, readout=ReadoutConfig(fallback_peak=0.999))).eval()
+    batch = tiny_batch()
+    model = model_with_camera(reader_config(start_head=True, readout=ReadoutConfig(fallback_peak=0.999))).eval()
     torch.nn.init.normal_(model.goal.reader.height[-1].weight, std=0.5)
-    plain = _model_with_camera(START_TINY).eval()
+    plain = model_with_camera(START_TINY).eval()
     plain.load_state_dict(model.state_dict())
     with torch.no_grad():
         condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal.reading
@@ -417,21 +401,21 @@ def test_a_model_that_falls_back_reads_both_frames_in_planning_alone_and_changes
     torch.testing.assert_close(*plans, atol=0, rtol=0)
     assert plain.config == model.config
     with pytest.raises(RoboFlow4DError, match="needs a reader trained with goal.reader.start_head=true"):
-        _model_with_camera(READER_TINY).set_readout(ReadoutConfig(fallback_peak=0.5))
+        model_with_camera(READER_TINY).set_readout(ReadoutConfig(fallback_peak=0.5))
     with pytest.raises(RoboFlow4DError, match="this model has no goal"):
         RoboFlow4D(GOAL_TINY.replace(goal=None)).set_readout(ReadoutConfig())
 
 
 def test_the_start_frames_glimpse_head_is_trained_on_the_start_frame_alone_and_reads_its_height():
-    plain = _model_with_camera(READER_TINY)
-    model = _model_with_camera(START_TINY).train()
+    plain = model_with_camera(READER_TINY)
+    model = model_with_camera(START_TINY).train()
     own = {k for k in model.state_dict() if ".start_height." in k}
     assert own and set(model.state_dict()) - own == set(plain.state_dict())
     for key, value in plain.state_dict().items():  # the other weights start as they would without it
         torch.testing.assert_close(model.state_dict()[key], value)
     goal = model.goal
     torch.nn.init.normal_(goal.reader.start_height[-1].weight, std=0.5)
-    batch = _batch()
+    batch = tiny_batch()
     losses = model.loss(batch, torch.Generator().manual_seed(0))
     # by hand: the start frame's glimpse at the goal's pixel
     target = _target(model, batch)
@@ -452,7 +436,7 @@ def test_the_start_frames_glimpse_head_is_trained_on_the_start_frame_alone_and_r
     # planning reads the start frame's height with it, the oldest frame's with the reader's own
     model.eval()
     features, contexts = torch.randn(2, 2, 32, 16, 16), torch.randn(2, 3 * READER_TINY.dim)
-    frames, camera = torch.rand(2, 2, 3, 32, 32), _camera(2)
+    frames, camera = torch.rand(2, 2, 3, 32, 32), camera_pair(2)
     rest = (*camera, contexts, model.position_mean, model.position_std)
     with torch.no_grad():
         reading = read_oldest_or_start(goal.reader, features, frames, *rest)
@@ -464,9 +448,9 @@ def test_the_start_frames_glimpse_head_is_trained_on_the_start_frame_alone_and_r
 
 
 def test_the_start_frames_glimpse_head_is_trained_on_goal_views_too():
-    model = _model_with_camera(START_TINY).train()
+    model = model_with_camera(START_TINY).train()
     torch.nn.init.normal_(model.goal.reader.start_height[-1].weight, std=0.5)
-    batch = _batch()
+    batch = tiny_batch()
     # a view that is the start frame itself, the marker where it is: the head's own start-frame loss, exactly
     start_view = {**_with_views(batch, torch.zeros(3, 3), [True] * 3), "view_image": batch["images"][:, -1].clone()}
     losses = model.loss(start_view, torch.Generator().manual_seed(0))
@@ -484,10 +468,10 @@ def test_the_start_frames_glimpse_head_is_trained_on_goal_views_too():
 
 
 def test_carry_views_train_the_start_frames_head_on_the_samples_whose_goal_follows_the_marker():
-    model = _model_with_camera(START_TINY).train()
+    model = model_with_camera(START_TINY).train()
     goal, stats = model.goal, (model.position_mean, model.position_std)
     torch.nn.init.normal_(goal.reader.start_height[-1].weight, std=0.5)
-    batch = _with_views(_batch(), torch.zeros(3, 3), [True, False, True])
+    batch = _with_views(tiny_batch(), torch.zeros(3, 3), [True, False, True])
     target = model.normalise(batch["flow"][:, :, -1].mean(1))
     camera = model.start_camera(3, (48, 48), None, target)
 
@@ -509,4 +493,4 @@ def test_carry_views_train_the_start_frames_head_on_the_samples_whose_goal_follo
     # it is one of the goal views' losses
     torch.testing.assert_close(_view_losses(model, same, target)["start_view_height"], carry(same))
     with pytest.raises(RoboFlow4DError, match="carry views train the start frame's glimpse head"):
-        _model_with_camera(READER_TINY).goal.start_view_loss(same, target, camera, *stats, None, 32)
+        model_with_camera(READER_TINY).goal.start_view_loss(same, target, camera, *stats, None, 32)

@@ -8,6 +8,8 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from tiny import READER_TINY as VIEWS_TINY
+from tiny import START_TINY, TINY
 
 from roboflow4d.config import FlowConfig
 from roboflow4d.data.dataset import FlowDataset
@@ -200,8 +202,6 @@ def test_goal_views_refuse_files_they_do_not_fit(pick_views, pick_demos, push_de
 
 
 def test_train_flow_learns_from_goal_views_and_keeps_to_them_on_resume(pick_views, pick_first_frame_flows, tmp_path):
-    from test_goal_reader import READER_TINY as VIEWS_TINY
-    from test_model import TINY
 
     from roboflow4d.model.train import TrainConfig, train_flow
 
@@ -222,8 +222,6 @@ def test_train_flow_learns_from_goal_views_and_keeps_to_them_on_resume(pick_view
 
 def test_train_flow_trains_the_start_frames_head_on_carry_views(pick_views, pick_carry_views, pick_first_frame_flows,
                                                                 tmp_path):
-    from test_goal_reader import READER_TINY as VIEWS_TINY
-    from test_goal_reader import START_TINY
 
     from roboflow4d.model.train import TrainConfig, train_flow
 

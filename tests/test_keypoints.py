@@ -6,8 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_flow_space import EXTRINSIC, INTRINSIC, _camera
-from test_model import TINY, _batch
+from tiny import EXTRINSIC, GOAL_TINY, INTRINSIC, TINY, camera_pair, model_with_camera, open_gates, tiny_batch
 
 from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.errors import RoboFlow4DError
@@ -33,9 +32,6 @@ from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.model.summary import parameter_table
 from roboflow4d.model.train import TrainConfig, train_flow
 
-GOAL_TINY = TINY.replace(patch_memory=True, point_drop_prob=0.0,
-                         goal=GoalConfig(keypoints=3, image_size=32, lambda_goal=0.5))
-
 
 def spatial_soft_argmax(heatmaps, temperature):
     return expected_pixel(heatmap_weights(heatmaps, temperature))
@@ -58,10 +54,10 @@ def test_lifting_projected_table_points_recovers_them():
     uv, z = project(points, INTRINSIC, EXTRINSIC)
     assert np.all(z > 0)
     fractions = torch.from_numpy(uv / np.array([128, 96], np.float32))[None]  # width, height
-    lifted = lift_to_plane(fractions, *_camera(1), plane_z=0.02)
+    lifted = lift_to_plane(fractions, *camera_pair(1), plane_z=0.02)
     np.testing.assert_allclose(lifted[0].numpy(), points, atol=1e-5)
     # the same pixels on a higher plane: nearer the camera on the same rays
-    higher = lift_to_plane(fractions, *_camera(1), plane_z=0.1)
+    higher = lift_to_plane(fractions, *camera_pair(1), plane_z=0.1)
     torch.testing.assert_close(higher[..., 2], torch.full((1, 7), 0.1), atol=1e-5, rtol=0)
     _, z_high = project(higher[0].numpy(), INTRINSIC, EXTRINSIC)
     assert np.all(z_high < z)
@@ -78,27 +74,9 @@ def test_rays_that_miss_the_plane_stop_at_the_depth_bounds():
     assert MIN_RAY_DEPTH < depth[1] < MAX_RAY_DEPTH
 
 
-def _model_with_camera(config: ModelConfig) -> RoboFlow4D:
-    """A model of config (seed 0) given the test camera and flow statistics, as training would."""
-    torch.manual_seed(0)
-    model = RoboFlow4D(config)
-    k, e = _camera(1)
-    model.set_camera(k[0], e[0], torch.full((2,), 0.5))
-    model.set_statistics(torch.tensor([0.0, 0.0, 0.05]), torch.tensor([0.1, 0.1, 0.05]))
-    return model
-
-
-def _open_gates(model: RoboFlow4D) -> RoboFlow4D:
-    """The model with its FlowDiT's zero-initialised gates opened, so the memory and condition reach the plan."""
-    for layer in (model.dit.out, model.dit.out_modulation[1], *(b.modulation[1] for b in model.dit.blocks)):
-        torch.nn.init.normal_(layer.weight, std=0.3)
-        torch.nn.init.normal_(layer.bias, std=0.3)
-    return model.eval()
-
-
 def test_a_keypoint_model_puts_its_keypoints_on_the_plane_and_uses_the_camera(tmp_path):
-    model = _open_gates(_model_with_camera(GOAL_TINY))
-    batch = _batch()
+    model = open_gates(model_with_camera(GOAL_TINY))
+    batch = tiny_batch()
     memory = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).memory
     assert memory.shape == (3, 4 + 16 + 3 + 1, 32)  # context, the 4 x 4 patches, the 3 keypoints, the goal
     points, uv = model.locate_keypoints(batch["images"])
@@ -132,8 +110,8 @@ def test_a_keypoint_model_puts_its_keypoints_on_the_plane_and_uses_the_camera(tm
 
 
 def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_through_them(tmp_path):
-    model = _model_with_camera(GOAL_TINY)
-    batch = _batch()
+    model = model_with_camera(GOAL_TINY)
+    batch = tiny_batch()
     # the keypoint net sees the start frame at keypoint_image_size, whatever the input size
     seen = []
     hook = model.goal.keypoints.net[0].register_forward_hook(lambda _m, inputs, _o: seen.append(inputs[0].shape))
@@ -169,8 +147,8 @@ def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_t
 
 
 def test_a_plan_can_be_given_its_goal_and_given_its_own_reading_it_is_unchanged():
-    model = _open_gates(_model_with_camera(GOAL_TINY))
-    batch = _batch()
+    model = open_gates(model_with_camera(GOAL_TINY))
+    batch = tiny_batch()
     images, instruction, uv = batch["images"], batch["instruction"], batch["query_uv"]
 
     def plan(goal=None):
@@ -198,9 +176,9 @@ def test_roboflow4d_plan_takes_a_goal_and_refuses_a_malformed_one(tmp_path, caps
 
     from roboflow4d.cli import main
 
-    model = _open_gates(_model_with_camera(GOAL_TINY))
+    model = open_gates(model_with_camera(GOAL_TINY))
     model.save_pretrained(tmp_path / "m")
-    batch = _batch()
+    batch = tiny_batch()
     for i, frame in enumerate(batch["images"][0]):
         Image.fromarray((frame.permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(tmp_path / f"f{i}.png")
     args = ["plan", "--model", str(tmp_path / "m"), "--image", str(tmp_path / "f1.png"), "--history",
@@ -216,12 +194,12 @@ def test_roboflow4d_plan_takes_a_goal_and_refuses_a_malformed_one(tmp_path, caps
 
 
 def test_teacher_forcing_gives_the_flowdit_the_true_goal_while_the_goal_loss_trains_the_reading():
-    batch = _batch()
+    batch = tiny_batch()
     target = (batch["flow"][:, :, -1].mean(1) - torch.tensor([0.0, 0.0, 0.05])) / torch.tensor([0.1, 0.1, 0.05])
     seen = {}
     for forcing in (0.0, 1.0):
         config = GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, teacher_forcing=forcing))
-        model = _model_with_camera(config).train()
+        model = model_with_camera(config).train()
         hook = model.goal.pointer.embed.register_forward_hook(lambda _m, i, _o, f=forcing: seen.update({f: i[0]}))
         losses = model.loss(batch, torch.Generator().manual_seed(0))
         hook.remove()
@@ -247,12 +225,12 @@ def test_a_given_goal_moves_toward_the_goal_read_by_its_share_of_the_readings_er
 
 
 def test_teacher_error_shows_the_flowdit_goals_between_the_true_and_the_read_and_is_refused_alone():
-    batch = _batch()
+    batch = tiny_batch()
     seen = {}
     for error in (0.0, 1.0):
         goal = dataclasses.replace(GOAL_TINY.goal, teacher_forcing=1.0, teacher_error=error)
         torch.manual_seed(0)
-        model = _model_with_camera(GOAL_TINY.replace(goal=goal)).train()
+        model = model_with_camera(GOAL_TINY.replace(goal=goal)).train()
         hook = model.goal.pointer.embed.register_forward_hook(lambda _m, i, _o, e=error: seen.update({e: i[0]}))
         goals = model.goal.pointer.register_forward_hook(lambda _m, _i, o, e=error: seen.update({(e, "read"): o.goal}))
         model.loss(batch, torch.Generator().manual_seed(0))
@@ -275,8 +253,8 @@ def test_teacher_error_shows_the_flowdit_goals_between_the_true_and_the_read_and
 
 
 def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one():
-    model = _model_with_camera(GOAL_TINY).eval()
-    batch = _batch()
+    model = model_with_camera(GOAL_TINY).eval()
+    batch = tiny_batch()
     goal = model.read_goal(batch["images"], batch["instruction"], batch["query_uv"])
     normalised = model.encode(batch["images"], batch["instruction"], batch["query_uv"]).goal.reading.goal
     torch.testing.assert_close(goal, normalised * model.position_std + model.position_mean)
@@ -285,9 +263,9 @@ def test_read_goal_gives_the_keypoint_goal_in_metres_and_is_refused_without_one(
 
 
 def test_keypoint_heights_lift_each_keypoint_to_its_own_height_along_the_same_ray():
-    model = _model_with_camera(GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, keypoint_heights=True)))
+    model = model_with_camera(GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, keypoint_heights=True)))
     model.eval()
-    batch = _batch()
+    batch = tiny_batch()
     flat, flat_uv = model.locate_keypoints(batch["images"])
     torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
     last = model.goal.keypoints.net[-1]
@@ -302,8 +280,8 @@ def test_keypoint_heights_lift_each_keypoint_to_its_own_height_along_the_same_ra
 
 
 def test_keypoint_glimpses_lift_along_the_same_rays_and_read_only_the_pixels_around_each_keypoint():
-    model = _model_with_camera(GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, glimpse=5))).eval()
-    batch = _batch()
+    model = model_with_camera(GOAL_TINY.replace(goal=dataclasses.replace(GOAL_TINY.goal, glimpse=5))).eval()
+    batch = tiny_batch()
     flat, flat_uv = model.locate_keypoints(batch["images"])
     torch.testing.assert_close(flat[..., 2], torch.full((3, 3), 0.02), atol=1e-5, rtol=0)  # they start on the plane
     with torch.no_grad():

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-from test_model import TINY as TINY_MODEL
-from test_policy import TINY as TINY_POLICY
+from tiny import TINY as TINY_MODEL
+from tiny import TINY_POLICY
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.evaluate.closed_loop import evaluate_closed_loop

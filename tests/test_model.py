@@ -5,30 +5,14 @@ import json
 
 import pytest
 import torch
+from tiny import TINY, tiny_batch
 
 from roboflow4d.config import override
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion
-from roboflow4d.model.config import DiffusionConfig, EncoderSize, ModelConfig, preset
+from roboflow4d.model.config import DiffusionConfig, preset
 from roboflow4d.model.goal.config import GoalConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
-
-TINY = ModelConfig(dim=32, depth=2, heads=2, num_points=6, num_keyframes=5, history=2, image_size=32,
-                   num_local=4, num_3d_queries=2, resampler_blocks=1, teacher_dim=8, text_max_length=16,
-                   vision=EncoderSize(hidden=32, layers=1, heads=2, patch=8),
-                   siglip=EncoderSize(hidden=32, layers=1, heads=2, patch=8),
-                   point_fourier_bands=2, point_image_features=True, point_stats=True,
-                   diffusion=DiffusionConfig(sample_steps=4))
-
-
-def _batch(b=3, config=TINY, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    n, k = config.num_points, config.num_keyframes
-    return {"images": torch.rand(b, config.history, 3, 48, 48, generator=g),
-            "instruction": ["push the cube to the goal region"] * b,
-            "query_uv": torch.rand(b, n, 2, generator=g) * 48,
-            "flow": torch.randn(b, n, k, 3, generator=g) * 0.1, "visibility": torch.ones(b, n, k),
-            "teacher": torch.randn(b, config.teacher_dim, generator=g)}
 
 
 @pytest.fixture
@@ -38,7 +22,7 @@ def model():
 
 
 def test_shapes_through_every_module(model):
-    batch = _batch()
+    batch = tiny_batch()
     cond = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
     assert cond.cond.shape == (3, 4 * 32) and cond.memory.shape == (3, 4, 32)
     assert cond.point_embed.shape == (3, 6, 32) and cond.aligned.shape == (3, 8)
@@ -49,7 +33,7 @@ def test_shapes_through_every_module(model):
 
 
 def test_no_query_points_means_a_zero_point_token(model):
-    batch = _batch()
+    batch = tiny_batch()
     cond = model.encode(batch["images"], batch["instruction"], None)
     assert torch.count_nonzero(cond.cond[:, 64:96]) == 0 and torch.count_nonzero(cond.point_embed) == 0
 
@@ -67,7 +51,7 @@ def test_v_prediction_matches_the_closed_forms_and_diffusers():
 
 
 def test_guidance_with_zero_weight_is_the_conditional_pass(model):
-    batch = _batch(b=1)
+    batch = tiny_batch(b=1)
     model.eval()
     a = model.plan(batch["images"], batch["instruction"], cfg_scale=0.0, generator=torch.Generator().manual_seed(1))
     b = model.plan(batch["images"], batch["instruction"], cfg_scale=1e-12, generator=torch.Generator().manual_seed(1))
@@ -90,7 +74,7 @@ def test_hidden_points_weigh_hidden_weight_in_the_diffusion_loss(monkeypatch, hi
     config = dataclasses.replace(TINY, diffusion=dataclasses.replace(TINY.diffusion, hidden_weight=hidden_weight))
     torch.manual_seed(0)
     model = RoboFlow4D(config)
-    batch = _batch()
+    batch = tiny_batch()
     batch["visibility"][:, 0, 2:] = 0.0  # point 0 is hidden from keyframe 2 on
     seen = {}
 
@@ -127,7 +111,7 @@ def test_save_load_round_trip_is_bit_exact(model, tmp_path):
     loaded = RoboFlow4D.from_pretrained(tmp_path)
     for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
-    batch = _batch(b=1)
+    batch = tiny_batch(b=1)
     plans = [m.eval().plan(batch["images"], batch["instruction"], generator=torch.Generator().manual_seed(3))
              for m in (model, loaded)]
     assert torch.equal(*plans)
@@ -148,7 +132,7 @@ def test_training_drives_the_loss_down_on_a_handful_of_samples():
     torch.manual_seed(0)
     config = dataclasses.replace(TINY, point_drop_prob=0.0, diffusion=DiffusionConfig(p_uncond=0.0))
     model = RoboFlow4D(config)
-    batch = _batch(b=4, config=config)
+    batch = tiny_batch(b=4, config=config)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
 
     def loss_at(seed):  # the same noise and timesteps every time
@@ -239,7 +223,7 @@ def test_point_crops_are_the_pixels_around_each_point_at_the_input_resolution():
 def test_point_crop_feeds_the_point_tokens_and_round_trips(tmp_path):
     torch.manual_seed(0)
     model = RoboFlow4D(dataclasses.replace(TINY, point_crop=5)).eval()
-    batch = _batch()
+    batch = tiny_batch()
     cond = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
     other = batch["images"].clone()
     u, v = batch["query_uv"][0, 0].long().tolist()
@@ -275,12 +259,12 @@ def test_training_timesteps_start_at_train_t_min(model, monkeypatch):
         monkeypatch.setattr(m._noise_scheduler, "add_noise",
                             lambda x0, noise, t, add_noise=add_noise: drawn.append(t) or add_noise(x0, noise, t))
         for seed in range(20):
-            m.loss(_batch(b=8), generator=torch.Generator().manual_seed(seed))
+            m.loss(tiny_batch(b=8), generator=torch.Generator().manual_seed(seed))
     uniform, skewed = torch.cat(drawn[:20]), torch.cat(drawn[20:])
     assert uniform.min() < 90 and skewed.min() >= 90 and skewed.max() <= 99
     with pytest.raises(RoboFlow4DError, match=r"train_t_min must be in \[0, 1\)"):
         DiffusionConfig(train_t_min=1.0)
-    batch = _batch(b=1)  # sampling must stay where the model was trained: 1 trailing step starts at t = 99
+    batch = tiny_batch(b=1)  # sampling must stay where the model was trained: 1 trailing step starts at t = 99
     assert high.eval().plan(batch["images"], batch["instruction"], steps=1).shape == (1, 1, 6, 5, 3)
     with pytest.raises(RoboFlow4DError, match="trained on timesteps >= 90 only.*use --steps 1"):
         high.plan(batch["images"], batch["instruction"], steps=4)
@@ -291,7 +275,7 @@ def test_train_points_trains_on_a_fresh_subset_and_the_goal_on_all_points(monkey
     torch.manual_seed(0)
     model = RoboFlow4D(config)
     model.set_camera(torch.eye(3), torch.eye(3, 4) + torch.tensor([0.0, 0.0, 0.0, 1.0]), torch.full((2,), 0.5))
-    batch = _batch(b=4)
+    batch = tiny_batch(b=4)
     codes = torch.arange(1, 7) / 10  # each point's visibility tells which points the diffusion loss saw
     batch["visibility"] = codes.view(1, 6, 1).expand(4, 6, 5).clone()
     seen, goals = [], []
@@ -311,7 +295,7 @@ def test_train_points_trains_on_a_fresh_subset_and_the_goal_on_all_points(monkey
 
 
 def test_train_points_of_zero_or_n_keep_every_point_and_draw_nothing_more():
-    batch = _batch()
+    batch = tiny_batch()
     losses = []
     for keep in (0, 6):
         torch.manual_seed(0)

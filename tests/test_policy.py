@@ -2,51 +2,35 @@
 
 import pytest
 import torch
+from tiny import TINY_POLICY, policy_obs, policy_plan
 
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.policy.config import ActionDiffusionConfig, PolicyConfig
 from roboflow4d.policy.encoders import FlowEncoder
 from roboflow4d.policy.policy import FlowPolicy, RangeNormaliser
-
-TINY = PolicyConfig(obs_horizon=2, pred_horizon=8, action_horizon=4, action_dim=3, state_dim=5, image_size=32,
-                    vision_dim=16, num_points=6, num_keyframes=4, flow_dim=16, unet_dims=(16, 32),
-                    unet_groups=4, dit_dim=32, dit_depth=2, dit_heads=2,
-                    diffusion=ActionDiffusionConfig(train_timesteps=50, sample_steps=5))
-
-
-def _obs(b=2, config=TINY, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return {"images": torch.rand(b, config.obs_horizon, 3, 40, 40, generator=g),
-            "state": torch.randn(b, config.obs_horizon, config.state_dim, generator=g)}
-
-
-def _plan(b=2, config=TINY, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    return torch.randn(b, config.num_points, config.num_keyframes, 3, generator=g) * 0.1
 
 
 def _policy(denoiser, use_flow, seed=0):
     torch.manual_seed(seed)
-    return FlowPolicy(TINY.replace(denoiser=denoiser, use_flow=use_flow)).eval()
+    return FlowPolicy(TINY_POLICY.replace(denoiser=denoiser, use_flow=use_flow)).eval()
 
 
 @pytest.mark.parametrize("denoiser", ["dp", "dit"])
 @pytest.mark.parametrize("use_flow", [False, True])
 def test_both_denoisers_give_chunks_of_the_configured_shape(denoiser, use_flow):
     policy = _policy(denoiser, use_flow)
-    plan = _plan() if use_flow else None
-    chunk = policy.predict(**{"images": _obs()["images"], "state": _obs()["state"]}, plan=plan,
+    plan = policy_plan() if use_flow else None
+    chunk = policy.predict(**{"images": policy_obs()["images"], "state": policy_obs()["state"]}, plan=plan,
                            generator=torch.Generator().manual_seed(0))
     assert chunk.shape == (2, 8, 3) and torch.isfinite(chunk).all()
-    executed = policy.act(_obs(), plan, generator=torch.Generator().manual_seed(0))
+    executed = policy.act(policy_obs(), plan, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(executed, chunk[:, :4])
 
 
 def test_the_flow_encoder_does_not_depend_on_the_order_of_the_points():
     torch.manual_seed(0)
-    encoder = FlowEncoder(TINY)
-    plan, has = _plan(), torch.ones(2, dtype=torch.bool)
-    shuffled = plan[:, torch.randperm(TINY.num_points)]
+    encoder = FlowEncoder(TINY_POLICY)
+    plan, has = policy_plan(), torch.ones(2, dtype=torch.bool)
+    shuffled = plan[:, torch.randperm(TINY_POLICY.num_points)]
     torch.testing.assert_close(encoder(plan, has), encoder(shuffled, has), atol=1e-6, rtol=1e-5)
     keyframes_reversed = plan.flip(2)  # keyframe order is information: it must change the feature
     assert not torch.allclose(encoder(plan, has), encoder(keyframes_reversed, has), atol=1e-4)
@@ -57,11 +41,11 @@ def test_the_flow_encoder_does_not_depend_on_the_order_of_the_points():
 def test_a_base_policy_refuses_a_plan_and_a_flow_policy_needs_one_unless_told_to_fall_back():
     base, flow = _policy("dp", False), _policy("dp", True)
     with pytest.raises(RoboFlow4DError, match="trained without flow plans"):
-        base.act(_obs(), _plan())
+        base.act(policy_obs(), policy_plan())
     with pytest.raises(RoboFlow4DError, match="allow_no_plan=True"):
-        flow.act(_obs())
-    fallback = flow.act(_obs(), allow_no_plan=True, generator=torch.Generator().manual_seed(0))
-    planned = flow.act(_obs(), _plan(), generator=torch.Generator().manual_seed(0))
+        flow.act(policy_obs())
+    fallback = flow.act(policy_obs(), allow_no_plan=True, generator=torch.Generator().manual_seed(0))
+    planned = flow.act(policy_obs(), policy_plan(), generator=torch.Generator().manual_seed(0))
     assert fallback.shape == planned.shape == (2, 4, 3)
 
 
@@ -85,8 +69,8 @@ def test_save_and_load_give_the_same_actions_bit_for_bit(denoiser, tmp_path):
     policy.save_pretrained(tmp_path)
     loaded = FlowPolicy.from_pretrained(tmp_path)
     assert loaded.config == policy.config
-    a = policy.act(_obs(), _plan(), generator=torch.Generator().manual_seed(3))
-    b = loaded.act(_obs(), _plan(), generator=torch.Generator().manual_seed(3))
+    a = policy.act(policy_obs(), policy_plan(), generator=torch.Generator().manual_seed(3))
+    b = loaded.act(policy_obs(), policy_plan(), generator=torch.Generator().manual_seed(3))
     assert torch.equal(a, b)
 
 
@@ -101,9 +85,9 @@ def test_a_folder_with_weights_of_another_config_is_refused(tmp_path):
 @pytest.mark.parametrize("denoiser", ["dp", "dit"])
 def test_training_overfits_a_few_chunks(denoiser):
     torch.manual_seed(0)
-    policy = FlowPolicy(TINY.replace(denoiser=denoiser, use_flow=True, plan_drop_prob=0.0))
+    policy = FlowPolicy(TINY_POLICY.replace(denoiser=denoiser, use_flow=True, plan_drop_prob=0.0))
     g = torch.Generator().manual_seed(0)
-    batch = {**_obs(4), "actions": torch.rand(4, 8, 3, generator=g) * 2 - 1, "plan": _plan(4),
+    batch = {**policy_obs(4), "actions": torch.rand(4, 8, 3, generator=g) * 2 - 1, "plan": policy_plan(4),
              "has_plan": torch.ones(4, dtype=torch.bool)}
     opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
     fixed = torch.Generator().manual_seed(1)
@@ -125,15 +109,16 @@ def test_resnet18_views_load_local_pretrained_weights_with_groupnorm(tmp_path):
     torch.manual_seed(0)
     tiny = ResNetModel(ResNetConfig(embedding_size=8, hidden_sizes=[8, 16], depths=[1, 1], layer_type="basic"))
     tiny.save_pretrained(tmp_path / "resnet")
-    policy = FlowPolicy(TINY.replace(vision="resnet18", vision_weights=str(tmp_path / "resnet")))
+    policy = FlowPolicy(TINY_POLICY.replace(vision="resnet18", vision_weights=str(tmp_path / "resnet")))
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in policy.modules())
     conv = policy.image.backbone.embedder.embedder.convolution.weight
     torch.testing.assert_close(conv, tiny.embedder.embedder.convolution.weight)  # the saved weights, not random
-    a = policy.eval().predict(**_obs(), generator=torch.Generator().manual_seed(0))
+    a = policy.eval().predict(**policy_obs(), generator=torch.Generator().manual_seed(0))
     assert a.shape == (2, 8, 3)
     policy.save_pretrained(tmp_path / "policy")
     (tmp_path / "resnet/model.safetensors").unlink()  # a saved policy needs nothing but its own folder
-    b = FlowPolicy.from_pretrained(tmp_path / "policy").predict(**_obs(), generator=torch.Generator().manual_seed(0))
+    loaded = FlowPolicy.from_pretrained(tmp_path / "policy")
+    b = loaded.predict(**policy_obs(), generator=torch.Generator().manual_seed(0))
     assert torch.equal(a, b)
 
 
@@ -157,12 +142,12 @@ def test_set_sampling_moves_the_steps_and_rejects_an_unknown_spacing():
     policy = _policy("dp", False)
     policy.set_sampling(steps=2, spacing="trailing")
     policy._sampler.set_timesteps(policy.config.diffusion.sample_steps)
-    t = TINY.diffusion.train_timesteps
+    t = TINY_POLICY.diffusion.train_timesteps
     assert policy._sampler.timesteps.tolist() == [t - 1, t // 2 - 1]  # trailing: step one starts from pure noise
     policy.set_sampling(spacing="leading")
     policy._sampler.set_timesteps(policy.config.diffusion.sample_steps)
     assert policy._sampler.timesteps.tolist() == [t // 2, 0]
     with pytest.raises(RoboFlow4DError, match="timestep_spacing must be leading or trailing"):
         policy.set_sampling(spacing="middle")
-    chunk = policy.act(_obs(), generator=torch.Generator().manual_seed(0))
-    assert chunk.shape == (2, TINY.action_horizon, TINY.action_dim) and torch.isfinite(chunk).all()
+    chunk = policy.act(policy_obs(), generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (2, TINY_POLICY.action_horizon, TINY_POLICY.action_dim) and torch.isfinite(chunk).all()

@@ -4,7 +4,8 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from test_policy import TINY as TINY_POLICY
+from tiny import TINY as TINY_MODEL
+from tiny import TINY_POLICY
 
 from roboflow4d.cli import main
 from roboflow4d.data.episodes import episode_files, read_episode
@@ -62,7 +63,6 @@ def test_train_and_eval_policy_end_to_end_with_oracle_flows(push_demos, push_flo
 
 
 def test_model_plans_are_cached_once_and_a_foreign_cache_is_refused(push_demos, push_flows, tmp_path):
-    from test_model import TINY as TINY_MODEL
 
     from roboflow4d.model.train import train_flow
 

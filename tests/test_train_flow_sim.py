@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 from safetensors.torch import load_file
-from test_model import TINY
+from tiny import TINY
 
 from roboflow4d.cli import main
 from roboflow4d.errors import RoboFlow4DError
