@@ -494,3 +494,17 @@ def test_carry_views_train_the_start_frames_head_on_the_samples_whose_goal_follo
     torch.testing.assert_close(_view_losses(model, same, target)["start_view_height"], carry(same))
     with pytest.raises(RoboFlow4DError, match="carry views train the start frame's glimpse head"):
         model_with_camera(READER_TINY).goal.start_view_loss(same, target, camera, *stats, None, 32)
+
+
+def test_a_saved_reader_is_read_another_way_by_readout_options_at_load_time(tmp_path):
+    model_with_camera(START_TINY).save_pretrained(tmp_path / "reader")
+    loaded = RoboFlow4D.from_pretrained(tmp_path / "reader", readout=["glimpse_spread=1.5", "fallback_peak=0.25"])
+    assert loaded.config.goal.reader.readout == ReadoutConfig(glimpse_spread=1.5, fallback_peak=0.25)
+    assert loaded.goal.reader.readout == loaded.config.goal.reader.readout and loaded.falls_back
+    saved = RoboFlow4D.from_pretrained(tmp_path / "reader")
+    assert saved.config.goal.reader.readout == ReadoutConfig()  # the folder is left as it was
+    with pytest.raises(RoboFlow4DError, match="no such option; options here: fallback_peak, glimpse_spread"):
+        RoboFlow4D.from_pretrained(tmp_path / "reader", readout=["peak=2"])
+    model_with_camera(GOAL_TINY).save_pretrained(tmp_path / "pointer")
+    with pytest.raises(RoboFlow4DError, match="--readout sets how a goal reader is read: .* has none"):
+        RoboFlow4D.from_pretrained(tmp_path / "pointer", readout=["glimpse_spread=1.5"])

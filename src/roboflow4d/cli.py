@@ -211,28 +211,13 @@ def _cmd_plan(args: argparse.Namespace) -> None:
     print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
 
 
-PAPER_PARAMETERS = 759_609_095  # the authors' release, counted with random weights
-
-
 def _cmd_info(args: argparse.Namespace) -> None:
-    import torch
-
     from roboflow4d.model.config import preset
-    from roboflow4d.model.roboflow4d import RoboFlow4D
-    from roboflow4d.model.summary import parameter_table
+    from roboflow4d.model.summary import describe
 
-    config = override(preset(args.preset), args.set)
-    with torch.device("meta"):  # counts parameters without allocating them
-        model = RoboFlow4D(config)
-    rows = parameter_table(model)
-    total = sum(n for _, n in rows)
-    print(f"preset {args.preset}" + "".join(f" --set {a}" for a in args.set))
-    for name, n in rows:
-        print(f"  {name:32s} {n / 1e6:9.2f} M")
-    print(f"  {'total':32s} {total / 1e6:9.2f} M")
-    if args.preset == "paper" and not args.set:
-        print(f"  the paper: 0.76B ({PAPER_PARAMETERS / 1e6:.1f} M in the authors' release); this preset "
-              f"{(total / PAPER_PARAMETERS - 1) * 100:+.1f}%")
+    title = f"preset {args.preset}" + "".join(f" --set {a}" for a in args.set)
+    print(describe(override(preset(args.preset), args.set), title, compare_to_paper=args.preset == "paper"
+                   and not args.set))
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
@@ -267,6 +252,11 @@ def _training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a model option, e.g. --set depth=6 or --set diffusion.prediction_type=sample "
                         "(repeatable; the saved config records it)")
+
+
+def _readout_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
+                   help="how the goal reader is read, e.g. glimpse_spread=1.5 or fallback_peak=0.25 (no retraining)")
 
 
 def _set_threads(args: argparse.Namespace) -> None:
@@ -409,8 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ManiSkill's physics: cpu (the default, as every recorded result), gpu, or auto (GPU when "
                         "one is visible); other physics give other episodes, so the results file records it")
     p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
-    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
-                   help="how the goal reader is read, e.g. glimpse_spread=1.5 or fallback_peak=0.25 (no retraining)")
+    _readout_argument(p)
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("eval-suite", help="closed-loop evaluation over a LIBERO suite, in the paper's table layout")
@@ -433,8 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
-                   help="how the goal reader is read, e.g. glimpse_spread=1.5 or fallback_peak=0.25 (no retraining)")
+    _readout_argument(p)
     p.set_defaults(func=_cmd_eval_flow)
 
     p = sub.add_parser("plan", help="one flow plan for one observation")
@@ -448,8 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--num-samples", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
-                   help="how the goal reader is read, e.g. glimpse_spread=1.5 or fallback_peak=0.25 (no retraining)")
+    _readout_argument(p)
     p.add_argument("--goal", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="metres, world frame: where the gripper's points are to end around, in place of the goal "
                         "the model reads (a model with a goal)")

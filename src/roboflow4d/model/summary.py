@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import torch
 from torch import nn
 
+from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
+
+PAPER_PARAMETERS = 759_609_095  # the authors' release, counted with random weights
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -36,3 +40,17 @@ def parameter_table(model: RoboFlow4D) -> list[tuple[str, int]]:
                         count_parameters(reading)))
         rows.insert(4, ("goal: table keypoints", count_parameters(model.goal.keypoints)))
     return rows
+
+
+def describe(config: ModelConfig, title: str, *, compare_to_paper: bool = False) -> str:
+    """The parameter table of a model of ``config`` as text (`roboflow4d info`), counted without allocating
+    the weights; with ``compare_to_paper``, the total beside the authors' release."""
+    with torch.device("meta"):
+        model = RoboFlow4D(config)
+    rows = parameter_table(model)
+    total = sum(n for _, n in rows)
+    lines = [title, *(f"  {name:32s} {n / 1e6:9.2f} M" for name, n in rows), f"  {'total':32s} {total / 1e6:9.2f} M"]
+    if compare_to_paper:
+        lines.append(f"  the paper: 0.76B ({PAPER_PARAMETERS / 1e6:.1f} M in the authors' release); this preset "
+                     f"{(total / PAPER_PARAMETERS - 1) * 100:+.1f}%")
+    return "\n".join(lines)
