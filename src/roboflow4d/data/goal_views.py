@@ -1,15 +1,15 @@
 """``roboflow4d goal-views``: an episode's first frame rendered again with its goal marker elsewhere.
 
-A goal reader (model/goal_reader.py) learns where a task's goal is from the frames it reads. On PickCube the
+A goal reader (model/goal/reader.py) learns where a task's goal is from the frames it reads. On PickCube the
 carry's goal is the green goal sphere, and a flow file of 300 demos shows only 300 of them: one per
 episode, each seen from one camera, where the sphere's height above the table shows only in its apparent
-size (a few pixels). A goal view is the episode's first frame (the frame a reader of ``goal_reader_frame=
-oldest`` reads, with ``make-flows --first-frame``) rendered again by the simulator with the marker moved to
+size (a few pixels). A goal view is the episode's first frame (the frame a goal reader reads, the oldest of its
+history, with ``make-flows --first-frame``) rendered again by the simulator with the marker moved to
 a position drawn from the task's own prior: the env is reset with another seed and its marker's position
 taken, then reset with the episode's seed (which gives the episode's first frame, checked against the flow
 file) and the marker moved there. The cube, the robot, the lighting and the camera stay the episode's.
 With ``--frame carry`` the views are of frames of the episode's last atomic task instead (the start frames
-a start frame's glimpse head reads, ``goal_reader_start_height``), reached by replaying the demo's actions
+a start frame's glimpse head reads, ``goal.reader.start_head``), reached by replaying the demo's actions
 from that reset, each checked against the flow file too; the marker is moved only in the rendering env,
 never in the one that steps, so the replay stays the episode's.
 
@@ -57,7 +57,7 @@ class GoalViewsConfig:
     # which frames are rendered: "first", the episode's first frame (what a reader of the oldest frame
     # reads); "carry", frames of the episode's last atomic task, each view at the start frame of one of the
     # flow file's samples of it, reached by replaying the demo's actions (what the start frame's glimpse
-    # head, goal_reader_start_height, reads; train-flow --start-views)
+    # head, goal.reader.start_head, reads; train-flow --start-views)
     frame: str = "first"
 
     def __post_init__(self) -> None:
