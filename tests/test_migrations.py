@@ -69,3 +69,18 @@ def test_version_1_weight_names_become_the_goal_modules():
     assert sorted(renamed) == ["dit.out.weight", "goal.keypoints.net.0.weight", "goal.pointer.embed.0.weight",
                                "goal.reader.height.0.bias"]
     assert renamed["goal.reader.height.0.bias"] is state["goal_reader.height.0.bias"]
+
+
+def test_the_reproductions_recorded_world_stages_are_still_the_current_preset():
+    """The records of docs/results/maniskill/ were written with config version 1: they must still read as
+    the cpu-tiny preset, or `make reproduce-maniskill` would train every world model and arm again."""
+    from roboflow4d.fileio import to_jsonable
+    from roboflow4d.reproduce.stages import _normalised
+
+    records = sorted((RECORDS.parent / "maniskill").glob("*/world.json"))
+    assert len(records) == 3
+    current = to_jsonable(dataclasses.asdict(preset("cpu-tiny")))
+    for record in records:
+        settings = json.loads(record.read_text())["settings"]
+        assert "config_version" not in settings["defaults"]["preset"]  # written by version 1
+        assert _normalised(settings)["defaults"]["preset"] == current, record

@@ -59,10 +59,11 @@ class Stage:
 
 
 def same_settings(recorded: dict | None, current: dict) -> bool:
-    """Whether settings read from a record or marker are ``current``. A world-model preset written before an
-    option existed means that option's default: options are added off, so that an older config rebuilds the
-    same model (:class:`~roboflow4d.model.config.ModelConfig`); adding one re-runs nothing. Likewise a
-    command written before the driver spelled out an option (:data:`IMPLICIT_OPTIONS`) means its old value."""
+    """Whether settings read from a record or marker are ``current``. A world-model preset is compared as the
+    current version of its config (:meth:`~roboflow4d.model.config.ModelConfig.from_dict` migrates older
+    ones, and an option it lacks takes its default), so a config change that rebuilds the same model re-runs
+    nothing. Likewise a command written before the driver spelled out an option (:data:`IMPLICIT_OPTIONS`)
+    means its old value."""
     return recorded is not None and _normalised(recorded) == _normalised(current)
 
 
@@ -86,13 +87,12 @@ def _without_implicit_options(command: list[str]) -> list[str]:
 
 
 def _normalised(settings: dict) -> dict:
-    from roboflow4d.config import config_from_dict
     from roboflow4d.model.config import ModelConfig
 
     out = dict(settings)
     preset_dict = settings.get("defaults", {}).get("preset")
-    if isinstance(preset_dict, dict):
-        full = to_jsonable(dataclasses.asdict(config_from_dict(ModelConfig, preset_dict)))
+    if isinstance(preset_dict, dict):  # of any config version: ModelConfig.from_dict migrates it
+        full = to_jsonable(dataclasses.asdict(ModelConfig.from_dict(preset_dict)))
         out["defaults"] = {**settings["defaults"], "preset": full}
     if "commands" in settings:
         out["commands"] = [_without_implicit_options(list(c)) for c in settings["commands"]]
