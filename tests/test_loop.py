@@ -312,12 +312,16 @@ def test_lazy_frames_are_rendered_on_the_loop_thread_before_the_planner_reads_th
     assert result.planner_calls >= (3 if mode == "sync" else 2)  # async skips requests while one is running
 
 
-def test_eval_refuses_a_worker_count_below_one(tmp_path):
+def test_eval_refuses_a_worker_count_below_one_and_no_episodes(tmp_path):
     from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
 
     with pytest.raises(RoboFlow4DError, match="workers must be >= 1, got 0"):
         evaluate_closed_loop("PushCube-v1", tmp_path, None, episodes=1, seed=0, loop=LoopConfig(),
                              out=tmp_path / "r.json", workers=0)
+    with pytest.raises(RoboFlow4DError, match="--episodes must be at least 1, got 0"):
+        evaluate_closed_loop("PushCube-v1", tmp_path, None, episodes=0, seed=0, loop=LoopConfig(),
+                             out=tmp_path / "r.json")
+    assert not (tmp_path / "r.json").exists()  # nothing written
 
 
 def test_the_tasks_progress_flags_are_kept_per_episode_and_counted():

@@ -292,6 +292,9 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     reader is read."""
     if workers < 1:
         raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
+    if episodes < 1:
+        raise RoboFlow4DError(f"--episodes must be at least 1, got {episodes}: an evaluation of no episode has "
+                              "no result")
     sim_backend = loop_sim_backend(env_id, sim_backend)
     out = Path(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
