@@ -1,6 +1,7 @@
 """Flow files made from real demonstrations: schema, keyframes, splits, teacher features, bad input."""
 
 import json
+import shutil
 
 import h5py
 import numpy as np
@@ -226,3 +227,19 @@ def test_first_frame_flows_begin_each_history_at_the_episodes_first_frame(push_d
     config = TrainConfig(steps=1, batch_size=4, warmup=1, save_every=1, eval_every=1, log_every=1)
     folder = train_flow(out, tmp_path / "run", TINY, config, progress=False)
     assert RoboFlow4D.from_pretrained(folder).config.history_first_frame  # the planner must know it too
+
+
+def test_demos_of_two_image_sizes_are_refused_before_any_work(push_demos, tmp_path):
+    other = tmp_path / "PushCube-v1-64"
+    other.mkdir()
+    source = episode_files(push_demos)[0]
+    copy = other / source.name
+    shutil.copy(source, copy)
+    with h5py.File(copy, "r+") as f:  # the same episode at 64 x 64
+        rgb = f["obs/rgb"][()][:, ::2, ::2]
+        del f["obs/rgb"]
+        f["obs/rgb"] = rgb
+    out = tmp_path / "mixed.h5"
+    with pytest.raises(RoboFlow4DError, match=r"images of different sizes: 128x128 .*, 64x64 .*; collect them at one"):
+        make_flows([push_demos, other], out, FlowConfig(), progress=False)
+    assert not out.exists()

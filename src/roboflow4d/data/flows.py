@@ -132,6 +132,7 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
     episodes held out in that earlier flow file (:func:`split_like`)."""
     start = time.perf_counter()
     files = [f for d in demo_dirs for f in episode_files(d)]
+    _check_one_resolution(files)
     is_val = (split_like(files, val_from) if val_from is not None
               else split_episodes(len(files), config.val_fraction, config.split_seed))
     report = FlowReport(episodes=len(files),
@@ -210,3 +211,18 @@ def flow_statistics(flow: np.ndarray) -> dict[str, np.ndarray]:
         "displacement_mean": displacement.mean((0, 1)).astype(np.float32),
         "displacement_std": np.maximum(displacement.std((0, 1)), 1e-6).astype(np.float32),
     }
+
+
+def _check_one_resolution(files: list[Path]) -> None:
+    """Refuse episodes of more than one image size before any work: one flow file holds one camera resolution
+    (the dataset stacks their frames, the world model's camera is the training split's)."""
+    sizes: dict[tuple[int, int], Path] = {}
+    for path in files:
+        with h5py.File(path, "r") as f:
+            size = tuple(f["obs/rgb"].shape[1:3]) if "obs/rgb" in f else None
+        if size is not None:
+            sizes.setdefault(size, path)
+    if len(sizes) > 1:
+        seen = ", ".join(f"{h}x{w} ({path})" for (h, w), path in sizes.items())
+        raise RoboFlow4DError(f"the demos have images of different sizes: {seen}; collect them at one --resolution, "
+                              "or make one flow file per resolution")
