@@ -115,8 +115,7 @@ class RoboFlow4D(nn.Module):
         """The training camera (normalised intrinsics, world -> camera extrinsics) and the mean start pixel
         (image fractions) of a ``camera``-space model."""
         if not self.config.uses_camera:
-            raise RoboFlow4DError("set_camera is for models that use a camera: flow_space 'camera' or "
-                                  "table_keypoints")
+            raise RoboFlow4DError("set_camera is for models that use a camera: flow_space 'camera' or a goal")
         self.camera_intrinsic.copy_(torch.as_tensor(intrinsic))
         self.camera_extrinsic.copy_(torch.as_tensor(extrinsic))
         self.reference_uv.copy_(torch.as_tensor(reference_uv))
@@ -342,9 +341,9 @@ class RoboFlow4D(nn.Module):
              camera: tuple[torch.Tensor, torch.Tensor] | None = None,
              goal: torch.Tensor | None = None) -> torch.Tensor:
         """Flow plans (B, S, N, K, 3) in metres, world frame; the observation is encoded once, then only
-        the DiT runs. ``camera`` (a model that uses one: camera-space flows or table keypoints): the start
+        the DiT runs. ``camera`` (a model that uses one: camera-space flows or a goal's keypoints): the start
         frame's pixel intrinsics (B, 3, 3) and world -> camera extrinsics (B, 3, 4); None: the camera the
-        model was trained with. ``goal`` (B, 3), metres, world frame (``goal_from_keypoints`` models): where
+        model was trained with. ``goal`` (B, 3), metres, world frame (a model with a goal): where
         the gripper's points are to end around (the mean of the points at the last keyframe), given to the
         FlowDiT in place of the goal the model reads from its keypoints; None: the goal it reads."""
         cfg = self.config.diffusion
