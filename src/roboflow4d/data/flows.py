@@ -218,8 +218,11 @@ def _check_one_resolution(files: list[Path]) -> None:
     (the dataset stacks their frames, the world model's camera is the training split's)."""
     sizes: dict[tuple[int, int], Path] = {}
     for path in files:
-        with h5py.File(path, "r") as f:
-            size = tuple(f["obs/rgb"].shape[1:3]) if "obs/rgb" in f else None
+        try:
+            with h5py.File(path, "r") as f:
+                size = tuple(f["obs/rgb"].shape[1:3]) if "obs/rgb" in f else None
+        except OSError:  # a damaged file: read_episode names it and the fix when its turn comes
+            continue
         if size is not None:
             sizes.setdefault(size, path)
     if len(sizes) > 1:
