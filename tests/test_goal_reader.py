@@ -279,7 +279,7 @@ def _view_losses(model: RoboFlow4D, batch: dict, target: torch.Tensor) -> dict:
     condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])
     camera = model.start_camera(len(target), (48, 48), None, target)
     return model.goal.view_losses(batch, condition.goal, target, camera, model.position_mean, model.position_std,
-                                  None, 32)[0]
+                                  None)[0]
 
 
 def test_goal_views_are_read_with_the_samples_own_context_and_their_goals_move_with_the_marker():
@@ -311,7 +311,7 @@ def test_goal_views_are_read_with_the_samples_own_context_and_their_goals_move_w
     assert (views["view_pixel"] - unmoved["view_pixel"]).abs() > 1e-4
     with pytest.raises(RoboFlow4DError, match="goal views train a goal reader"):
         model_with_camera(GOAL_TINY).goal.view_losses(_with_views(batch, moved, follows), None, target, None,
-                                                       None, None, None, 32)
+                                                       None, None, None)
 
 
 def test_with_a_spread_planning_reads_the_height_as_the_mean_of_nine_shifted_glimpses():
@@ -476,7 +476,7 @@ def test_carry_views_train_the_start_frames_head_on_the_samples_whose_goal_follo
     camera = model.start_camera(3, (48, 48), None, target)
 
     def carry(views):
-        return goal.start_view_loss(views, target, camera, *stats, None, 32)
+        return goal.start_view_loss(views, target, camera, *stats, None)
 
     # a carry view that is the start frame itself, the marker where it is: the start-frame loss of the
     # samples that follow the marker, averaged over them
@@ -493,7 +493,7 @@ def test_carry_views_train_the_start_frames_head_on_the_samples_whose_goal_follo
     # it is one of the goal views' losses
     torch.testing.assert_close(_view_losses(model, same, target)["start_view_height"], carry(same))
     with pytest.raises(RoboFlow4DError, match="carry views train the start frame's glimpse head"):
-        model_with_camera(READER_TINY).goal.start_view_loss(same, target, camera, *stats, None, 32)
+        model_with_camera(READER_TINY).goal.start_view_loss(same, target, camera, *stats, None)
 
 
 def test_a_saved_reader_is_read_another_way_by_readout_options_at_load_time(tmp_path):

@@ -124,7 +124,7 @@ def test_the_goal_from_the_keypoints_is_the_keypoint_pointed_at_and_is_trained_t
     with torch.no_grad():
         last.weight.zero_()
         last.bias.copy_(torch.tensor([0.0, 60.0, 0.0, 0.0, 0.0, 0.0]))
-    frame = model.goal.frames(batch["images"], 32)
+    frame = model.goal.frames(batch["images"])
     start_camera = model.start_camera(3, (48, 48), None, frame)
     position = model.goal.keypoints(frame, *start_camera, model.position_mean, model.position_std).position
     condition = model.encode(batch["images"], batch["instruction"], batch["query_uv"])

@@ -21,8 +21,9 @@ import pytest
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.reproduce import driver as rp
 from roboflow4d.reproduce import report as rr
+from roboflow4d.reproduce import stages
 
-CONFIG = rp.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4,
+CONFIG = stages.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4,
                             ratios=(2, 1))
 
 
@@ -141,7 +142,7 @@ def test_changed_settings_rerun_the_stage_and_rebuild_missing_inputs(tmp_path, f
     _run(tmp_path)
     shutil.rmtree(tmp_path / "work")
     fake.calls.clear()
-    _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "episodes": 6}))
+    _run(tmp_path, stages.ReproduceConfig(**{**CONFIG.__dict__, "episodes": 6}))
     # the evaluations changed; their policies and world model are rebuilt first (their records still hold)
     assert fake.calls.count("eval") == 4 and fake.calls.count("train-policy") == 2
     assert fake.calls.count("train-flow") == 1 and fake.calls.count("collect") == 1
@@ -168,7 +169,7 @@ def test_report_pairs_each_flow_arm_with_its_base_on_the_same_seeds(tmp_path, fa
 def test_another_thread_or_worker_count_reruns_nothing(tmp_path, fake):
     _run(tmp_path)
     fake.calls.clear()
-    _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "threads": 16, "workers": 8}))
+    _run(tmp_path, stages.ReproduceConfig(**{**CONFIG.__dict__, "threads": 16, "workers": 8}))
     assert fake.calls == []
 
 
@@ -218,9 +219,9 @@ def test_an_option_added_to_the_model_config_later_reruns_nothing(tmp_path, fake
     assert "## Records from earlier settings" not in report and "not yet run" not in report
     # one stage interrupted, its marker written before the option existed: it resumes into its output
     record = tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json"
-    stage = next(s for s in rp.plan_stages(CONFIG, "PushCube-v1", (tmp_path / "work").resolve())
+    stage = next(s for s in stages.plan_stages(CONFIG, "PushCube-v1", (tmp_path / "work").resolve())
                  if s.name == "eval-dp-model")
-    rp._marker(stage.output).write_text(json.dumps(json.loads(record.read_text())["settings"]))
+    stages._marker(stage.output).write_text(json.dumps(json.loads(record.read_text())["settings"]))
     record.unlink()
     _run(tmp_path)
     assert fake.calls == ["eval"]
@@ -228,7 +229,7 @@ def test_an_option_added_to_the_model_config_later_reruns_nothing(tmp_path, fake
 
 
 def test_a_record_made_before_the_driver_wrote_out_the_query_frame_reruns_nothing(tmp_path, fake):
-    flows_stage = next(s for s in rp.plan_stages(CONFIG, "PushCube-v1", tmp_path) if s.name == "flows")
+    flows_stage = next(s for s in stages.plan_stages(CONFIG, "PushCube-v1", tmp_path) if s.name == "flows")
     assert flows_stage.commands[0][-2:] == ["--query-frame", "first"]  # not make-flows' default ("start")
     _run(tmp_path)
     records = list((tmp_path / "results").rglob("*.json"))
@@ -265,13 +266,13 @@ def test_a_rerun_moves_outputs_of_other_settings_aside_and_keeps_an_interrupted_
     assert not list((work / "PushCube-v1" / "policy").glob("dp-none.earlier-*"))  # the base arm is untouched
 
     # an interrupted run with the current settings: its partial outputs stay, so the command can resume
-    stage = next(s for s in rp.plan_stages(CONFIG, "PushCube-v1", work) if s.name == "world")
+    stage = next(s for s in stages.plan_stages(CONFIG, "PushCube-v1", work) if s.name == "world")
     (tmp_path / "results" / "maniskill" / "PushCube-v1" / "world.json").unlink()
     (world / "training_state.partial").write_text("step 1500")
-    rp._marker(stage.output).write_text(json.dumps(stage.settings(work)))  # as the interrupted run left it
+    stages._marker(stage.output).write_text(json.dumps(stage.settings(work)))  # as the interrupted run left it
     _run(tmp_path)
     assert (world / "training_state.partial").read_text() == "step 1500"
-    assert not rp._marker(stage.output).exists()  # finished now
+    assert not stages._marker(stage.output).exists()  # finished now
     assert len(list(world.parent.glob("world.earlier-*"))) == 1
 
 
@@ -309,7 +310,7 @@ def test_a_note_in_a_current_record_reaches_the_report(tmp_path, fake):
 
 def test_a_run_of_one_task_keeps_the_other_tasks_in_the_report(tmp_path, fake):
     _run(tmp_path)
-    report = _run(tmp_path, rp.ReproduceConfig(**{**CONFIG.__dict__, "tasks": ("PickCube-v1",)}),
+    report = _run(tmp_path, stages.ReproduceConfig(**{**CONFIG.__dict__, "tasks": ("PickCube-v1",)}),
                   only=["collect"]).read_text()
     push = [line for line in report.splitlines() if line.startswith("| PushCube-v1 | dp | model |")]
     pick = [line for line in report.splitlines() if line.startswith("| PickCube-v1 | dp | model |")]

@@ -192,3 +192,13 @@ def episode_files(demo_dir: str | Path) -> list[Path]:
     if not files:
         raise RoboFlow4DError(f"no episode_*.h5 files in {demo_dir}: run `roboflow4d collect --out {demo_dir}`")
     return files
+
+
+def image_size(path: str | Path) -> tuple[int, int] | None:
+    """(H, W) of an episode file's images, read from its metadata alone; None for a file that cannot be read
+    or has no images (:func:`read_episode` names what is wrong with it)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return tuple(f["obs/rgb"].shape[1:3]) if "obs/rgb" in f else None
+    except OSError:
+        return None

@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from roboflow4d.config import FlowConfig
-from roboflow4d.data.episodes import episode_files, read_episode
+from roboflow4d.data.episodes import episode_files, image_size, read_episode
 from roboflow4d.data.flow_file import FLOW_SCHEMA_VERSION, open_flow_file
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times, start_frames
 from roboflow4d.data.teacher import geometric_teacher, imported_teacher
@@ -218,11 +218,7 @@ def _check_one_resolution(files: list[Path]) -> None:
     (the dataset stacks their frames, the world model's camera is the training split's)."""
     sizes: dict[tuple[int, int], Path] = {}
     for path in files:
-        try:
-            with h5py.File(path, "r") as f:
-                size = tuple(f["obs/rgb"].shape[1:3]) if "obs/rgb" in f else None
-        except OSError:  # a damaged file: read_episode names it and the fix when its turn comes
-            continue
+        size = image_size(path)
         if size is not None:
             sizes.setdefault(size, path)
     if len(sizes) > 1:

@@ -81,7 +81,7 @@ class RoboFlow4D(nn.Module):
         self.perceiver = Perceiver3D(config)
         self.dit = FlowDiT(config)
         self.patch_memory = PatchMemory(config) if config.patch_memory else None
-        self.goal = Goal(config.goal, c, 3 * c) if config.goal is not None else None
+        self.goal = Goal(config.goal, c, 3 * c, config.image_size) if config.goal is not None else None
         num_memory = config.num_local if config.use_context_tokens else config.history
         if config.patch_memory:
             num_memory += (config.image_size // self.observation.dinov2.config.patch_size) ** 2
@@ -179,7 +179,7 @@ class RoboFlow4D(nn.Module):
         start_camera = goal_frames = None
         if self.goal is not None:
             start_camera = self.start_camera(b, image_hw, camera, images)
-            goal_frames = self.goal.frames(images, self.config.image_size)
+            goal_frames = self.goal.frames(images)
         if goal is not None:
             if self.goal is None:
                 raise RoboFlow4DError("a goal can only be given to a model that reads one (its config has no goal)")
@@ -204,8 +204,7 @@ class RoboFlow4D(nn.Module):
         if self.goal is None:
             raise RoboFlow4DError("--readout sets how a goal reader is read: this model has no goal")
         self.goal.set_readout(readout)
-        reader = dataclasses.replace(self.config.goal.reader, readout=readout)
-        self.config = self.config.replace(goal=dataclasses.replace(self.config.goal, reader=reader))
+        self.config = self.config.replace(goal=self.goal.config)
 
     def encode_visual(self, images: torch.Tensor, query_uv: torch.Tensor, has_points: torch.Tensor,
                       image_hw: tuple[int, int], crops: torch.Tensor | None = None,
@@ -239,7 +238,7 @@ class RoboFlow4D(nn.Module):
             raise RoboFlow4DError("this model has no keypoints (its config has no goal)")
         b, image_hw = images.shape[0], tuple(images.shape[-2:])
         start_camera = self.start_camera(b, image_hw, camera, images)
-        frames = self.goal.frames(images, self.config.image_size)[:, :1]
+        frames = self.goal.frames(images)[:, :1]
         keypoints = self.goal.keypoints(frames, *start_camera, self.position_mean, self.position_std)
         return keypoints.points, keypoints.uv * keypoints.uv.new_tensor([image_hw[1], image_hw[0]])
 
@@ -322,12 +321,11 @@ class RoboFlow4D(nn.Module):
             total = total + cfg.lambda_align * losses["align"]
         if self.goal is not None:
             goal_terms, total = self.goal.losses(condition.goal, goal_target, draw, images, self.position_mean,
-                                                 self.position_std, total, self.config.image_size)
+                                                 self.position_std, total)
             losses.update(goal_terms)
             if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too
                 views, views_total = self.goal.view_losses(batch, condition.goal, goal_target, camera,
-                                                           self.position_mean, self.position_std, generator,
-                                                           self.config.image_size)
+                                                           self.position_mean, self.position_std, generator)
                 losses.update(views)
                 total = total + views_total
         losses["total"] = total

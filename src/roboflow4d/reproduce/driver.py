@@ -1,6 +1,5 @@
 """The reproduction's driver: runs each missing stage under its lock, records it, then writes the report."""
 
-
 from __future__ import annotations
 
 import contextlib
@@ -26,9 +25,6 @@ from roboflow4d.reproduce.stages import (
     plan_stages,
     record_path,
 )
-
-__all__ = ["ReproduceConfig", "_marker", "ensure", "plan_stages", "reproduce", "run_child", "run_stage",
-           "sigterm_exits"]
 
 
 def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False, log=print) -> None:

@@ -65,7 +65,7 @@ class ReaderConfig:
                                   f"{self.lambda_pixel} and {self.lambda_height}")
         if self.readout.fallback_peak and not self.start_head:
             raise RoboFlow4DError("readout fallback_peak reads the start frame with its own glimpse head: it needs "
-                                  "goal.reader.start_head=true")
+                                  "a reader trained with goal.reader.start_head=true")
 
 
 @dataclass(frozen=True)

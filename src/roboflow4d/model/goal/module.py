@@ -9,6 +9,7 @@ diffusion's own.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import torch
@@ -39,9 +40,12 @@ class GoalEncoding(NamedTuple):
 
 
 class Goal(nn.Module):
-    def __init__(self, config: GoalConfig, dim: int, context_dim: int):
+    """``image_size``: the model's input size, the keypoint net's frame size unless ``config.image_size``."""
+
+    def __init__(self, config: GoalConfig, dim: int, context_dim: int, image_size: int):
         super().__init__()
         self.config = config
+        self.frame_size = config.image_size or image_size  # the side of every frame the goal's nets read
         self.keypoints = TableKeypoints(config, dim)
         self.pointer = KeypointGoal(config, dim, context_dim) if config.reader is None else None
         self.reader = GoalReader(config, dim, context_dim) if config.reader is not None else None
@@ -51,17 +55,17 @@ class Goal(nn.Module):
         return self.config.keypoints + 1
 
     def set_readout(self, readout: ReadoutConfig) -> None:
+        """Read the reader another way from now on; ``config`` follows (and checks the readout)."""
         if self.reader is None:
             raise RoboFlow4DError("--readout sets how a goal reader is read: this model has none")
-        if readout.fallback_peak and self.reader.start_height is None:
-            raise RoboFlow4DError("readout fallback_peak needs a reader trained with goal.reader.start_head=true")
+        self.config = dataclasses.replace(self.config, reader=dataclasses.replace(self.config.reader, readout=readout))
         self.reader.readout = readout
 
-    def frames(self, images: torch.Tensor, model_size: int) -> torch.Tensor:
-        """The frames of images (B, n, 3, H, W) the keypoint net reads, at ``image_size``: (B, F, 3, h, w),
+    def frames(self, images: torch.Tensor) -> torch.Tensor:
+        """The frames of images (B, n, 3, H, W) the keypoint net reads, at ``frame_size``: (B, F, 3, h, w),
         the start frame, then for a reader the oldest history frame."""
         frames = images[:, [-1, 0]] if self.reader is not None else images[:, -1:]
-        return resize_images(frames, self.config.image_size or model_size)
+        return resize_images(frames, self.frame_size)
 
     # ---- encoding ------------------------------------------------------------------------------------
     def encode(self, frames: torch.Tensor, camera: Camera, glob: torch.Tensor, t3d: torch.Tensor,
@@ -115,8 +119,8 @@ class Goal(nn.Module):
         return (torch.rand(b, 2, generator=generator, device=device) * 2 - 1) * jitter
 
     def losses(self, encoding: GoalEncoding, target: torch.Tensor, draw: GoalDraw, images: torch.Tensor,
-               mean: torch.Tensor, std: torch.Tensor, total: torch.Tensor,
-               model_size: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+               mean: torch.Tensor, std: torch.Tensor,
+               total: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """The goal's losses of one batch by name, and ``total`` with each added, weighted, in turn: the
         read goal's squared error; for a reader its map's cross-entropy to the goal's pixel, its height's
         error, and the start head's on the start frames of ``images`` (B, n, 3, H, W)."""
@@ -130,7 +134,7 @@ class Goal(nn.Module):
         losses["goal_height"] = height_loss(encoding.reading.goal, target, std).mean()
         total = total + reader.lambda_height * losses["goal_height"]
         if self.reader.start_height is not None:
-            frame = resize_images(images[:, -1:], self.config.image_size or model_size)[:, 0]
+            frame = resize_images(images[:, -1:], self.frame_size)[:, 0]
             losses["goal_start_height"] = self.start_head_loss(frame, target, draw.pixel, draw.shift, mean, std).mean()
             total = total + reader.lambda_height * losses["goal_start_height"]
         return losses, total
@@ -146,8 +150,8 @@ class Goal(nn.Module):
         return (height - (z - reader.plane_z) / HEIGHT_SCALE).square()
 
     def view_losses(self, batch: dict, encoding: GoalEncoding, target: torch.Tensor, camera: Camera,
-                    mean: torch.Tensor, std: torch.Tensor, generator: torch.Generator | None,
-                    model_size: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+                    mean: torch.Tensor, std: torch.Tensor,
+                    generator: torch.Generator | None) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """The reader's losses on goal views (:mod:`roboflow4d.data.goal_views`): the frame it reads
         rendered again with the goal marker elsewhere (``view_image`` (B, 3, H, W), the marker at
         ``view_marker`` instead of ``marker``), read with each sample's own context. Where
@@ -159,7 +163,7 @@ class Goal(nn.Module):
         reader = self.config.reader
         image = batch["view_image"]
         b = image.shape[0]
-        frame = resize_images(image[:, None], self.config.image_size or model_size)[:, 0]
+        frame = resize_images(image[:, None], self.frame_size)[:, 0]
         moved = (batch["view_marker"] - batch["marker"]) * batch["goal_follows_marker"].to(image.dtype)[:, None]
         view_target = target + moved / std
         pixel = self.pixel(view_target, camera, mean, std)
@@ -171,21 +175,20 @@ class Goal(nn.Module):
         if self.reader.start_height is not None:  # the start head reads these heights too
             losses["view_start_height"] = self.start_head_loss(frame, view_target, pixel, shift, mean, std).mean()
         if "start_view_image" in batch:
-            losses["start_view_height"] = self.start_view_loss(batch, target, camera, mean, std, generator,
-                                                               model_size)
+            losses["start_view_height"] = self.start_view_loss(batch, target, camera, mean, std, generator)
         weights = {"view_pixel": reader.lambda_pixel, "view_height": reader.lambda_height,
                    "view_start_height": reader.lambda_height, "start_view_height": reader.lambda_height}
         return losses, sum(weights[k] * v for k, v in losses.items())
 
     def start_view_loss(self, batch: dict, target: torch.Tensor, camera: Camera, mean: torch.Tensor,
-                        std: torch.Tensor, generator: torch.Generator | None, model_size: int) -> torch.Tensor:
+                        std: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         """The start head's squared height error on carry views (``train-flow --start-views``:
         ``start_view_image`` (B, 3, H, W), a frame of the episode's last atomic task with the marker at
         ``start_view_marker``), averaged over the samples whose goal follows the marker: another sample's
         goal, the cube say, is not where it was in that frame."""
         if self.reader is None or self.reader.start_height is None:
             raise RoboFlow4DError("carry views train the start frame's glimpse head: set goal.reader.start_head=true")
-        frame = resize_images(batch["start_view_image"][:, None], self.config.image_size or model_size)[:, 0]
+        frame = resize_images(batch["start_view_image"][:, None], self.frame_size)[:, 0]
         view_target = target + (batch["start_view_marker"] - batch["marker"]) / std
         pixel = self.pixel(view_target, camera, mean, std)
         shift = self.shift(len(frame), generator, frame.device)
