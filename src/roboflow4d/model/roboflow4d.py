@@ -320,7 +320,7 @@ class RoboFlow4D(nn.Module):
             losses["align"] = diffusion.alignment_loss(condition.aligned, teacher)
             total = total + cfg.lambda_align * losses["align"]
         if self.goal is not None:
-            goal_terms, total = self.goal.losses(condition.goal, goal_target, draw, images, self.position_mean,
+            goal_terms, total = self.goal.losses(condition.goal, goal_target, draw, self.position_mean,
                                                  self.position_std, total)
             losses.update(goal_terms)
             if "view_image" in batch:  # goal views (train-flow --goal-views): the reader reads them too

@@ -37,6 +37,7 @@ class GoalEncoding(NamedTuple):
     t3d: torch.Tensor  # (B, C) T_3D with the keypoints' and the goal's condition terms added
     reading: GoalReading
     context: torch.Tensor  # (B, 3C) what the reading was read by: concat(G, T_3D, Q)
+    frames: torch.Tensor  # (B, F, 3, h, w) the frames the goal's nets read (:meth:`Goal.frames`)
 
 
 class Goal(nn.Module):
@@ -88,7 +89,7 @@ class Goal(nn.Module):
             reading = self.reader(self.keypoints.trunk(frames[:, 1]), frames[:, 1], *camera, context, mean, std,
                                   given, glimpse_at, shift)
         tokens = torch.cat([keypoints.tokens, reading.embed[:, None]], 1)
-        return GoalEncoding(tokens, t3d + reading.embed, reading, context)
+        return GoalEncoding(tokens, t3d + reading.embed, reading, context, frames)
 
     # ---- training ------------------------------------------------------------------------------------
     def draw(self, target: torch.Tensor, camera: Camera, mean: torch.Tensor, std: torch.Tensor,
@@ -118,12 +119,11 @@ class Goal(nn.Module):
             return None
         return (torch.rand(b, 2, generator=generator, device=device) * 2 - 1) * jitter
 
-    def losses(self, encoding: GoalEncoding, target: torch.Tensor, draw: GoalDraw, images: torch.Tensor,
-               mean: torch.Tensor, std: torch.Tensor,
-               total: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    def losses(self, encoding: GoalEncoding, target: torch.Tensor, draw: GoalDraw, mean: torch.Tensor,
+               std: torch.Tensor, total: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """The goal's losses of one batch by name, and ``total`` with each added, weighted, in turn: the
         read goal's squared error; for a reader its map's cross-entropy to the goal's pixel, its height's
-        error, and the start head's on the start frames of ``images`` (B, n, 3, H, W)."""
+        error, and the start head's on the start frame the keypoint net saw."""
         losses = {"goal": (encoding.reading.goal - target).square().sum(-1).mean()}
         total = total + self.config.lambda_goal * losses["goal"]
         if self.reader is None:
@@ -134,8 +134,8 @@ class Goal(nn.Module):
         losses["goal_height"] = height_loss(encoding.reading.goal, target, std).mean()
         total = total + reader.lambda_height * losses["goal_height"]
         if self.reader.start_height is not None:
-            frame = resize_images(images[:, -1:], self.frame_size)[:, 0]
-            losses["goal_start_height"] = self.start_head_loss(frame, target, draw.pixel, draw.shift, mean, std).mean()
+            start = encoding.frames[:, 0]  # the start frame, as the keypoint net saw it
+            losses["goal_start_height"] = self.start_head_loss(start, target, draw.pixel, draw.shift, mean, std).mean()
             total = total + reader.lambda_height * losses["goal_start_height"]
         return losses, total
 
