@@ -8,7 +8,10 @@ bin=${BIN:-.venv/bin}
 data=${DATA:-data}
 run=${RUNS:-runs/recipes}/$name
 record=docs/results/recipes/$name
+mkdir -p "$record"
 rf() { "$bin/roboflow4d" "$@"; }
+# the data commands' own reports (counts, wall times) go into the record, beside collect.json
+report() { rf "$@" | tee -a "$record/data.log"; }
 made() { [[ -e "$1" ]] && echo "kept $1"; }
 views=()
 case $name in
@@ -23,15 +26,15 @@ esac
 demo_dir=$data/$env-$demos
 flows=$data/${name}_flows.h5
 rf collect --env "$env" --num-demos "$demos" --seed 0 --out "$demo_dir"
-made "$flows" || rf make-flows --demos "$demo_dir" --out "$flows" "${flows_args[@]}"
+cp "$demo_dir/collect.json" "$record/collect.json"
+made "$flows" || report make-flows --demos "$demo_dir" --out "$flows" "${flows_args[@]}"
 if [[ $name == pick-goal ]]; then
-  made "$data/${name}_views.h5" || rf goal-views --flows "$flows" --demos "$demo_dir" --views 24 --seed 0 \
+  made "$data/${name}_views.h5" || report goal-views --flows "$flows" --demos "$demo_dir" --views 24 --seed 0 \
     --out "$data/${name}_views.h5"
-  made "$data/${name}_carry_views.h5" || rf goal-views --flows "$flows" --demos "$demo_dir" --views 16 --seed 0 \
+  made "$data/${name}_carry_views.h5" || report goal-views --flows "$flows" --demos "$demo_dir" --views 16 --seed 0 \
     --frame carry --out "$data/${name}_carry_views.h5"
   views=(--goal-views "$data/${name}_views.h5" --start-views "$data/${name}_carry_views.h5")
 fi
 rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size 16 --threads 2 "${views[@]}" --out "$run"
-mkdir -p "$record"
 cp "$run/train_config.json" "$run/metrics.jsonl" "$record/"
 rf eval-flow --model "$run/model" --flows "$flows" --split val --out "$record/eval_val.json"
