@@ -86,10 +86,11 @@ def test_the_package_has_no_import_cycles():
 ])
 def test_the_layers_import_only_downstream(importer, forbidden):
     broken = sorted(f"{m} imports {t}" for m, targets in GRAPH.items()
-                    if (m == importer or m.startswith(importer + ".")) and m != "roboflow4d.cli"
+                    if (m == importer or m.startswith(importer + "."))
+                    and m != "roboflow4d.cli" and not m.startswith("roboflow4d.cli.")
                     for t in targets if any(t == f or t.startswith(f + ".") for f in forbidden))
     assert broken == []
 
 
 def test_the_walk_sees_function_local_imports():
-    assert "roboflow4d.model.config" in GRAPH["roboflow4d.cli"]  # imported inside a command's function
+    assert "roboflow4d.model.config" in GRAPH["roboflow4d.cli.train"]  # imported inside a command's function

@@ -162,3 +162,33 @@ def test_eval_with_the_oracle_planner(trained, tmp_path):
                                    loop=LoopConfig(max_steps=6), out=tmp_path / "r.json", progress=False)
     assert summary["planner_calls_per_episode"] >= 1 and summary["faults"]["error"] == 0
     assert json.loads((tmp_path / "r.json").read_text())["meta"]["planner"] == "oracle"
+
+
+def _episode_without_timings(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k not in ("seconds", "seconds_to_success", "planner_latency",
+                                                          "policy_latency")}
+
+
+def test_a_zero_plan_offset_changes_no_episode_of_the_oracle_arm(trained, tmp_path):
+    _, policy = trained
+    loop = LoopConfig(max_steps=12)
+    for name, offset in (("plain", None), ("zero", 0.0), ("far", 0.08)):
+        evaluate_closed_loop("PushCube-v1", policy, "oracle", episodes=1, seed=0, loop=loop,
+                             out=tmp_path / f"{name}.json", progress=False, plan_offset=offset)
+    plain, zero, far = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("plain", "zero", "far"))
+    assert zero["meta"]["plan_offset"] == 0.0 and "plan_offset" not in plain["meta"]
+    assert _episode_without_timings(zero["episodes"][0]) == _episode_without_timings(plain["episodes"][0])
+    assert far["episodes"][0]["tcp_path"] != plain["episodes"][0]["tcp_path"]  # the policy follows its plans
+
+
+def test_plan_error_compares_every_plan_of_the_world_model_with_the_oracles(trained, tmp_path):
+    world, policy = trained
+    summary = evaluate_closed_loop("PushCube-v1", policy, world, episodes=1, seed=0, loop=LoopConfig(max_steps=12),
+                                   out=tmp_path / "r.json", progress=False, plan_error=True)
+    record = json.loads((tmp_path / "r.json").read_text())
+    [episode] = record["episodes"]
+    errors = episode["plan_errors"]
+    assert record["meta"]["plan_error"] is True and len(errors) == episode["planner_calls"] >= 1
+    assert errors[0]["atomic_task"] == 0  # at reset the expert is reaching
+    assert all(0 <= e["goal_error"] <= e["horizon_l2"] < 2.0 for e in errors)
+    assert summary["plan_error"]["all"]["plans"] == len(errors)

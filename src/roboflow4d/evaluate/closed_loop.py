@@ -22,6 +22,7 @@ from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.evaluate.stats import wilson_interval
 from roboflow4d.fileio import atomic_path, write_json
 from roboflow4d.loop.config import LoopConfig
+from roboflow4d.loop.plan_error import summarise_plan_errors
 from roboflow4d.loop.runner import ClosedLoop
 
 
@@ -54,6 +55,7 @@ def summarise(episodes: list[dict]) -> dict:
         "control_step_s": sum(e["seconds"] for e in episodes) / max(sum(e["steps"] for e in episodes), 1),
         "faults": faults, "fallbacks": fallbacks,
         "milestones": _milestone_counts(episodes),
+        **({"plan_error": summarise_plan_errors(episodes)} if any("plan_errors" in e for e in episodes) else {}),
     }
 
 
@@ -150,6 +152,8 @@ class EvalJob:
     video_episodes: int = 2
     sim_backend: str = "cpu"  # "cpu" or "gpu", as resolved by loop_sim_backend
     readout: tuple[str, ...] = ()  # key=value: how the planner's goal reader is read (--readout)
+    plan_offset: float | None = None  # metres: each plan's goal moved this far (loop/ladder.py)
+    plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
 
     def meta(self) -> dict:
         meta = {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
@@ -157,6 +161,10 @@ class EvalJob:
         # another simulator gives other episodes; the CPU one is left unsaid, as in results made before the option
         if self.readout:
             meta["readout"] = list(self.readout)
+        if self.plan_offset is not None:
+            meta["plan_offset"] = self.plan_offset
+        if self.plan_error:
+            meta["plan_error"] = True
         return meta if self.sim_backend == "cpu" else {**meta, "sim_backend": self.sim_backend}
 
 
@@ -235,6 +243,17 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
             # (the oracle compiles nothing)
             plan = world.plan([first])[0] if isinstance(world, WorldModelPlanner) else None
             executor.act([first], plan)
+        if job.plan_offset is not None:
+            from roboflow4d.loop.ladder import OffsetPlanner
+
+            world = OffsetPlanner(world, job.plan_offset)
+        if job.plan_error:
+            from roboflow4d.loop.oracle import OraclePlanner
+            from roboflow4d.loop.plan_error import ReferencedPlanner
+
+            world = ReferencedPlanner(world, OraclePlanner(job.env_id, env.link_seg_ids,
+                                                           num_points=model.config.num_points,
+                                                           num_keyframes=model.config.num_keyframes))
         label = "eval" if position == 0 else f"eval {position}"
         for episode_seed in tqdm(seeds, desc=label, disable=not progress, position=position):
             executor.reseed(episode_seed)
@@ -250,6 +269,8 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
                                             caption=f"{job.env_id} seed {episode_seed} step {step + 1}"))
             result = ClosedLoop(executor, world, job.loop, on_step=on_step).run(env, episode_seed)
             done[episode_seed] = result.to_dict()
+            if job.plan_error:
+                done[episode_seed]["plan_errors"] = world.take_errors()
             if frames:
                 from roboflow4d.viz.rollout import save_gif
 
@@ -281,7 +302,8 @@ def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, pro
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False,
-                         workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None) -> dict:
+                         workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None,
+                         plan_offset: float | None = None, plan_error: bool = False) -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
     rounding, a minute or two of compilation before the first episode). ``workers`` > 1 runs the episodes
@@ -289,7 +311,15 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     seeded on its own, so sync-mode results do not depend on the count); each process writes a part file
     beside ``out`` after every episode, merged into ``out`` at the end (and on a re-run after a kill).
     ``sim_backend``: see :func:`loop_sim_backend`; ``readout``: ``key=value`` changes to how the planner's goal
-    reader is read."""
+    reader is read; ``plan_offset``: metres, each plan's goal moved that far in a random direction (the
+    plan-error ladder, :mod:`roboflow4d.loop.ladder`); ``plan_error``: each plan compared with the oracle's
+    from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the episodes and summarised."""
+    if plan_offset is not None and planner is None:
+        raise RoboFlow4DError("--plan-offset moves a planner's plans: give --planner (e.g. oracle)")
+    if plan_offset is not None and not plan_offset >= 0:
+        raise RoboFlow4DError(f"--plan-offset is a length in metres, >= 0; got {plan_offset}")
+    if plan_error and (planner is None or str(planner) == ORACLE):
+        raise RoboFlow4DError("--plan-error compares a world model's plans with the oracle's: give --planner MODEL")
     if workers < 1:
         raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
     if episodes < 1:
@@ -298,7 +328,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     sim_backend = loop_sim_backend(env_id, sim_backend)
     out = Path(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
-                  None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()))
+                  None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),
+                  plan_offset, plan_error)
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first

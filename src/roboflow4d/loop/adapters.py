@@ -60,6 +60,7 @@ class WorldModelPlanner:
         self.num_samples, self.steps = num_samples, steps
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
+        self.last_query_points: np.ndarray | None = None  # (N, 2) of the last plan; None: planned without
 
     def reseed(self, seed: int) -> None:
         self.generator.manual_seed(seed)
@@ -78,7 +79,7 @@ class WorldModelPlanner:
     def plan(self, history: list[dict]) -> np.ndarray:
         frames = model_history(list(history), self.history, self.first_frame)
         images = torch.from_numpy(np.stack([f["rgb"] for f in frames])).permute(0, 3, 1, 2).float() / 255.0
-        uv = self.query_points(frames[-1])
+        uv = self.last_query_points = self.query_points(frames[-1])
         uv = None if uv is None else torch.from_numpy(uv)[None]
         plans = self.model.plan(images[None], [self.instruction], uv, num_samples=self.num_samples,
                                 steps=self.steps, generator=self.generator, camera=self.camera(frames[-1]))

@@ -88,6 +88,7 @@ class OraclePlanner:
         self.flow = flow or FlowConfig()
         self.expert: ExpertReplay | None = None
         self.rng = np.random.default_rng(seed)
+        self.last_segment: int | None = None  # the expert's atomic task (its index) the last plan was cut from
 
     def reseed(self, seed: int) -> None:
         """A new episode on ``seed``: solve it with the motion planner."""
@@ -95,11 +96,14 @@ class OraclePlanner:
         self.expert = ExpertReplay.solve(self.env, seed, self.flow.segments)
         self._seed = seed
 
-    def plan(self, history: list[dict]) -> np.ndarray:
+    def plan(self, history: list[dict], uv: np.ndarray | None = None) -> np.ndarray:
+        """The expert's plan from the newest frame of ``history``, for the query points ``uv`` (N, 2) on it
+        (default: picked as the world model's planner picks them)."""
         if self.expert is None:
             raise RoboFlow4DError(f"no expert plan for seed {self._seed}: the motion planner did not solve it")
         frame = history[-1]
-        uv = frame_query_points(frame, self.link_seg_ids, self.num_points, self.rng)
+        if uv is None:
+            uv = frame_query_points(frame, self.link_seg_ids, self.num_points, self.rng)
         if uv is None:
             raise RoboFlow4DError("the gripper is not in view: no query points for the oracle plan")
         cols, rows = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
@@ -110,6 +114,7 @@ class OraclePlanner:
         local = transform_each(world, invert_pose(frame["link_poses"][link]))  # each point in its link's frame
         start = self.expert.match(frame["tcp_pose"][:3], float(frame["finger_opening"]))
         s, e = self.expert.remaining_segment(start)
+        self.last_segment = [end for _, end in self.expert.segments].index(e)
         times = keyframe_times(s, e, self.num_keyframes, self.flow.gamma, self.flow.keyframe_warp)
         points = transform_each(local, self.expert.link_poses[times][:, link])  # (K, N, 3)
         return points.transpose(1, 0, 2)[None].astype(np.float32)

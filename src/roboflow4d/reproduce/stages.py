@@ -35,6 +35,11 @@ class ReproduceConfig:
     # r: whole action chunks executed per plan (the per-atomic-task rule is eval-dp-model); counted in control
     # steps, r < the chunk length would cut every chunk short (docs/results/maniskill/PushCube-v1/diagnostics.md)
     ratios: tuple[int, ...] = (4, 2, 1)
+    # the plan-error ladder: the oracle arm's policy acting on oracle plans whose goal is moved by a random
+    # offset of each length (metres, loop/ladder.py); it says how accurate a planner must be to pay
+    ladder_task: str = "PickCube-v1"
+    ladder_policy: str = "dit"
+    ladder_offsets: tuple[float, ...] = (0.0, 0.01, 0.02, 0.04, 0.08)
 
 
 @dataclass
@@ -149,6 +154,8 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                  "--workers", str(config.workers)],
             ], out, out, [train] + ([train_world] if flow == "model" else []), output=out)
             stages += [train, evaluate]
+            if task == config.ladder_task and arm == f"{config.ladder_policy}-oracle":
+                stages += ladder_stages(evaluate, root, train, config.ladder_offsets)
             if task == config.ablation_task and arm == "dp-model":
                 for r in config.ratios:
                     out_r = root / "eval" / f"{arm}-r{r}.json"
@@ -158,6 +165,19 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                                                                      "--replan-unit", "chunk"]],
                                         out_r, out_r, evaluate.needs, output=out_r))
     return stages
+
+
+def ladder_stages(oracle_eval: Stage, root: Path, train: Stage, offsets: tuple[float, ...]) -> list[Stage]:
+    """The rungs of the plan-error ladder: ``oracle_eval``'s command with its plans' goal moved by each offset."""
+    rungs = []
+    arm = oracle_eval.name.removeprefix("eval-").removesuffix("-oracle")
+    for offset in offsets:
+        name = f"ladder-{arm}-{round(offset * 100)}cm"
+        out = root / "eval" / f"{name}.json"
+        command = [c if c != str(oracle_eval.output) else str(out) for c in oracle_eval.commands[0]]
+        rungs.append(Stage(oracle_eval.task, name, [[*command, "--plan-offset", str(offset)]], out, out, [train],
+                           output=out))
+    return rungs
 
 
 def record_path(results: Path, stage: Stage) -> Path:

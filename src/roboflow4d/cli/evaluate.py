@@ -1,0 +1,147 @@
+"""Commands that evaluate: eval-policy, eval (the closed loop), eval-suite, eval-flow."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from roboflow4d.cli.options import readout_argument
+
+
+def _cmd_eval_policy(args: argparse.Namespace) -> None:
+    from roboflow4d.fileio import write_json
+    from roboflow4d.policy.train import evaluate_policy
+
+    result = evaluate_policy(args.run, max_samples=args.max_samples, seed=args.seed, steps=args.steps,
+                             spacing=args.spacing)
+    print(json.dumps(result, indent=2))
+    out = args.out or Path(args.run) / "eval_val.json"
+    write_json(out, result)
+    print(f"saved {out}")
+
+
+def _loop_config(args: argparse.Namespace, env_id: str):
+    from roboflow4d.evaluate.closed_loop import default_max_steps
+    from roboflow4d.loop.config import LoopConfig
+
+    return LoopConfig(replan=args.replan, replan_every=args.replan_every, replan_unit=args.replan_unit,
+                      max_steps_per_plan=args.max_steps_per_plan,
+                      mode=args.mode, planner_timeout=args.planner_timeout, fallback=args.fallback,
+                      plan_samples=args.plan_samples, max_plan_spread=args.max_plan_spread,
+                      max_steps=args.max_steps or default_max_steps(env_id))
+
+
+def _loop_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="the step budget of an episode (default 100; LIBERO: the suite's standard budget)")
+    p.add_argument("--replan", default="atomic", choices=["atomic", "every"])
+    p.add_argument("--replan-every", type=int, default=8,
+                   help="r: executor steps (or chunks) per plan, for --replan every")
+    p.add_argument("--replan-unit", default="step", choices=["step", "chunk"],
+                   help="what --replan-every counts: control steps, or whole action chunks (a new plan drops the "
+                        "rest of the current chunk, so 'chunk' never cuts one short)")
+    p.add_argument("--max-steps-per-plan", type=int, default=40)
+    p.add_argument("--mode", default="sync", choices=["sync", "async"])
+    p.add_argument("--planner-timeout", type=float, default=10.0, help="seconds")
+    p.add_argument("--fallback", default="last_plan", choices=["last_plan", "no_plan"])
+    p.add_argument("--plan-samples", type=int, default=1)
+    p.add_argument("--max-plan-spread", type=float, default=0.0, help="metres; 0 disables the check")
+
+
+def _cmd_eval(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.closed_loop import default_seed, evaluate_closed_loop
+
+    out = args.out or Path("outputs/eval") / f"{args.env.replace('/', '_')}.json"
+    seed = default_seed(args.env) if args.seed is None else args.seed
+    evaluate_closed_loop(args.env, args.policy, args.planner, episodes=args.episodes, seed=seed,
+                         loop=_loop_config(args, args.env), out=out, video_dir=args.video,
+                         video_episodes=args.video_episodes, compile=args.compile, workers=args.workers,
+                         sim_backend=args.sim_backend, readout=args.readout, plan_offset=args.plan_offset,
+                         plan_error=args.plan_error)
+    print(Path(out).with_suffix(".md").read_text())
+    print(f"results in {out}")
+
+
+def _cmd_eval_suite(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.suite import evaluate_suite
+
+    table = evaluate_suite(args.suite, str(args.policy), None if args.planner is None else str(args.planner),
+                           tasks=args.tasks, episodes=args.episodes, loop_for=lambda env: _loop_config(args, env),
+                           out_dir=args.out, compile=args.compile)
+    print(table)
+
+
+def _cmd_eval_flow(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.flow_metrics import evaluate_flow
+    from roboflow4d.fileio import provenance, write_json
+
+    result = evaluate_flow(args.model, args.flows, split=args.split, steps=args.steps, seed=args.seed,
+                           max_samples=args.max_samples, readout=args.readout)
+    print(json.dumps(result, indent=2))
+    out = args.out or Path(args.model) / f"eval_{args.split}.json"
+    write_json(out, {**result, "model": str(args.model), "flows": str(args.flows),
+                     **provenance(args.argv)})
+    print(f"saved {out}")
+
+def add_commands(sub) -> None:
+    """eval-policy, eval, eval-suite, eval-flow."""
+    p = sub.add_parser("eval-policy", help="held-out action error of a train-policy run")
+    p.add_argument("--run", required=True, type=Path, help="the --out folder of train-policy")
+    p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="DDIM steps (default: the policy's own)")
+    p.add_argument("--spacing", default=None, choices=["leading", "trailing"],
+                   help="where the steps sit (default: the policy's own)")
+    p.add_argument("--out", type=Path, default=None, help="default: RUN/eval_val.json")
+    p.set_defaults(func=_cmd_eval_policy)
+
+    p = sub.add_parser("eval", help="closed-loop episodes of a policy, with or without a RoboFlow4D planner")
+    p.add_argument("--env", default="PushCube-v1")
+    p.add_argument("--policy", required=True, type=Path, help="a train-policy run folder (or its model folder)")
+    p.add_argument("--planner", type=Path, default=None,
+                   help="a RoboFlow4D model folder, or 'oracle' for the expert's own flow (none: the base policy)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=None,
+                   help="episode i runs on seed SEED + i (default 1000; LIBERO: initial state SEED + i, default 0)")
+    _loop_options(p)
+    p.add_argument("--video", type=Path, default=None, help="folder for GIFs of the first episodes")
+    p.add_argument("--video-episodes", type=int, default=2)
+    p.add_argument("--compile", action="store_true",
+                   help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes, each with its own simulator and a block of the seeds (same sync-mode results)")
+    p.add_argument("--sim-backend", default="cpu", choices=["cpu", "gpu", "auto"],
+                   help="ManiSkill's physics: cpu (the default, as every recorded result), gpu, or auto (GPU when "
+                        "one is visible); other physics give other episodes, so the results file records it")
+    p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval/ENV.json)")
+    readout_argument(p)
+    p.add_argument("--plan-offset", type=float, default=None, metavar="METRES",
+                   help="move each plan's goal this far in a random direction (the plan-error ladder)")
+    p.add_argument("--plan-error", action="store_true",
+                   help="compare each plan with the oracle's from the same state and points (ManiSkill; in the "
+                        "results per plan and per atomic task)")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("eval-suite", help="closed-loop evaluation over a LIBERO suite, in the paper's table layout")
+    p.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal, libero_10 or libero_90")
+    p.add_argument("--policy", required=True,
+                   help="a policy folder, or a pattern with {task} (the task index), e.g. runs/lo{task}/policy")
+    p.add_argument("--planner", default=None, help="a RoboFlow4D model folder or a pattern with {task}")
+    p.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: all)")
+    p.add_argument("--episodes", type=int, default=50, help="initial states per task, from 0")
+    _loop_options(p)
+    p.add_argument("--compile", action="store_true")
+    p.add_argument("--out", type=Path, required=True, help="folder for the per-task results and the table")
+    p.set_defaults(func=_cmd_eval_suite)
+
+    p = sub.add_parser("eval-flow", help="flow errors of a model and of the static / mean-motion baselines")
+    p.add_argument("--model", required=True, type=Path)
+    p.add_argument("--flows", required=True, type=Path)
+    p.add_argument("--split", default="val", choices=["train", "val", "all"])
+    p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the model's)")
+    p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None)
+    readout_argument(p)
+    p.set_defaults(func=_cmd_eval_flow)

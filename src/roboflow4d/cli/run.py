@@ -1,0 +1,98 @@
+"""Commands that use trained models or run the whole pipeline: plan, info, demo, reproduce."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from roboflow4d.cli.options import readout_argument
+from roboflow4d.config import override
+
+
+def _cmd_plan(args: argparse.Namespace) -> None:
+    from roboflow4d.model.planning import plan_from_files
+
+    result = plan_from_files(args.model, args.image, args.instruction, history=args.history, points=args.points,
+                             steps=args.steps, num_samples=args.num_samples, seed=args.seed, goal=args.goal,
+                             out=args.out, readout=args.readout)
+    print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
+
+
+def _cmd_info(args: argparse.Namespace) -> None:
+    from roboflow4d.model.config import preset
+    from roboflow4d.model.summary import describe
+
+    title = f"preset {args.preset}" + "".join(f" --set {a}" for a in args.set)
+    print(describe(override(preset(args.preset), args.set), title, compare_to_paper=args.preset == "paper"
+                   and not args.set))
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    from roboflow4d.demo import run_demo
+
+    run_demo(Path(args.out), episodes=args.episodes, compile=args.compile)
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> None:
+    from roboflow4d.reproduce import ReproduceConfig, reproduce
+    from roboflow4d.reproduce.report import write_report
+
+    config = ReproduceConfig(tasks=tuple(args.tasks), episodes=args.episodes, policy_steps=args.policy_steps,
+                             world_steps=args.world_steps, threads=args.threads, workers=args.workers)
+    work = Path(args.work).resolve()
+    if args.report:
+        print(f"report in {write_report(config, work, args.results)}")
+        return
+    print(f"report in {reproduce(config, work, args.results, only=args.only, dry_run=args.dry_run)}")
+
+def add_commands(sub) -> None:
+    """plan, info, reproduce, demo."""
+    p = sub.add_parser("plan", help="one flow plan for one observation")
+    p.add_argument("--model", required=True, type=Path)
+    p.add_argument("--image", required=True, type=Path)
+    p.add_argument("--history", nargs="*", type=Path, default=[],
+                   help="earlier frames, oldest first; for a model trained on make-flows --first-frame, the "
+                        "first of them is the episode's first frame")
+    p.add_argument("--instruction", required=True)
+    p.add_argument("--points", type=Path, default=None, help="JSON [[u, v], ...] or .npy of query points")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--num-samples", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    readout_argument(p)
+    p.add_argument("--goal", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="metres, world frame: where the gripper's points are to end around, in place of the goal "
+                        "the model reads (a model with a goal)")
+    p.add_argument("--out", type=Path, default=Path("plan.json"))
+    p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("info", help="parameter count of a model preset, by module")
+    p.add_argument("--preset", default="cpu-tiny")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a model option, as in train-flow (repeatable)")
+    p.set_defaults(func=_cmd_info)
+
+    from roboflow4d.reproduce import ReproduceConfig
+
+    r = ReproduceConfig()
+    p = sub.add_parser("reproduce", help="the paper's ManiSkill3 table, stage by stage (resumable)")
+    p.add_argument("--work", type=Path, default=Path("runs/reproduce"), help="demos, flows and checkpoints")
+    p.add_argument("--results", type=Path, default=Path("docs/results/maniskill"),
+                   help="the stage records (small JSON, meant to be committed)")
+    p.add_argument("--tasks", nargs="+", default=list(r.tasks))
+    p.add_argument("--episodes", type=int, default=r.episodes, help="closed-loop episodes per arm")
+    p.add_argument("--policy-steps", type=int, default=r.policy_steps)
+    p.add_argument("--world-steps", type=int, default=r.world_steps)
+    p.add_argument("--threads", type=int, default=r.threads, help="torch threads of each training")
+    p.add_argument("--workers", type=int, default=r.workers,
+                   help="processes per closed-loop evaluation (eval --workers); like --threads, re-runs nothing")
+    p.add_argument("--only", nargs="+", default=None, help="stage names (e.g. eval-dp-model), TASK/STAGE or tasks")
+    p.add_argument("--dry-run", action="store_true", help="print the commands that would run")
+    p.add_argument("--report", action="store_true", help="only rewrite docs/results/maniskill.md from the records")
+    p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("demo", help="the main job on the embedded default (what `make demo` runs)")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--compile", action="store_true",
+                   help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
+    p.set_defaults(func=_cmd_demo)

@@ -1,0 +1,53 @@
+"""The plan-error ladder: how accurate must a planner be for its plans to pay?
+
+:class:`OffsetPlanner` wraps a planner (the oracle, in ``roboflow4d reproduce``) and moves each of its plans'
+goal by a random 3D offset: a length drawn from ``lengths`` (one value: a fixed rung of the ladder; several:
+an error distribution, e.g. a world model's own in-loop errors) and a direction uniform on the sphere. The
+first keyframe (where the gripper is now) stays; keyframe k of K moves by k / (K - 1) of the offset, so the
+plan bends smoothly towards the wrong goal. Offsets come from a generator of their own, reseeded with each
+episode, so the wrapped planner draws exactly what it draws unwrapped, and length 0 gives its plans unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from roboflow4d.errors import RoboFlow4DError
+
+
+def random_offset(length: float, rng: np.random.Generator) -> np.ndarray:
+    """A 3D vector of ``length`` whose direction is uniform on the sphere."""
+    direction = rng.standard_normal(3)
+    return length * direction / np.linalg.norm(direction)
+
+
+def offset_plans(plans: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """``plans`` (..., N, K, 3) with keyframe k moved by k / (K - 1) of ``offset`` (3,)."""
+    k = plans.shape[-2]
+    weights = np.arange(k, dtype=np.float64) / max(k - 1, 1)
+    return (plans + weights[:, None] * np.asarray(offset, np.float64)).astype(plans.dtype)
+
+
+class OffsetPlanner:
+    """``planner``'s plans with their goal moved by a random offset (see the module docstring)."""
+
+    def __init__(self, planner, lengths: float | list[float] | tuple[float, ...], seed: int = 0):
+        lengths = np.atleast_1d(np.asarray(lengths, dtype=np.float64))
+        if lengths.size == 0 or not np.isfinite(lengths).all() or (lengths < 0).any():
+            raise RoboFlow4DError(f"plan offsets must be lengths >= 0 in metres, got {lengths.tolist()}")
+        self.planner, self.lengths = planner, lengths
+        self.rng = np.random.default_rng([seed, 7])
+
+    def __getattr__(self, name):  # history, first_frame, close: the wrapped planner's
+        if name == "planner":
+            raise AttributeError(name)
+        return getattr(self.planner, name)
+
+    def reseed(self, seed: int) -> None:
+        self.planner.reseed(seed)
+        self.rng = np.random.default_rng([seed, 7])  # not the planner's own stream
+
+    def plan(self, history: list) -> np.ndarray:
+        plans = np.asarray(self.planner.plan(history))
+        length = self.lengths[self.rng.integers(len(self.lengths))] if len(self.lengths) > 1 else self.lengths[0]
+        return offset_plans(plans, random_offset(float(length), self.rng))

@@ -1,0 +1,80 @@
+"""Plan error in the loop: each plan a planner makes in a closed-loop episode, compared with the oracle's plan
+from the same observation and the same query points (:class:`~roboflow4d.loop.oracle.OraclePlanner`).
+
+Offline accuracy (``eval-flow``) measures a world model on the demonstrations' states; in the loop it plans
+from wherever the policy got to. :class:`ReferencedPlanner` wraps the world model's planner and, after each
+plan, asks the oracle for its plan from the same frame and points, and keeps per plan: ``horizon_l2`` (the
+mean distance of the points at the last keyframe, as ``eval-flow`` reports it), ``goal_error`` (the distance
+between the two plans' centroids at the last keyframe: where the gripper is sent) and ``atomic_task`` (the
+index of the expert's atomic task the reference was cut from: 0 the first, e.g. PickCube's reach). The
+reference is computed in the planner's call, so planner latency includes it (milliseconds).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from roboflow4d.errors import RoboFlow4DError
+
+
+def plan_errors(plan: np.ndarray, reference: np.ndarray) -> dict[str, float]:
+    """Errors of one plan (N, K, 3) against its reference (N, K, 3), metres."""
+    horizon = float(np.linalg.norm(plan[:, -1] - reference[:, -1], axis=-1).mean())
+    goal = float(np.linalg.norm(plan[:, -1].mean(0) - reference[:, -1].mean(0)))
+    return {"horizon_l2": round(horizon, 5), "goal_error": round(goal, 5)}
+
+
+class ReferencedPlanner:
+    """``planner``'s plans, unchanged, each compared with ``reference``'s (an oracle) from the same state."""
+
+    def __init__(self, planner, reference):
+        self.planner, self.reference = planner, reference
+        self.errors: list[dict] = []
+
+    def __getattr__(self, name):  # history, first_frame: the wrapped planner's
+        if name in ("planner", "reference"):
+            raise AttributeError(name)
+        return getattr(self.planner, name)
+
+    def reseed(self, seed: int) -> None:
+        self.planner.reseed(seed)
+        self.reference.reseed(seed)
+        self.errors = []
+
+    def take_errors(self) -> list[dict]:
+        """The episode's plan errors so far (one dict per plan that had query points and a reference)."""
+        errors, self.errors = self.errors, []
+        return errors
+
+    def plan(self, history: list) -> np.ndarray:
+        plans = np.asarray(self.planner.plan(history))
+        uv = getattr(self.planner, "last_query_points", None)
+        if uv is not None and self.reference.expert is not None:
+            try:
+                reference = self.reference.plan(history, uv=uv)[0]
+            except RoboFlow4DError:  # no reference from this frame: the plan stands, unmeasured
+                return plans
+            sample = plans.reshape(-1, *plans.shape[-3:])[0]
+            self.errors.append({**plan_errors(sample, reference), "atomic_task": self.reference.last_segment})
+        return plans
+
+    def close(self) -> None:
+        for planner in (self.planner, self.reference):
+            if hasattr(planner, "close"):
+                planner.close()
+
+
+def summarise_plan_errors(episodes: list[dict]) -> dict:
+    """Median and mean of each error over all plans, and per atomic task: {"all": {...}, "0": {...}, ...}."""
+    plans = [p for e in episodes for p in e.get("plan_errors", [])]
+
+    def stats(group: list[dict]) -> dict:
+        out = {"plans": len(group)}
+        for key in ("horizon_l2", "goal_error"):
+            values = [p[key] for p in group]
+            out[key] = {"median": float(np.median(values)), "mean": float(np.mean(values))}
+        return out
+
+    tasks = sorted({p["atomic_task"] for p in plans})
+    return {"all": stats(plans), **{str(t): stats([p for p in plans if p["atomic_task"] == t]) for t in tasks}} \
+        if plans else {}

@@ -1,0 +1,148 @@
+"""The plan-error ladder's offset planner and the in-loop plan error, on stand-in planners."""
+
+import numpy as np
+import pytest
+
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.loop.ladder import OffsetPlanner, offset_plans, random_offset
+from roboflow4d.loop.plan_error import ReferencedPlanner, plan_errors, summarise_plan_errors
+
+
+class RandomPlanner:
+    """Plans (1, N, K, 3) drawn from its own generator, reseeded per episode, like the real planners."""
+
+    history, first_frame = 2, False
+
+    def __init__(self, points=5, keyframes=4):
+        self.shape = (1, points, keyframes, 3)
+        self.reseed(0)
+
+    def reseed(self, seed):
+        self.rng = np.random.default_rng(seed)
+        self.last_query_points = np.zeros((self.shape[1], 2))
+
+    def plan(self, history):
+        return self.rng.normal(size=self.shape).astype(np.float32)
+
+
+def test_an_offset_moves_the_goal_keyframe_fully_the_first_not_and_those_between_in_proportion():
+    plans = np.zeros((2, 3, 5, 3), np.float32)
+    moved = offset_plans(plans, np.array([0.04, 0.0, 0.0]))
+    np.testing.assert_allclose(moved[..., 0], np.broadcast_to([0, 0.01, 0.02, 0.03, 0.04], (2, 3, 5)), atol=1e-7)
+    assert (moved[..., 1:] == 0).all() and moved.dtype == np.float32
+
+
+def test_random_offsets_have_the_length_asked_and_no_preferred_direction():
+    rng = np.random.default_rng(0)
+    offsets = np.stack([random_offset(0.02, rng) for _ in range(4000)])
+    np.testing.assert_allclose(np.linalg.norm(offsets, axis=1), 0.02, rtol=1e-9)
+    assert np.abs(offsets.mean(0)).max() < 0.02 * 0.05  # uniform on the sphere: the mean is near 0
+
+
+def test_a_zero_offset_gives_the_planners_own_plans_and_its_draws_are_untouched():
+    alone, wrapped = RandomPlanner(), OffsetPlanner(RandomPlanner(), 0.0)
+    for seed in (3, 4):
+        alone.reseed(seed)
+        wrapped.reseed(seed)
+        for _ in range(3):
+            np.testing.assert_array_equal(wrapped.plan([]), alone.plan([]))
+    assert wrapped.history == 2 and wrapped.first_frame is False  # the wrapped planner's, for the loop
+
+
+def test_an_offset_of_r_sends_the_goal_exactly_r_away_and_is_the_same_for_the_same_seed():
+    base, wrapped = RandomPlanner(), OffsetPlanner(RandomPlanner(), 0.08)
+    base.reseed(7)
+    wrapped.reseed(7)
+    plan, moved = base.plan([]), wrapped.plan([])
+    shift = moved[0, :, -1] - plan[0, :, -1]
+    np.testing.assert_allclose(np.linalg.norm(shift, axis=-1), 0.08, atol=1e-6)  # every point, the same vector
+    np.testing.assert_array_equal(moved[0, :, 0], plan[0, :, 0])
+    wrapped.reseed(7)
+    np.testing.assert_array_equal(wrapped.plan([]), moved)
+
+
+def test_several_lengths_are_drawn_from_and_bad_lengths_are_refused():
+    wrapped = OffsetPlanner(RandomPlanner(), [0.01, 0.05])
+    base = RandomPlanner()
+    wrapped.reseed(1)
+    base.reseed(1)
+    lengths = {round(float(np.linalg.norm((wrapped.plan([]) - base.plan([]))[0, 0, -1])), 4) for _ in range(40)}
+    assert lengths == {0.01, 0.05}
+    with pytest.raises(RoboFlow4DError, match="lengths >= 0 in metres"):
+        OffsetPlanner(RandomPlanner(), -0.01)
+
+
+class FixedReference:
+    """An oracle stand-in: its plan is the given one, for the points it is given."""
+
+    def __init__(self, plan, segment=1):
+        self.plan_value, self.last_segment, self.expert, self.seen = plan, segment, object(), []
+
+    def reseed(self, seed):
+        pass
+
+    def plan(self, history, uv=None):
+        self.seen.append(uv)
+        if self.plan_value is None:
+            raise RoboFlow4DError("the gripper is not in view")
+        return self.plan_value
+
+
+def test_each_plan_is_compared_with_the_reference_for_the_same_points_and_left_unchanged():
+    planner = RandomPlanner()
+    planner.reseed(2)
+    expected = planner.plan([])
+    reference = expected[:, :, :, :] + np.array([0.0, 0.03, 0.04], np.float32)  # 5 cm off everywhere
+    referenced = ReferencedPlanner(RandomPlanner(), FixedReference(reference))
+    referenced.reseed(2)
+    np.testing.assert_array_equal(referenced.plan([]), expected)
+    assert referenced.reference.seen[0] is referenced.planner.last_query_points
+    [error] = referenced.take_errors()
+    assert error == {"horizon_l2": pytest.approx(0.05, abs=1e-5), "goal_error": pytest.approx(0.05, abs=1e-5),
+                     "atomic_task": 1}
+    assert referenced.take_errors() == []
+
+
+def test_a_plan_without_points_or_without_a_reference_is_not_measured_but_still_used():
+    planner = RandomPlanner()
+    referenced = ReferencedPlanner(planner, FixedReference(None))
+    assert referenced.plan([]).shape == planner.shape and referenced.take_errors() == []
+    referenced = ReferencedPlanner(planner, FixedReference(np.zeros(planner.shape, np.float32)))
+    planner.last_query_points = None
+    referenced.plan([])
+    assert referenced.take_errors() == [] and referenced.reference.seen == []
+
+
+def test_goal_error_is_the_centroids_distance_and_never_above_the_mean_point_error():
+    rng = np.random.default_rng(0)
+    plan, reference = rng.normal(size=(2, 8, 4, 3))
+    errors = plan_errors(plan, reference)
+    assert errors["goal_error"] <= errors["horizon_l2"]
+    assert errors["goal_error"] == pytest.approx(np.linalg.norm(plan[:, -1].mean(0) - reference[:, -1].mean(0)),
+                                                 abs=1e-5)
+
+
+def test_plan_errors_are_summarised_over_all_plans_and_per_atomic_task():
+    episodes = [{"plan_errors": [{"horizon_l2": 0.01, "goal_error": 0.01, "atomic_task": 0},
+                                 {"horizon_l2": 0.05, "goal_error": 0.03, "atomic_task": 1}]},
+                {"plan_errors": [{"horizon_l2": 0.03, "goal_error": 0.02, "atomic_task": 0}]}]
+    summary = summarise_plan_errors(episodes)
+    assert summary["all"]["plans"] == 3 and summary["all"]["horizon_l2"]["median"] == pytest.approx(0.03)
+    assert summary["0"]["plans"] == 2 and summary["0"]["goal_error"]["mean"] == pytest.approx(0.015)
+    assert summary["1"]["horizon_l2"]["median"] == pytest.approx(0.05)
+    assert summarise_plan_errors([{"plan_errors": []}]) == {}
+
+
+def test_eval_refuses_an_offset_without_a_planner_and_plan_error_without_a_world_model(tmp_path):
+    from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
+    from roboflow4d.loop.config import LoopConfig
+
+    args = {"episodes": 1, "seed": 0, "loop": LoopConfig(), "out": tmp_path / "r.json"}
+    with pytest.raises(RoboFlow4DError, match="--plan-offset moves a planner's plans: give --planner"):
+        evaluate_closed_loop("PushCube-v1", tmp_path, None, plan_offset=0.02, **args)
+    with pytest.raises(RoboFlow4DError, match="--plan-offset is a length in metres"):
+        evaluate_closed_loop("PushCube-v1", tmp_path, "oracle", plan_offset=-1.0, **args)
+    for planner in (None, "oracle"):
+        with pytest.raises(RoboFlow4DError, match="--plan-error compares a world model's plans"):
+            evaluate_closed_loop("PushCube-v1", tmp_path, planner, plan_error=True, **args)
+    assert not (tmp_path / "r.json").exists()
