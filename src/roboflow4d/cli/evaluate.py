@@ -51,6 +51,7 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
 
 def _cmd_eval(args: argparse.Namespace) -> None:
     from roboflow4d.evaluate.closed_loop import default_seed, evaluate_closed_loop
+    from roboflow4d.fileio import provenance
 
     out = args.out or Path("outputs/eval") / f"{args.env.replace('/', '_')}.json"
     seed = default_seed(args.env) if args.seed is None else args.seed
@@ -58,7 +59,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
                          loop=_loop_config(args, args.env), out=out, video_dir=args.video,
                          video_episodes=args.video_episodes, compile=args.compile, workers=args.workers,
                          sim_backend=args.sim_backend, readout=args.readout, plan_offset=args.plan_offset,
-                         plan_error=args.plan_error)
+                         plan_error=args.plan_error, made_by=provenance(args.argv))
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 

@@ -191,16 +191,17 @@ def _finished_episodes(out: Path, meta: dict) -> dict[int, dict]:
     return done
 
 
-def _write_results(out: Path, meta: dict, done: dict[int, dict]) -> dict:
+def _write_results(out: Path, meta: dict, done: dict[int, dict], made_by: dict | None = None) -> dict:
     episodes = [done[s] for s in sorted(done)]
     summary = summarise(episodes)
-    write_json(out, {"meta": meta, "episodes": episodes, "summary": summary})
+    record = {"meta": meta, "episodes": episodes, "summary": summary}
+    write_json(out, {**record, "made_by": made_by} if made_by else record)
     return summary
 
 
-def _settle(out: Path, meta: dict, done: dict[int, dict]) -> dict:
+def _settle(out: Path, meta: dict, done: dict[int, dict], made_by: dict | None = None) -> dict:
     """Write every finished episode into ``out``, then drop the part files it now holds; the summary."""
-    summary = _write_results(out, meta, done)
+    summary = _write_results(out, meta, done, made_by)
     for path in _part_files(out):
         path.unlink()
     return summary
@@ -303,7 +304,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False,
                          workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None,
-                         plan_offset: float | None = None, plan_error: bool = False) -> dict:
+                         plan_offset: float | None = None, plan_error: bool = False,
+                         made_by: dict | None = None) -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
     rounding, a minute or two of compilation before the first episode). ``workers`` > 1 runs the episodes
@@ -313,7 +315,9 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     ``sim_backend``: see :func:`loop_sim_backend`; ``readout``: ``key=value`` changes to how the planner's goal
     reader is read; ``plan_offset``: metres, each plan's goal moved that far in a random direction (the
     plan-error ladder, :mod:`roboflow4d.loop.ladder`); ``plan_error``: each plan compared with the oracle's
-    from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the episodes and summarised."""
+    from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the episodes and summarised;
+    ``made_by``: the command, machine and date of the last call (:func:`roboflow4d.fileio.provenance`), kept
+    in the finished results file beside ``meta``."""
     if plan_offset is not None and planner is None:
         raise RoboFlow4DError("--plan-offset moves a planner's plans: give --planner (e.g. oracle)")
     if plan_offset is not None and not plan_offset >= 0:
@@ -340,7 +344,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         done = _finished_episodes(out, meta)
     elif seeds:
         _run_episodes(job, seeds, out, done, progress=progress)
-    summary = _settle(out, meta, done)
+    summary = _settle(out, meta, done, made_by)
     with atomic_path(out.with_suffix(".md")) as tmp:
         tmp.write_text(markdown_summary(meta, summary))
     return summary

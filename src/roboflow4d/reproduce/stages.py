@@ -206,9 +206,9 @@ def _portable(value, work: Path):
 
 def _small(result: dict) -> dict:
     """What a record keeps of a result file: per-episode results without their TCP paths."""
-    if "episodes" in result and isinstance(result["episodes"], list):
+    if "episodes" in result and isinstance(result["episodes"], list):  # an eval: the stage's record says who made it
         episodes = [{k: v for k, v in e.items() if k != "tcp_path"} for e in result["episodes"]]
-        return {**result, "episodes": episodes}
+        return {**{k: v for k, v in result.items() if k != "made_by"}, "episodes": episodes}
     if "kept" in result:  # collect.json
         return {k: result[k] for k in ("env_id", "kept", "failed_plan", "failed_replay") if k in result}
     return result
