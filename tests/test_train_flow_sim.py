@@ -8,6 +8,7 @@ import torch
 from safetensors.torch import load_file
 from tiny import TINY
 
+from roboflow4d.checkpoint import current_state
 from roboflow4d.cli import main
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.train import TrainConfig, train_flow
@@ -22,7 +23,7 @@ def _config(**kw):
 def test_killed_and_resumed_training_ends_where_an_uninterrupted_run_does(push_flows, tmp_path):
     straight = train_flow(push_flows, tmp_path / "a", TINY, _config(), progress=False)
     train_flow(push_flows, tmp_path / "b", TINY, _config(), progress=False, stop_after=3)  # "killed" at step 3
-    assert json.loads((tmp_path / "b/checkpoint/state.json").read_text())["step"] == 3
+    assert json.loads((current_state(tmp_path / "b/checkpoint") / "state.json").read_text())["step"] == 3
     with pytest.raises(RoboFlow4DError, match=r"other settings \(batch_size 4 -> 8\)"):
         train_flow(push_flows, tmp_path / "b", TINY, dataclasses.replace(_config(), batch_size=8), progress=False)
     assert json.loads((tmp_path / "b/train_config.json").read_text())["train"]["batch_size"] == 4  # untouched

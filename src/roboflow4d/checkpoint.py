@@ -2,12 +2,16 @@
 
 - :func:`load_weights_strict`: a model folder's tensors must match the model its config builds, key for key
   and shape for shape, or the folder is refused with a message naming the differences;
-- :func:`save_training_state` / :func:`load_training_state`: optimizer, scheduler, EMA, RNG and step.
+- :func:`save_training_state` / :func:`load_training_state`: optimizer, scheduler, EMA, RNG and step. Each
+  save is a folder of its own (``checkpoint/step-000300``), complete before the file ``checkpoint/current``
+  is switched to it (an atomic rename) and the earlier one removed; :func:`current_state` reads that file.
+  A save interrupted at any point leaves the previous state current, never a mix of two steps.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import torch
@@ -81,11 +85,27 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
-def save_training_state(folder: Path, *, model: torch.nn.Module, ema: dict[str, torch.Tensor],
+def current_state(checkpoint: Path) -> Path | None:
+    """The folder of the last complete save under ``checkpoint`` (None: nothing to resume from). A folder
+    written before saves had folders of their own (``checkpoint/state.json``) is its own state."""
+    pointer = checkpoint / "current"
+    if pointer.is_file():
+        folder = checkpoint / pointer.read_text().strip()
+        if not (folder / "state.json").is_file():
+            raise RoboFlow4DError(f"{pointer} names {folder.name}, which is not a complete checkpoint; "
+                                  "delete the checkpoint folder to train from the start")
+        return folder
+    return checkpoint if (checkpoint / "state.json").is_file() else None
+
+
+def save_training_state(checkpoint: Path, *, model: torch.nn.Module, ema: dict[str, torch.Tensor],
                         optimizer: torch.optim.Optimizer, lr_scheduler, step: int,
-                        generator: torch.Generator, extra: dict) -> None:
-    """Write every piece to a temporary name first; ``state.json`` goes last and marks the state complete."""
-    folder.mkdir(parents=True, exist_ok=True)
+                        generator: torch.Generator, extra: dict) -> Path:
+    """Save into a new folder ``checkpoint/step-N``, then make it the current state (module docstring)."""
+    folder = checkpoint / f"step-{step:06d}"
+    if folder.exists():  # a save of this step that was interrupted before it became current
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
     opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
     pieces = {
         "model.safetensors": {k: v.detach().contiguous() for k, v in model.state_dict().items()},
@@ -94,11 +114,15 @@ def save_training_state(folder: Path, *, model: torch.nn.Module, ema: dict[str, 
         "rng.safetensors": {"torch": torch.get_rng_state(), "loss": generator.get_state()},
     }
     for name, tensors in pieces.items():
-        with atomic_path(folder / name) as tmp:
-            save_file(tensors, str(tmp))
-    with atomic_path(folder / "state.json") as tmp:
-        tmp.write_text(json.dumps({"step": step, "optimizer": opt_meta, "lr_scheduler": lr_scheduler.state_dict(),
-                                   **extra}, indent=1))
+        save_file(tensors, str(folder / name))
+    (folder / "state.json").write_text(json.dumps({"step": step, "optimizer": opt_meta,
+                                                   "lr_scheduler": lr_scheduler.state_dict(), **extra}, indent=1))
+    with atomic_path(checkpoint / "current") as tmp:
+        tmp.write_text(folder.name)
+    for earlier in checkpoint.iterdir():  # what the switch made stale: earlier saves, a pre-folder state
+        if earlier.name != folder.name and earlier.name != "current":
+            shutil.rmtree(earlier) if earlier.is_dir() else earlier.unlink()
+    return folder
 
 
 def load_training_state(folder: Path, *, model: torch.nn.Module, ema: dict[str, torch.Tensor],

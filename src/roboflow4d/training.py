@@ -17,6 +17,7 @@ import copy
 import dataclasses
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +27,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from roboflow4d.checkpoint import load_training_state, save_training_state
+from roboflow4d.checkpoint import current_state, load_training_state, save_training_state
 from roboflow4d.data.dataset import collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import to_jsonable, write_json
@@ -51,6 +52,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
             raise RoboFlow4DError("--steps and --batch-size must be >= 1")
+        if min(self.save_every, self.eval_every, self.log_every) < 1:
+            raise RoboFlow4DError("--save-every (and the eval and log intervals) must be >= 1 step")
 
 
 # what only changes how often a run logs, validates, saves or loads data: a resumed run may change these
@@ -61,7 +64,7 @@ def check_resumable(out: Path, saved_train: dict, config: TrainConfig) -> None:
     """Refuse to resume the run in ``out`` (trained with ``saved_train``, its ``train_config.json`` entry)
     with training settings that would lead elsewhere than the uninterrupted run: a resumed run must end
     where that one would."""
-    if not (out / "checkpoint" / "state.json").exists():
+    if current_state(out / "checkpoint") is None:
         return
     now = dataclasses.asdict(config)
     changed = [f"{k} {saved_train.get(k)!r} -> {v!r}" for k, v in now.items()
@@ -147,8 +150,8 @@ def fit(model: torch.nn.Module, train_set: Dataset, val_set: Dataset | None, out
     generator = torch.Generator().manual_seed(config.seed + 1)
     step = 0
     checkpoint = out / "checkpoint"
-    if (checkpoint / "state.json").exists():
-        step = load_training_state(checkpoint, model=model, ema=ema, optimizer=optimizer,
+    if (state := current_state(checkpoint)) is not None:
+        step = load_training_state(state, model=model, ema=ema, optimizer=optimizer,
                                    lr_scheduler=lr_scheduler, generator=generator)["step"]
     prepared, optimizer = accelerator.prepare(model, optimizer)
     raw = accelerator.unwrap_model(prepared)
@@ -159,36 +162,44 @@ def fit(model: torch.nn.Module, train_set: Dataset, val_set: Dataset | None, out
     bar = tqdm(total=config.steps, initial=step, desc=desc, disable=not progress)
     started = time.perf_counter()
     batches = _batches(train_set, config, step)
-    while step < config.steps and (stop_after is None or step < stop_after):
-        batch = next(batches)
-        batch = {k: v.to(accelerator.device) if torch.is_tensor(v) else v for k, v in batch.items()}
-        losses = raw.loss(batch, generator=generator)
-        optimizer.zero_grad(set_to_none=True)
-        accelerator.backward(losses["total"])
-        grad_norm = accelerator.clip_grad_norm_(params, config.grad_clip)
-        optimizer.step()
-        lr_scheduler.step()
-        step += 1
-        decay = min(config.ema_decay, (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
-        with torch.no_grad():
-            for k, v in raw.state_dict().items():
-                if v.dtype.is_floating_point:
-                    ema[k].mul_(decay).add_(v.float(), alpha=1 - decay)
-                else:
-                    ema[k].copy_(v)
-        bar.update(1)
-        if step % config.log_every == 0 or step == config.steps:
-            record = {"step": step, "lr": lr_scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
-                      "seconds": round(time.perf_counter() - started, 2),
-                      **{k: round(v.item(), 6) for k, v in losses.items()}}
-            if val_set is not None and (step % config.eval_every == 0 or step == config.steps):
-                record.update(validate(raw, val_set, seed=config.seed))
-            with log.open("a") as f:
-                f.write(json.dumps(record) + "\n")
-            bar.set_postfix(loss=f"{record['total']:.4f}")
-        if step % config.save_every == 0 or step == config.steps:
-            save_training_state(checkpoint, model=raw, ema=ema, optimizer=optimizer, lr_scheduler=lr_scheduler,
-                                step=step, generator=generator, extra={"data_seed": config.seed})
+    saved = step  # the step of the state a re-run resumes from
+    try:
+        while step < config.steps and (stop_after is None or step < stop_after):
+            batch = next(batches)
+            batch = {k: v.to(accelerator.device) if torch.is_tensor(v) else v for k, v in batch.items()}
+            losses = raw.loss(batch, generator=generator)
+            optimizer.zero_grad(set_to_none=True)
+            accelerator.backward(losses["total"])
+            grad_norm = accelerator.clip_grad_norm_(params, config.grad_clip)
+            optimizer.step()
+            lr_scheduler.step()
+            step += 1
+            decay = min(config.ema_decay, (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
+            with torch.no_grad():
+                for k, v in raw.state_dict().items():
+                    if v.dtype.is_floating_point:
+                        ema[k].mul_(decay).add_(v.float(), alpha=1 - decay)
+                    else:
+                        ema[k].copy_(v)
+            bar.update(1)
+            if step % config.log_every == 0 or step == config.steps:
+                record = {"step": step, "lr": lr_scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
+                          "seconds": round(time.perf_counter() - started, 2),
+                          **{k: round(v.item(), 6) for k, v in losses.items()}}
+                if val_set is not None and (step % config.eval_every == 0 or step == config.steps):
+                    record.update(validate(raw, val_set, seed=config.seed))
+                with log.open("a") as f:
+                    f.write(json.dumps(record) + "\n")
+                bar.set_postfix(loss=f"{record['total']:.4f}")
+            if step % config.save_every == 0 or step == config.steps:
+                save_training_state(checkpoint, model=raw, ema=ema, optimizer=optimizer, lr_scheduler=lr_scheduler,
+                                    step=step, generator=generator, extra={"data_seed": config.seed})
+                saved = step
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM under the command line
+        bar.close()
+        where = f"step {saved} in {checkpoint}" if saved else "the start (no checkpoint was saved yet)"
+        print(f"\nstopped at step {step}; a re-run of the same command resumes from {where}", file=sys.stderr)
+        raise
     bar.close()
     final = copy.deepcopy(raw).cpu()
     final.load_state_dict({k: v.to(final.state_dict()[k].dtype) for k, v in ema.items()})

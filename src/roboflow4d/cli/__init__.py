@@ -20,15 +20,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
     args = build_parser().parse_args(argv)
     args.argv = ["roboflow4d", *(sys.argv[1:] if argv is None else argv)]  # for the records a command writes
+    stopped_by = []
+
+    def on_sigterm(signum, frame):  # stop as Ctrl-C does: work is saved as it goes, the command says where
+        stopped_by.append(signum)
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_sigterm)
     try:
         args.func(args)
     except RoboFlow4DError as err:
         print(f"roboflow4d {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"roboflow4d {args.command}: interrupted; finished work is kept, re-run to continue",
-              file=sys.stderr)
-        return 130
+        print(f"roboflow4d {args.command}: {'terminated' if stopped_by else 'interrupted'}; finished work is "
+              "kept, re-run the same command to continue", file=sys.stderr)
+        return 143 if stopped_by else 130
     return 0

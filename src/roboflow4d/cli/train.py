@@ -27,7 +27,8 @@ def _cmd_train_flow(args: argparse.Namespace) -> None:
         model_config = model_config.replace(**{ABLATIONS[name]: False for name in args.ablate})
     model_config = override(model_config, args.set)
     set_threads(args)
-    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                         save_every=args.save_every)
     folder = train_flow(args.flows, args.out, model_config, config, goal_views=args.goal_views,
                         start_views=args.start_views)
     print(f"model in {folder}")
@@ -45,7 +46,8 @@ def _cmd_train_policy(args: argparse.Namespace) -> None:
     if args.flow_noise is not None:
         config = config.replace(flow_noise_std=args.flow_noise)
     config = override(config, args.set)
-    train = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    train = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                        save_every=args.save_every)
     folder = train_policy(args.demos, args.out, config, train, flow=args.flow, flows=args.flows,
                           max_plan_age=args.max_plan_age)
     print(f"policy in {folder}")
@@ -60,6 +62,8 @@ def training_arguments(p: argparse.ArgumentParser, *, batch_size: int) -> None:
     p.add_argument("--batch-size", type=int, default=batch_size)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-every", type=int, default=250,
+                   help="steps between checkpoints (a re-run resumes from the last; the result does not depend on it)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a model option, e.g. --set depth=6 or --set diffusion.prediction_type=sample "
