@@ -13,7 +13,7 @@ for policy in ${POLICIES:-dp dit}; do
     if [[ ! -f $out/$name/eval_val.json ]]; then
       "$bin/roboflow4d" train-policy --demos "$demos" --flows "$flows" --policy "$policy" --flow "$flow" \
         --out "$out/$name" --steps "$steps" --batch-size 64 --threads "$threads"
-      "$bin/roboflow4d" eval-policy --run "$out/$name"
+      "$bin/roboflow4d" eval-policy --run "$out/$name" --out "$out/$name/eval_val.json"
     fi
   done
 done

@@ -146,3 +146,29 @@ def test_eval_refuses_an_offset_without_a_planner_and_plan_error_without_a_world
         with pytest.raises(RoboFlow4DError, match="--plan-error compares a world model's plans"):
             evaluate_closed_loop("PushCube-v1", tmp_path, planner, plan_error=True, **args)
     assert not (tmp_path / "r.json").exists()
+
+
+def test_eval_results_of_other_weights_at_the_same_path_are_refused_not_mixed(tmp_path):
+    from roboflow4d.evaluate.closed_loop import EvalJob, _finished_episodes, _write_results
+    from roboflow4d.loop.config import LoopConfig
+
+    policy = tmp_path / "policy" / "model"
+    policy.mkdir(parents=True)
+    (policy / "policy_config.json").write_text("{}")
+    (policy / "policy.safetensors").write_bytes(b"first weights")
+    first = EvalJob("PushCube-v1", str(policy.parent), None, LoopConfig(), 1000,
+                    weights=EvalJob.weights_of(str(policy.parent), None))
+    out = tmp_path / "r.json"
+    _write_results(out, first.meta(), {1000: {"seed": 1000, "success": True, "faults": {}, "fallbacks": {},
+                                              "steps": 5, "seconds": 1.0, "steps_to_success": 5,
+                                              "seconds_to_success": 1.0, "planner_latency": [],
+                                              "policy_latency": [], "planner_calls": 0}})
+    assert set(_finished_episodes(out, first.meta())) == {1000}  # the same weights: resumed
+    (policy / "policy.safetensors").write_bytes(b"retrained weights")
+    second = EvalJob("PushCube-v1", str(policy.parent), None, LoopConfig(), 1000,
+                     weights=EvalJob.weights_of(str(policy.parent), None))
+    with pytest.raises(RoboFlow4DError, match=r"r.json holds results of other settings \(weights_sha256 "):
+        _finished_episodes(out, second.meta())
+    out.write_text(out.read_text()[:40])  # a results file cut short
+    with pytest.raises(RoboFlow4DError, match="is not a results file .*Move it away or give another --out"):
+        _finished_episodes(out, first.meta())

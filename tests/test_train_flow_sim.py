@@ -51,7 +51,20 @@ def test_eval_flow_reports_the_model_beside_both_baselines(tiny_model, push_flow
     for key in ("horizon_l2", "ade"):
         assert result[key] > 0 and result["static"][key] > 0 and result["mean_motion"][key] > 0
     assert result["static"]["ade"] < result["static"]["horizon_l2"]  # static error grows towards the goal
-    assert result["samples"] >= 8
+    assert result["samples"] == 8  # exactly: the last batch is cut
+    assert result["inputs"]["flows"] == str(push_flows) and result["machine"]
+
+
+def test_eval_flow_writes_under_outputs_not_into_the_model_it_reads(tiny_model, push_flows, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.name for p in tiny_model.iterdir())
+    args = ["eval-flow", "--model", str(tiny_model), "--flows", str(push_flows), "--max-samples", "4"]
+    assert main(args) == 0
+    assert sorted(p.name for p in tiny_model.iterdir()) == before
+    written = tmp_path / "outputs/eval-flow" / f"{tiny_model.parent.name}_{push_flows.stem}_val.json"
+    assert json.loads(written.read_text())["samples"] == 4
+    assert main([*args[:-1], "8"]) == 2  # the same --out, other inputs: refused, the record kept
+    assert json.loads(written.read_text())["samples"] == 4
 
 
 def test_plan_from_image_files(tiny_model, push_flows, tmp_path, capsys):

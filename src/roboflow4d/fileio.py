@@ -36,6 +36,43 @@ def write_json(path: str | Path, data: Any) -> None:
         tmp.write_text(json.dumps(to_jsonable(data), indent=2, sort_keys=True) + "\n")
 
 
+def file_digest(path: str | Path) -> str:
+    """The first 16 hex digits of a file's SHA-256: what names a model's weights in the records."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+def refuse_other_inputs(path: str | Path, inputs: dict, legacy: tuple[str, ...] = ()) -> None:
+    """Before a command writes its record to ``path``: refuse when a record there was made from other
+    ``inputs`` (the record's ``"inputs"``; for a record from before it had them, its ``legacy`` fields), so a
+    result is never replaced by one on other data. A re-run on the same inputs may replace its own."""
+    from roboflow4d.errors import RoboFlow4DError
+
+    path = Path(path)
+    if path.is_dir():
+        raise RoboFlow4DError(f"--out {path} is a folder; give a file name, e.g. {path / 'eval.json'}")
+    if not path.exists():
+        return
+    try:
+        previous = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RoboFlow4DError(f"--out {path} exists and is not a results file ({err}); give another --out") from err
+    now = to_jsonable(inputs)
+    earlier = previous.get("inputs") if isinstance(previous, dict) else None
+    if earlier is None and isinstance(previous, dict):
+        earlier = {k: previous[k] for k in legacy if k in previous}
+        now = {k: v for k, v in now.items() if k in earlier}
+    differ = sorted(k for k in set(now) | set(earlier or {}) if (earlier or {}).get(k) != now.get(k))
+    if differ:
+        detail = ", ".join(f"{k} {earlier.get(k)!r}" for k in differ)
+        raise RoboFlow4DError(f"{path} holds a result of other inputs ({detail}); give another --out")
+
+
 def to_jsonable(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return to_jsonable(dataclasses.asdict(value))

@@ -143,7 +143,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("show-flows", help="draw one flow sample on its image and in 3D")
     p.add_argument("--flows", required=True, type=Path)
     p.add_argument("--index", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("flows.png"))
+    p.add_argument("--out", type=Path, default=Path("outputs/flows.png"))
     p.set_defaults(func=_cmd_show_flows)
 
     p = sub.add_parser("goal-views", help="each training episode's first frame rendered with its goal marker "

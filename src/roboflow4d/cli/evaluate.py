@@ -9,15 +9,23 @@ from pathlib import Path
 from roboflow4d.cli.options import readout_argument
 
 
+def _default_out(command: str, *names: str) -> Path:
+    """Where an evaluation writes when no --out is given: outputs/, never the folder it reads."""
+    return Path("outputs") / command / ("_".join(n.replace("/", "_") for n in names if n) + ".json")
+
+
 def _cmd_eval_policy(args: argparse.Namespace) -> None:
-    from roboflow4d.fileio import write_json
+    from roboflow4d.fileio import provenance, refuse_other_inputs, write_json
     from roboflow4d.policy.train import evaluate_policy
 
+    out = args.out or _default_out("eval-policy", Path(args.run).name)
+    inputs = {"run": str(args.run), "max_samples": args.max_samples, "seed": args.seed, "steps": args.steps,
+              "spacing": args.spacing}
+    refuse_other_inputs(out, inputs)
     result = evaluate_policy(args.run, max_samples=args.max_samples, seed=args.seed, steps=args.steps,
                              spacing=args.spacing)
     print(json.dumps(result, indent=2))
-    out = args.out or Path(args.run) / "eval_val.json"
-    write_json(out, result)
+    write_json(out, {**result, "inputs": inputs, **provenance(args.argv)})
     print(f"saved {out}")
 
 
@@ -75,15 +83,21 @@ def _cmd_eval_suite(args: argparse.Namespace) -> None:
 
 def _cmd_eval_flow(args: argparse.Namespace) -> None:
     from roboflow4d.evaluate.flow_metrics import evaluate_flow
-    from roboflow4d.fileio import provenance, write_json
+    from roboflow4d.fileio import provenance, refuse_other_inputs, write_json
 
+    model = Path(args.model)
+    out = args.out or _default_out("eval-flow", model.parent.name if model.name == "model" else model.name,
+                                   Path(args.flows).stem, args.split)
+    inputs = {"model": str(args.model), "flows": str(args.flows), "split": args.split, "steps": args.steps,
+              "seed": args.seed, "max_samples": args.max_samples, "readout": args.readout}
+    refuse_other_inputs(out, inputs, legacy=("model", "flows"))
     result = evaluate_flow(args.model, args.flows, split=args.split, steps=args.steps, seed=args.seed,
                            max_samples=args.max_samples, readout=args.readout)
     print(json.dumps(result, indent=2))
-    out = args.out or Path(args.model) / f"eval_{args.split}.json"
-    write_json(out, {**result, "model": str(args.model), "flows": str(args.flows),
+    write_json(out, {**result, "model": str(args.model), "flows": str(args.flows), "inputs": inputs,
                      **provenance(args.argv)})
     print(f"saved {out}")
+
 
 def add_commands(sub) -> None:
     """eval-policy, eval, eval-suite, eval-flow."""
@@ -94,7 +108,7 @@ def add_commands(sub) -> None:
     p.add_argument("--steps", type=int, default=None, help="DDIM steps (default: the policy's own)")
     p.add_argument("--spacing", default=None, choices=["leading", "trailing"],
                    help="where the steps sit (default: the policy's own)")
-    p.add_argument("--out", type=Path, default=None, help="default: RUN/eval_val.json")
+    p.add_argument("--out", type=Path, default=None, help="results JSON (default outputs/eval-policy/RUN.json)")
     p.set_defaults(func=_cmd_eval_policy)
 
     p = sub.add_parser("eval", help="closed-loop episodes of a policy, with or without a RoboFlow4D planner")
@@ -143,6 +157,7 @@ def add_commands(sub) -> None:
     p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the model's)")
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None,
+                   help="results JSON (default outputs/eval-flow/MODEL_FLOWS_SPLIT.json)")
     readout_argument(p)
     p.set_defaults(func=_cmd_eval_flow)

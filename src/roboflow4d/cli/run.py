@@ -62,7 +62,7 @@ def add_commands(sub) -> None:
     p.add_argument("--goal", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="metres, world frame: where the gripper's points are to end around, in place of the goal "
                         "the model reads (a model with a goal)")
-    p.add_argument("--out", type=Path, default=Path("plan.json"))
+    p.add_argument("--out", type=Path, default=Path("outputs/plan.json"))
     p.set_defaults(func=_cmd_plan)
 
     p = sub.add_parser("info", help="parameter count of a model preset, by module")

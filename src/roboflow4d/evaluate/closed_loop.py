@@ -154,6 +154,17 @@ class EvalJob:
     readout: tuple[str, ...] = ()  # key=value: how the planner's goal reader is read (--readout)
     plan_offset: float | None = None  # metres: each plan's goal moved this far (loop/ladder.py)
     plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
+    weights: tuple[tuple[str, str], ...] = ()  # (what, SHA-256 digest) of the weights evaluated
+
+    @classmethod
+    def weights_of(cls, policy: str, planner: str | None) -> tuple[tuple[str, str], ...]:
+        """The digests of the policy's and the planner's weights: results of other weights never mix."""
+        from roboflow4d.fileio import file_digest
+
+        found = [("policy", _model_folder(Path(policy), "policy_config.json") / "policy.safetensors")]
+        if planner is not None and planner != ORACLE:
+            found.append(("planner", _model_folder(Path(planner), "config.json") / "model.safetensors"))
+        return tuple((what, file_digest(path)) for what, path in found if path.is_file())
 
     def meta(self) -> dict:
         meta = {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
@@ -165,6 +176,8 @@ class EvalJob:
             meta["plan_offset"] = self.plan_offset
         if self.plan_error:
             meta["plan_error"] = True
+        if self.weights:
+            meta["weights_sha256"] = dict(self.weights)
         return meta if self.sim_backend == "cpu" else {**meta, "sim_backend": self.sim_backend}
 
 
@@ -183,10 +196,17 @@ def _finished_episodes(out: Path, meta: dict) -> dict[int, dict]:
     for path in [out, *_part_files(out)]:
         if not path.is_file():
             continue
-        previous = json.loads(path.read_text())
-        if previous.get("meta") != meta:
-            raise RoboFlow4DError(f"{path} holds results of other settings ({previous.get('meta')}); "
-                                  "use another --out")
+        try:
+            previous = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise RoboFlow4DError(f"{path} is not a results file ({err}): a copy cut short? Move it away or give "
+                                  "another --out") from err
+        earlier = previous.get("meta") if isinstance(previous, dict) else None
+        if earlier != meta:
+            earlier = earlier if isinstance(earlier, dict) else {}
+            differ = ", ".join(f"{k} {earlier.get(k)!r} -> {meta.get(k)!r}" for k in sorted(set(earlier) | set(meta))
+                               if earlier.get(k) != meta.get(k))
+            raise RoboFlow4DError(f"{path} holds results of other settings ({differ}); use another --out")
         done.update((e["seed"], e) for e in previous["episodes"])
     return done
 
@@ -333,7 +353,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     out = Path(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),
-                  plan_offset, plan_error)
+                  plan_offset, plan_error, EvalJob.weights_of(str(policy), str(planner) if planner else None))
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first

@@ -39,8 +39,10 @@ def sample_errors(model: RoboFlow4D, dataset: FlowDataset, mean_displacement: to
     errors: dict[str, list] = {}
     count, seconds = 0, 0.0
     for batch in tqdm(loader, desc="eval-flow", disable=not progress):
-        if max_samples is not None and count >= max_samples:
-            break
+        if max_samples is not None:
+            if count >= max_samples:
+                break
+            batch = {k: v[: max_samples - count] for k, v in batch.items()}  # exactly max_samples in all
         true = batch["flow"]
         start = time.perf_counter()
         pred = model.plan(batch["images"], batch["instruction"], batch["query_uv"], steps=steps,

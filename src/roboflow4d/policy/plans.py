@@ -7,7 +7,6 @@ refused rather than silently reused.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -19,11 +18,11 @@ from tqdm import tqdm
 
 from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import atomic_path
+from roboflow4d.fileio import atomic_path, file_digest
 
 
 def _fingerprint(model_dir: Path, flow_file: Path, steps: int | None, seed: int) -> str:
-    digest = hashlib.sha256((model_dir / "model.safetensors").read_bytes()).hexdigest()[:16]
+    digest = file_digest(model_dir / "model.safetensors")
     return json.dumps({"model_sha256": digest, "flows": flow_file.name, "flow_bytes": flow_file.stat().st_size,
                        "steps": steps, "seed": seed}, sort_keys=True)
 

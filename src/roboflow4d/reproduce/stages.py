@@ -74,7 +74,13 @@ def same_settings(recorded: dict | None, current: dict) -> bool:
 
 # Options whose default changed after records were made with them unwritten, at the value those records
 # used: the driver now writes them out, and a command without one is the same command as with this value.
-IMPLICIT_OPTIONS = {"make-flows": {"--query-frame": "first"}}
+# A value may depend on the command: eval-policy wrote into its --run folder until it had to be told to.
+IMPLICIT_OPTIONS = {"make-flows": {"--query-frame": "first"},
+                    "eval-policy": {"--out": lambda command: f"{_value(command, '--run')}/eval_val.json"}}
+
+
+def _value(command: list[str], option: str) -> str | None:
+    return command[command.index(option) + 1] if option in command[:-1] else None
 
 
 def _without_option(command: list[str], option: str, value: str | None = None) -> list[str]:
@@ -87,7 +93,7 @@ def _without_option(command: list[str], option: str, value: str | None = None) -
 
 def _without_implicit_options(command: list[str]) -> list[str]:
     for option, value in IMPLICIT_OPTIONS.get(command[0] if command else "", {}).items():
-        command = _without_option(command, option, value)
+        command = _without_option(command, option, value(command) if callable(value) else value)
     return command
 
 
@@ -143,7 +149,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                 ["train-policy", "--demos", str(demos), "--flows", str(flows), "--policy", policy, "--flow", source,
                  "--steps", str(config.policy_steps), "--batch-size", "64", "--seed", str(config.seed),
                  "--out", str(run), *threads],
-                ["eval-policy", "--run", str(run)],
+                ["eval-policy", "--run", str(run), "--out", str(run / "eval_val.json")],
             ], run / "model" / "policy.safetensors", run / "eval_val.json",
                 [make_flows] + ([train_world] if flow == "model" else []), output=run)
             out = root / "eval" / f"{arm}.json"
