@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from roboflow4d.hub import load_pretrained
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.layers import Attention, AttentionPool, fourier_features, mlp
 
@@ -38,7 +39,7 @@ def _dinov2(config: ModelConfig, hf_config: dict | None = None):
     if hf_config is not None:  # rebuilding a saved model: its architecture, its weights come later
         return Dinov2Model(Dinov2Config.from_dict(hf_config))
     if config.vision_weights:
-        return Dinov2Model.from_pretrained(config.vision_weights)
+        return load_pretrained(Dinov2Model.from_pretrained, config.vision_weights, "DINOv2 (--vision-weights)")
     s = config.vision
     return Dinov2Model(Dinov2Config(image_size=config.image_size, patch_size=s.patch, hidden_size=s.hidden,
                                     num_hidden_layers=s.layers, num_attention_heads=s.heads, mlp_ratio=s.mlp_ratio))
@@ -53,7 +54,7 @@ def _siglip(config: ModelConfig, hf_config: dict | None = None):
         return SiglipModel(SiglipConfig(text_config=hf_config["text_config"], vision_config=hf_config["vision_config"],
                                         initializer_factor=hf_config.get("initializer_factor", 1.0)))
     if config.text_weights:
-        return SiglipModel.from_pretrained(config.text_weights)
+        return load_pretrained(SiglipModel.from_pretrained, config.text_weights, "SigLIP (--text-weights)")
     s = config.siglip
     common = dict(hidden_size=s.hidden, num_hidden_layers=s.layers, num_attention_heads=s.heads,
                   intermediate_size=s.hidden * s.mlp_ratio)
@@ -119,7 +120,8 @@ class ObservationEncoder(nn.Module):
             if self.tokenizer is None:
                 from transformers import AutoTokenizer
 
-                self.tokenizer = AutoTokenizer.from_pretrained(self.config.text_weights)
+                self.tokenizer = load_pretrained(AutoTokenizer.from_pretrained, self.config.text_weights,
+                                                 "SigLIP tokenizer (--text-weights)")
             tok = self.tokenizer(texts, padding="max_length", truncation=True,
                                  max_length=self.config.text_max_length, return_tensors="pt")
             return {"input_ids": tok["input_ids"].to(device)}

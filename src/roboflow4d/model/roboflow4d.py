@@ -410,12 +410,18 @@ class RoboFlow4D(nn.Module):
         except (KeyError, TypeError, RoboFlow4DError) as err:
             raise RoboFlow4DError(f"{folder / CONFIG_NAME} is not a RoboFlow4D config this version reads: "
                                   f"{err}") from err
+        if "transformers" not in meta:
+            raise RoboFlow4DError(f"{folder / CONFIG_NAME} lacks its encoders' configs ('transformers'): save the "
+                                  "model again with save_pretrained")
         tokenizer = None
         if config.text_weights:
             from transformers import AutoTokenizer
 
-            tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer")
-        model = cls(config, hf_configs=meta.get("transformers"), tokenizer=tokenizer)
+            if not (folder / "tokenizer").is_dir():
+                raise RoboFlow4DError(f"{folder} names text weights but has no tokenizer/ folder: save the model "
+                                      "again with save_pretrained")
+            tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer", local_files_only=True)
+        model = cls(config, hf_configs=meta["transformers"], tokenizer=tokenizer)  # nothing from the hub
         rename = rename_v1_weights if meta["model"].get("config_version", 1) == 1 else None
         load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME, rename)
         if readout:

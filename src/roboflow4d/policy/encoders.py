@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from roboflow4d.hub import load_pretrained
 from roboflow4d.model.encoders import ByteTokenizer
 from roboflow4d.model.layers import AttentionPool, fourier_features, mlp
 from roboflow4d.policy.config import PolicyConfig
@@ -52,7 +53,7 @@ def _resnet18(weights: str | None, hf_config: dict | None = None) -> nn.Module:
     if hf_config is not None:  # rebuilding a saved policy: its architecture; the weights come later
         net = ResNetModel(ResNetConfig.from_dict(hf_config))
     elif weights:
-        net = ResNetModel.from_pretrained(weights)
+        net = load_pretrained(ResNetModel.from_pretrained, weights, "ResNet-18 (--vision-weights)")
     else:
         net = ResNetModel(ResNetConfig(embedding_size=64, hidden_sizes=[64, 128, 256, 512], depths=[2, 2, 2, 2],
                                        layer_type="basic", hidden_act="relu", downsample_in_first_stage=False))

@@ -180,6 +180,9 @@ class FlowPolicy(nn.Module):
             config = PolicyConfig.from_dict(meta["policy"])
         except (KeyError, TypeError) as err:
             raise RoboFlow4DError(f"{folder / CONFIG_NAME} is not a policy config: {err}") from err
+        if config.vision != "cnn" and "resnet" not in meta:
+            raise RoboFlow4DError(f"{folder / CONFIG_NAME} lacks its ResNet's config ('resnet'): save the policy "
+                                  "again with save_pretrained")
         model = cls(config, resnet_config=meta.get("resnet"))  # the weights file holds the vision tower too
         load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME)
         return model.to(device).eval()
