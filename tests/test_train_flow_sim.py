@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 
 import pytest
 import torch
@@ -27,6 +28,11 @@ def test_killed_and_resumed_training_ends_where_an_uninterrupted_run_does(push_f
     with pytest.raises(RoboFlow4DError, match=r"other settings \(batch_size 4 -> 8\)"):
         train_flow(push_flows, tmp_path / "b", TINY, dataclasses.replace(_config(), batch_size=8), progress=False)
     assert json.loads((tmp_path / "b/train_config.json").read_text())["train"]["batch_size"] == 4  # untouched
+    other = tmp_path / "other_flows.h5"
+    shutil.copy(push_flows, other)
+    with pytest.raises(RoboFlow4DError, match=r"trained on other inputs \(--flows '.*', now '.*other_flows"):
+        train_flow(other, tmp_path / "b", TINY, _config(), progress=False)
+    assert json.loads((tmp_path / "b/train_config.json").read_text())["flows"] == str(push_flows)  # untouched
     resumed = train_flow(push_flows, tmp_path / "b", TINY, _config(), progress=False)
     a, b = load_file(str(straight / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
     assert a.keys() == b.keys()

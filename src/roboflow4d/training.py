@@ -84,6 +84,13 @@ def record_run(out: Path, run: dict, kind: str, config: TrainConfig) -> None:
         if previous[kind] != to_jsonable(run[kind]):
             raise RoboFlow4DError(f"{out} holds a run with another {kind} config: use another --out")
         check_resumable(out, previous["train"], config)
+        if current_state(out / "checkpoint") is not None:  # what it trains on must be what it trained on
+            now = {k: v for k, v in to_jsonable(run).items() if k not in (kind, "train")}
+            differ = [f"--{k.replace('_', '-')} {previous.get(k)!r}, now {v!r}" for k, v in now.items()
+                      if previous.get(k) != v]
+            if differ:
+                raise RoboFlow4DError(f"{out} holds a run trained on other inputs ({'; '.join(differ)}): resume it "
+                                      "with its own, or use another --out")
     write_json(saved, run)
 
 
