@@ -243,3 +243,23 @@ def test_demos_of_two_image_sizes_are_refused_before_any_work(push_demos, tmp_pa
     with pytest.raises(RoboFlow4DError, match=r"images of different sizes: 128x128 .*, 64x64 .*; collect them at one"):
         make_flows([push_demos, other], out, FlowConfig(), progress=False)
     assert not out.exists()
+
+
+def test_a_sealed_test_file_holds_only_test_episodes(push_demos, push_flows, tmp_path, capsys):
+    import h5py
+
+    from roboflow4d.data.dataset import FlowDataset
+
+    out = tmp_path / "test.h5"
+    assert main(["make-flows", "--demos", str(push_demos), "--out", str(out), "--test"]) == 0
+    assert "(0 train, 0 val, " in capsys.readouterr().out
+    with h5py.File(out) as f:
+        assert set(f["split"][()].tolist()) == {2}
+        assert {f[f"episodes/{i}"].attrs["split"] for i in range(len(f["episode_names"]))} == {"test"}
+    test = FlowDataset(out, "test")
+    assert len(test) == len(FlowDataset(push_flows, "all"))  # the same demos: every sample, now a test one
+    with pytest.raises(RoboFlow4DError, match="has no 'train' samples"):
+        FlowDataset(out, "train")
+    assert main(["make-flows", "--demos", str(push_demos), "--out", str(tmp_path / "t2.h5"), "--test",
+                 "--val-from", str(push_flows)]) == 2
+    assert "--test makes every episode a test episode: leave out --val-from" in capsys.readouterr().err

@@ -61,6 +61,26 @@ def test_eval_flow_reports_the_model_beside_both_baselines(tiny_model, push_flow
     assert result["inputs"]["flows"] == str(push_flows) and result["machine"]
 
 
+def test_eval_flow_on_a_sealed_test_file_takes_the_mean_motion_from_the_training_file_or_leaves_it_out(
+        tiny_model, push_demos, push_flows, tmp_path):
+    from roboflow4d.config import FlowConfig
+    from roboflow4d.data.flows import make_flows
+    from roboflow4d.evaluate.flow_metrics import evaluate_flow
+
+    test = tmp_path / "test.h5"
+    make_flows([push_demos], test, FlowConfig(), test=True, progress=False)
+    alone = evaluate_flow(tiny_model, test, split="test", max_samples=4, progress=False)
+    assert alone["split"] == "test" and alone["mean_motion"] is None and alone["mean_motion_from"] is None
+    beside = evaluate_flow(tiny_model, test, split="test", max_samples=4, progress=False, train_flows=push_flows)
+    assert beside["mean_motion"]["horizon_l2"] > 0 and beside["mean_motion_from"] == str(push_flows)
+    assert beside["horizon_l2"] == alone["horizon_l2"] and beside["samples"] == 4 and beside["episodes"] >= 1
+    other = tmp_path / "k4.h5"
+    make_flows([push_demos], other, FlowConfig(num_keyframes=4), test=True, progress=False)
+    with pytest.raises(RoboFlow4DError, match=r"k4.h5 has N=\d+, K=4, history=\d+; .* was trained on N=\d+, K=10, "
+                                              "history=\\d+: evaluate it on a flow file made with its make-flows"):
+        evaluate_flow(tiny_model, other, split="test", progress=False)
+
+
 def test_eval_flow_writes_under_outputs_not_into_the_model_it_reads(tiny_model, push_flows, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     before = sorted(p.name for p in tiny_model.iterdir())

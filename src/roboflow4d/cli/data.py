@@ -41,7 +41,7 @@ def _cmd_make_flows(args: argparse.Namespace) -> None:
     from roboflow4d.data.flows import make_flows
 
     report = make_flows(args.demos, args.out, _flow_config(args), teacher_file=args.teacher_features,
-                        val_from=args.val_from)
+                        val_from=args.val_from, test=args.test)
     print(report.summary())
     print(f"flows in {args.out}")
 
@@ -132,6 +132,9 @@ def add_commands(sub) -> None:
     p.add_argument("--outlier-min-distance", type=float, default=d.filters.outlier_min_distance)
     p.add_argument("--max-step", type=float, default=d.filters.max_step)
     p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="episodes held out")
+    p.add_argument("--test", action="store_true",
+                   help="a sealed test file: every episode is a test episode (demos from seeds nothing else used; "
+                        "docs/guide.md)")
     p.add_argument("--val-from", type=Path, default=None, metavar="FLOWS.h5",
                    help="hold out the episodes (by seed) held out in this earlier flow file, instead of "
                         "--val-fraction: a grown dataset keeps its validation episodes")

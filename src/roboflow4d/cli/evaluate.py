@@ -89,10 +89,11 @@ def _cmd_eval_flow(args: argparse.Namespace) -> None:
     out = args.out or _default_out("eval-flow", model.parent.name if model.name == "model" else model.name,
                                    Path(args.flows).stem, args.split)
     inputs = {"model": str(args.model), "flows": str(args.flows), "split": args.split, "steps": args.steps,
-              "seed": args.seed, "max_samples": args.max_samples, "readout": args.readout}
+              "seed": args.seed, "max_samples": args.max_samples, "readout": args.readout,
+              "train_flows": None if args.train_flows is None else str(args.train_flows)}
     refuse_other_inputs(out, inputs, legacy=("model", "flows"))
     result = evaluate_flow(args.model, args.flows, split=args.split, steps=args.steps, seed=args.seed,
-                           max_samples=args.max_samples, readout=args.readout)
+                           max_samples=args.max_samples, readout=args.readout, train_flows=args.train_flows)
     print(json.dumps(result, indent=2))
     write_json(out, {**result, "model": str(args.model), "flows": str(args.flows), "inputs": inputs,
                      **provenance(args.argv)})
@@ -153,7 +154,10 @@ def add_commands(sub) -> None:
     p = sub.add_parser("eval-flow", help="flow errors of a model and of the static / mean-motion baselines")
     p.add_argument("--model", required=True, type=Path)
     p.add_argument("--flows", required=True, type=Path)
-    p.add_argument("--split", default="val", choices=["train", "val", "all"])
+    p.add_argument("--split", default="val", choices=["train", "val", "test", "all"],
+                   help="val: the held-out split that choices are made on; test: a sealed test file's episodes")
+    p.add_argument("--train-flows", type=Path, default=None,
+                   help="the model's training flow file, for the mean-motion baseline on a sealed test file")
     p.add_argument("--steps", type=int, default=None, help="denoising steps (default: the model's)")
     p.add_argument("--max-samples", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)

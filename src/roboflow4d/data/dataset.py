@@ -41,7 +41,7 @@ class FlowDataset(Dataset):
 
     def __init__(self, path: str | Path, split: str = "train"):
         if split not in (*SPLITS, "all"):
-            raise RoboFlow4DError(f"split must be 'train', 'val' or 'all', got {split!r}")
+            raise RoboFlow4DError(f"split must be 'train', 'val', 'test' or 'all', got {split!r}")
         self.path = Path(path)
         with open_flow_file(self.path) as f:
             sel = np.ones(f["split"].shape[0], dtype=bool) if split == "all" else f["split"][()] == SPLITS[split]

@@ -15,7 +15,7 @@ dataset                    shape, dtype        meaning
 ``episode``                (S,) int32          index into ``episode_names``
 ``segment``                (S,) int32          atomic segment index within the episode
 ``start_t``                (S,) int32          start frame
-``split``                  (S,) uint8          0 train, 1 validation (split by episode)
+``split``                  (S,) uint8          0 train, 1 validation, 2 test (split by episode)
 ``instruction``            (S,) str            the task instruction
 ``episode_names``          (E,) str            e.g. ``PushCube-v1/episode_000003``
 ``episodes/<i>/rgb``       (T+1, H, W, 3) u8   the episode's images, stored once (samples refer to them)
@@ -47,7 +47,7 @@ from roboflow4d.errors import RoboFlow4DError
 FLOW_SCHEMA_VERSION = 1
 _SAMPLE_KEYS = ("flow", "visibility", "query_uv", "keyframe_t", "history_t", "episode", "start_t", "split",
                 "instruction")
-SPLITS = {"train": 0, "val": 1}
+SPLITS = {"train": 0, "val": 1, "test": 2}  # test: a sealed test file's episodes (make-flows --test)
 
 
 def open_versioned(path: str | Path, what: str, schema_version: int, fix: str) -> h5py.File:

@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from roboflow4d.config import FlowConfig
 from roboflow4d.data.episodes import episode_files, image_size, read_episode
-from roboflow4d.data.flow_file import FLOW_SCHEMA_VERSION, open_flow_file
+from roboflow4d.data.flow_file import FLOW_SCHEMA_VERSION, SPLITS, open_flow_file
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times, start_frames
 from roboflow4d.data.teacher import geometric_teacher, imported_teacher
 from roboflow4d.data.tracks import gripper_tracks
@@ -32,6 +32,7 @@ class FlowReport:
     samples: int = 0
     train_samples: int = 0
     val_samples: int = 0
+    test_samples: int = 0
     segments_per_episode: dict[int, int] = field(default_factory=dict)  # number of segments -> episodes
     track_sources: dict[str, int] = field(default_factory=dict)  # how the points were chosen -> count
     track_sources_per: str = "episode"  # what track_sources counts: "episode", or "sample" (query_frame "start")
@@ -41,7 +42,7 @@ class FlowReport:
 
     def summary(self) -> str:
         return (f"{self.episodes} episodes -> {self.samples} samples ({self.train_samples} train, "
-                f"{self.val_samples} val); segments per episode {self.segments_per_episode}; "
+                f"{self.val_samples} val, {self.test_samples} test); segments per episode {self.segments_per_episode}; "
                 f"points per {self.track_sources_per} {self.track_sources}; filter removed {self.filter_removed}; "
                 f"{self.file_mb:.1f} MB in {self.seconds:.0f} s")
 
@@ -124,17 +125,22 @@ def _query_tracks(episode, config: FlowConfig, name: str):
 
 
 def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig, *,
-               teacher_file: str | Path | None = None, val_from: str | Path | None = None,
+               teacher_file: str | Path | None = None, val_from: str | Path | None = None, test: bool = False,
                progress: bool = True) -> FlowReport:
     """Build the flow file from one or more demo folders; written atomically (all or nothing).
 
     The held-out episodes are a seeded random ``config.val_fraction`` of them, or, with ``val_from``, the
-    episodes held out in that earlier flow file (:func:`split_like`)."""
+    episodes held out in that earlier flow file (:func:`split_like`). With ``test`` every episode is a test
+    episode: a sealed test file, made once from seeds nothing else used, that no choice ever looks at; its
+    statistics are its own samples' (a model is never trained on it)."""
     start = time.perf_counter()
     files = [f for d in demo_dirs for f in episode_files(d)]
     _check_one_resolution(files)
+    if test and val_from is not None:
+        raise RoboFlow4DError("--test makes every episode a test episode: leave out --val-from")
     is_val = (split_like(files, val_from) if val_from is not None
               else split_episodes(len(files), config.val_fraction, config.split_seed))
+    split_code = np.full(len(files), SPLITS["test"]) if test else np.where(is_val, SPLITS["val"], SPLITS["train"])
     report = FlowReport(episodes=len(files),
                         track_sources_per="sample" if config.tracks.query_frame == "start" else "episode")
     samples: dict[str, list] = {}
@@ -164,12 +170,12 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
             if config.tracks.query_frame == "first":
                 sources = [first.source]  # one choice of points for the whole episode
             group.attrs.update(name=name, seed=episode.seed, instruction=episode.instruction,
-                               split="val" if is_val[index] else "train",
+                               split={v: k for k, v in SPLITS.items()}[int(split_code[index])],
                                track_source=",".join(sorted(set(sources))),
                                filter_counts=json.dumps(first.filter_counts), segments=json.dumps(segments))
             count = len(per_episode["start_t"])
             per_episode["episode"] = [index] * count
-            per_episode["split"] = [int(is_val[index])] * count
+            per_episode["split"] = [int(split_code[index])] * count
             per_episode["instruction"] = [episode.instruction] * count
             for key, values in per_episode.items():
                 samples.setdefault(key, []).extend(values)
@@ -195,8 +201,9 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
         for key, value in flow_statistics(train).items():
             f[f"stats/{key}"] = value
         report.samples = len(split)
-        report.val_samples = int(split.sum())
-        report.train_samples = report.samples - report.val_samples
+        report.val_samples = int((split == SPLITS["val"]).sum())
+        report.train_samples = int((split == SPLITS["train"]).sum())
+        report.test_samples = int((split == SPLITS["test"]).sum())
     report.seconds = time.perf_counter() - start
     report.file_mb = out.stat().st_size / 2**20
     return report

@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from roboflow4d.data.dataset import FlowDataset, collate_samples
+from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
@@ -49,7 +50,9 @@ def sample_errors(model: RoboFlow4D, dataset: FlowDataset, mean_displacement: to
                           cfg_scale=cfg_scale, generator=g)[:, 0]
         seconds += time.perf_counter() - start
         static = true[:, :, :1].expand_as(true)
-        baselines = {"model": pred, "static": static, "mean_motion": static + mean_displacement}
+        baselines = {"model": pred, "static": static}
+        if mean_displacement is not None:
+            baselines["mean_motion"] = static + mean_displacement
         for name, flow in baselines.items():
             for metric, values in flow_errors(flow, true).items():
                 errors.setdefault(f"{name}/{metric}", []).append(values)
@@ -57,12 +60,32 @@ def sample_errors(model: RoboFlow4D, dataset: FlowDataset, mean_displacement: to
     return errors, seconds
 
 
+def check_flow_settings(model: RoboFlow4D, dataset: FlowDataset, model_dir, flow_file) -> None:
+    """Refuse a flow file made with other make-flows settings than the model's training file."""
+    c = model.config
+    ours = (c.num_points, c.num_keyframes, c.history, c.history_first_frame)
+    theirs = (dataset.num_points, dataset.num_keyframes, dataset.history, dataset.first_frame)
+    if ours != theirs:
+        def describe(n, k, h, first):
+            return f"N={n}, K={k}, history={h}{' from the first frame' if first else ''}"
+
+        raise RoboFlow4DError(f"{flow_file} has {describe(*theirs)}; {model_dir} was trained on {describe(*ours)}: "
+                              "evaluate it on a flow file made with its make-flows settings")
+
+
 def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = "val", steps: int | None = None,
                   cfg_scale: float | None = None, batch_size: int = 32, seed: int = 0,
-                  max_samples: int | None = None, progress: bool = True, readout: list[str] | None = None) -> dict:
+                  max_samples: int | None = None, progress: bool = True, readout: list[str] | None = None,
+                  train_flows: str | Path | None = None) -> dict:
+    """The model's flow errors on ``split`` of ``flow_file`` beside the static and mean-motion baselines. The
+    mean motion is the training samples' mean displacement, from ``train_flows`` (default: ``flow_file``'s
+    own training split; a sealed test file has none, and without ``train_flows`` that baseline is left out)."""
     model = RoboFlow4D.from_pretrained(model_dir, readout=readout)
-    mean_disp = FlowDataset(flow_file, "train").stats["displacement_mean"]  # (K, 3)
-    errors, seconds = sample_errors(model, FlowDataset(flow_file, split), mean_disp, steps=steps,
+    dataset = FlowDataset(flow_file, split)
+    check_flow_settings(model, dataset, model_dir, flow_file)
+    source = train_flows or (None if split == "test" else flow_file)
+    mean_disp = None if source is None else FlowDataset(source, "train").stats["displacement_mean"]  # (K, 3)
+    errors, seconds = sample_errors(model, dataset, mean_disp, steps=steps,
                                     cfg_scale=cfg_scale, batch_size=batch_size, seed=seed,
                                     max_samples=max_samples, progress=progress)
     count = sum(len(values) for values in errors["model/horizon_l2"])
@@ -71,8 +94,11 @@ def evaluate_flow(model_dir: str | Path, flow_file: str | Path, *, split: str = 
     summary = {
         "horizon_l2": result["model/horizon_l2"], "ade": result["model/ade"],
         "static": {"horizon_l2": result["static/horizon_l2"], "ade": result["static/ade"]},
-        "mean_motion": {"horizon_l2": result["mean_motion/horizon_l2"], "ade": result["mean_motion/ade"]},
-        "samples": count, "split": split, "steps": steps or model.config.diffusion.sample_steps,
+        "mean_motion": None if mean_disp is None else {"horizon_l2": result["mean_motion/horizon_l2"],
+                                                       "ade": result["mean_motion/ade"]},
+        "mean_motion_from": None if source is None else str(source),
+        "samples": count, "episodes": len(set(dataset._index["episode"][:count].tolist())), "split": split,
+        "steps": steps or model.config.diffusion.sample_steps,
         "cfg_scale": model.config.diffusion.cfg_scale if cfg_scale is None else cfg_scale,
         "seconds_per_sample": seconds / max(count, 1), "seed": seed, "readout": readout or [],
     }
