@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
-# One named recipe of docs/recipes.md, from demos to its held-out record: bash scripts/recipe.sh push|stack-goal|pick-goal
+# One named recipe of docs/recipes.md, from demos to its records: bash scripts/recipe.sh push|stack-goal|pick-goal
 # Re-run to continue: demos are collected where they stopped, files already made are kept, training resumes.
-# DATA (default data/) and RUNS (default runs/recipes/) say where; the record goes to docs/results/recipes/NAME/.
+# DATA (default data/) and RUNS (default runs/recipes/) say where; the records go to docs/results/recipes/NAME/
+# (training seed SEED, default 0; another seed trains into NAME-seedS and records into NAME/seedS/).
+# Records: eval_val.json on the held-out split (what choices were made on) and eval_test.json on the task's
+# sealed test file: 30 demos from seed 30000, which no demo, choice or closed-loop evaluation uses.
 set -euo pipefail
 name=${1:?usage: scripts/recipe.sh push|stack-goal|pick-goal}
 bin=${BIN:-.venv/bin}
 data=${DATA:-data}
+seed=${SEED:-0}
 run=${RUNS:-runs/recipes}/$name
 record=docs/results/recipes/$name
+if [[ $seed != 0 ]]; then run=$run-seed$seed record=$record/seed$seed; fi
 mkdir -p "$record"
 rf() { "$bin/roboflow4d" "$@"; }
 # the data commands' own reports (counts, wall times) go into the record, beside collect.json
@@ -35,6 +40,14 @@ if [[ $name == pick-goal ]]; then
     --frame carry --out "$data/${name}_carry_views.h5"
   views=(--goal-views "$data/${name}_views.h5" --start-views "$data/${name}_carry_views.h5")
 fi
-rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size 16 --threads 2 "${views[@]}" --out "$run"
+rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size 16 --threads 2 "${views[@]}" \
+  --seed "$seed" --out "$run"
 cp "$run/train_config.json" "$run/metrics.jsonl" "$record/"
-rf eval-flow --model "$run/model" --flows "$flows" --split val --out "$record/eval_val.json"
+made "$record/eval_val.json" || rf eval-flow --model "$run/model" --flows "$flows" --split val \
+  --out "$record/eval_val.json"
+test_demos=$data/$env-test test_flows=$data/${name}_test.h5
+rf collect --env "$env" --num-demos 30 --seed 30000 --out "$test_demos"
+cp "$test_demos/collect.json" "docs/results/recipes/$name/collect_test.json"
+made "$test_flows" || report make-flows --demos "$test_demos" --out "$test_flows" "${flows_args[@]}" --test
+made "$record/eval_test.json" || rf eval-flow --model "$run/model" --flows "$test_flows" --split test \
+  --train-flows "$flows" --out "$record/eval_test.json"

@@ -156,8 +156,10 @@ def test_paper_preset_encoders_have_the_published_sizes(capsys):
     assert rows["SigLIP (global image + text)"] == pytest.approx(203.2, rel=0.01)  # siglip-base-patch16-224
     assert rows["FlowDiT: adaLN modulators"] == pytest.approx(236.0, rel=0.03)  # the release's 10 modulators
     assert rows["total"] == pytest.approx(sum(v for k, v in rows.items() if k != "total"), abs=0.05)
-    assert rows["total"] == pytest.approx(759.6, rel=0.05)  # the paper's 0.76B
-    assert f"{(rows['total'] / 759.609095 - 1) * 100:+.1f}%" in out
+    # the paper's 0.76B is 759.6 M in the authors' release; this preset is 732.6 M (its text tower and patch
+    # size differ, docs/results/flow_model_architecture.md): pinned, so a change of architecture shows
+    assert rows["total"] == pytest.approx(732.58, abs=0.01)
+    assert "this preset -3.6%" in out
 
 
 def test_info_counts_the_options_set(capsys):
@@ -306,3 +308,32 @@ def test_train_points_of_zero_or_n_keep_every_point_and_draw_nothing_more():
         assert torch.equal(losses[0][name], losses[1][name])
     with pytest.raises(RoboFlow4DError, match=r"train_points must be >= 0"):
         TINY.replace(train_points=-1)
+
+
+def test_plan_checks_its_inputs_at_the_boundary(tmp_path):
+    import json
+
+    from PIL import Image
+
+    from roboflow4d.model.planning import plan_from_files
+
+    model = RoboFlow4D(TINY)
+    model.save_pretrained(tmp_path / "m")
+    square, wide = tmp_path / "square.png", tmp_path / "wide.png"
+    Image.new("RGB", (48, 48), (90, 90, 90)).save(square)
+    Image.new("RGB", (64, 48), (90, 90, 90)).save(wide)
+    points = tmp_path / "uv.json"
+    points.write_text(json.dumps([[10, 10]] * (TINY.num_points - 1) + [[48, 5]]))
+    short = "push the cube"
+    result = plan_from_files(tmp_path / "m", square, short)
+    assert result["warnings"] == [] and result["shape"] == [1, TINY.num_points, TINY.num_keyframes, 3]
+    with pytest.raises(RoboFlow4DError, match="the instruction is empty"):
+        plan_from_files(tmp_path / "m", square, "  ")
+    with pytest.raises(RoboFlow4DError, match="wide.png is 64x48: the model was trained on square camera images"):
+        plan_from_files(tmp_path / "m", wide, short)
+    with pytest.raises(RoboFlow4DError, match=r"point 5 \(48, 5\) and 0 more lie outside the 48x48 image"):
+        plan_from_files(tmp_path / "m", square, short, points=points)
+    long = "pick up the red cube and stack it on the green cube"
+    [warning] = plan_from_files(tmp_path / "m", square, long)["warnings"]
+    assert f"reads at most {TINY.text_max_length} tokens" in warning
+    assert f"it reads {long[:TINY.text_max_length - 1]!r}" in warning

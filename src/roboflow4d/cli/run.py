@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from roboflow4d.cli.options import readout_argument
@@ -15,6 +16,8 @@ def _cmd_plan(args: argparse.Namespace) -> None:
     result = plan_from_files(args.model, args.image, args.instruction, history=args.history, points=args.points,
                              steps=args.steps, num_samples=args.num_samples, seed=args.seed, goal=args.goal,
                              out=args.out, readout=args.readout)
+    for warning in result["warnings"]:
+        print(warning, file=sys.stderr)
     print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
 
 

@@ -127,6 +127,17 @@ class ObservationEncoder(nn.Module):
             return {"input_ids": tok["input_ids"].to(device)}
         return {"input_ids": ByteTokenizer()(texts, self.config.text_max_length).to(device)}
 
+    def readable_instruction(self, text: str) -> str:
+        """The part of ``text`` this encoder reads (its tokenizer keeps ``text_max_length`` tokens)."""
+        if self.config.text_weights:
+            if self.tokenizer is None:
+                self._tokenize([text], "cpu")
+            ids = self.tokenizer(text, truncation=True, max_length=self.config.text_max_length)["input_ids"]
+            full = self.tokenizer(text)["input_ids"]
+            return text if len(ids) == len(full) else self.tokenizer.decode(ids, skip_special_tokens=True)
+        kept = text.encode("utf-8")[: self.config.text_max_length - 1]  # the end-of-text token takes one
+        return kept.decode("utf-8", errors="ignore")
+
     def encode_text(self, texts: list[str], device) -> torch.Tensor:
         return self.text_proj(_features(self.siglip.get_text_features(**self._tokenize(texts, device))))
 

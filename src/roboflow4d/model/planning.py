@@ -26,8 +26,9 @@ def load_image(path: str | Path) -> torch.Tensor:
     return torch.from_numpy(array).permute(2, 0, 1)
 
 
-def load_points(path: str | Path, num_points: int) -> torch.Tensor:
-    """Query points (N, 2) in pixels from a JSON list of [u, v] pairs or a .npy array."""
+def load_points(path: str | Path, num_points: int, image_size: tuple[int, int] | None = None) -> torch.Tensor:
+    """Query points (N, 2) in pixels from a JSON list of [u, v] pairs or a .npy array; with ``image_size``
+    (height, width) each must lie on the image."""
     path = Path(path)
     try:
         points = np.load(path) if path.suffix == ".npy" else np.asarray(json.loads(path.read_text()), np.float32)
@@ -37,7 +38,26 @@ def load_points(path: str | Path, num_points: int) -> torch.Tensor:
         raise RoboFlow4DError(f"{path}: query points must be a finite (N, 2) list of pixel [u, v], got {points.shape}")
     if len(points) != num_points:
         raise RoboFlow4DError(f"{path}: the model plans for {num_points} points, the file has {len(points)}")
+    if image_size is not None:
+        h, w = image_size
+        outside = np.flatnonzero((points[:, 0] < 0) | (points[:, 0] >= w) | (points[:, 1] < 0) | (points[:, 1] >= h))
+        if len(outside):
+            u, v = points[outside[0]]
+            raise RoboFlow4DError(f"{path}: point {outside[0]} ({u:g}, {v:g}) and {len(outside) - 1} more lie outside "
+                                  f"the {w}x{h} image; points are pixel [u, v] with 0 <= u < {w}, 0 <= v < {h}")
     return torch.from_numpy(points.astype(np.float32))
+
+
+def check_instruction(model: RoboFlow4D, instruction: str) -> str | None:
+    """Refuse an empty instruction; a warning (None: none) when it is longer than the model reads."""
+    if not instruction.strip():
+        raise RoboFlow4DError("the instruction is empty: give the task in words, e.g. --instruction 'pick up the "
+                              "red cube'")
+    kept = model.observation.readable_instruction(instruction)
+    if kept != instruction:
+        return (f"warning: the model reads at most {model.config.text_max_length} tokens of an instruction; of "
+                f"{instruction!r} it reads {kept!r} (a model trained with --set text_max_length=N reads more)")
+    return None
 
 
 def model_history(frames: list, n: int, first_frame: bool = False) -> list:
@@ -58,12 +78,17 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     model = RoboFlow4D.from_pretrained(model_dir, readout=readout)
     if goal is not None and len(goal) != 3:
         raise RoboFlow4DError(f"a goal is three numbers (x y z, metres, world frame), got {len(goal)}")
+    warning = check_instruction(model, instruction)
     frames = [load_image(p) for p in [*(history or []), image]]
     if len({f.shape for f in frames}) != 1:
         raise RoboFlow4DError("the history images and the current image must have the same size")
+    h, w = frames[-1].shape[1:]
+    if h != w:  # every training image is square (a ManiSkill or LIBERO camera); the encoders would squash it
+        raise RoboFlow4DError(f"{image} is {w}x{h}: the model was trained on square camera images; crop it to "
+                              "the camera's square view first")
     frames = model_history(frames, model.config.history, model.config.history_first_frame)
     images = torch.stack(frames)[None]
-    uv = load_points(points, model.config.num_points)[None] if points else None
+    uv = load_points(points, model.config.num_points, (h, w))[None] if points else None
     start = time.perf_counter()
     flow = model.plan(images, [instruction], uv, steps=steps, num_samples=num_samples,
                       generator=torch.Generator().manual_seed(seed),
@@ -71,7 +96,8 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     latency = time.perf_counter() - start
     result = {"flow": flow.tolist(), "shape": list(flow.shape), "units": "metres, world frame",
               "latency_s": latency, "instruction": instruction, "with_points": uv is not None,
-              "steps": steps or model.config.diffusion.sample_steps, "goal": goal}
+              "steps": steps or model.config.diffusion.sample_steps, "goal": goal, "warnings": [warning] if warning
+              else []}
     if out:
         write_json(out, result)
     return result
