@@ -119,3 +119,29 @@ def test_a_run_stopped_mid_way_says_where_it_resumes_and_then_ends_where_an_unin
 def test_a_save_interval_below_one_step_is_refused():
     with pytest.raises(RoboFlow4DError, match="--save-every"):
         TrainConfig(save_every=0)
+
+
+def test_a_model_file_cut_short_is_a_one_line_error_naming_it(tmp_path):
+    from tiny import TINY
+
+    from roboflow4d.model.roboflow4d import RoboFlow4D
+
+    RoboFlow4D(TINY).save_pretrained(tmp_path / "m")
+    weights = tmp_path / "m" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(RoboFlow4DError, match=r"model.safetensors is not a readable safetensors file .*copied only "
+                                              "in part"):
+        RoboFlow4D.from_pretrained(tmp_path / "m")
+
+
+def test_outputs_are_checked_before_any_work(tmp_path):
+    from roboflow4d.fileio import output_file, output_folder
+
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(RoboFlow4DError, match="--out .*file is a file; give a folder"):
+        output_folder(tmp_path / "file")
+    with pytest.raises(RoboFlow4DError, match="is a folder; give a file name"):
+        output_file(tmp_path)
+    with pytest.raises(RoboFlow4DError, match="cannot write into .*file/run .*give a folder you can write"):
+        output_folder(tmp_path / "file" / "run")  # a folder that cannot be made (as a read-only one cannot)
+    assert output_file(tmp_path / "new" / "r.json").parent.is_dir()

@@ -15,6 +15,7 @@ import shutil
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from roboflow4d.errors import RoboFlow4DError
@@ -45,11 +46,20 @@ def read_model_meta(folder: str | Path, *, weights_name: str, config_name: str, 
         raise RoboFlow4DError(f"{folder / config_name} is not valid JSON ({err}); save the {what} again") from err
 
 
+def read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """A safetensors file's tensors; a file that is cut short or not safetensors is a one-line error."""
+    try:
+        return load_file(str(path))
+    except (OSError, SafetensorError) as err:
+        raise RoboFlow4DError(f"{path} is not a readable safetensors file ({err}): copied only in part? "
+                              "Copy or save it again") from err
+
+
 def load_weights_strict(model: torch.nn.Module, weights: Path, config_name: str = "config.json",
                         rename=None) -> None:
     """Load ``weights`` into ``model``; refuse, naming the keys, when they do not match the model exactly.
     ``rename``: a function of the state dict that gives older files' tensors their current names."""
-    state = load_file(str(weights))
+    state = read_tensors(weights)
     if rename is not None:
         state = rename(state)
     expected = model.state_dict()
@@ -128,13 +138,13 @@ def save_training_state(checkpoint: Path, *, model: torch.nn.Module, ema: dict[s
 def load_training_state(folder: Path, *, model: torch.nn.Module, ema: dict[str, torch.Tensor],
                         optimizer: torch.optim.Optimizer, lr_scheduler, generator: torch.Generator) -> dict:
     meta = json.loads((folder / "state.json").read_text())
-    model.load_state_dict(load_file(str(folder / "model.safetensors")))
-    for k, v in load_file(str(folder / "ema.safetensors")).items():
+    model.load_state_dict(read_tensors(folder / "model.safetensors"))
+    for k, v in read_tensors(folder / "ema.safetensors").items():
         ema[k].copy_(v)
-    optimizer.load_state_dict(_unflatten_optimizer(load_file(str(folder / "optimizer.safetensors")),
+    optimizer.load_state_dict(_unflatten_optimizer(read_tensors(folder / "optimizer.safetensors"),
                                                    meta["optimizer"]))
     lr_scheduler.load_state_dict(meta["lr_scheduler"])
-    rng = load_file(str(folder / "rng.safetensors"))
+    rng = read_tensors(folder / "rng.safetensors")
     torch.set_rng_state(rng["torch"])
     generator.set_state(rng["loss"])
     return meta

@@ -36,6 +36,36 @@ def write_json(path: str | Path, data: Any) -> None:
         tmp.write_text(json.dumps(to_jsonable(data), indent=2, sort_keys=True) + "\n")
 
 
+def output_folder(path: str | Path) -> Path:
+    """``path`` as a folder a command writes into: made if missing; refused (one line) when it is a file or
+    cannot be written, before any work."""
+    from roboflow4d.errors import RoboFlow4DError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise RoboFlow4DError(f"--out {path} is a file; give a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test.{os.getpid()}{TMP_SUFFIX}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise RoboFlow4DError(f"cannot write into {path} ({err.strerror or err}); give a folder you can write") from err
+    return path
+
+
+def output_file(path: str | Path) -> Path:
+    """``path`` as a file a command writes: refused (one line) when it is a folder or its folder cannot be
+    written, before any work."""
+    from roboflow4d.errors import RoboFlow4DError
+
+    path = Path(path)
+    if path.is_dir():
+        raise RoboFlow4DError(f"--out {path} is a folder; give a file name")
+    output_folder(path.parent)
+    return path
+
+
 def file_digest(path: str | Path) -> str:
     """The first 16 hex digits of a file's SHA-256: what names a model's weights in the records."""
     import hashlib

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from roboflow4d.config import CollectConfig
 from roboflow4d.data.episodes import Episode, episode_path, stack_frames, write_episode
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import TMP_SUFFIX, write_json
+from roboflow4d.fileio import TMP_SUFFIX, output_folder, write_json
 
 MANIFEST = "collect.json"
 # Settings that must match for a folder to be resumed (num_demos and max_attempts may grow).
@@ -139,7 +139,7 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
     """Collect ``config.num_demos`` successful demos, trying seeds from ``config.seed`` upwards."""
     check_collect_env(config.env_id)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    output_folder(out_dir)
     for stale in out_dir.glob("*" + TMP_SUFFIX):  # left by an interrupted run
         stale.unlink()
     report = _load_manifest(out_dir, config, overwrite)

@@ -24,6 +24,7 @@ from roboflow4d.config import CollectConfig
 from roboflow4d.data.episodes import Episode, read_episode, stack_frames, write_episode
 from roboflow4d.data.libero_hdf5 import LiberoDemo, LiberoFileInfo, read_demos, write_demos
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import output_folder
 
 
 def render_states(scene, states: np.ndarray) -> list[dict]:
@@ -151,7 +152,7 @@ def import_libero_file(path: str | Path, env_id: str, out_dir: str | Path, *, re
 
     info, demos = read_demos(path, images=False)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    output_folder(out_dir)
     scene = LiberoScene(env_id, resolution=resolution)
     if info.instruction and info.instruction != scene.task.instruction:
         raise RoboFlow4DError(f"{path} holds demos of {info.instruction!r}, but {env_id} is "

@@ -21,7 +21,7 @@ from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_t
 from roboflow4d.data.teacher import geometric_teacher, imported_teacher
 from roboflow4d.data.tracks import gripper_tracks
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import atomic_path
+from roboflow4d.fileio import atomic_path, output_file
 
 _STR = h5py.string_dtype()
 
@@ -144,7 +144,7 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
     report = FlowReport(episodes=len(files),
                         track_sources_per="sample" if config.tracks.query_frame == "start" else "episode")
     samples: dict[str, list] = {}
-    out = Path(out)
+    out = output_file(out)
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         f.attrs.update(schema_version=FLOW_SCHEMA_VERSION, config=json.dumps(dataclasses.asdict(config)),
                        teacher=f"imported:{Path(teacher_file).name}" if teacher_file

@@ -40,7 +40,7 @@ from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.data.episodes import episode_files, read_episode
 from roboflow4d.data.flow_file import open_flow_file, open_versioned
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import atomic_path
+from roboflow4d.fileio import atomic_path, output_file
 
 GOAL_VIEWS_SCHEMA_VERSION = 1
 KIND = "goal_views"  # the file's "kind" attribute: a flow file has the same schema version
@@ -204,7 +204,7 @@ def make_goal_views(flows: str | Path, demo_dirs: list[str | Path], out: str | P
     """Render ``config.views`` goal views of each training episode of ``flows`` (its demos in
     ``demo_dirs``) into ``out``; ``limit`` renders only the first that many episodes (for tests)."""
     start = time.perf_counter()
-    flows, out = Path(flows), Path(out)
+    flows, out = Path(flows), output_file(out)
     with open_flow_file(flows) as f:
         flow_config = json.loads(f.attrs.get("config", "{}"))
         episodes = [(index, dict(group.attrs)) for index, group in

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.evaluate.stats import wilson_interval
-from roboflow4d.fileio import atomic_path, write_json
+from roboflow4d.fileio import atomic_path, output_file, write_json
 from roboflow4d.loop.config import LoopConfig
 from roboflow4d.loop.plan_error import summarise_plan_errors
 from roboflow4d.loop.runner import ClosedLoop
@@ -350,7 +350,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         raise RoboFlow4DError(f"--episodes must be at least 1, got {episodes}: an evaluation of no episode has "
                               "no result")
     sim_backend = loop_sim_backend(env_id, sim_backend)
-    out = Path(out)
+    out = output_file(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),
                   plan_offset, plan_error, EvalJob.weights_of(str(policy), str(planner) if planner else None))

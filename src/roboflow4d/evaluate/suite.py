@@ -13,7 +13,7 @@ from pathlib import Path
 
 from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
 from roboflow4d.evaluate.stats import wilson_interval
-from roboflow4d.fileio import atomic_path
+from roboflow4d.fileio import atomic_path, output_folder
 
 
 def _for_task(pattern: str | None, index: int) -> str | None:
@@ -26,7 +26,7 @@ def evaluate_suite(suite: str, policy: str, planner: str | None, *, tasks: list[
 
     parse_env_id(f"{suite}/0")
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    output_folder(out_dir)
     indices = list(range(suite_size(suite))) if tasks is None else tasks
     rows, total_wins, total = [], 0, 0
     for index in indices:

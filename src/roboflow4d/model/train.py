@@ -12,6 +12,7 @@ import torch
 from roboflow4d.data.dataset import FlowDataset
 from roboflow4d.data.goal_views import GoalViewDataset
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import output_folder
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.training import TrainConfig, fit, record_run
@@ -83,7 +84,7 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     (:mod:`roboflow4d.data.goal_views`); ``start_views``: one of ``goal-views --frame carry``, whose
     views the start frame's glimpse head (``goal.reader.start_head``) also learns from. ``stop_after``
     ends early (for tests)."""
-    out = Path(out)
+    out = output_folder(out)
     reader = model_config.goal.reader if model_config.goal is not None else None
     if goal_views is not None and reader is None:
         raise RoboFlow4DError("--goal-views trains a goal reader: use --preset pick-goal, or set goal.reader")

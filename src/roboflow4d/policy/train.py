@@ -16,6 +16,7 @@ from torch.utils.data import DataLoader
 
 from roboflow4d.data.dataset import collate_samples
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.fileio import output_folder
 from roboflow4d.policy.config import PolicyConfig
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.plans import cached_plans
@@ -67,7 +68,7 @@ def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train
                  flow: str = "none", flows: str | Path | None = None, max_plan_age: int = 8,
                  progress: bool = True, stop_after: int | None = None) -> Path:
     source = FlowSource.parse(flow)
-    out, demos = Path(out), Path(demos)
+    out, demos = output_folder(out), Path(demos)
     flows = Path(flows) if flows else None
     # the action space is the demos' (ManiSkill joint targets: 8; LIBERO end-effector deltas: 7)
     config = config.replace(use_flow=source.kind != "none", action_dim=_demo_action_dim(demos))
