@@ -38,41 +38,45 @@ def test_collect_report_lists_kept_seeds(push_demos):
     assert manifest["config"]["env_id"] == "PushCube-v1"
 
 
-def test_interrupted_collection_resumes_to_the_same_episodes(push_demos, tmp_path, monkeypatch):
+def test_interrupted_collection_resumes_to_the_same_episodes(tmp_path, monkeypatch):
     from roboflow4d.envs import maniskill
 
+    config = CollectConfig(env_id="PushCube-v1", num_demos=3, seed=0)
+    straight_dir = tmp_path / "straight"
+    collect(config, straight_dir, progress=False)
     real_replay = maniskill.replay
     calls = {"n": 0}
 
     def replay_then_interrupt(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt  # Ctrl-C while the second episode is being recorded
+        if calls["n"] == 3:
+            raise KeyboardInterrupt  # Ctrl-C while the third episode is being recorded
         return real_replay(*args, **kwargs)
 
     monkeypatch.setattr(maniskill, "replay", replay_then_interrupt)
-    config = CollectConfig(env_id="PushCube-v1", num_demos=2, seed=0)
+    run = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
-        collect(config, tmp_path, progress=False)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [MANIFEST, "episode_000000.h5"]
-    (tmp_path / "episode_000001.h5.tmp").write_bytes(b"half-written by a killed run")
+        collect(config, run, progress=False)
+    assert sorted(p.name for p in run.iterdir()) == [MANIFEST, "episode_000000.h5", "episode_000001.h5"]
+    (run / "episode_000002.h5.tmp").write_bytes(b"half-written by a killed run")
 
     monkeypatch.setattr(maniskill, "replay", real_replay)
-    report = collect(config, tmp_path, progress=False)
-    assert report.kept == [0, 1]
-    assert sorted(p.name for p in tmp_path.iterdir()) == [MANIFEST, "episode_000000.h5", "episode_000001.h5"]
-    for name in ("episode_000000.h5", "episode_000001.h5"):
-        resumed, straight = read_episode(tmp_path / name), read_episode(push_demos / name)
+    report = collect(config, run, progress=False)  # seed 2 now replays in a simulator that replayed nothing before
+    assert report.kept == [0, 1, 2]
+    names = [f"episode_00000{i}.h5" for i in range(3)]
+    assert sorted(p.name for p in run.iterdir()) == [MANIFEST, *names]
+    for name in names:  # byte for byte the same arrays
+        resumed, straight = read_episode(run / name), read_episode(straight_dir / name)
         np.testing.assert_array_equal(resumed.actions, straight.actions)
         for key in straight.frames:
-            np.testing.assert_array_equal(resumed.frames[key], straight.frames[key], err_msg=key)
+            np.testing.assert_array_equal(resumed.frames[key], straight.frames[key], err_msg=f"{name} {key}")
 
     # a finished folder is not touched again; other settings on the same folder are refused
-    mtime = (tmp_path / "episode_000000.h5").stat().st_mtime_ns
-    assert collect(config, tmp_path, progress=False).kept == [0, 1]
-    assert (tmp_path / "episode_000000.h5").stat().st_mtime_ns == mtime
+    mtime = (run / "episode_000000.h5").stat().st_mtime_ns
+    assert collect(config, run, progress=False).kept == [0, 1, 2]
+    assert (run / "episode_000000.h5").stat().st_mtime_ns == mtime
     with pytest.raises(RoboFlow4DError, match="resolution=128"):
-        collect(CollectConfig(env_id="PushCube-v1", num_demos=2, resolution=64), tmp_path, progress=False)
+        collect(CollectConfig(env_id="PushCube-v1", num_demos=3, resolution=64), run, progress=False)
 
 
 def test_unknown_env_and_zero_demos_are_refused_before_any_output(tmp_path, capsys):

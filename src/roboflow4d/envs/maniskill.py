@@ -217,8 +217,11 @@ def observe(env, obs) -> dict[str, np.ndarray]:
 
 
 def replay(render_env, seed: int, actions: np.ndarray) -> tuple[list[dict[str, np.ndarray]], np.ndarray]:
-    """Replay planned actions with rendering: per-frame records (T+1) and per-step success (T,)."""
-    obs, _ = render_env.reset(seed=seed)
+    """Replay planned actions with rendering: per-frame records (T+1) and per-step success (T,). The scene is
+    rebuilt first (``reconfigure``): a replay in a scene that ran other episodes before drifts by a fraction
+    of a millimetre from one in a fresh scene, so without it a resumed collection would differ from an
+    uninterrupted one."""
+    obs, _ = render_env.reset(seed=seed, options={"reconfigure": True})
     frames = [observe(render_env, obs)]
     success = []
     for action in actions:
