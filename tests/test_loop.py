@@ -91,6 +91,21 @@ def test_atomic_replans_when_the_gripper_command_changes_and_at_the_cap():
     assert result.replans == {"start": 1, "gripper": 1, "cap": 1}
 
 
+def test_a_gripper_flicker_ends_the_atomic_task_only_when_the_new_sign_holds():
+    # closes for one step at 3 (a flicker), then for good from step 8
+    executor = StepExecutor(gripper=lambda t: -1.0 if t == 3 or t >= 8 else 1.0)
+    config = LoopConfig(replan="atomic", max_steps_per_plan=50, max_steps=16)
+    planner = RecordingPlanner(length=5.0)
+    result, _ = run(config, planner, executor)
+    assert planner.calls == [0, 4, 9] and result.replans["gripper"] == 2  # the flicker fired a plan of its own
+    planner = RecordingPlanner(length=5.0)
+    executor = StepExecutor(gripper=lambda t: -1.0 if t == 3 or t >= 8 else 1.0)
+    result, _ = run(LoopConfig(**{**config.__dict__, "gripper_debounce": 3}), planner, executor)
+    assert planner.calls == [0, 11] and result.replans == {"start": 1, "gripper": 1}  # steps 8, 9, 10 closed
+    with pytest.raises(RoboFlow4DError, match="gripper_debounce must be >= 1"):
+        LoopConfig(gripper_debounce=0)
+
+
 def test_atomic_replans_when_the_gripper_reaches_the_plans_goal():
     planner = RecordingPlanner(length=0.5)  # the goal is 0.5 ahead: five steps of 0.1
     result, _ = run(LoopConfig(replan="atomic", goal_tolerance=0.05, max_steps=12), planner)

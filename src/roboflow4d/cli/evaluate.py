@@ -34,7 +34,7 @@ def _loop_config(args: argparse.Namespace, env_id: str):
     from roboflow4d.loop.config import LoopConfig
 
     return LoopConfig(replan=args.replan, replan_every=args.replan_every, replan_unit=args.replan_unit,
-                      max_steps_per_plan=args.max_steps_per_plan,
+                      max_steps_per_plan=args.max_steps_per_plan, gripper_debounce=args.gripper_debounce,
                       mode=args.mode, planner_timeout=args.planner_timeout, fallback=args.fallback,
                       plan_samples=args.plan_samples, max_plan_spread=args.max_plan_spread,
                       max_steps=args.max_steps or default_max_steps(env_id))
@@ -50,6 +50,8 @@ def _loop_options(p: argparse.ArgumentParser) -> None:
                    help="what --replan-every counts: control steps, or whole action chunks (a new plan drops the "
                         "rest of the current chunk, so 'chunk' never cuts one short)")
     p.add_argument("--max-steps-per-plan", type=int, default=40)
+    p.add_argument("--gripper-debounce", type=int, default=1,
+                   help="steps a new gripper command sign must hold before it ends the atomic task (1: at once)")
     p.add_argument("--mode", default="sync", choices=["sync", "async"])
     p.add_argument("--planner-timeout", type=float, default=10.0, help="seconds")
     p.add_argument("--fallback", default="last_plan", choices=["last_plan", "no_plan"])

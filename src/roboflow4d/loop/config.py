@@ -13,7 +13,8 @@ class LoopConfig:
     """Replanning rule, planner mode and fault handling of :class:`~roboflow4d.loop.runner.ClosedLoop`.
 
     ``replan="atomic"`` (the paper's): a new plan when the current atomic task is complete, which is the
-    first of: the gripper command changes sign (grasp or release: the boundary the flow data is cut at);
+    first of: the gripper command changes sign and holds the new sign for ``gripper_debounce`` steps (grasp
+    or release: the boundary the flow data is cut at, with make-flows' ``--debounce``);
     the gripper is within ``goal_tolerance`` of where the plan says it ends up; ``max_steps_per_plan``
     executor steps have passed. ``replan="every"``: a new plan every ``replan_every`` executor steps, or with
     ``replan_unit="chunk"`` every ``replan_every`` whole action chunks (the paper's fast/slow ratio r). A
@@ -25,6 +26,7 @@ class LoopConfig:
     replan_every: int = 8  # r, for replan="every"
     replan_unit: str = "step"  # what r counts: executor steps ("step") or whole action chunks ("chunk")
     max_steps_per_plan: int = 40
+    gripper_debounce: int = 1  # executed steps a new gripper sign must hold before it ends the atomic task
     goal_tolerance: float = 0.02  # metres
     mode: str = "sync"  # "sync": the policy waits for each plan; "async": it acts on the last plan meanwhile
     planner_timeout: float = 10.0  # seconds; a plan that takes longer counts as a fault
@@ -42,7 +44,7 @@ class LoopConfig:
             raise RoboFlow4DError(f"mode must be 'sync' or 'async', got {self.mode!r}")
         if self.fallback not in ("last_plan", "no_plan"):
             raise RoboFlow4DError(f"fallback must be 'last_plan' or 'no_plan', got {self.fallback!r}")
-        for name in ("replan_every", "max_steps_per_plan", "plan_samples", "max_steps"):
+        for name in ("replan_every", "max_steps_per_plan", "plan_samples", "max_steps", "gripper_debounce"):
             if getattr(self, name) < 1:
                 raise RoboFlow4DError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.planner_timeout <= 0:

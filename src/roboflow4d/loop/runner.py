@@ -152,7 +152,7 @@ class ClosedLoop:
         result = EpisodeResult(seed=seed)
         self._result, self._slot, self._env = result, PlanSlot(), env
         self._pending: _PlannerCall | None = None
-        self._steps_since_plan = self._chunks_since_plan = 0
+        self._steps_since_plan = self._chunks_since_plan = self._gripper_held = 0
         self._plan_gripper = None
         self._plan_origin = self._request_origin = self._plan_displacement = None
         history: deque = deque(maxlen=max(self.executor.obs_horizon, getattr(self.planner, "history", 1)))
@@ -209,7 +209,9 @@ class ClosedLoop:
         if cfg.replan == "every":
             done = self._chunks_since_plan if cfg.replan_unit == "chunk" else self._steps_since_plan
             return "every" if done >= cfg.replan_every else None
-        if gripper != 0 and gripper != self._plan_gripper:
+        changed = gripper != 0 and gripper != self._plan_gripper
+        self._gripper_held = self._gripper_held + 1 if changed else 0  # a flicker back resets the count
+        if self._gripper_held >= cfg.gripper_debounce:
             return "gripper"
         moved = self._plan_displacement  # a plan that stays put has no goal to reach: the cap decides
         if moved is not None and self._plan_origin is not None:
@@ -221,7 +223,7 @@ class ClosedLoop:
 
     # ---- calling the planner -------------------------------------------------------------------------
     def _request(self, history, obs, *, reason: str, wait: bool) -> None:
-        self._steps_since_plan = self._chunks_since_plan = 0
+        self._steps_since_plan = self._chunks_since_plan = self._gripper_held = 0
         self._plan_gripper = None
         if self._pending is not None:  # one call at a time; a hung one is given up on when it times out
             self._collect(wait=False)
