@@ -37,6 +37,14 @@ def _quantiles(values: list[float]) -> dict:
     return {"median": statistics.median(values), "p95": float(np.percentile(values, 95)), "count": len(values)}
 
 
+def plan_ages(episode: dict) -> list[int]:
+    """How old the plan was at each executed step of an episode: steps since it came into use (its
+    ``plan_steps``; the first plan at step 0). A base policy's steps count as acting on a plan of age 0."""
+    starts = [0, *episode.get("plan_steps", [])]
+    ends = [*starts[1:], episode["steps"]]
+    return [age for s, e in zip(starts, ends, strict=True) for age in range(e - s)]
+
+
 def summarise(episodes: list[dict]) -> dict:
     n = len(episodes)
     wins = [e for e in episodes if e["success"]]
@@ -51,6 +59,7 @@ def summarise(episodes: list[dict]) -> dict:
         "planner_latency_s": _quantiles([x for e in episodes for x in e["planner_latency"]]),
         "policy_latency_s": _quantiles([x for e in episodes for x in e["policy_latency"]]),
         "planner_calls_per_episode": statistics.mean(e["planner_calls"] for e in episodes) if n else 0.0,
+        "plan_age_steps": _quantiles([float(a) for e in episodes for a in plan_ages(e)]),
         # wall time per executed step: simulation, rendering, policy chunks and plans together
         "control_step_s": sum(e["seconds"] for e in episodes) / max(sum(e["steps"] for e in episodes), 1),
         "faults": faults, "fallbacks": fallbacks,
