@@ -68,6 +68,8 @@ class FakeCommands:
             wins = [True, True, True, False] if with_planner else [True, False, False, False]
             if "--replan-every" in command:  # the r ablation: r = 1 solves everything, r = 2 nothing
                 wins = [_arg(command, "--replan-every") == Path("1")] * 4
+            if "--plan-offset" in command and float(command[command.index("--plan-offset") + 1]) > 0:
+                wins = [False] * 4  # the ladder: plans sent 4 cm off fail
             episodes = [{"seed": 1000 + i, "success": w, "tcp_path": [[0.0, 0.0, 0.0]] * 50}
                         for i, w in enumerate(wins)]
             summary = {"planner_latency_s": {"median": 0.01 if with_planner else None},
@@ -182,6 +184,24 @@ def test_ratio_ablation_is_paired_against_the_atomic_rule(tmp_path, fake):
     assert "3/4 = 75%" in atomic
     assert "4/4 = 100%" in r1 and "+1 / -0 (p = 1.00)" in r1
     assert "0/4 = 0%" in r2 and "+0 / -3 (p = 0.25)" in r2
+
+
+def test_the_plan_error_ladder_pairs_each_rung_with_the_exact_plans_and_plots_it(tmp_path, fake):
+    import dataclasses
+
+    config = dataclasses.replace(CONFIG, flows=("none", "oracle"), ladder_task="PushCube-v1", ladder_policy="dp",
+                                 ladder_offsets=(0.0, 0.04))
+    names = [s.name for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work")]
+    assert names[-2:] == ["ladder-dp-0cm", "ladder-dp-4cm"]
+    ladder = [s for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work") if s.name == "ladder-dp-4cm"]
+    assert ladder[0].commands[0][-2:] == ["--plan-offset", "0.04"] and "oracle" in ladder[0].commands[0]
+    report = _run(tmp_path, config).read_text()
+    table = report.split("## The plan-error ladder (PushCube-v1, dp trained on exact plans)")[1].splitlines()
+    assert next(line for line in table if line.startswith("| 0 cm |")).startswith("| 0 cm | 3/4 = 75% |")
+    assert "0/4 = 0%" in (far := next(line for line in table if line.startswith("| 4 cm |")))
+    assert "+0 / -3 (p = 0.25)" in far
+    assert (tmp_path / "images/ladder_PushCube-v1.png").stat().st_size > 1000  # docs/images beside docs/results
+    assert "![success against the goal offset](../images/ladder_PushCube-v1.png)" in report
 
 
 def test_a_changed_world_model_preset_reruns_the_model_arm_and_not_the_base(tmp_path, fake, monkeypatch):

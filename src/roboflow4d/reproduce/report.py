@@ -59,27 +59,78 @@ def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
     return rows
 
 
-def ratio_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
-    """The r ablation: one row per ratio, and the per-atomic-task rule, paired against the latter."""
+def _paired_row(record: dict | None, baseline: dict | None) -> dict:
+    """Success of one evaluation record, with its Wilson interval, plans per episode and, given the record
+    of the arm it is compared with on the same seeds, the McNemar comparison."""
     from roboflow4d.evaluate.stats import paired_comparison, wilson_interval
 
+    if record is None:
+        return {}
+    wins = _successes(record)
+    k, n = sum(wins.values()), len(wins)
+    row = {"successes": k, "episodes": n, "rate": k / n, "wilson": wilson_interval(k, n),
+           "plans": record["result"]["summary"]["planner_calls_per_episode"]}
+    if baseline is not None and baseline is not record:
+        row["paired"] = paired_comparison(_successes(baseline), wins)
+    return row
+
+
+def ratio_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    """The r ablation: one row per ratio, and the per-atomic-task rule, paired against the latter."""
     if config.ablation_task not in config.tasks or "dp" not in config.policies or "model" not in config.flows:
         return []
     stages = {s.name: s for s in plan_stages(config, config.ablation_task, work)}
     atomic = current_record(results, stages["eval-dp-model"], work)
-    rows = []
-    for r, name in [("atomic", "eval-dp-model"), *((str(r), f"eval-dp-model-r{r}") for r in config.ratios)]:
-        record = current_record(results, stages[name], work)
-        row: dict = {"r": r}
-        if record is not None:
-            wins = _successes(record)
-            k, n = sum(wins.values()), len(wins)
-            row.update(successes=k, episodes=n, rate=k / n, wilson=wilson_interval(k, n),
-                       plans=record["result"]["summary"]["planner_calls_per_episode"])
-            if r != "atomic" and atomic is not None:
-                row["paired"] = paired_comparison(_successes(atomic), wins)
-        rows.append(row)
-    return rows
+    return [{"r": r, **_paired_row(current_record(results, stages[name], work), atomic)}
+            for r, name in [("atomic", "eval-dp-model"), *((str(r), f"eval-dp-model-r{r}") for r in config.ratios)]]
+
+
+def ladder_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    """The plan-error ladder: one row per goal offset, each paired against the exact plans (offset 0)."""
+    if config.ladder_task not in config.tasks or config.ladder_policy not in config.policies \
+            or "oracle" not in config.flows:
+        return []
+    stages = {s.name: s for s in plan_stages(config, config.ladder_task, work)}
+    names = [(r, f"ladder-{config.ladder_policy}-{round(r * 100)}cm") for r in config.ladder_offsets]
+    records = {r: current_record(results, stages[name], work) for r, name in names}
+    exact = records.get(0.0)
+    return [{"offset_cm": r * 100, **_paired_row(records[r], exact)} for r, _ in names]
+
+
+def _paired_cell(row: dict) -> str:
+    if "paired" not in row:
+        return "-"
+    p = row["paired"]
+    return f"+{p['only_b']} / -{p['only_a']} (p = {p['p_value']:.2f})"
+
+
+def plot_ladder(rows: list[dict], task: str, policy: str, out: Path) -> Path | None:
+    """Success against the goal offset, with 95% Wilson intervals (PNG); None while no rung has run."""
+    done = [r for r in rows if "successes" in r]
+    if not done:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from roboflow4d.fileio import atomic_path
+
+    x = [r["offset_cm"] for r in done]
+    y = [100 * r["rate"] for r in done]
+    err = [[100 * (r["rate"] - r["wilson"][0]) for r in done], [100 * (r["wilson"][1] - r["rate"]) for r in done]]
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color="tab:blue")
+    ax.set_xlabel("goal offset of the exact plans (cm)")
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"{task}, {policy} trained on exact plans, {done[0]['episodes']} paired seeds", fontsize=9)
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return out
 
 
 def _stored_records(config: ReproduceConfig, work: Path, results: Path):
@@ -176,10 +227,28 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
                 lines.append(f"| {r['r']} | not yet run | | | |")
                 continue
             lo, hi = r["wilson"]
-            paired = "-" if "paired" not in r else (f"+{r['paired']['only_b']} / -{r['paired']['only_a']} "
-                                                    f"(p = {r['paired']['p_value']:.2f})")
             lines.append(f"| {r['r']} | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | {lo:.0%}-{hi:.0%} | "
-                         f"{r['plans']:.1f} | {paired} |")
+                         f"{r['plans']:.1f} | {_paired_cell(r)} |")
+    ladder = ladder_rows(config, work, results)
+    if any("successes" in r for r in ladder):
+        task, policy = config.ladder_task, config.ladder_policy
+        image = plot_ladder(ladder, task, policy, results.parent.parent / "images" / f"ladder_{task}.png")
+        lines += ["", f"## The plan-error ladder ({task}, {policy} trained on exact plans)", "",
+                  "The oracle arm's policy acting on the oracle's exact plans with their goal moved by a random 3D "
+                  "offset of fixed length (direction uniform on the sphere, a new one per plan; keyframe k of K "
+                  "moved by k/(K-1) of it, `eval --plan-offset`): how accurate a planner must be for its plans to "
+                  "pay. Each rung is paired against the exact plans (0 cm) on the same seeds.",
+                  "", "| goal offset | success | 95% Wilson | plans per episode | vs 0 cm, same seeds (McNemar p) |",
+                  "| --- | --- | --- | --- | --- |"]
+        for r in ladder:
+            if "successes" not in r:
+                lines.append(f"| {r['offset_cm']:g} cm | not yet run | | | |")
+                continue
+            lo, hi = r["wilson"]
+            lines.append(f"| {r['offset_cm']:g} cm | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | "
+                         f"{lo:.0%}-{hi:.0%} | {r['plans']:.1f} | {_paired_cell(r)} |")
+        if image is not None:
+            lines += ["", f"![success against the goal offset](../images/{image.name})"]
     progress = [r for r in rows if r.get("milestones")]
     if progress:
         lines += ["", "## How far the episodes got", "",
