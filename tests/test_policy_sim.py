@@ -1,5 +1,7 @@
 """Policies on real ManiSkill3 demonstrations: the samples, the plan sources, train-policy and eval-policy."""
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from tiny import TINY_POLICY
 
 from roboflow4d.cli import main
 from roboflow4d.data.episodes import episode_files, read_episode
+from roboflow4d.envs.maniskill import INSTRUCTIONS
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.train import evaluate_policy, train_policy
@@ -57,6 +60,8 @@ def test_train_and_eval_policy_end_to_end_with_oracle_flows(push_demos, push_flo
     folder = train_policy(push_demos, tmp_path, CONFIG.replace(denoiser=denoiser), _train(), flow="oracle",
                           flows=push_flows, progress=False)
     assert (folder / "policy.safetensors").is_file()
+    saved = json.loads((folder / "policy_config.json").read_text())
+    assert saved["trained_on"] == {"instructions": [INSTRUCTIONS["PushCube-v1"]]}  # what eval checks the env by
     result = evaluate_policy(tmp_path, progress=False)
     assert result["flow"] == "oracle" and result["samples"] > 10
     assert np.isfinite(result["mse"]) and result["mse"] > 0

@@ -11,6 +11,7 @@ from tiny import TINY
 
 from roboflow4d.checkpoint import current_state
 from roboflow4d.cli import main
+from roboflow4d.envs.maniskill import INSTRUCTIONS
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.train import TrainConfig, train_flow
 
@@ -59,6 +60,8 @@ def test_eval_flow_reports_the_model_beside_both_baselines(tiny_model, push_flow
     assert result["static"]["ade"] < result["static"]["horizon_l2"]  # static error grows towards the goal
     assert result["samples"] == 8  # exactly: the last batch is cut
     assert result["inputs"]["flows"] == str(push_flows) and result["machine"]
+    saved = json.loads((model / "config.json").read_text())
+    assert saved["trained_on"] == {"instructions": [INSTRUCTIONS["PushCube-v1"]]}  # what eval checks the env by
 
 
 def test_eval_flow_on_a_sealed_test_file_takes_the_mean_motion_from_the_training_file_or_leaves_it_out(

@@ -21,11 +21,17 @@ from safetensors.torch import load_file, save_file
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import atomic_path
 
+TRAINED_ON = "trained_on"  # the key of a model folder's JSON naming the instructions it was trained on
+
 
 def save_model_folder(folder: str | Path, model: torch.nn.Module, meta: dict, *, weights_name: str,
                       config_name: str) -> None:
-    """A model folder: its tensors (safetensors) and ``meta`` (JSON: the config that rebuilds it), atomically."""
+    """A model folder: its tensors (safetensors) and ``meta`` (JSON: the config that rebuilds it), atomically.
+    A model's ``trained_on`` (``{"instructions": [...]}``, set by training) is saved beside: evaluation checks it
+    against the task it runs (:func:`roboflow4d.evaluate.compatibility.check_loop_models`)."""
     folder = Path(folder)
+    if getattr(model, "trained_on", None):
+        meta = {**meta, TRAINED_ON: model.trained_on}
     folder.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     with atomic_path(folder / weights_name) as tmp:

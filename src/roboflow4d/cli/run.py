@@ -33,7 +33,7 @@ def _cmd_info(args: argparse.Namespace) -> None:
 def _cmd_demo(args: argparse.Namespace) -> None:
     from roboflow4d.demo import run_demo
 
-    run_demo(Path(args.out), episodes=args.episodes, compile=args.compile)
+    run_demo(Path(args.out), episodes=args.episodes, env_id=args.task, compile=args.compile)
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> None:
@@ -96,6 +96,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("demo", help="the main job on the embedded default (what `make demo` runs)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"))
     p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--task", default="PushCube-v1", help="a task with shipped checkpoints (checkpoints/)")
     p.add_argument("--compile", action="store_true",
                    help="compile the policy and planner (torch.compile: faster, after a minute or two of warm-up)")
     p.set_defaults(func=_cmd_demo)

@@ -64,6 +64,10 @@ class FlowDataset(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
+    def instructions(self) -> list[str]:
+        """The distinct instructions of the split: the tasks a model trained on it knows."""
+        return sorted({i.decode() if isinstance(i, bytes) else str(i) for i in self._index["instruction"]})
+
     def _h5(self) -> h5py.File:
         if self._file is None:
             self._file = h5py.File(self.path, "r")

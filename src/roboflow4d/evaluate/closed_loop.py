@@ -19,16 +19,12 @@ import numpy as np
 from tqdm import tqdm
 
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.evaluate.compatibility import ORACLE, check_loop_models, model_folder
 from roboflow4d.evaluate.stats import wilson_interval
 from roboflow4d.fileio import atomic_path, output_file, write_json
 from roboflow4d.loop.config import LoopConfig
 from roboflow4d.loop.plan_error import summarise_plan_errors
 from roboflow4d.loop.runner import ClosedLoop
-
-
-def _model_folder(path: Path, config_name: str) -> Path:
-    """A training run folder (train-policy, train-flow) or the model folder inside it."""
-    return path / "model" if (path / "model" / config_name).is_file() else path
 
 
 def _quantiles(values: list[float]) -> dict:
@@ -97,7 +93,6 @@ def markdown_summary(meta: dict, summary: dict) -> str:
     return "| | |\n| --- | --- |\n" + "".join(f"| {k} | {v} |\n" for k, v in rows)
 
 
-ORACLE = "oracle"  # --planner oracle: the expert's own future flow (roboflow4d.loop.oracle)
 
 
 def default_seed(env_id: str) -> int:
@@ -170,9 +165,9 @@ class EvalJob:
         """The digests of the policy's and the planner's weights: results of other weights never mix."""
         from roboflow4d.fileio import file_digest
 
-        found = [("policy", _model_folder(Path(policy), "policy_config.json") / "policy.safetensors")]
+        found = [("policy", model_folder(Path(policy), "policy_config.json") / "policy.safetensors")]
         if planner is not None and planner != ORACLE:
-            found.append(("planner", _model_folder(Path(planner), "config.json") / "model.safetensors"))
+            found.append(("planner", model_folder(Path(planner), "config.json") / "model.safetensors"))
         return tuple((what, file_digest(path)) for what, path in found if path.is_file())
 
     def meta(self) -> dict:
@@ -247,14 +242,14 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
     from roboflow4d.policy.policy import FlowPolicy
 
     torch.set_num_threads(1)  # single-sample inference and a CPU simulator: threads only contend
-    fl_policy = FlowPolicy.from_pretrained(_model_folder(Path(job.policy), "policy_config.json"))
+    fl_policy = FlowPolicy.from_pretrained(model_folder(Path(job.policy), "policy_config.json"))
     if job.compile:
         fl_policy = optimise_for_acting(fl_policy)
     if fl_policy.flow is not None and job.planner is None and position == 0:
         print("note: a flow policy without --planner acts on its no-plan token throughout")
     model = None  # loaded before the simulator starts: a bad folder is refused at once
     if job.planner is not None and job.planner != ORACLE:
-        model = RoboFlow4D.from_pretrained(_model_folder(Path(job.planner), "config.json"), readout=list(job.readout))
+        model = RoboFlow4D.from_pretrained(model_folder(Path(job.planner), "config.json"), readout=list(job.readout))
     env = make_loop_env(job.env_id, episodes=max(seeds) - job.seed + 1, seed=job.seed, planner=job.planner,
                         max_steps=job.loop.max_steps, sim_backend=job.sim_backend)
     executor = PolicyExecutor(fl_policy)
@@ -358,6 +353,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     if episodes < 1:
         raise RoboFlow4DError(f"--episodes must be at least 1, got {episodes}: an evaluation of no episode has "
                               "no result")
+    check_loop_models(env_id, policy, planner)
     sim_backend = loop_sim_backend(env_id, sim_backend)
     out = output_file(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,

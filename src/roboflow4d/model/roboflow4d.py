@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from roboflow4d.checkpoint import load_weights_strict, read_model_meta, save_model_folder
+from roboflow4d.checkpoint import TRAINED_ON, load_weights_strict, read_model_meta, save_model_folder
 from roboflow4d.config import override
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion, flow_space
@@ -424,6 +424,7 @@ class RoboFlow4D(nn.Module):
         model = cls(config, hf_configs=meta["transformers"], tokenizer=tokenizer)  # nothing from the hub
         rename = rename_v1_weights if meta["model"].get("config_version", 1) == 1 else None
         load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME, rename)
+        model.trained_on = meta.get(TRAINED_ON)
         if readout:
             if config.goal is None or config.goal.reader is None:
                 raise RoboFlow4DError(f"--readout sets how a goal reader is read: {folder} has none")

@@ -110,6 +110,7 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     record_run(out, run, "model", config)
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)
+    model.trained_on = {"instructions": train_set.instructions()}
     stats = train_set.stats
     mean, std = stats["position_mean"], stats["position_std"]
     if model_config.flow_space == "camera":

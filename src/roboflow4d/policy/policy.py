@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from roboflow4d.checkpoint import load_weights_strict, read_model_meta, save_model_folder
+from roboflow4d.checkpoint import TRAINED_ON, load_weights_strict, read_model_meta, save_model_folder
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model import diffusion
 from roboflow4d.policy.config import PolicyConfig
@@ -185,4 +185,5 @@ class FlowPolicy(nn.Module):
                                   "again with save_pretrained")
         model = cls(config, resnet_config=meta.get("resnet"))  # the weights file holds the vision tower too
         load_weights_strict(model, folder / WEIGHTS_NAME, CONFIG_NAME)
+        model.trained_on = meta.get(TRAINED_ON)
         return model.to(device).eval()

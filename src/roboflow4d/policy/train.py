@@ -82,6 +82,7 @@ def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train
     record_run(out, run, "policy", train)
     torch.manual_seed(train.seed)
     policy = FlowPolicy(config)
+    policy.trained_on = {"instructions": sorted(set(train_set.instructions))}
     policy.set_statistics(train_set.action_range(), train_set.state_range(),
                           *((train_set.flow_mean, train_set.flow_std) if config.use_flow else ()))
     return fit(policy, train_set, val_set, out, train, desc="train-policy", progress=progress,
