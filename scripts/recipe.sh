@@ -18,29 +18,25 @@ rf() { "$bin/roboflow4d" "$@"; }
 # the data commands' own reports (counts, wall times) go into the record, beside collect.json
 report() { rf "$@" | tee -a "$record/data.log"; }
 made() { [[ -e "$1" ]] && echo "kept $1"; }
+# the recipe's settings, written once in src/roboflow4d/recipes.py: env, demos, steps, preset, batch,
+# flows_args=(...) and goal_views=(VIEWS:FRAME ...)
+settings=$("$bin/python" -m roboflow4d.recipes "$name") || exit 2
+eval "$settings"
 views=()
-case $name in
-  push)
-    env=PushCube-v1 demos=400 steps=3000 preset=cpu-tiny flows_args=() ;;
-  stack-goal)
-    env=StackCube-v1 demos=100 steps=3000 preset=stack-goal flows_args=() ;;
-  pick-goal)
-    env=PickCube-v1 demos=300 steps=3200 preset=pick-goal flows_args=(--query-frame first --first-frame) ;;
-  *) echo "unknown recipe $name: choose push, stack-goal or pick-goal" >&2; exit 2 ;;
-esac
 demo_dir=$data/$env-$demos
 flows=$data/${name}_flows.h5
 rf collect --env "$env" --num-demos "$demos" --seed 0 --out "$demo_dir"
 cp "$demo_dir/collect.json" "$record/collect.json"
 made "$flows" || report make-flows --demos "$demo_dir" --out "$flows" "${flows_args[@]}"
-if [[ $name == pick-goal ]]; then
-  made "$data/${name}_views.h5" || report goal-views --flows "$flows" --demos "$demo_dir" --views 24 --seed 0 \
-    --out "$data/${name}_views.h5"
-  made "$data/${name}_carry_views.h5" || report goal-views --flows "$flows" --demos "$demo_dir" --views 16 --seed 0 \
-    --frame carry --out "$data/${name}_carry_views.h5"
-  views=(--goal-views "$data/${name}_views.h5" --start-views "$data/${name}_carry_views.h5")
-fi
-rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size 16 --threads 2 "${views[@]}" \
+for spec in "${goal_views[@]}"; do  # VIEWS:FRAME, e.g. 24:first
+  count=${spec%%:*} frame=${spec#*:}
+  file=$data/${name}_views.h5 option=--goal-views
+  if [[ $frame == carry ]]; then file=$data/${name}_carry_views.h5 option=--start-views; fi
+  made "$file" || report goal-views --flows "$flows" --demos "$demo_dir" --views "$count" --seed 0 \
+    --frame "$frame" --out "$file"
+  views+=("$option" "$file")
+done
+rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size "$batch" --threads 2 "${views[@]}" \
   --seed "$seed" --out "$run"
 cp "$run/train_config.json" "$run/metrics.jsonl" "$record/"
 made "$record/eval_val.json" || rf eval-flow --model "$run/model" --flows "$flows" --split val \

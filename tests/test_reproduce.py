@@ -51,13 +51,17 @@ class FakeCommands:
                                                           "failed_replay": [], "config": {"big": 1}}))
         elif name == "make-flows":
             with h5py.File(_arg(command, "--out"), "w") as f:
-                f["split"] = np.array([0, 0, 1], np.uint8)
+                f["split"] = np.array([2, 2, 2] if "--test" in command else [0, 0, 1], np.uint8)
                 f["episode_names"] = np.array([b"a", b"b"])
+        elif name == "goal-views":
+            with h5py.File(_arg(command, "--out"), "w") as f:
+                f.create_group("episodes/0")
         elif name == "train-flow":
             (_arg(command, "--out") / "model").mkdir(parents=True, exist_ok=True)
             (_arg(command, "--out") / "model" / "model.safetensors").write_bytes(b"x")
         elif name == "eval-flow":
-            _arg(command, "--out").write_text(json.dumps({"horizon_l2": 0.02, "model": str(_arg(command, "--model"))}))
+            _arg(command, "--out").write_text(json.dumps({"horizon_l2": 0.02, "static": {"horizon_l2": 0.1},
+                                                          "samples": 3, "model": str(_arg(command, "--model"))}))
         elif name == "train-policy":
             (_arg(command, "--out") / "model").mkdir(parents=True, exist_ok=True)
             (_arg(command, "--out") / "model" / "policy.safetensors").write_bytes(b"x")
@@ -79,6 +83,14 @@ class FakeCommands:
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps({"episodes": episodes, "summary": summary}))
         return 0
+
+
+@pytest.fixture(autouse=True)
+def plain_world(request, monkeypatch):
+    """The driver's bookkeeping is tested on the plain world stage (cpu-tiny on the policies' flows); the
+    tests marked ``recipes`` get each task's named recipe, as the real driver does."""
+    if "recipes" not in request.keywords:
+        monkeypatch.setattr(stages, "recipe_of_task", lambda task: None)
 
 
 @pytest.fixture
@@ -399,3 +411,27 @@ def test_a_driver_stopped_by_sigterm_stops_the_stage_it_runs(tmp_path):
     assert process.wait(timeout=30) == 128 + signal.SIGTERM
     with pytest.raises(ProcessLookupError):  # the stage's process is gone with its driver
         os.kill(child_pid, 0)
+
+
+@pytest.mark.recipes
+def test_each_task_trains_its_recipe_and_measures_it_on_the_sealed_test_file(tmp_path, fake):
+    config = stages.ReproduceConfig(tasks=("PickCube-v1",), policies=("dit",), flows=("none", "model", "oracle"),
+                                    episodes=4, ladder_offsets=(0.0,))
+    lines = []
+    rp.reproduce(config, tmp_path / "work", tmp_path / "results", dry_run=True, log=lines.append)
+    commands = {line.split("]")[1].split(":")[0].strip(): line for line in lines if line.startswith("[")}
+    world = [name for name in commands if name not in ("collect", "flows")][:8]
+    assert world == ["world-demos", "world-flows", "world-views-first", "world-views-carry", "world", "test-demos",
+                     "test-flows", "world-test"]
+    assert "--num-demos 300 --seed 0" in commands["world-demos"]  # the recipe's demos, not the policies' 100
+    assert "--preset pick-goal --steps 3200" in commands["world"] and "--start-views" in commands["world"]
+    assert "--num-demos 30 --seed 30000" in commands["test-demos"] and "--first-frame --test" in commands["test-flows"]
+    # the model arm learns plans on the policies' demos with the model's history; the oracle arm keeps its file
+    assert "plan-flows.h5 --policy dit --flow model:" in commands["policy-dit-model"]
+    assert "flows.h5 --policy dit --flow oracle" in commands["policy-dit-oracle"]
+    report = rp.reproduce(config, tmp_path / "work", tmp_path / "results" / "maniskill", log=lambda _: None)
+    row = next(line for line in report.read_text().splitlines() if line.startswith("| PickCube-v1 | pick-goal |"))
+    assert row == ("| PickCube-v1 | pick-goal | 300 | 2.00 cm (10.00 cm), 1/5.0, 3 samples | "
+                   "2.00 cm (10.00 cm), 1/5.0, 3 samples |")
+    recorded = json.loads((tmp_path / "results/maniskill/PickCube-v1/world.json").read_text())
+    assert recorded["settings"]["defaults"]["recipe"] == "pick-goal"

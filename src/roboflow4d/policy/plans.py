@@ -39,8 +39,11 @@ def cached_plans(model_dir: str | Path, flow_file: str | Path, cache: str | Path
             if f.attrs.get("fingerprint") != fingerprint:
                 raise RoboFlow4DError(f"{cache} holds plans of another model or flow file; delete it to replan")
             return f["plans"][()]
+    from roboflow4d.evaluate.flow_metrics import check_flow_settings
+
     model = RoboFlow4D.from_pretrained(model_dir)
     dataset = FlowDataset(flow_file, "all")
+    check_flow_settings(model, dataset, model_dir, flow_file)  # e.g. a history from the episode's first frame
     loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
     g = torch.Generator().manual_seed(seed)
     out = []

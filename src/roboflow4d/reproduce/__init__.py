@@ -2,10 +2,17 @@
 
 For each task the stages are, in order (each one a ``roboflow4d`` command, run as a subprocess):
 
-    collect -> flows -> world (train-flow, eval-flow) -> policy-P-F (train-policy, eval-policy) -> eval-P-F
+    collect -> flows -> policy-P-F (train-policy, eval-policy) -> eval-P-F
 
-for every policy P in {dp, dit} and flow source F in {none, model, oracle}. ``model``: plans of the task's
-own world model, at training time from the cached flow samples and in the loop from the planner.
+for every policy P in {dp, dit} and flow source F in {none, model, oracle}, and the world model's own:
+
+    world-demos -> world-flows -> world-views-* -> world (train-flow, eval-flow on the held-out split)
+    test-demos -> test-flows -> world-test (eval-flow on the sealed test file)
+
+each task's named recipe (:mod:`roboflow4d.recipes`: its demos, flow settings, goal views and preset; a
+task without one: ``cpu-tiny`` on the policies' flows). ``model``: plans of the task's world model, at
+training time from the cached flow samples (of ``plan-flows`` when the model's history starts at the
+episode's first frame) and in the loop from the planner.
 ``oracle``: the ground-truth flows at training time, and in the loop the expert's own future flow from a
 privileged motion-planning rollout of the same seed (:mod:`roboflow4d.loop.oracle`), the upper bound.
 On PushCube the fast/slow ratio r is also ablated (dp with model plans, a plan every r = 4, 2, 1 action

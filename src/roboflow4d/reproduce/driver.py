@@ -20,6 +20,7 @@ from roboflow4d.reproduce.stages import (
     _portable,
     _small,
     _unfinished,
+    _views_summary,
     claim_output,
     current_record,
     plan_stages,
@@ -38,8 +39,10 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
         if returncode != 0:
             raise RoboFlow4DError(f"stage {stage.task}/{stage.name} failed (exit {returncode}): "
                                   f"roboflow4d {' '.join(command)}; fix it and re-run, finished stages are kept")
-    if stage.name == "flows":
+    if stage.commands[-1][0] == "make-flows":
         _flows_summary(stage.artifact, stage.result_file)
+    elif stage.commands[-1][0] == "goal-views":
+        _views_summary(stage.artifact, stage.result_file)
     run = {"seconds": time.time() - start, "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
            "date": time.strftime("%Y-%m-%d")}
     result = _portable(_small(json.loads(stage.result_file.read_text())), work)

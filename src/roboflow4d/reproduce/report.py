@@ -59,6 +59,39 @@ def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
     return rows
 
 
+def world_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    """Each task's world model: its recipe, and its horizon error beside the static baseline on the held-out
+    split (what choices were made on) and on the sealed test file."""
+    from roboflow4d.recipes import recipe_of_task
+
+    rows = []
+    for task in config.tasks:
+        stages = {s.name: s for s in plan_stages(config, task, work)}
+        recipe = recipe_of_task(task)
+        row = {"task": task, "recipe": recipe.name if recipe else "cpu-tiny",
+               "demos": recipe.demos if recipe else config.demos}
+        for split, name in (("val", "world"), ("test", "world-test")):
+            if name not in stages:  # the plain world model has no sealed test stage
+                row[split] = "-"
+                continue
+            record = current_record(results, stages[name], work)
+            if record is not None:
+                result = record["result"]
+                row[split] = {"model": result["horizon_l2"], "static": result["static"]["horizon_l2"],
+                              "samples": result.get("samples")}
+        rows.append(row)
+    return rows
+
+
+def _world_cell(cell: dict | str | None) -> str:
+    if cell is None:
+        return "not yet run"
+    if isinstance(cell, str):
+        return cell
+    return (f"{cell['model'] * 100:.2f} cm ({cell['static'] * 100:.2f} cm), 1/{cell['static'] / cell['model']:.1f}"
+            + (f", {cell['samples']} samples" if cell.get("samples") else ""))
+
+
 def _paired_row(record: dict | None, baseline: dict | None) -> dict:
     """Success of one evaluation record, with its Wilson interval, plans per episode and, given the record
     of the arm it is compared with on the same seeds, the McNemar comparison."""
@@ -187,8 +220,9 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         "",
         "Written by `roboflow4d reproduce --report` from the stage records in `maniskill/` (commands, settings,",
         "machine, date and wall time of every stage are in those records). Settings:",
-        f"{config.demos} motion-planned demos per task, world model {config.world_steps} steps, policies "
-        f"{config.policy_steps} steps x 64, preset cpu-tiny, training seed {config.seed};",
+        f"policies on {config.demos} motion-planned demos per task, {config.policy_steps} steps x 64; each task's "
+        "world model its named recipe (docs/recipes.md, below); training seed "
+        f"{config.seed};",
         f"{config.episodes} closed-loop episodes per arm on seeds {config.eval_seed}.."
         f"{config.eval_seed + config.episodes - 1} (the same for every arm), step budgets "
         + ", ".join(f"{t} {STEP_BUDGETS.get(t, 100)}" for t in config.tasks) + ";",
@@ -214,6 +248,12 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | {r['successes']}/{r['episodes']} = "
                      f"{r['rate']:.0%} | {lo:.0%}-{hi:.0%} | {paired} | {paper} | {mse} | "
                      f"{ms} / {r['policy_ms'] * 1e3:.0f} | {hours:.2f} |")
+    lines += ["", "## The world models", "",
+              "Horizon error at the goal keyframe (static baseline in brackets) on the held-out split of the "
+              "recipe's own demos, and on the task's sealed test file (30 demos from seed 30000, which no choice "
+              "saw).", "", "| task | recipe | demos | held-out | sealed test |", "| --- | --- | --- | --- | --- |"]
+    lines += [f"| {r['task']} | {r['recipe']} | {r['demos']} | {_world_cell(r.get('val'))} | "
+              f"{_world_cell(r.get('test'))} |" for r in world_rows(config, work, results)]
     ablation = ratio_rows(config, work, results)
     if ablation:
         lines += ["", f"## The fast/slow ratio r ({config.ablation_task}, dp with RoboFlow4D plans)", "",

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from roboflow4d.fileio import to_jsonable, write_json
 from roboflow4d.model.config import preset
+from roboflow4d.recipes import TEST_DEMOS, TEST_SEED, recipe_of_task
 
 # the step budget of an episode: ManiSkill's baselines give 100 steps to end-effector-delta policies; our
 # demonstrations use joint-position control and take up to 80 / 99 / 131 steps, so Pick and Stack get more
@@ -133,25 +134,22 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows),
                                         "--query-frame", "first"]],
                        flows, root / "flows_summary.json", [collect], output=flows)
-    train_world = Stage(task, "world", [
-        ["train-flow", "--flows", str(flows), "--out", str(world), "--steps", str(config.world_steps),
-         "--seed", str(config.seed), *threads],
-        ["eval-flow", "--model", str(world / "model"), "--flows", str(flows), "--out", str(world / "eval_val.json")],
-    ], world / "model" / "model.safetensors", world / "eval_val.json", [make_flows],
-        defaults={"preset": to_jsonable(dataclasses.asdict(preset("cpu-tiny")))}, output=world)
-    stages = [collect, make_flows, train_world]
+    world_stages, train_world, plan_flows = _world_stages(config, task, root, collect, make_flows)
+    stages = [collect, make_flows, *world_stages]
     for policy in config.policies:
         for flow in config.flows:
             arm = f"{policy}-{flow}"
             run = root / "policy" / arm
             source = {"none": "none", "oracle": "oracle"}.get(flow, f"model:{world / 'model'}")
+            policy_flows = plan_flows if flow == "model" else make_flows  # plans: of the world model's settings
             train = Stage(task, f"policy-{arm}", [
-                ["train-policy", "--demos", str(demos), "--flows", str(flows), "--policy", policy, "--flow", source,
+                ["train-policy", "--demos", str(demos), "--flows", str(policy_flows.artifact), "--policy", policy,
+                 "--flow", source,
                  "--steps", str(config.policy_steps), "--batch-size", "64", "--seed", str(config.seed),
                  "--out", str(run), *threads],
                 ["eval-policy", "--run", str(run), "--out", str(run / "eval_val.json")],
             ], run / "model" / "policy.safetensors", run / "eval_val.json",
-                [make_flows] + ([train_world] if flow == "model" else []), output=run)
+                [policy_flows] + ([train_world] if flow == "model" else []), output=run)
             out = root / "eval" / f"{arm}.json"
             planner = {"none": [], "oracle": ["--planner", "oracle"]}.get(flow, ["--planner", str(world / "model")])
             evaluate = Stage(task, f"eval-{arm}", [
@@ -171,6 +169,77 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                                                                      "--replan-unit", "chunk"]],
                                         out_r, out_r, evaluate.needs, output=out_r))
     return stages
+
+
+def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage,
+                  make_flows: Stage) -> tuple[list[Stage], Stage, Stage]:
+    """The stages of a task's world model: its named recipe (:mod:`roboflow4d.recipes`) from its own demos,
+    evaluated on the held-out split and on the sealed test file; a task without a recipe gets the plain
+    ``cpu-tiny`` preset on the policies' flows. Returns the stages, the training stage, and the stage of the
+    flow file the model arm's policies learn the world model's plans on (made with the model's history)."""
+    threads = ["--threads", str(config.threads)]
+    world = root / "world"
+    recipe = recipe_of_task(task)
+    if recipe is None:
+        flows = make_flows.artifact
+        train_world = Stage(task, "world", [
+            ["train-flow", "--flows", str(flows), "--out", str(world), "--steps", str(config.world_steps),
+             "--seed", str(config.seed), *threads],
+            ["eval-flow", "--model", str(world / "model"), "--flows", str(flows), "--out",
+             str(world / "eval_val.json")],
+        ], world / "model" / "model.safetensors", world / "eval_val.json", [make_flows],
+            defaults={"preset": to_jsonable(dataclasses.asdict(preset("cpu-tiny")))}, output=world)
+        return [train_world], train_world, make_flows
+    stages = []
+    demos = collect
+    if recipe.demos != config.demos:  # a world model may learn from more demos of the task than the policies
+        out = root / "world-demos"
+        demos = Stage(task, "world-demos", [["collect", "--env", task, "--num-demos", str(recipe.demos),
+                                             "--seed", str(config.seed), "--out", str(out)]],
+                      out / "collect.json", out / "collect.json", output=out)
+        stages.append(demos)
+    flows = _make_flows_stage(task, "world-flows", demos, root / "world-flows.h5", recipe.flow_args)
+    stages.append(flows)
+    views = []
+    for goal_views in recipe.goal_views:
+        out = root / f"world-views-{goal_views.frame}.h5"
+        views.append(Stage(task, f"world-views-{goal_views.frame}", [
+            ["goal-views", "--flows", str(flows.artifact), "--demos", str(demos.output), "--views",
+             str(goal_views.views), "--seed", "0", "--frame", goal_views.frame, "--out", str(out)]],
+            out, out.with_suffix(".json"), [flows, demos], output=out))
+    view_args = [a for v in views for a in ("--start-views" if v.name.endswith("carry") else "--goal-views",
+                                               str(v.artifact))]
+    train_world = Stage(task, "world", [
+        ["train-flow", "--flows", str(flows.artifact), "--preset", recipe.preset, "--steps", str(recipe.steps),
+         "--batch-size", str(recipe.batch_size), *view_args, "--seed", str(config.seed), "--out", str(world),
+         *threads],
+        ["eval-flow", "--model", str(world / "model"), "--flows", str(flows.artifact), "--split", "val",
+         "--out", str(world / "eval_val.json")],
+    ], world / "model" / "model.safetensors", world / "eval_val.json", [flows, *views],
+        defaults={"recipe": recipe.name, "preset": to_jsonable(dataclasses.asdict(preset(recipe.preset)))},
+        output=world)
+    out = root / "test-demos"
+    test_demos = Stage(task, "test-demos", [["collect", "--env", task, "--num-demos", str(TEST_DEMOS), "--seed",
+                                             str(TEST_SEED), "--out", str(out)]],
+                       out / "collect.json", out / "collect.json", output=out)
+    test_flows = _make_flows_stage(task, "test-flows", test_demos, root / "test-flows.h5", (*recipe.flow_args,
+                                                                                              "--test"))
+    out = root / "world-test.json"
+    world_test = Stage(task, "world-test", [
+        ["eval-flow", "--model", str(world / "model"), "--flows", str(test_flows.artifact), "--split", "test",
+         "--train-flows", str(flows.artifact), "--out", str(out)]], out, out, [train_world, test_flows], output=out)
+    stages += [*views, train_world, test_demos, test_flows, world_test]
+    plan_flows = make_flows
+    if recipe.first_frame:  # the policies' demos with the model's history: its oldest frame the episode's first
+        plan_flows = _make_flows_stage(task, "plan-flows", collect, root / "plan-flows.h5",
+                                       ("--query-frame", "first", "--first-frame"))
+        stages.append(plan_flows)
+    return stages, train_world, plan_flows
+
+
+def _make_flows_stage(task: str, name: str, demos: Stage, out: Path, args: tuple[str, ...]) -> Stage:
+    return Stage(task, name, [["make-flows", "--demos", str(demos.output), "--out", str(out), *args]], out,
+                 out.with_name(out.stem + "_summary.json"), [demos], output=out)
 
 
 def ladder_stages(oracle_eval: Stage, root: Path, train: Stage, offsets: tuple[float, ...]) -> list[Stage]:
@@ -224,10 +293,20 @@ def _flows_summary(flows: Path, out: Path) -> None:
     import h5py
     import numpy as np
 
+    from roboflow4d.data.flow_file import SPLITS
+
     with h5py.File(flows, "r") as f:
-        is_val = np.asarray(f["split"]).astype(bool)  # 1: a validation sample
-        write_json(out, {"samples": int(len(is_val)), "episodes": int(len(f["episode_names"])),
-                         "split": {"train": int((~is_val).sum()), "val": int(is_val.sum())}})
+        split = np.asarray(f["split"])
+        counts = {name: int((split == code).sum()) for name, code in SPLITS.items() if (split == code).any()}
+        write_json(out, {"samples": int(len(split)), "episodes": int(len(f["episode_names"])),
+                         "split": counts or {"train": 0}})
+
+
+def _views_summary(views: Path, out: Path) -> None:
+    import h5py
+
+    with h5py.File(views, "r") as f:
+        write_json(out, {"episodes": len(f["episodes"])})
 
 
 def _marker(output: Path) -> Path:
