@@ -172,3 +172,29 @@ def test_eval_results_of_other_weights_at_the_same_path_are_refused_not_mixed(tm
     out.write_text(out.read_text()[:40])  # a results file cut short
     with pytest.raises(RoboFlow4DError, match="is not a results file .*Move it away or give another --out"):
         _finished_episodes(out, first.meta())
+
+
+def test_the_in_loop_error_rung_draws_its_lengths_from_an_eval_with_plan_errors(tmp_path):
+    import json
+
+    from roboflow4d.evaluate.closed_loop import EvalJob
+    from roboflow4d.loop.config import LoopConfig
+    from roboflow4d.loop.ladder import in_loop_goal_errors
+
+    results = tmp_path / "model.json"
+    results.write_text(json.dumps({"episodes": [
+        {"seed": 1000, "plan_errors": [{"goal_error": 0.02, "horizon_l2": 0.03, "atomic_task": 0},
+                                       {"goal_error": 0.05, "horizon_l2": 0.06, "atomic_task": 1}]},
+        {"seed": 1001, "plan_errors": [{"goal_error": 0.01, "horizon_l2": 0.01, "atomic_task": 0}]}]}))
+    assert in_loop_goal_errors(results) == (0.02, 0.05, 0.01)
+    meta = EvalJob("PickCube-v1", "p", "oracle", LoopConfig(), 1000, plan_offset=in_loop_goal_errors(results),
+                   plan_offset_from=str(results)).meta()["plan_offset"]
+    assert meta["lengths"] == 3 and meta["median"] == 0.02 and meta["from"] == str(results)
+    assert len(meta["sha256"]) == 64  # other errors, another digest: results never mix
+    without = tmp_path / "base.json"
+    without.write_text(json.dumps({"episodes": [{"seed": 1000}]}))
+    with pytest.raises(RoboFlow4DError, match="holds no plan errors: run its eval with --plan-error"):
+        in_loop_goal_errors(without)
+    (tmp_path / "cut.json").write_text('{"episodes": [')
+    with pytest.raises(RoboFlow4DError, match="is not an eval results file"):
+        in_loop_goal_errors(tmp_path / "cut.json")

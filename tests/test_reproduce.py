@@ -74,6 +74,9 @@ class FakeCommands:
                 wins = [_arg(command, "--replan-every") == Path("1")] * 4
             if "--plan-offset" in command and float(command[command.index("--plan-offset") + 1]) > 0:
                 wins = [False] * 4  # the ladder: plans sent 4 cm off fail
+            meta = {}
+            if "--plan-offset-from" in command:  # the rung of the world model's in-loop errors
+                wins, meta = [True, True, False, False], {"plan_offset": {"median": 0.03, "lengths": 12}}
             episodes = [{"seed": 1000 + i, "success": w, "tcp_path": [[0.0, 0.0, 0.0]] * 50}
                         for i, w in enumerate(wins)]
             summary = {"planner_latency_s": {"median": 0.01 if with_planner else None},
@@ -81,7 +84,7 @@ class FakeCommands:
                        "milestones": {"is_grasped": 4 if with_planner else 2}}
             out = _arg(command, "--out")
             out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps({"episodes": episodes, "summary": summary}))
+            out.write_text(json.dumps({"meta": meta, "episodes": episodes, "summary": summary}))
         return 0
 
 
@@ -435,3 +438,21 @@ def test_each_task_trains_its_recipe_and_measures_it_on_the_sealed_test_file(tmp
                    "2.00 cm (10.00 cm), 1/5.0, 3 samples |")
     recorded = json.loads((tmp_path / "results/maniskill/PickCube-v1/world.json").read_text())
     assert recorded["settings"]["defaults"]["recipe"] == "pick-goal"
+
+
+def test_the_ladder_has_a_rung_of_the_world_models_own_in_loop_errors(tmp_path, fake):
+    import dataclasses
+
+    config = dataclasses.replace(CONFIG, flows=("none", "model", "oracle"), ladder_task="PushCube-v1",
+                                 ladder_policy="dp", ladder_offsets=(0.0, 0.04), ratios=())
+    planned = {s.name: s for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work")}
+    assert "--plan-error" in planned["eval-dp-model"].commands[0]  # each model plan measured against the oracle
+    rung = planned["ladder-dp-model"]
+    assert rung.commands[0][-2:] == ["--plan-offset-from", str(planned["eval-dp-model"].output)]
+    assert planned["eval-dp-model"] in rung.needs
+    report = _run(tmp_path, config).read_text()
+    table = report.split("## The plan-error ladder")[1].splitlines()
+    row = next(line for line in table if line.startswith("| the world model's in-loop errors"))
+    assert row.startswith("| the world model's in-loop errors, median 3.0 cm | 2/4 = 50% |")
+    assert "+0 / -1 (p = 1.00)" in row  # paired against the exact plans (3/4)
+    assert (tmp_path / "images/ladder_PushCube-v1.png").stat().st_size > 1000

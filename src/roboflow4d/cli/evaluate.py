@@ -69,6 +69,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
                          loop=_loop_config(args, args.env), out=out, video_dir=args.video,
                          video_episodes=args.video_episodes, compile=args.compile, workers=args.workers,
                          sim_backend=args.sim_backend, readout=args.readout, plan_offset=args.plan_offset,
+                         plan_offset_from=args.plan_offset_from,
                          plan_error=args.plan_error, made_by=provenance(args.argv))
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
@@ -136,6 +137,9 @@ def add_commands(sub) -> None:
     readout_argument(p)
     p.add_argument("--plan-offset", type=float, default=None, metavar="METRES",
                    help="move each plan's goal this far in a random direction (the plan-error ladder)")
+    p.add_argument("--plan-offset-from", type=Path, default=None, metavar="RESULTS",
+                   help="instead, lengths drawn from the plans' goal errors in an eval --plan-error results file "
+                        "(the ladder's rung of a world model's own in-loop error)")
     p.add_argument("--plan-error", action="store_true",
                    help="compare each plan with the oracle's from the same state and points (ManiSkill; in the "
                         "results per plan and per atomic task)")

@@ -156,7 +156,9 @@ class EvalJob:
     video_episodes: int = 2
     sim_backend: str = "cpu"  # "cpu" or "gpu", as resolved by loop_sim_backend
     readout: tuple[str, ...] = ()  # key=value: how the planner's goal reader is read (--readout)
-    plan_offset: float | None = None  # metres: each plan's goal moved this far (loop/ladder.py)
+    # metres: each plan's goal moved this far (loop/ladder.py); several: one of them drawn per plan
+    plan_offset: float | tuple[float, ...] | None = None
+    plan_offset_from: str | None = None  # the results file the several lengths came from
     plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
     weights: tuple[tuple[str, str], ...] = ()  # (what, SHA-256 digest) of the weights evaluated
 
@@ -176,7 +178,14 @@ class EvalJob:
         # another simulator gives other episodes; the CPU one is left unsaid, as in results made before the option
         if self.readout:
             meta["readout"] = list(self.readout)
-        if self.plan_offset is not None:
+        if isinstance(self.plan_offset, tuple):  # an error distribution: its source, size and a digest
+            import hashlib
+
+            lengths = np.asarray(self.plan_offset)
+            meta["plan_offset"] = {"from": self.plan_offset_from, "lengths": len(lengths),
+                                   "median": float(np.median(lengths)),
+                                   "sha256": hashlib.sha256(lengths.astype("<f8").tobytes()).hexdigest()}
+        elif self.plan_offset is not None:
             meta["plan_offset"] = self.plan_offset
         if self.plan_error:
             meta["plan_error"] = True
@@ -328,7 +337,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False,
                          workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None,
-                         plan_offset: float | None = None, plan_error: bool = False,
+                         plan_offset: float | None = None, plan_offset_from: str | Path | None = None,
+                         plan_error: bool = False,
                          made_by: dict | None = None) -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
@@ -338,13 +348,20 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     beside ``out`` after every episode, merged into ``out`` at the end (and on a re-run after a kill).
     ``sim_backend``: see :func:`loop_sim_backend`; ``readout``: ``key=value`` changes to how the planner's goal
     reader is read; ``plan_offset``: metres, each plan's goal moved that far in a random direction (the
-    plan-error ladder, :mod:`roboflow4d.loop.ladder`); ``plan_error``: each plan compared with the oracle's
-    from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the episodes and summarised;
-    ``made_by``: the command, machine and date of the last call (:func:`roboflow4d.fileio.provenance`), kept
-    in the finished results file beside ``meta``."""
+    plan-error ladder, :mod:`roboflow4d.loop.ladder`); ``plan_offset_from``: instead, an ``eval --plan-error``
+    results file whose plans' goal errors give the lengths, one drawn per plan; ``plan_error``: each plan
+    compared with the oracle's from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the
+    episodes and summarised; ``made_by``: the command, machine and date of the last call
+    (:func:`roboflow4d.fileio.provenance`), kept in the finished results file beside ``meta``."""
+    if plan_offset_from is not None:
+        from roboflow4d.loop.ladder import in_loop_goal_errors
+
+        if plan_offset is not None:
+            raise RoboFlow4DError("give --plan-offset (one length) or --plan-offset-from (a file's), not both")
+        plan_offset = in_loop_goal_errors(plan_offset_from)
     if plan_offset is not None and planner is None:
         raise RoboFlow4DError("--plan-offset moves a planner's plans: give --planner (e.g. oracle)")
-    if plan_offset is not None and not plan_offset >= 0:
+    if plan_offset is not None and not np.all(np.asarray(plan_offset) >= 0):
         raise RoboFlow4DError(f"--plan-offset is a length in metres, >= 0; got {plan_offset}")
     if plan_error and (planner is None or str(planner) == ORACLE):
         raise RoboFlow4DError("--plan-error compares a world model's plans with the oracle's: give --planner MODEL")
@@ -358,7 +375,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     out = output_file(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),
-                  plan_offset, plan_error, EvalJob.weights_of(str(policy), str(planner) if planner else None))
+                  plan_offset, None if plan_offset_from is None else str(plan_offset_from), plan_error,
+                  EvalJob.weights_of(str(policy), str(planner) if planner else None))
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first

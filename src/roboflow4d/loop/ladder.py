@@ -10,9 +10,27 @@ episode, so the wrapped planner draws exactly what it draws unwrapped, and lengt
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 from roboflow4d.errors import RoboFlow4DError
+
+
+def in_loop_goal_errors(results: str | Path) -> tuple[float, ...]:
+    """The goal errors (metres) of every plan in an ``eval --plan-error`` results file: a world model's own
+    in-loop error distribution, for the ladder's rung of it (``eval --plan-offset-from``)."""
+    path = Path(results)
+    try:
+        episodes = json.loads(path.read_text())["episodes"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise RoboFlow4DError(f"{path} is not an eval results file ({err}); give the --out of an eval run "
+                              "with --plan-error") from err
+    errors = tuple(float(p["goal_error"]) for e in episodes for p in e.get("plan_errors", []))
+    if not errors:
+        raise RoboFlow4DError(f"{path} holds no plan errors: run its eval with --plan-error")
+    return errors
 
 
 def random_offset(length: float, rng: np.random.Generator) -> np.ndarray:

@@ -127,7 +127,21 @@ def ladder_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
     names = [(r, f"ladder-{config.ladder_policy}-{round(r * 100)}cm") for r in config.ladder_offsets]
     records = {r: current_record(results, stages[name], work) for r, name in names}
     exact = records.get(0.0)
-    return [{"offset_cm": r * 100, **_paired_row(records[r], exact)} for r, _ in names]
+    rows = [{"offset_cm": r * 100, **_paired_row(records[r], exact)} for r, _ in names]
+    model = stages.get(f"ladder-{config.ladder_policy}-model")
+    record = None if model is None else current_record(results, model, work)
+    if model is not None:  # the world model's own in-loop goal errors, one drawn per plan
+        median = None if record is None else record["result"]["meta"]["plan_offset"]["median"]
+        rows.append({"offset_cm": None if median is None else median * 100, "in_loop": True,
+                     **_paired_row(record, exact)})
+    return rows
+
+
+def _ladder_label(row: dict) -> str:
+    if not row.get("in_loop"):
+        return f"{row['offset_cm']:g} cm"
+    median = "" if row["offset_cm"] is None else f", median {row['offset_cm']:.1f} cm"
+    return f"the world model's in-loop errors{median}"
 
 
 def _paired_cell(row: dict) -> str:
@@ -149,11 +163,20 @@ def plot_ladder(rows: list[dict], task: str, policy: str, out: Path) -> Path | N
 
     from roboflow4d.fileio import atomic_path
 
-    x = [r["offset_cm"] for r in done]
-    y = [100 * r["rate"] for r in done]
-    err = [[100 * (r["rate"] - r["wilson"][0]) for r in done], [100 * (r["wilson"][1] - r["rate"]) for r in done]]
+    def errorbar(rows, **style):
+        y = [100 * r["rate"] for r in rows]
+        err = [[100 * (r["rate"] - r["wilson"][0]) for r in rows], [100 * (r["wilson"][1] - r["rate"]) for r in rows]]
+        ax.errorbar([r["offset_cm"] for r in rows], y, yerr=err, capsize=3, **style)
+
     fig, ax = plt.subplots(figsize=(5, 3.4))
-    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, color="tab:blue")
+    fixed = [r for r in done if not r.get("in_loop")]
+    if fixed:
+        errorbar(fixed, marker="o", color="tab:blue", label="fixed offset")
+    for row in (r for r in done if r.get("in_loop")):  # drawn at the median of the errors it drew from
+        errorbar([row], marker="s", color="tab:orange", linestyle="none",
+                 label="the world model's in-loop errors (at their median)")
+        ax.axvline(row["offset_cm"], color="tab:orange", alpha=0.4, linestyle="--")
+        ax.legend(fontsize=7, loc="upper right")
     ax.set_xlabel("goal offset of the exact plans (cm)")
     ax.set_ylabel("success (%)")
     ax.set_title(f"{task}, {policy} trained on exact plans, {done[0]['episodes']} paired seeds", fontsize=9)
@@ -282,10 +305,10 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
                   "| --- | --- | --- | --- | --- |"]
         for r in ladder:
             if "successes" not in r:
-                lines.append(f"| {r['offset_cm']:g} cm | not yet run | | | |")
+                lines.append(f"| {_ladder_label(r)} | not yet run | | | |")
                 continue
             lo, hi = r["wilson"]
-            lines.append(f"| {r['offset_cm']:g} cm | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | "
+            lines.append(f"| {_ladder_label(r)} | {r['successes']}/{r['episodes']} = {r['rate']:.0%} | "
                          f"{lo:.0%}-{hi:.0%} | {r['plans']:.1f} | {_paired_cell(r)} |")
         if image is not None:
             lines += ["", f"![success against the goal offset](../images/{image.name})"]

@@ -136,6 +136,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                        flows, root / "flows_summary.json", [collect], output=flows)
     world_stages, train_world, plan_flows = _world_stages(config, task, root, collect, make_flows)
     stages = [collect, make_flows, *world_stages]
+    evaluations: dict[str, Stage] = {}
     for policy in config.policies:
         for flow in config.flows:
             arm = f"{policy}-{flow}"
@@ -152,14 +153,18 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                 [policy_flows] + ([train_world] if flow == "model" else []), output=run)
             out = root / "eval" / f"{arm}.json"
             planner = {"none": [], "oracle": ["--planner", "oracle"]}.get(flow, ["--planner", str(world / "model")])
+            # the world model's plans are each compared with the oracle's from the same state (plan error)
+            measured = ["--plan-error"] if flow == "model" else []
             evaluate = Stage(task, f"eval-{arm}", [
                 ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
                  "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out),
-                 "--workers", str(config.workers)],
+                 "--workers", str(config.workers), *measured],
             ], out, out, [train] + ([train_world] if flow == "model" else []), output=out)
             stages += [train, evaluate]
+            evaluations[arm] = evaluate
             if task == config.ladder_task and arm == f"{config.ladder_policy}-oracle":
-                stages += ladder_stages(evaluate, root, train, config.ladder_offsets)
+                stages += ladder_stages(evaluate, root, train, config.ladder_offsets,
+                                        evaluations.get(f"{config.ladder_policy}-model"))
             if task == config.ablation_task and arm == "dp-model":
                 for r in config.ratios:
                     out_r = root / "eval" / f"{arm}-r{r}.json"
@@ -242,16 +247,23 @@ def _make_flows_stage(task: str, name: str, demos: Stage, out: Path, args: tuple
                  out.with_name(out.stem + "_summary.json"), [demos], output=out)
 
 
-def ladder_stages(oracle_eval: Stage, root: Path, train: Stage, offsets: tuple[float, ...]) -> list[Stage]:
-    """The rungs of the plan-error ladder: ``oracle_eval``'s command with its plans' goal moved by each offset."""
+def ladder_stages(oracle_eval: Stage, root: Path, train: Stage, offsets: tuple[float, ...],
+                  model_eval: Stage | None = None) -> list[Stage]:
+    """The rungs of the plan-error ladder: ``oracle_eval``'s command with its plans' goal moved by each offset,
+    and (given the same policy's evaluation with the world model's plans) by lengths drawn from the world
+    model's own in-loop goal errors, ``ladder-P-model``."""
     rungs = []
     arm = oracle_eval.name.removeprefix("eval-").removesuffix("-oracle")
-    for offset in offsets:
-        name = f"ladder-{arm}-{round(offset * 100)}cm"
+
+    def rung(name: str, option: list[str], needs: list[Stage]) -> Stage:
         out = root / "eval" / f"{name}.json"
         command = [c if c != str(oracle_eval.output) else str(out) for c in oracle_eval.commands[0]]
-        rungs.append(Stage(oracle_eval.task, name, [[*command, "--plan-offset", str(offset)]], out, out, [train],
-                           output=out))
+        return Stage(oracle_eval.task, name, [[*command, *option]], out, out, needs, output=out)
+
+    for offset in offsets:
+        rungs.append(rung(f"ladder-{arm}-{round(offset * 100)}cm", ["--plan-offset", str(offset)], [train]))
+    if model_eval is not None:
+        rungs.append(rung(f"ladder-{arm}-model", ["--plan-offset-from", str(model_eval.output)], [train, model_eval]))
     return rungs
 
 
