@@ -456,3 +456,36 @@ def test_the_ladder_has_a_rung_of_the_world_models_own_in_loop_errors(tmp_path, 
     assert row.startswith("| the world model's in-loop errors, median 3.0 cm | 2/4 = 50% |")
     assert "+0 / -1 (p = 1.00)" in row  # paired against the exact plans (3/4)
     assert (tmp_path / "images/ladder_PushCube-v1.png").stat().st_size > 1000
+
+
+def test_the_sealed_table_runs_every_arm_on_the_sealed_seeds_the_headline_with_each_seed_and_keeps_a_ledger(
+        tmp_path, fake):
+    import dataclasses
+
+    config = dataclasses.replace(CONFIG, policies=("dp", "dit"), flows=("none", "model"), ratios=(), sealed=True,
+                                 sealed_episodes=4, headline=(("PushCube-v1", "dit"),), training_seeds=(0, 1))
+    planned = {s.name: s for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work")}
+    sealed = [name for name in planned if name.startswith("sealed-")]
+    assert sealed == ["sealed-dp-none", "sealed-dp-model", "sealed-dit-none", "sealed-dit-none-seed1",
+                      "sealed-dit-model", "sealed-dit-model-seed1"]
+    command = planned["sealed-dit-model-seed1"].commands[0]
+    assert command[command.index("--seed") + 1] == "20000" and command[command.index("--episodes") + 1] == "4"
+    assert command[command.index("--policy") + 1].endswith("policy/dit-model-seed1") and "--plan-error" in command
+    train = planned["policy-dit-model-seed1"].commands[0]
+    assert train[train.index("--seed") + 1] == "1" and train[train.index("--out") + 1].endswith("dit-model-seed1")
+    assert not any(n.startswith("sealed-") for n in (s.name for s in stages.plan_stages(CONFIG, "PushCube-v1",
+                                                                                           tmp_path / "work")))
+    report = _run(tmp_path, config).read_text()
+    table = report.split("## The sealed table: seeds 20000..20003")[1]
+    row = next(line for line in table.splitlines() if line.startswith("| PushCube-v1 | dit | model |"))
+    # the fake: plans 3/4, base 1/4, per training seed; 4 pooled pairs per seed, +2 each
+    assert row == "| PushCube-v1 | dit | model | seed 0: 3/4, seed 1: 3/4 | 75% ± 0 | +4 / -0 (p = 0.12) | 0 |"
+    ledger = json.loads((tmp_path / "results/maniskill/PushCube-v1/sealed_ledger.json").read_text())
+    assert [r["stage"] for r in ledger["runs"]] == sealed and ledger["runs"][0]["episodes"] == 4
+    # a sealed stage run again (its settings changed): both runs listed, the last counted, the earlier named
+    _run(tmp_path, dataclasses.replace(config, sealed_episodes=3))
+    ledger = json.loads((tmp_path / "results/maniskill/PushCube-v1/sealed_ledger.json").read_text())
+    assert len(ledger["runs"]) == 2 * len(sealed)
+    report = (tmp_path / "results/maniskill.md").read_text()
+    # one earlier run per training seed
+    assert "| PushCube-v1 | dit | model | seed 0: 3/4, seed 1: 3/4 | 75% ± 0 | +4 / -0 (p = 0.12) | 2 |" in report

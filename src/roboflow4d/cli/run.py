@@ -41,7 +41,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
     from roboflow4d.reproduce.report import write_report
 
     config = ReproduceConfig(tasks=tuple(args.tasks), episodes=args.episodes, policy_steps=args.policy_steps,
-                             world_steps=args.world_steps, threads=args.threads, workers=args.workers)
+                             world_steps=args.world_steps, threads=args.threads, workers=args.workers,
+                             sealed=args.sealed)
     work = Path(args.work).resolve()
     if args.report:
         print(f"report in {write_report(config, work, args.results)}")
@@ -89,6 +90,9 @@ def add_commands(sub) -> None:
     p.add_argument("--workers", type=int, default=r.workers,
                    help="processes per closed-loop evaluation (eval --workers); like --threads, re-runs nothing")
     p.add_argument("--only", nargs="+", default=None, help="stage names (e.g. eval-dp-model), TASK/STAGE or tasks")
+    p.add_argument("--sealed", action="store_true",
+                   help="also the sealed table: every arm on the sealed seeds, the headline arms with each training "
+                        "seed (once, at the end: each run is listed in the task's sealed_ledger.json)")
     p.add_argument("--dry-run", action="store_true", help="print the commands that would run")
     p.add_argument("--report", action="store_true", help="only rewrite docs/results/maniskill.md from the records")
     p.set_defaults(func=_cmd_reproduce)

@@ -13,6 +13,7 @@ from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 from roboflow4d.processes import exclusive, run_child, sigterm_exits
 from roboflow4d.reproduce.stages import (
+    SEALED_PREFIX,
     ReproduceConfig,
     Stage,
     _flows_summary,
@@ -53,8 +54,25 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
     else:
         record = {"task": stage.task, "stage": stage.name, "settings": stage.settings(work), "result": result, **run}
     write_json(record_path(results, stage), record)
+    if stage.name.startswith(SEALED_PREFIX):
+        add_to_ledger(results, stage, record)
     if stage.output is not None:
         _marker(stage.output).unlink(missing_ok=True)
+
+
+def ledger_path(results: Path, task: str) -> Path:
+    return Path(results) / task / "sealed_ledger.json"
+
+
+def add_to_ledger(results: Path, stage: Stage, record: dict) -> None:
+    """List a run on the sealed seeds in the task's ledger: every one stays listed, and the table counts the
+    last run of each stage (the report names the earlier ones beside it)."""
+    path = ledger_path(results, stage.task)
+    runs = json.loads(path.read_text())["runs"] if path.is_file() else []
+    episodes = record["result"].get("episodes", [])
+    runs.append({"stage": stage.name, "date": record["date"], "successes": sum(bool(e["success"]) for e in episodes),
+                 "episodes": len(episodes), "weights_sha256": record["result"].get("meta", {}).get("weights_sha256")})
+    write_json(path, {"task": stage.task, "runs": runs})
 
 
 def _cores() -> int:

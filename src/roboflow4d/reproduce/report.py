@@ -83,6 +83,49 @@ def world_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]
     return rows
 
 
+def sealed_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
+    """The sealed table: per task and arm, each training seed's successes on the sealed seeds, their mean and
+    sd, and the pairs pooled over training seeds against the base arm of the same seeds (McNemar); with the
+    number of earlier runs of the same stages in the ledger."""
+    import statistics
+
+    from roboflow4d.evaluate.stats import paired_comparison
+    from roboflow4d.reproduce.driver import ledger_path
+    from roboflow4d.reproduce.stages import SEALED_PREFIX
+
+    if not config.sealed:
+        return []
+    rows = []
+    for task in config.tasks:
+        stages = {s.name: s for s in plan_stages(config, task, work) if s.name.startswith(SEALED_PREFIX)}
+        ledger = ledger_path(results, task)
+        runs = json.loads(ledger.read_text())["runs"] if ledger.is_file() else []
+        arms: dict[tuple[str, str], dict[str, dict | None]] = {}
+        for name, stage in stages.items():
+            arm, _, seed = name.removeprefix(SEALED_PREFIX).partition("-seed")
+            policy, flow = arm.split("-", 1)
+            arms.setdefault((policy, flow), {})[seed or str(config.seed)] = current_record(results, stage, work)
+        for (policy, flow), by_seed in arms.items():
+            row = {"task": task, "policy": policy, "flow": flow, "seeds": {}, "earlier": 0}
+            for seed, record in by_seed.items():
+                name = f"{SEALED_PREFIX}{policy}-{flow}" + ("" if seed == str(config.seed) else f"-seed{seed}")
+                row["earlier"] += max(0, sum(r["stage"] == name for r in runs) - 1)
+                if record is not None:
+                    row["seeds"][seed] = _successes(record)
+            rates = [sum(w.values()) / len(w) for w in row["seeds"].values()]
+            if rates:
+                row.update(mean=statistics.fmean(rates), sd=statistics.stdev(rates) if len(rates) > 1 else None)
+            base = arms.get((policy, "none"), {})
+            if flow != "none":
+                shared = [seed for seed in row["seeds"] if base.get(seed) is not None]
+                if shared:  # episode pairs keyed by training seed and episode seed
+                    ours = {f"{s}:{e}": w for s in shared for e, w in row["seeds"][s].items()}
+                    theirs = {f"{s}:{e}": w for s in shared for e, w in _successes(base[s]).items()}
+                    row["paired"] = paired_comparison(theirs, ours)
+            rows.append(row)
+    return rows
+
+
 def _world_cell(cell: dict | str | None) -> str:
     if cell is None:
         return "not yet run"
@@ -271,6 +314,22 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | {r['successes']}/{r['episodes']} = "
                      f"{r['rate']:.0%} | {lo:.0%}-{hi:.0%} | {paired} | {paper} | {mse} | "
                      f"{ms} / {r['policy_ms'] * 1e3:.0f} | {hours:.2f} |")
+    sealed = sealed_rows(config, work, results)
+    if sealed:
+        last = config.sealed_seed + config.sealed_episodes - 1
+        lines += ["", f"## The sealed table: seeds {config.sealed_seed}..{last}",
+                  "", "Measured once, after every choice: each arm on the sealed seeds, paired across arms; the "
+                  "headline policy's base and plan arms with each training seed (successes per seed, then the "
+                  "mean and sd of the rates); the comparison pools the pairs of every training seed. Earlier: "
+                  "runs of the same stages before the one counted (`TASK/sealed_ledger.json` lists them all).",
+                  "", "| task | policy | flow | successes per training seed | mean ± sd | vs base, pooled pairs "
+                  "(McNemar p) | earlier runs |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for r in sealed:
+            per_seed = ", ".join(f"seed {s}: {sum(w.values())}/{len(w)}" for s, w in sorted(r["seeds"].items()))
+            mean = "-" if "mean" not in r else (f"{r['mean']:.0%}" + ("" if r["sd"] is None else
+                                                                     f" ± {100 * r['sd']:.0f}"))
+            lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | {per_seed or 'not yet run'} | {mean} | "
+                         f"{_paired_cell(r)} | {r['earlier']} |")
     lines += ["", "## The world models", "",
               "Horizon error at the goal keyframe (static baseline in brackets) on the held-out split of the "
               "recipe's own demos, and on the task's sealed test file (30 demos from seed 30000, which no choice "

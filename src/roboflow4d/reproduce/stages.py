@@ -41,6 +41,18 @@ class ReproduceConfig:
     ladder_task: str = "PickCube-v1"
     ladder_policy: str = "dit"
     ladder_offsets: tuple[float, ...] = (0.0, 0.01, 0.02, 0.04, 0.08)
+    # The sealed table, measured once at the end (--sealed): episodes on seeds no choice saw, paired across
+    # arms; each task's headline policy (named before the sealed run) with its base and plan arms trained
+    # with every training seed; StackCube only its headline policy's arms, until exact plans pay there.
+    sealed: bool = False
+    sealed_seed: int = 20000
+    sealed_episodes: int = 100
+    headline: tuple[tuple[str, str], ...] = (("PushCube-v1", "dit"), ("PickCube-v1", "dit"), ("StackCube-v1", "dit"))
+    headline_only: tuple[str, ...] = ("StackCube-v1",)  # tasks whose sealed table has the headline policy alone
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+
+    def headline_policy(self, task: str) -> str | None:
+        return dict(self.headline).get(task)
 
 
 @dataclass
@@ -173,7 +185,53 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
                                                                      "--replan-every", str(r),
                                                                      "--replan-unit", "chunk"]],
                                         out_r, out_r, evaluate.needs, output=out_r))
+    if config.sealed:
+        stages += sealed_stages(config, task, root, stages)
     return stages
+
+
+SEALED_PREFIX = "sealed-"
+
+
+def sealed_stages(config: ReproduceConfig, task: str, root: Path, planned: list[Stage]) -> list[Stage]:
+    """The sealed table's stages: each arm's evaluation on ``sealed_episodes`` seeds from ``sealed_seed``, and
+    for the headline policy's base and plan arms, a policy trained with each further training seed and its
+    sealed evaluation (``policy-P-F-seedS``, ``sealed-P-F-seedS``). Every run is listed in the task's ledger."""
+    by_name = {s.name: s for s in planned}
+    headline = config.headline_policy(task)
+    policies = (headline,) if task in config.headline_only and headline else config.policies
+    out_stages = []
+    for policy in policies:
+        for flow in config.flows:
+            arm = f"{policy}-{flow}"
+            seeds = config.training_seeds if policy == headline and flow in ("none", "model") else (config.seed,)
+            for seed in seeds:
+                train = by_name[f"policy-{arm}"]
+                suffix = "" if seed == config.seed else f"-seed{seed}"
+                if suffix:  # the same training with another seed, into its own folder
+                    run = root / "policy" / f"{arm}{suffix}"
+                    commands = [_with_value(_with_value(c, "--seed", str(seed)), "--out", str(run))
+                                if c[0] == "train-policy" else _with_value(c, "--run", str(run))
+                                for c in train.commands]
+                    commands = [_with_value(c, "--out", str(run / "eval_val.json")) if c[0] == "eval-policy" else c
+                                for c in commands]
+                    train = Stage(task, f"policy-{arm}{suffix}", commands, run / "model" / "policy.safetensors",
+                                  run / "eval_val.json", train.needs, output=run)
+                    out_stages.append(train)
+                development = by_name[f"eval-{arm}"].commands[0]
+                out = root / "eval" / f"{SEALED_PREFIX}{arm}{suffix}.json"
+                command = _with_value(_with_value(_with_value(development, "--seed", str(config.sealed_seed)),
+                                                  "--episodes", str(config.sealed_episodes)), "--out", str(out))
+                command = _with_value(command, "--policy", str(train.output))
+                out_stages.append(Stage(task, f"{SEALED_PREFIX}{arm}{suffix}", [command], out, out,
+                                        [train, *by_name[f"eval-{arm}"].needs[1:]], output=out))
+    return out_stages
+
+
+def _with_value(command: list[str], option: str, value: str) -> list[str]:
+    """``command`` with ``option``'s value replaced (the option must be there)."""
+    i = command.index(option)
+    return [*command[:i + 1], value, *command[i + 2:]]
 
 
 def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage,
