@@ -151,3 +151,33 @@ def test_set_sampling_moves_the_steps_and_rejects_an_unknown_spacing():
         policy.set_sampling(spacing="middle")
     chunk = policy.act(policy_obs(), generator=torch.Generator().manual_seed(0))
     assert chunk.shape == (2, TINY_POLICY.action_horizon, TINY_POLICY.action_dim) and torch.isfinite(chunk).all()
+
+
+def test_goal_offsets_move_the_goal_keyframe_at_most_the_length_and_the_first_not():
+    from roboflow4d.policy.policy import random_goal_offsets
+
+    plans = torch.zeros(64, 5, 10, 3)
+    offsets = random_goal_offsets(plans, 0.04, torch.Generator().manual_seed(0))
+    assert offsets.shape == (64, 1, 10, 3)
+    goal = offsets[:, 0, -1].norm(dim=-1)
+    assert (goal <= 0.04 + 1e-6).all() and goal.max() > 0.03 and goal.min() < 0.01  # lengths spread over [0, r]
+    assert torch.equal(offsets[:, 0, 0], torch.zeros(64, 3))
+    torch.testing.assert_close(offsets[:, 0, 5].norm(dim=-1), goal * 5 / 9)  # keyframes between in proportion
+    mean_direction = (offsets[:, 0, -1] / goal[:, None]).mean(0)
+    assert mean_direction.norm() < 0.35  # no preferred direction (64 draws)
+
+
+def test_the_goal_offset_is_drawn_only_when_asked_so_default_training_is_unchanged():
+    config = TINY_POLICY.replace(use_flow=True)
+    torch.manual_seed(0)
+    policy = FlowPolicy(config)
+    obs = policy_obs(config=config)
+    batch = {**obs, "actions": torch.rand(2, config.pred_horizon, config.action_dim),
+             "plan": policy_plan(config=config)}
+    plain = policy.loss(batch, torch.Generator().manual_seed(1))["total"]
+    again = policy.loss(batch, torch.Generator().manual_seed(1))["total"]
+    policy.config = config.replace(plan_goal_offset=0.05)
+    moved = policy.loss(batch, torch.Generator().manual_seed(1))["total"]
+    assert torch.equal(plain, again) and not torch.equal(plain, moved)
+    with pytest.raises(RoboFlow4DError, match="plan_goal_offset and flow_noise_std are metres >= 0"):
+        config.replace(plan_goal_offset=-0.01)

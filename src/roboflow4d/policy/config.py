@@ -56,6 +56,10 @@ class PolicyConfig:
     num_keyframes: int = 10
     flow_dim: int = 64
     flow_noise_std: float = 0.0  # metres of Gaussian noise on training plans (augmentation)
+    # metres: each training plan's goal moved by a random offset of length uniform in [0, this], keyframe k of K
+    # by k / (K - 1) of it, as the plan-error ladder moves the loop's plans (a policy that learns to use plans
+    # that are off by a planner's error)
+    plan_goal_offset: float = 0.0
     plan_drop_prob: float = 0.1  # training: hide the plan so the no-plan fallback token is learned too
     # denoisers
     unet_dims: tuple[int, ...] = (32, 64, 128)  # the paper preset: Diffusion Policy's (256, 512, 1024)
@@ -77,6 +81,9 @@ class PolicyConfig:
         if self.pred_horizon % 2 ** (len(self.unet_dims) - 1):
             raise RoboFlow4DError(f"pred_horizon {self.pred_horizon} must be divisible by "
                                   f"{2 ** (len(self.unet_dims) - 1)} (the UNet downsamples it)")
+        if not self.plan_goal_offset >= 0 or not self.flow_noise_std >= 0:
+            raise RoboFlow4DError(f"plan_goal_offset and flow_noise_std are metres >= 0, got {self.plan_goal_offset} "
+                                  f"and {self.flow_noise_std}")
         if self.dit_dim % self.dit_heads:
             raise RoboFlow4DError(f"dit_dim {self.dit_dim} must be divisible by dit_heads {self.dit_heads}")
 

@@ -58,6 +58,19 @@ class RangeNormaliser(nn.Module):
         return y * self._half_range() + (self.high + self.low) / 2
 
 
+def random_goal_offsets(plans: torch.Tensor, max_length: float, generator: torch.Generator | None = None
+                        ) -> torch.Tensor:
+    """For plans (B, N, K, 3): per plan a 3D offset of length uniform in [0, ``max_length``], its direction
+    uniform on the sphere, applied to keyframe k by k / (K - 1) of it (the first keyframe, where the gripper
+    is, stays); returns the offsets, (B, 1, K, 3), to add."""
+    b, k = plans.shape[0], plans.shape[-2]
+    direction = torch.randn(b, 3, generator=generator, device=plans.device)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    length = max_length * torch.rand(b, 1, generator=generator, device=plans.device)
+    weights = torch.arange(k, device=plans.device, dtype=plans.dtype) / max(k - 1, 1)
+    return (length * direction)[:, None, None, :] * weights[None, None, :, None]
+
+
 class FlowPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, *, resnet_config: dict | None = None):
         super().__init__()
@@ -112,6 +125,8 @@ class FlowPolicy(nn.Module):
         b, device = actions.shape[0], actions.device
         plan, has_plan = batch.get("plan"), batch.get("has_plan")
         if self.flow is not None and plan is not None:
+            if self.config.plan_goal_offset > 0:
+                plan = plan + random_goal_offsets(plan, self.config.plan_goal_offset, generator)
             if self.config.flow_noise_std > 0:
                 plan = plan + self.config.flow_noise_std * torch.randn(plan.shape, generator=generator,
                                                                        device=device)
