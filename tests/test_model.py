@@ -337,3 +337,7 @@ def test_plan_checks_its_inputs_at_the_boundary(tmp_path):
     [warning] = plan_from_files(tmp_path / "m", square, long)["warnings"]
     assert f"reads at most {TINY.text_max_length} tokens" in warning
     assert f"it reads {long[:TINY.text_max_length - 1]!r}" in warning
+    # a model trained on that very instruction learned from the same cut: nothing to warn of
+    config = json.loads((tmp_path / "m" / "config.json").read_text())
+    (tmp_path / "m" / "config.json").write_text(json.dumps({**config, "trained_on": {"instructions": [long]}}))
+    assert plan_from_files(tmp_path / "m", square, long)["warnings"] == []

@@ -49,12 +49,14 @@ def load_points(path: str | Path, num_points: int, image_size: tuple[int, int] |
 
 
 def check_instruction(model: RoboFlow4D, instruction: str) -> str | None:
-    """Refuse an empty instruction; a warning (None: none) when it is longer than the model reads."""
+    """Refuse an empty instruction; a warning (None: none) when it is longer than the model reads, unless the
+    model was trained on that very instruction (it learned from the same cut)."""
     if not instruction.strip():
         raise RoboFlow4DError("the instruction is empty: give the task in words, e.g. --instruction 'pick up the "
                               "red cube'")
     kept = model.observation.readable_instruction(instruction)
-    if kept != instruction:
+    trained = (getattr(model, "trained_on", None) or {}).get("instructions") or []
+    if kept != instruction and instruction not in trained:
         return (f"warning: the model reads at most {model.config.text_max_length} tokens of an instruction; of "
                 f"{instruction!r} it reads {kept!r} (a model trained with --set text_max_length=N reads more)")
     return None
