@@ -4,10 +4,10 @@ usage: python benchmarks/plan_latency.py [--presets cpu-tiny paper] [--device cp
                                          [--model DIR --flows FILE.h5]   # accuracy beside speed
 
 Rows, per preset, all at batch 1 on the same machine in the same run:
-- ``naive``: what the official release does: the encoders re-run inside every denoising step, and the
-  conditional and unconditional passes of classifier-free guidance one after the other, 20 DDIM steps;
+- ``this model, the release's loop``: this project's model run as the official release runs its inference:
+  the encoders re-run inside every one of 20 DDIM steps (both guidance passes batched, as the release does);
 - ``encode once``: the observation encoded once per plan, then only the FlowDiT per step;
-- ``+ batched CFG``: both guidance passes in one batch (what ``RoboFlow4D.plan`` does);
+- ``+ batched CFG``: kept for the per-step split (the same batching as above);
 - fewer steps with DDIM and DPM-Solver++; the fast path of ``roboflow4d.model.fast`` (text features cached,
   encoder and FlowDiT compiled with frozen weights); bf16 autocast on CUDA.
 Each row: median and p95 latency over warm runs, the split into encoding and denoising, FLOPs per plan
@@ -16,6 +16,10 @@ Each row: median and p95 latency over warm runs, the split into encoding and den
 on the same validation samples, so no speed-up hides an accuracy loss. Then scaling with steps, N, K,
 history and batch; the policies per action chunk (eager, and compiled with fewer steps); and one full
 closed-loop control step with the shipped checkpoints. Run it on a quiet machine: other load makes every row slower.
+
+The ``shipped`` section times the shipped PushCube checkpoints themselves, each speed-up its own row (the
+release's loop -> encode once -> the model's own step count -> compiled), the DP chunk in the same run, and,
+given ``--flows``, the compiled path's accuracy measured directly against the eager path on the same samples.
 """
 
 from __future__ import annotations
@@ -107,16 +111,17 @@ def inputs(model: RoboFlow4D, batch: int, device: str, seed: int = 0):
 
 @torch.inference_mode()
 def naive_plan(model: RoboFlow4D, images, instructions, uv, steps: int, cfg_scale: float, generator=None):
-    """The release's inference path: encoders inside every step, the two CFG passes run sequentially."""
+    """This model run as the release runs inference: the encoders inside every step (the guidance passes
+    batched, as the release batches them)."""
     c = model.config
     shape = (images.shape[0], c.num_points, c.num_keyframes, 3)
 
     def denoise(x_t, t):
         cond = model.encode(images, instructions, uv)
-        v_c = model.velocity(x_t, t, cond)
         if cfg_scale == 0:
-            return v_c
-        return diffusion.guided(v_c, model.velocity(x_t, t, model.null_condition(cond)), cfg_scale)
+            return model.velocity(x_t, t, cond)
+        v = model.velocity(torch.cat([x_t, x_t]), torch.cat([t, t]), cond.cat(model.null_condition(cond)))
+        return diffusion.guided(*v.chunk(2), cfg_scale)
 
     return diffusion.sample(denoise, shape, diffusion.sampling_scheduler(c.diffusion), steps,
                             generator=generator, device=images.device)
@@ -151,7 +156,7 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: 
     with torch.inference_mode():
         encode = timed(lambda: model.encode(images, texts, uv), repeats)
     variants = [
-        ("naive (release path)", lambda: naive_plan(model, images, texts, uv, 20, cfg_scale), 20),
+        ("this model, the release's loop", lambda: naive_plan(model, images, texts, uv, 20, cfg_scale), 20),
         ("encode once", lambda: encode_once_sequential(model, images, texts, uv, 20, cfg_scale), 20),
         ("+ batched CFG", lambda: model.plan(images, texts, uv, steps=20, cfg_scale=cfg_scale), 20),
         ("+ DDIM 10 steps", lambda: model.plan(images, texts, uv, steps=10, cfg_scale=cfg_scale), 10),
@@ -164,7 +169,7 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: 
             continue
         row = {"preset": name, "variant": label, "steps": steps, "cfg_scale": cfg_scale, "parameters": params,
                **timed(fn, repeats), "flops": flops(fn)}
-        row["encode_ms"] = encode["median_ms"] * (steps if label.startswith("naive") else 1)
+        row["encode_ms"] = encode["median_ms"] * (steps if label.startswith("this model") else 1)
         row["denoise_ms"] = row["median_ms"] - row["encode_ms"]
         rows.append(row)
     if max_steps >= 5:
@@ -174,7 +179,8 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: 
                      "parameters": params, **timed(fn, repeats), "flops": flops(fn),
                      "encode_ms": encode["median_ms"]})
         with_sampler(model, model.config.diffusion.sampler)
-    plan_flops = {r["steps"]: r["flops"] for r in rows if not r["variant"].startswith(("naive", "encode once"))}
+    plan_flops = {r["steps"]: r["flops"] for r in rows
+                  if not r["variant"].startswith(("this model", "encode once"))}
     fast_steps = [steps for steps in (1, 10) if steps <= max_steps]
     if device == "cuda":
         steps = fast_steps[-1]
@@ -220,6 +226,74 @@ def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
                      "vs_reference": flow_errors(pred, reference)["horizon_l2"].mean().item()})
     with_sampler(model, model.config.diffusion.sampler)
     return rows
+
+
+def shipped_rows(model_dir: str, policy_dir: str, repeats: int, flow_file: str | None = None,
+                 samples: int = 64, compiled: bool = True) -> dict:
+    """The shipped checkpoints in one run: each speed-up of a plan as its own row, the DP chunk eager and
+    compiled, and (given ``flow_file``) the compiled plan's accuracy against the eager one on the same samples."""
+    from roboflow4d.policy.policy import FlowPolicy
+
+    model = RoboFlow4D.from_pretrained(model_dir)
+    own = model.config.diffusion.sample_steps
+    images, texts, uv = inputs(model, 1, "cpu")
+    images = images[..., : model.config.image_size, : model.config.image_size]
+    w = model.config.diffusion.cfg_scale
+    rows = []
+
+    def add(label, fn, steps, warmup=2):
+        row = {"what": label, "steps": steps, **timed(fn, repeats, warmup=warmup)}
+        if rows:
+            row["speed_up_vs_previous"] = rows[-1]["median_ms"] / row["median_ms"]
+        rows.append(row)
+
+    # timing only: 20 steps reach timesteps the model was not trained on, so sample() is called directly
+    add("this model, the release's loop (encoders in each step)", lambda: naive_plan(model, images, texts, uv, 20, w),
+        20)
+    add("encode once", lambda: encode_once_sequential(model, images, texts, uv, 20, w), 20)
+    add(f"the model's own {own} step(s)", lambda: model.plan(images, texts, uv, steps=own), own)
+    eager = {"median_ms": rows[-1]["median_ms"]}
+    if compiled:
+        optimise_for_planning(model)
+        add("compiled, text features cached", lambda: model.plan(images, texts, uv, steps=own), own, warmup=3)
+    total = rows[0]["median_ms"] / rows[-1]["median_ms"]
+    policy = FlowPolicy.from_pretrained(policy_dir)
+    size, c = policy.config.image_size, policy.config
+    obs = {"images": torch.rand(1, c.obs_horizon, 3, size, size), "state": torch.randn(1, c.obs_horizon, c.state_dim)}
+    plan = torch.randn(1, c.num_points, c.num_keyframes, 3) * 0.05
+    chunk = [{"what": "DP chunk, eager", "steps": c.diffusion.sample_steps,
+              **timed(lambda: policy.act(obs, plan), repeats)}]
+    if compiled:
+        optimise_for_acting(policy)
+        chunk.append({"what": "DP chunk, compiled", "steps": c.diffusion.sample_steps,
+                      **timed(lambda: policy.act(obs, plan), repeats, warmup=3)})
+    result = {"model": str(model_dir), "policy": str(policy_dir), "plan": rows, "release_loop_over_fast": total,
+              "eager_plan_ms": eager["median_ms"], "chunk": chunk}
+    if flow_file and compiled:
+        result["compiled_accuracy"] = compiled_accuracy(model_dir, flow_file, samples)
+    return result
+
+
+def compiled_accuracy(model_dir: str, flow_file: str, samples: int) -> dict:
+    """horizon_l2 of the eager and the compiled plan of the same validation samples and noise, and how far
+    the two plans are apart: the fast path's accuracy measured, not assumed."""
+    from torch.utils.data import DataLoader
+
+    from roboflow4d.data.dataset import FlowDataset, collate_samples
+    from roboflow4d.evaluate.flow_metrics import check_flow_settings, flow_errors
+
+    model = RoboFlow4D.from_pretrained(model_dir)
+    dataset = FlowDataset(flow_file, "val")
+    check_flow_settings(model, dataset, model_dir, flow_file)
+    batch = next(iter(DataLoader(dataset, batch_size=samples, collate_fn=collate_samples)))
+    args = (batch["images"], batch["instruction"], batch["query_uv"])
+    eager = model.plan(*args, generator=torch.Generator().manual_seed(0))[:, 0]
+    optimise_for_planning(model)
+    compiled = model.plan(*args, generator=torch.Generator().manual_seed(0))[:, 0]
+    return {"samples": int(len(eager)), "flows": str(flow_file),
+            "eager_horizon_l2": flow_errors(eager, batch["flow"])["horizon_l2"].mean().item(),
+            "compiled_horizon_l2": flow_errors(compiled, batch["flow"])["horizon_l2"].mean().item(),
+            "max_abs_difference_m": (compiled - eager).abs().max().item()}
 
 
 def scaling_rows(device: str, repeats: int) -> list[dict]:
@@ -324,8 +398,11 @@ def main() -> None:
     parser.add_argument("--model", default=None, help="a trained model folder, for the accuracy rows")
     parser.add_argument("--flows", default=None, help="its flow file (validation samples)")
     parser.add_argument("--samples", type=int, default=64)
-    parser.add_argument("--sections", nargs="+", default=["plans", "scaling", "policies", "loop"],
-                        choices=["plans", "scaling", "policies", "loop"], help="which tables to measure")
+    parser.add_argument("--sections", nargs="+", default=["shipped", "plans", "scaling", "policies", "loop"],
+                        choices=["shipped", "plans", "scaling", "policies", "loop"], help="which tables to measure")
+    parser.add_argument("--shipped", nargs=2, metavar=("MODEL", "POLICY"),
+                        default=["checkpoints/pushcube-cpu-tiny", "checkpoints/pushcube-dp-cpu-tiny"],
+                        help="the checkpoints of the shipped section")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/plan_latency.json"))
     args = parser.parse_args()
     if args.threads:
@@ -334,6 +411,12 @@ def main() -> None:
               "machine": platform.processor() or platform.machine(),
               "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
               "matmul_flops_per_s": matmul_rate(args.device), "plans": [], "date": time.strftime("%Y-%m-%d")}
+    if "shipped" in args.sections:
+        report["shipped"] = shipped_rows(*args.shipped, args.repeats, args.flows, args.samples, not args.no_compile)
+        print(table(report["shipped"]["plan"] + report["shipped"]["chunk"],
+                    ["what", "steps", "median_ms", "p95_ms", "speed_up_vs_previous"]))
+        print(f"the release's loop / the compiled path: {report['shipped']['release_loop_over_fast']:.1f}x; "
+              f"compiled accuracy: {report['shipped'].get('compiled_accuracy')}")
     for name in args.presets if "plans" in args.sections else []:
         big_on_cpu = name == "paper" and args.device == "cpu"  # minutes per 20-step plan, and per compilation
         rows = plan_rows(name, args.device, args.repeats if name != "paper" else 3, args.cfg_scale,
