@@ -23,8 +23,9 @@ from roboflow4d.reproduce import driver as rp
 from roboflow4d.reproduce import report as rr
 from roboflow4d.reproduce import stages
 
+# the per-atomic-task loop rule: the ratio ablation then pairs r = 2 and r = 1 against it
 CONFIG = stages.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4,
-                            ratios=(2, 1))
+                                ratios=(2, 1), plan_every=None)
 
 
 def _arg(command: list[str], name: str) -> Path:
@@ -193,7 +194,7 @@ def test_another_thread_or_worker_count_reruns_nothing(tmp_path, fake):
 def test_ratio_ablation_is_paired_against_the_atomic_rule(tmp_path, fake):
     report = _run(tmp_path).read_text()
     table = report.split("## The fast/slow ratio r")[1].splitlines()
-    atomic = next(line for line in table if line.startswith("| atomic |"))
+    atomic = next(line for line in table if line.startswith("| atomic (the table's rule) |"))
     r1 = next(line for line in table if line.startswith("| 1 |"))
     r2 = next(line for line in table if line.startswith("| 2 |"))
     assert "3/4 = 75%" in atomic
@@ -489,3 +490,24 @@ def test_the_sealed_table_runs_every_arm_on_the_sealed_seeds_the_headline_with_e
     report = (tmp_path / "results/maniskill.md").read_text()
     # one earlier run per training seed
     assert "| PushCube-v1 | dit | model | seed 0: 3/4, seed 1: 3/4 | 75% ± 0 | +4 / -0 (p = 0.12) | 2 |" in report
+
+
+def test_the_plan_arms_replan_every_chunk_and_the_ablation_pairs_the_other_rules_against_it(tmp_path, fake):
+    import dataclasses
+
+    config = dataclasses.replace(CONFIG, flows=("none", "model", "oracle"), plan_every=1, ratios=(2, 1))
+    planned = {s.name: s for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work")}
+    rule = ["--replan", "every", "--replan-every", "1", "--replan-unit", "chunk"]
+    for arm in ("model", "oracle"):
+        assert planned[f"eval-dp-{arm}"].commands[0][-6:] == rule
+    assert "--replan" not in planned["eval-dp-none"].commands[0]  # a base policy gets no plans to renew
+    ablation = [name for name in planned if name.startswith("eval-dp-model-")]
+    assert ablation == ["eval-dp-model-r2", "eval-dp-model-atomic"]
+    assert "--replan" not in planned["eval-dp-model-atomic"].commands[0]
+    assert planned["eval-dp-model-r2"].commands[0].count("--replan-every") == 1
+    report = _run(tmp_path, config).read_text()
+    assert "the plan arms get a new plan every 1 action chunk(s)" in report
+    table = report.split("## The fast/slow ratio r")[1].splitlines()
+    assert next(line for line in table if line.startswith("| 1 (the table's rule) |")).startswith(
+        "| 1 (the table's rule) | 4/4 = 100% |")  # the fake: r = 1 solves everything
+    assert "+0 / -1 (p = 1.00)" in next(line for line in table if line.startswith("| atomic |"))

@@ -152,13 +152,18 @@ def _paired_row(record: dict | None, baseline: dict | None) -> dict:
 
 
 def ratio_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
-    """The r ablation: one row per ratio, and the per-atomic-task rule, paired against the latter."""
+    """The r ablation: the table's own rule first, then each other ratio and the per-atomic-task rule, each
+    paired against the first."""
+    from roboflow4d.reproduce.stages import ablated_ratios
+
     if config.ablation_task not in config.tasks or "dp" not in config.policies or "model" not in config.flows:
         return []
     stages = {s.name: s for s in plan_stages(config, config.ablation_task, work)}
-    atomic = current_record(results, stages["eval-dp-model"], work)
-    return [{"r": r, **_paired_row(current_record(results, stages[name], work), atomic)}
-            for r, name in [("atomic", "eval-dp-model"), *((str(r), f"eval-dp-model-r{r}") for r in config.ratios)]]
+    main = current_record(results, stages["eval-dp-model"], work)
+    own = f"{config.plan_every} (the table's rule)" if config.plan_every else "atomic (the table's rule)"
+    rules = [(own, "eval-dp-model")] + [(str(r) if r else "atomic", f"eval-dp-model-{f'r{r}' if r else 'atomic'}")
+                                        for r in ablated_ratios(config)]
+    return [{"r": label, **_paired_row(current_record(results, stages[name], work), main)} for label, name in rules]
 
 
 def ladder_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict]:
@@ -208,7 +213,8 @@ def plot_ladder(rows: list[dict], task: str, policy: str, out: Path) -> Path | N
 
     def errorbar(rows, **style):
         y = [100 * r["rate"] for r in rows]
-        err = [[100 * (r["rate"] - r["wilson"][0]) for r in rows], [100 * (r["wilson"][1] - r["rate"]) for r in rows]]
+        err = [[max(0.0, 100 * (r["rate"] - r["wilson"][0])) for r in rows],  # 0 where rounding crosses the rate
+               [max(0.0, 100 * (r["wilson"][1] - r["rate"])) for r in rows]]
         ax.errorbar([r["offset_cm"] for r in rows], y, yerr=err, capsize=3, **style)
 
     fig, ax = plt.subplots(figsize=(5, 3.4))
@@ -292,7 +298,9 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         f"{config.episodes} closed-loop episodes per arm on seeds {config.eval_seed}.."
         f"{config.eval_seed + config.episodes - 1} (the same for every arm), step budgets "
         + ", ".join(f"{t} {STEP_BUDGETS.get(t, 100)}" for t in config.tasks) + ";",
-        "sync loop, a new plan per atomic task. Paper: the published success rates (their budgets and models).",
+        "sync loop; " + (f"the plan arms get a new plan every {config.plan_every} action chunk(s) (below)"
+                         if config.plan_every else "a new plan per atomic task")
+        + ". Paper: the published success rates (their budgets and models).",
         "",
         "| task | policy | flow | success | 95% Wilson | vs base, same seeds (McNemar p) | paper | held-out MSE |"
         " planner / policy ms | train + eval h |",
@@ -340,9 +348,10 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     if ablation:
         lines += ["", f"## The fast/slow ratio r ({config.ablation_task}, dp with RoboFlow4D plans)", "",
                   "r: whole action chunks the executor runs per plan (8 control steps each); \"atomic\": a new "
-                  "plan when the atomic task completes (the rule of the table above). Counted in control steps "
-                  "instead, r < 8 cuts every chunk short: see PushCube-v1/diagnostics.md.",
-                  "", "| r | success | 95% Wilson | plans per episode | vs atomic, same seeds (McNemar p) |",
+                  "plan when the atomic task completes (the paper's rule). Each is paired against the rule of the "
+                  "table above. Counted in control steps instead, r < 8 cuts every chunk short: see "
+                  "PushCube-v1/diagnostics.md.",
+                  "", "| r | success | 95% Wilson | plans per episode | vs the table's rule, same seeds (McNemar p) |",
                   "| --- | --- | --- | --- | --- |"]
         for r in ablation:
             if "successes" not in r:

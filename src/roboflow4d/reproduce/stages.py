@@ -32,9 +32,14 @@ class ReproduceConfig:
     seed: int = 0
     threads: int = 2
     workers: int = 1  # processes per closed-loop evaluation, each with its own simulator
+    # The plan arms' loop rule: a new plan every this many whole action chunks (None: per atomic task, the
+    # paper's rule). Every chunk keeps the plans as fresh as in training (at most 8 steps old): with exact
+    # plans it lifted PickCube's dit from 14 to 26 of 50 and took PushCube's from 38 back to 45 (base 47)
+    # (docs/results/maniskill/TASK/plan_timing.json).
+    plan_every: int | None = 1
     ablation_task: str = "PushCube-v1"  # the fast/slow ratio r ablation runs here, with dp and model plans
-    # r: whole action chunks executed per plan (the per-atomic-task rule is eval-dp-model); counted in control
-    # steps, r < the chunk length would cut every chunk short (docs/results/maniskill/PushCube-v1/diagnostics.md)
+    # r: whole action chunks executed per plan, beside the table's rule and the per-atomic-task rule; counted in
+    # control steps, r < the chunk length would cut every chunk short (PushCube-v1/diagnostics.md)
     ratios: tuple[int, ...] = (4, 2, 1)
     # the plan-error ladder: the oracle arm's policy acting on oracle plans whose goal is moved by a random
     # offset of each length (metres, loop/ladder.py); it says how accurate a planner must be to pay
@@ -167,27 +172,37 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
             planner = {"none": [], "oracle": ["--planner", "oracle"]}.get(flow, ["--planner", str(world / "model")])
             # the world model's plans are each compared with the oracle's from the same state (plan error)
             measured = ["--plan-error"] if flow == "model" else []
-            evaluate = Stage(task, f"eval-{arm}", [
-                ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
-                 "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out", str(out),
-                 "--workers", str(config.workers), *measured],
-            ], out, out, [train] + ([train_world] if flow == "model" else []), output=out)
+            core = ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
+                    "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out",
+                    str(out), "--workers", str(config.workers), *measured]
+            rule = loop_rule(config.plan_every) if flow != "none" else []
+            evaluate = Stage(task, f"eval-{arm}", [[*core, *rule]], out, out,
+                             [train] + ([train_world] if flow == "model" else []), output=out)
             stages += [train, evaluate]
             evaluations[arm] = evaluate
             if task == config.ladder_task and arm == f"{config.ladder_policy}-oracle":
                 stages += ladder_stages(evaluate, root, train, config.ladder_offsets,
                                         evaluations.get(f"{config.ladder_policy}-model"))
             if task == config.ablation_task and arm == "dp-model":
-                for r in config.ratios:
-                    out_r = root / "eval" / f"{arm}-r{r}.json"
-                    command = [c if c != str(out) else str(out_r) for c in evaluate.commands[0]]
-                    stages.append(Stage(task, f"eval-{arm}-r{r}", [[*command, "--replan", "every",
-                                                                     "--replan-every", str(r),
-                                                                     "--replan-unit", "chunk"]],
-                                        out_r, out_r, evaluate.needs, output=out_r))
+                for r in ablated_ratios(config):
+                    name = f"eval-{arm}-" + (f"r{r}" if r else "atomic")
+                    out_r = root / "eval" / f"{name.removeprefix('eval-')}.json"
+                    command = [c if c != str(out) else str(out_r) for c in core]
+                    stages.append(Stage(task, name, [[*command, *loop_rule(r)]], out_r, out_r, evaluate.needs,
+                                        output=out_r))
     if config.sealed:
         stages += sealed_stages(config, task, root, stages)
     return stages
+
+
+def loop_rule(every: int | None) -> list[str]:
+    """eval's options for a new plan every ``every`` whole action chunks (None: per atomic task, its default)."""
+    return [] if every is None else ["--replan", "every", "--replan-every", str(every), "--replan-unit", "chunk"]
+
+
+def ablated_ratios(config: ReproduceConfig) -> list[int | None]:
+    """The ratio ablation's rules beside the table's own: each r of ``ratios``, and the per-atomic-task rule."""
+    return [r for r in (*config.ratios, None) if r != config.plan_every]
 
 
 SEALED_PREFIX = "sealed-"
