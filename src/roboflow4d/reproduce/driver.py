@@ -24,6 +24,7 @@ from roboflow4d.reproduce.stages import (
     _views_summary,
     claim_output,
     current_record,
+    ledger_path,
     plan_stages,
     record_path,
 )
@@ -58,10 +59,6 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
         add_to_ledger(results, stage, record)
     if stage.output is not None:
         _marker(stage.output).unlink(missing_ok=True)
-
-
-def ledger_path(results: Path, task: str) -> Path:
-    return Path(results) / task / "sealed_ledger.json"
 
 
 def add_to_ledger(results: Path, stage: Stage, record: dict) -> None:

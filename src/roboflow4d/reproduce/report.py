@@ -90,8 +90,7 @@ def sealed_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
     import statistics
 
     from roboflow4d.evaluate.stats import paired_comparison
-    from roboflow4d.reproduce.driver import ledger_path
-    from roboflow4d.reproduce.stages import SEALED_PREFIX
+    from roboflow4d.reproduce.stages import SEALED_PREFIX, ledger_path
 
     if not config.sealed:
         return []

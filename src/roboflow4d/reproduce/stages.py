@@ -340,6 +340,11 @@ def ladder_stages(oracle_eval: Stage, root: Path, train: Stage, offsets: tuple[f
     return rungs
 
 
+def ledger_path(results: Path, task: str) -> Path:
+    """The task's list of every run on the sealed seeds (:func:`roboflow4d.reproduce.driver.add_to_ledger`)."""
+    return Path(results) / task / "sealed_ledger.json"
+
+
 def record_path(results: Path, stage: Stage) -> Path:
     return results / stage.task / f"{stage.name}.json"
 
