@@ -170,7 +170,8 @@ class _MarkerScene:
         from mani_skill.utils.structs.pose import Pose
 
         env = self.render_env
-        obs, _ = env.reset(seed=episode_seed)
+        # a freshly built scene, as collect replays each episode (roboflow4d.envs.maniskill.replay)
+        obs = self._ms.reset_in_fresh_scene(env, episode_seed)
         own = self.marker_position(env)
         marker = self._marker(env)
         frames, views = {}, [None] * len(frame_t)
@@ -186,7 +187,7 @@ class _MarkerScene:
             capture(0, obs)
         if frame_t.max() > 0:  # stepped without rendering, and the render env set to each frame's state
             physics = self.draw_env
-            physics.reset(seed=episode_seed)
+            self._ms.reset_in_fresh_scene(physics, episode_seed)
             for t, action in enumerate(actions[:int(frame_t.max())], start=1):
                 physics.step(action[None])
                 if t in frame_t:

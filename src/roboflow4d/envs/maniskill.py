@@ -101,9 +101,20 @@ def make_env(env_id: str, *, render: bool, resolution: int = 128, sim_backend: s
     else:
         kwargs.update(obs_mode="none")
     env = gym.make(env_id, **kwargs)
+    env.unwrapped._roboflow4d_show_goal = show_goal  # reset_in_fresh_scene shows the markers again
     if show_goal:
         show_goal_markers(env)
     return env
+
+
+def reset_in_fresh_scene(env, seed: int):
+    """``env.reset(seed)`` in a freshly built scene (``reconfigure``), with the goal markers shown again where
+    :func:`make_env` showed them (the rebuilt task hides them anew). Returns the reset's observation."""
+    obs, _ = env.reset(seed=seed, options={"reconfigure": True})
+    if getattr(env.unwrapped, "_roboflow4d_show_goal", False):
+        show_goal_markers(env)
+        obs = env.unwrapped.get_obs()
+    return obs
 
 
 GOAL_MARKERS = ("goal_site",)  # names of the goal markers that tasks hide from cameras
@@ -221,7 +232,7 @@ def replay(render_env, seed: int, actions: np.ndarray) -> tuple[list[dict[str, n
     rebuilt first (``reconfigure``): a replay in a scene that ran other episodes before drifts by a fraction
     of a millimetre from one in a fresh scene, so without it a resumed collection would differ from an
     uninterrupted one."""
-    obs, _ = render_env.reset(seed=seed, options={"reconfigure": True})
+    obs = reset_in_fresh_scene(render_env, seed)
     frames = [observe(render_env, obs)]
     success = []
     for action in actions:

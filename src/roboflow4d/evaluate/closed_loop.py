@@ -370,8 +370,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     if episodes < 1:
         raise RoboFlow4DError(f"--episodes must be at least 1, got {episodes}: an evaluation of no episode has "
                               "no result")
-    check_loop_models(env_id, policy, planner)
     sim_backend = loop_sim_backend(env_id, sim_backend)
+    check_loop_models(env_id, policy, planner)
     out = output_file(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),

@@ -139,6 +139,12 @@ def _without_speed_options(command: list[str]) -> list[str]:
     return command
 
 
+# Fixes of what a task's demo frames show, made after records were: each re-runs the task's stages. PickCube's
+# goal sphere, hidden by the task and shown by make_env, was hidden again by the scene rebuild of each replay
+# (its demos of 2026-12-19 lack it; reset_in_fresh_scene shows it again).
+FRAME_FIXES = {"PickCube-v1": {"frames": "goal markers shown after each scene rebuild"}}
+
+
 def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     """Every stage of one task, dependencies first."""
     root = work / task
@@ -146,7 +152,8 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     threads = ["--threads", str(config.threads)]
     collect = Stage(task, "collect", [["collect", "--env", task, "--num-demos", str(config.demos),
                                        "--seed", str(config.seed), "--out", str(demos)]],
-                    demos / "collect.json", demos / "collect.json", output=demos)
+                    demos / "collect.json", demos / "collect.json", output=demos,
+                    defaults=FRAME_FIXES.get(task, {}))
     # the reproduction's flow files keep the points of each episode's first frame (its records were made so)
     make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows),
                                         "--query-frame", "first"]],
