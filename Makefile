@@ -64,7 +64,7 @@ recipe-pick: setup
 
 # The paper's ManiSkill3 table, stage by stage: re-run to continue; finished stages are recorded (small JSON)
 # in docs/results/maniskill/ and skipped, on this machine or another. ARGS passes options, e.g.
-# make reproduce-maniskill ARGS="--tasks PushCube-v1"
+# make reproduce-maniskill ARGS="--tasks PushCube-v1"; ARGS=--sealed adds the sealed table (once, after every choice)
 reproduce-maniskill: setup
 	$(BIN)/roboflow4d reproduce --work runs/reproduce --results docs/results/maniskill $(ARGS)
 
