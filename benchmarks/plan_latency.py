@@ -252,7 +252,7 @@ def shipped_rows(model_dir: str, policy_dir: str, repeats: int, flow_file: str |
         20)
     add("encode once", lambda: encode_once_sequential(model, images, texts, uv, 20, w), 20)
     add(f"the model's own {own} step(s)", lambda: model.plan(images, texts, uv, steps=own), own)
-    eager = {"median_ms": rows[-1]["median_ms"]}
+    eager_ms = rows[-1]["median_ms"]
     if compiled:
         optimise_for_planning(model)
         add("compiled, text features cached", lambda: model.plan(images, texts, uv, steps=own), own, warmup=3)
@@ -268,7 +268,7 @@ def shipped_rows(model_dir: str, policy_dir: str, repeats: int, flow_file: str |
         chunk.append({"what": "DP chunk, compiled", "steps": c.diffusion.sample_steps,
                       **timed(lambda: policy.act(obs, plan), repeats, warmup=3)})
     result = {"model": str(model_dir), "policy": str(policy_dir), "plan": rows, "release_loop_over_fast": total,
-              "eager_plan_ms": eager["median_ms"], "chunk": chunk}
+              "eager_plan_ms": eager_ms, "chunk": chunk}
     if flow_file and compiled:
         result["compiled_accuracy"] = compiled_accuracy(model_dir, flow_file, samples)
     return result

@@ -19,9 +19,10 @@ from roboflow4d.evaluate.stats import paired_comparison, wilson_interval
 from roboflow4d.fileio import provenance, write_json
 
 
-def _read(path: Path) -> dict:
+def _read(path: Path) -> tuple[dict, dict | None]:
+    """The eval result in a file (a reproduction stage record, or an eval results file) and who made it."""
     record = json.loads(path.read_text())
-    return record.get("result", record)  # a reproduction stage record, or an eval results file
+    return record.get("result", record), record.get("made_by")
 
 
 def summary(result: dict) -> dict:
@@ -42,13 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("arms", nargs="+", metavar="NAME=RESULTS")
     args = parser.parse_args(argv)
     arms = dict(arm.split("=", 1) for arm in args.arms)
-    results = {name: _read(Path(path)) for name, path in arms.items()}
+    read = {name: _read(Path(path)) for name, path in arms.items()}
+    results = {name: result for name, (result, _) in read.items()}
     reference = next(iter(results))
     ref_wins = {e["seed"]: bool(e["success"]) for e in results[reference]["episodes"]}
     rows = {}
     for name, result in results.items():
-        row = {"file": arms[name], **summary(result), "meta": result.get("meta"),
-               "made_by": json.loads(Path(arms[name]).read_text()).get("made_by")}
+        row = {"file": arms[name], **summary(result), "meta": result.get("meta"), "made_by": read[name][1]}
         if name != reference:
             row["vs_" + reference] = paired_comparison(ref_wins, {e["seed"]: bool(e["success"])
                                                                   for e in result["episodes"]})

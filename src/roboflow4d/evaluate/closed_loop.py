@@ -93,8 +93,6 @@ def markdown_summary(meta: dict, summary: dict) -> str:
     return "| | |\n| --- | --- |\n" + "".join(f"| {k} | {v} |\n" for k, v in rows)
 
 
-
-
 def default_seed(env_id: str) -> int:
     """Where evaluation seeds start: the benchmark's first initial state on LIBERO, 1000 on ManiSkill (clear of
     the demonstration seeds, which start at 0)."""
