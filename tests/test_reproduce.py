@@ -511,3 +511,11 @@ def test_the_plan_arms_replan_every_chunk_and_the_ablation_pairs_the_other_rules
     assert next(line for line in table if line.startswith("| 1 (the table's rule) |")).startswith(
         "| 1 (the table's rule) | 4/4 = 100% |")  # the fake: r = 1 solves everything
     assert "+0 / -1 (p = 1.00)" in next(line for line in table if line.startswith("| atomic |"))
+
+
+@pytest.mark.recipes
+def test_a_fix_of_a_tasks_frames_reruns_every_collect_of_that_task(tmp_path):
+    config = stages.ReproduceConfig(tasks=("PickCube-v1",), policies=("dit",), flows=("none", "model"))
+    collects = [s for s in stages.plan_stages(config, "PickCube-v1", tmp_path) if s.commands[0][0] == "collect"]
+    assert sorted(s.name for s in collects) == ["collect", "test-demos", "world-demos"]
+    assert all(s.settings(tmp_path)["defaults"] == stages.FRAME_FIXES["PickCube-v1"] for s in collects)

@@ -150,10 +150,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     root = work / task
     demos, flows, world = root / "demos", root / "flows.h5", root / "world"
     threads = ["--threads", str(config.threads)]
-    collect = Stage(task, "collect", [["collect", "--env", task, "--num-demos", str(config.demos),
-                                       "--seed", str(config.seed), "--out", str(demos)]],
-                    demos / "collect.json", demos / "collect.json", output=demos,
-                    defaults=FRAME_FIXES.get(task, {}))
+    collect = _collect_stage(task, "collect", config.demos, config.seed, demos)
     # the reproduction's flow files keep the points of each episode's first frame (its records were made so)
     make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows),
                                         "--query-frame", "first"]],
@@ -278,10 +275,7 @@ def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage
     stages = []
     demos = collect
     if recipe.demos != config.demos:  # a world model may learn from more demos of the task than the policies
-        out = root / "world-demos"
-        demos = Stage(task, "world-demos", [["collect", "--env", task, "--num-demos", str(recipe.demos),
-                                             "--seed", str(config.seed), "--out", str(out)]],
-                      out / "collect.json", out / "collect.json", output=out)
+        demos = _collect_stage(task, "world-demos", recipe.demos, config.seed, root / "world-demos")
         stages.append(demos)
     flows = _make_flows_stage(task, "world-flows", demos, root / "world-flows.h5", recipe.flow_args)
     stages.append(flows)
@@ -303,10 +297,7 @@ def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage
     ], world / "model" / "model.safetensors", world / "eval_val.json", [flows, *views],
         defaults={"recipe": recipe.name, "preset": to_jsonable(dataclasses.asdict(preset(recipe.preset)))},
         output=world)
-    out = root / "test-demos"
-    test_demos = Stage(task, "test-demos", [["collect", "--env", task, "--num-demos", str(TEST_DEMOS), "--seed",
-                                             str(TEST_SEED), "--out", str(out)]],
-                       out / "collect.json", out / "collect.json", output=out)
+    test_demos = _collect_stage(task, "test-demos", TEST_DEMOS, TEST_SEED, root / "test-demos")
     test_flows = _make_flows_stage(task, "test-flows", test_demos, root / "test-flows.h5", (*recipe.flow_args,
                                                                                               "--test"))
     out = root / "world-test.json"
@@ -320,6 +311,13 @@ def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage
                                        ("--query-frame", "first", "--first-frame"))
         stages.append(plan_flows)
     return stages, train_world, plan_flows
+
+
+def _collect_stage(task: str, name: str, demos: int, seed: int, out: Path) -> Stage:
+    """Collecting ``demos`` demos from ``seed``; a fix of the task's frames (:data:`FRAME_FIXES`) re-runs it."""
+    return Stage(task, name, [["collect", "--env", task, "--num-demos", str(demos), "--seed", str(seed),
+                               "--out", str(out)]],
+                 out / "collect.json", out / "collect.json", output=out, defaults=FRAME_FIXES.get(task, {}))
 
 
 def _make_flows_stage(task: str, name: str, demos: Stage, out: Path, args: tuple[str, ...]) -> Stage:
