@@ -134,11 +134,16 @@ def test_patch_memory_tokens_carry_their_patch_centres_row_major():
     torch.testing.assert_close(memory(grid)[0, row * 3 + col], expected + 1.0)
 
 
-def test_the_loop_planner_gives_a_camera_space_model_its_frame_camera():
+def test_the_loop_planner_gives_a_camera_space_model_its_frame_camera(monkeypatch):
     from roboflow4d.loop.adapters import WorldModelPlanner
 
-    frame = {"intrinsic": INTRINSIC, "extrinsic": EXTRINSIC}
-    camera = WorldModelPlanner(RoboFlow4D(CAMERA_TINY), "push", np.array([1])).camera(frame)
-    assert camera[0].shape == (1, 3, 3) and camera[1].shape == (1, 3, 4)
-    np.testing.assert_array_equal(camera[1][0].numpy(), EXTRINSIC)
-    assert WorldModelPlanner(RoboFlow4D(TINY), "push", np.array([1])).camera(frame) is None  # world space
+    frame = {"rgb": np.zeros((32, 32, 3), np.uint8), "intrinsic": INTRINSIC, "extrinsic": EXTRINSIC}
+    for config, uses_camera in ((CAMERA_TINY, True), (TINY, False)):
+        planner = WorldModelPlanner(RoboFlow4D(config), "push", np.array([1]))
+        monkeypatch.setattr(planner, "query_points", lambda frame: None)
+        request = planner.request([frame])
+        if uses_camera:
+            np.testing.assert_array_equal(request.extrinsic, EXTRINSIC)
+            np.testing.assert_array_equal(request.intrinsic, INTRINSIC)
+        else:  # world space: the model's training camera
+            assert request.intrinsic is None and request.extrinsic is None

@@ -36,16 +36,15 @@ def trained(push_demos, push_flows, tmp_path_factory):
 def test_query_points_for_the_planner_lie_on_the_gripper():
     from roboflow4d.loop.adapters import WorldModelPlanner
     from roboflow4d.loop.maniskill import ManiSkillLoopEnv
+    from roboflow4d.model.plan_request import ModelSpec
 
     env = ManiSkillLoopEnv("PushCube-v1", max_steps=5)
     try:
         obs = env.reset(3)
 
-        class Config:
-            history, num_points, history_first_frame = 2, 16, False
-
-        model = type("M", (), {"config": Config()})()
-        planner = WorldModelPlanner(model, env.instruction, env.link_seg_ids)
+        spec = ModelSpec("none", history=2, first_frame=False, num_points=16, num_keyframes=4, uses_camera=False,
+                         image_size=64)
+        planner = WorldModelPlanner(type("Backend", (), {"spec": spec})(), env.instruction, env.link_seg_ids)
         uv = planner.query_points(obs)
     finally:
         env.close()
@@ -192,3 +191,31 @@ def test_plan_error_compares_every_plan_of_the_world_model_with_the_oracles(trai
     assert errors[0]["atomic_task"] == 0  # at reset the expert is reaching
     assert all(0 <= e["goal_error"] <= e["horizon_l2"] < 2.0 for e in errors)
     assert summary["plan_error"]["all"]["plans"] == len(errors)
+
+
+def test_eval_with_a_served_planner_runs_the_same_episodes_as_in_process(trained, tmp_path):
+    from roboflow4d.fileio import file_digest
+    from roboflow4d.model.roboflow4d import RoboFlow4D
+    from roboflow4d.serve.server import BackgroundServer, PlanService
+
+    world, policy = trained
+    loop = LoopConfig(replan="every", replan_every=3, max_steps=6)
+    local, remote = tmp_path / "local.json", tmp_path / "remote.json"
+    evaluate_closed_loop("PushCube-v1", policy.parent, world, episodes=2, seed=5, loop=loop, out=local,
+                         progress=False, plan_error=True)
+    token = tmp_path / "token"
+    token.write_text("a-token-for-this-test-only\n")
+    service = PlanService(RoboFlow4D.from_pretrained(world), file_digest(world / "model.safetensors"),
+                          token="a-token-for-this-test-only")
+    with BackgroundServer(service) as server:
+        with pytest.raises(RoboFlow4DError, match="refused the connection \\(401\\)|answered 401"):
+            evaluate_closed_loop("PushCube-v1", policy.parent, server.url, episodes=1, seed=5, loop=loop,
+                                 out=tmp_path / "x.json", progress=False)
+        evaluate_closed_loop("PushCube-v1", policy.parent, server.url, episodes=2, seed=5, loop=loop, out=remote,
+                             progress=False, plan_error=True, planner_token_file=token)
+    timing = {"seconds", "seconds_to_success", "planner_latency", "policy_latency"}
+    runs = [[{k: v for k, v in e.items() if k not in timing} for e in json.loads(p.read_text())["episodes"]]
+            for p in (local, remote)]
+    assert runs[0] == runs[1] and all(e["planner_calls"] == 2 for e in runs[1])
+    meta = [json.loads(p.read_text())["meta"] for p in (local, remote)]
+    assert meta[0]["weights_sha256"] == meta[1]["weights_sha256"] and meta[1]["planner"] == server.url

@@ -70,7 +70,8 @@ def _cmd_eval(args: argparse.Namespace) -> None:
                          video_episodes=args.video_episodes, compile=args.compile, workers=args.workers,
                          sim_backend=args.sim_backend, readout=args.readout, plan_offset=args.plan_offset,
                          plan_offset_from=args.plan_offset_from,
-                         plan_error=args.plan_error, made_by=provenance(args.argv))
+                         plan_error=args.plan_error, planner_token_file=args.planner_token_file,
+                         made_by=provenance(args.argv))
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 
@@ -118,8 +119,11 @@ def add_commands(sub) -> None:
     p = sub.add_parser("eval", help="closed-loop episodes of a policy, with or without a RoboFlow4D planner")
     p.add_argument("--env", default="PushCube-v1")
     p.add_argument("--policy", required=True, type=Path, help="a train-policy run folder (or its model folder)")
-    p.add_argument("--planner", type=Path, default=None,
-                   help="a RoboFlow4D model folder, or 'oracle' for the expert's own flow (none: the base policy)")
+    p.add_argument("--planner", default=None,
+                   help="a RoboFlow4D model folder, a ws://HOST:PORT of `roboflow4d serve`, or 'oracle' for the "
+                        "expert's own flow (none: the base policy)")
+    p.add_argument("--planner-token-file", type=Path, default=None,
+                   help="the token of a served planner started with --token-file")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=None,
                    help="episode i runs on seed SEED + i (default 1000; LIBERO: initial state SEED + i, default 0)")

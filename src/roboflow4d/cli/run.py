@@ -1,4 +1,4 @@
-"""Commands that use trained models or run the whole pipeline: plan, info, demo, reproduce."""
+"""Commands that use trained models or run the whole pipeline: plan, serve, info, demo, reproduce."""
 
 from __future__ import annotations
 
@@ -13,12 +13,19 @@ from roboflow4d.config import override
 def _cmd_plan(args: argparse.Namespace) -> None:
     from roboflow4d.model.planning import plan_from_files
 
-    result = plan_from_files(args.model, args.image, args.instruction, history=args.history, points=args.points,
-                             steps=args.steps, num_samples=args.num_samples, seed=args.seed, goal=args.goal,
-                             out=args.out, readout=args.readout)
+    result = plan_from_files(args.model or args.planner, args.image, args.instruction, history=args.history,
+                             points=args.points, steps=args.steps, num_samples=args.num_samples, seed=args.seed,
+                             goal=args.goal, out=args.out, readout=args.readout, token_file=args.token_file)
     for warning in result["warnings"]:
         print(warning, file=sys.stderr)
     print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
+
+
+def _cmd_serve(args: argparse.Namespace) -> None:
+    from roboflow4d.serve.server import serve_model
+
+    serve_model(args.model, args.host, args.port, token_file=args.token_file, compile=args.compile,
+                max_request_bytes=args.max_request_mb * 2**20)
 
 
 def _cmd_info(args: argparse.Namespace) -> None:
@@ -50,9 +57,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
     print(f"report in {reproduce(config, work, args.results, only=args.only, dry_run=args.dry_run)}")
 
 def add_commands(sub) -> None:
-    """plan, info, reproduce, demo."""
+    """plan, serve, info, reproduce, demo."""
     p = sub.add_parser("plan", help="one flow plan for one observation")
-    p.add_argument("--model", required=True, type=Path)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--model", type=Path, help="a RoboFlow4D model folder")
+    which.add_argument("--planner", metavar="URL", help="instead, a ws://HOST:PORT of `roboflow4d serve`")
+    p.add_argument("--token-file", type=Path, default=None, help="the served planner's token, if it needs one")
     p.add_argument("--image", required=True, type=Path)
     p.add_argument("--history", nargs="*", type=Path, default=[],
                    help="earlier frames, oldest first; for a model trained on make-flows --first-frame, the "
@@ -68,6 +78,16 @@ def add_commands(sub) -> None:
                         "the model reads (a model with a goal)")
     p.add_argument("--out", type=Path, default=Path("outputs/plan.json"))
     p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("serve", help="a RoboFlow4D model as a planner service (websockets), for eval/plan --planner")
+    p.add_argument("--model", required=True, type=Path, help="a RoboFlow4D model folder (or its train-flow run)")
+    p.add_argument("--host", default="127.0.0.1", help="the address to listen on (beyond loopback: --token-file)")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--token-file", type=Path, default=None,
+                   help="a file holding a secret token every request must carry ('Authorization: Bearer TOKEN')")
+    p.add_argument("--max-request-mb", type=float, default=16.0, help="larger requests are refused")
+    p.add_argument("--compile", action="store_true", help="compile the planner (torch.compile) before serving")
+    p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("info", help="parameter count of a model preset, by module")
     p.add_argument("--preset", default="cpu-tiny")

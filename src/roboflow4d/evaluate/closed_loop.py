@@ -25,6 +25,7 @@ from roboflow4d.fileio import atomic_path, output_file, write_json
 from roboflow4d.loop.config import LoopConfig
 from roboflow4d.loop.plan_error import summarise_plan_errors
 from roboflow4d.loop.runner import ClosedLoop
+from roboflow4d.serve import is_planner_url
 
 
 def _quantiles(values: list[float]) -> dict:
@@ -159,16 +160,23 @@ class EvalJob:
     plan_offset_from: str | None = None  # the results file the several lengths came from
     plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
     weights: tuple[tuple[str, str], ...] = ()  # (what, SHA-256 digest) of the weights evaluated
+    planner_token_file: str | None = None  # a served planner's token (never in the results)
 
     @classmethod
-    def weights_of(cls, policy: str, planner: str | None) -> tuple[tuple[str, str], ...]:
-        """The digests of the policy's and the planner's weights: results of other weights never mix."""
+    def weights_of(cls, policy: str, planner: str | None,
+                   planner_token_file: str | None = None) -> tuple[tuple[str, str], ...]:
+        """The digests of the policy's and the planner's weights: results of other weights never mix (a
+        served planner names its own)."""
         from roboflow4d.fileio import file_digest
+        from roboflow4d.serve.client import client_for
 
         found = [("policy", model_folder(Path(policy), "policy_config.json") / "policy.safetensors")]
-        if planner is not None and planner != ORACLE:
+        if planner is not None and planner != ORACLE and not is_planner_url(planner):
             found.append(("planner", model_folder(Path(planner), "config.json") / "model.safetensors"))
-        return tuple((what, file_digest(path)) for what, path in found if path.is_file())
+        digests = [(what, file_digest(path)) for what, path in found if path.is_file()]
+        if is_planner_url(planner):
+            digests.append(("planner", client_for(planner, planner_token_file).spec.model_id))
+        return tuple(digests)
 
     def meta(self) -> dict:
         meta = {"env": self.env_id, "policy": self.policy, "planner": self.planner, "seed": self.seed,
@@ -247,6 +255,7 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
     from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
     from roboflow4d.model.roboflow4d import RoboFlow4D
     from roboflow4d.policy.policy import FlowPolicy
+    from roboflow4d.serve.client import client_for
 
     torch.set_num_threads(1)  # single-sample inference and a CPU simulator: threads only contend
     fl_policy = FlowPolicy.from_pretrained(model_folder(Path(job.policy), "policy_config.json"))
@@ -254,8 +263,11 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
         fl_policy = optimise_for_acting(fl_policy)
     if fl_policy.flow is not None and job.planner is None and position == 0:
         print("note: a flow policy without --planner acts on its no-plan token throughout")
-    model = None  # loaded before the simulator starts: a bad folder is refused at once
-    if job.planner is not None and job.planner != ORACLE:
+    model = None  # loaded (or reached) before the simulator starts: a bad folder or URL is refused at once
+    if is_planner_url(job.planner):
+        model = client_for(job.planner, job.planner_token_file, timeout=job.loop.planner_timeout)
+        model.spec  # noqa: B018 (the health check)
+    elif job.planner is not None and job.planner != ORACLE:
         model = RoboFlow4D.from_pretrained(model_folder(Path(job.planner), "config.json"), readout=list(job.readout))
     env = make_loop_env(job.env_id, episodes=max(seeds) - job.seed + 1, seed=job.seed, planner=job.planner,
                         max_steps=job.loop.max_steps, sim_backend=job.sim_backend)
@@ -269,7 +281,8 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
             world = OraclePlanner(job.env_id, env.link_seg_ids, num_points=fl_policy.config.num_points,
                                   num_keyframes=fl_policy.config.num_keyframes)  # each episode reseeds it
         elif model is not None:
-            world = WorldModelPlanner(optimise_for_planning(model) if job.compile else model, env.instruction,
+            local = job.compile and not is_planner_url(job.planner)  # a served model is compiled by its server
+            world = WorldModelPlanner(optimise_for_planning(model) if local else model, env.instruction,
                                       env.link_seg_ids, num_samples=job.loop.plan_samples)
         if job.compile:  # compile now: a first plan that takes a minute would count as a planner timeout
             # (the oracle compiles nothing)
@@ -283,9 +296,10 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
             from roboflow4d.loop.oracle import OraclePlanner
             from roboflow4d.loop.plan_error import ReferencedPlanner
 
+            spec = world.spec
             world = ReferencedPlanner(world, OraclePlanner(job.env_id, env.link_seg_ids,
-                                                           num_points=model.config.num_points,
-                                                           num_keyframes=model.config.num_keyframes))
+                                                           num_points=spec.num_points,
+                                                           num_keyframes=spec.num_keyframes))
         label = "eval" if position == 0 else f"eval {position}"
         for episode_seed in tqdm(seeds, desc=label, disable=not progress, position=position):
             executor.reseed(episode_seed)
@@ -336,7 +350,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
                          video_episodes: int = 2, progress: bool = True, compile: bool = False,
                          workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None,
                          plan_offset: float | None = None, plan_offset_from: str | Path | None = None,
-                         plan_error: bool = False,
+                         plan_error: bool = False, planner_token_file: str | Path | None = None,
                          made_by: dict | None = None) -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
@@ -349,7 +363,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     plan-error ladder, :mod:`roboflow4d.loop.ladder`); ``plan_offset_from``: instead, an ``eval --plan-error``
     results file whose plans' goal errors give the lengths, one drawn per plan; ``plan_error``: each plan
     compared with the oracle's from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the
-    episodes and summarised; ``made_by``: the command, machine and date of the last call
+    episodes and summarised; ``planner`` may be a ``ws://`` URL of ``roboflow4d serve`` (its token, if it
+    needs one, in ``planner_token_file``); ``made_by``: the command, machine and date of the last call
     (:func:`roboflow4d.fileio.provenance`), kept in the finished results file beside ``meta``."""
     if plan_offset_from is not None:
         from roboflow4d.loop.ladder import in_loop_goal_errors
@@ -368,13 +383,17 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     if episodes < 1:
         raise RoboFlow4DError(f"--episodes must be at least 1, got {episodes}: an evaluation of no episode has "
                               "no result")
+    if readout and is_planner_url(planner):
+        raise RoboFlow4DError("--readout changes how a model in this process reads; a served model is read as its "
+                              "server was started")
     sim_backend = loop_sim_backend(env_id, sim_backend)
-    check_loop_models(env_id, policy, planner)
+    token_file = None if planner_token_file is None else str(planner_token_file)
+    check_loop_models(env_id, policy, planner, planner_token_file=token_file)
     out = output_file(out)
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),
                   plan_offset, None if plan_offset_from is None else str(plan_offset_from), plan_error,
-                  EvalJob.weights_of(str(policy), str(planner) if planner else None))
+                  EvalJob.weights_of(str(policy), str(planner) if planner else None, token_file), token_file)
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first

@@ -39,17 +39,32 @@ def _check_trained_on(meta: dict, instruction: str, what: str, env_id: str) -> N
                               f"({instruction!r}): use one trained on {env_id}'s demos, or --env of its task")
 
 
-def check_loop_models(env_id: str, policy: str | Path, planner: str | Path | None) -> None:
+def _planner_meta(planner: str | Path, token_file: str | None) -> dict:
+    """A planner's saved description, as its folder holds it or as its server reports it."""
+    from roboflow4d.serve import is_planner_url
+
+    if is_planner_url(str(planner)):
+        from roboflow4d.serve.client import client_for
+
+        health = client_for(str(planner), token_file).health()
+        return {TRAINED_ON: health.get("trained_on"),
+                "model": {k: health.get(k) for k in ("num_points", "num_keyframes")}}
+    return read_model_meta(model_folder(planner, PLANNER_CONFIG), weights_name="model.safetensors",
+                           config_name=PLANNER_CONFIG, what="RoboFlow4D model")
+
+
+def check_loop_models(env_id: str, policy: str | Path, planner: str | Path | None, *,
+                      planner_token_file: str | None = None) -> None:
     """Refuse, before any simulator starts, an unknown ``env_id``, a policy or planner trained on another task,
-    and a planner whose plans (N points, K keyframes) are not the shape the policy reads."""
+    and a planner whose plans (N points, K keyframes) are not the shape the policy reads. A served planner
+    (``ws://`` URL) is asked for its description."""
     instruction = env_instruction(env_id)
     policy_meta = read_model_meta(model_folder(policy, POLICY_CONFIG), weights_name="policy.safetensors",
                                   config_name=POLICY_CONFIG, what="policy")
     _check_trained_on(policy_meta, instruction, f"the policy {policy}", env_id)
     if planner is None or str(planner) == ORACLE:
         return
-    planner_meta = read_model_meta(model_folder(planner, PLANNER_CONFIG), weights_name="model.safetensors",
-                                   config_name=PLANNER_CONFIG, what="RoboFlow4D model")
+    planner_meta = _planner_meta(planner, planner_token_file)
     _check_trained_on(planner_meta, instruction, f"the planner {planner}", env_id)
     reads = policy_meta.get("policy", {})
     makes = planner_meta.get("model", {})

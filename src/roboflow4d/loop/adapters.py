@@ -4,9 +4,10 @@ the per-frame records of the envs (``rgb``, ``depth``, ``segmentation``, ``intri
 
 - :class:`PolicyExecutor`: a :class:`~roboflow4d.policy.policy.FlowPolicy` acting on the last observations;
   without a plan (the loop's fallback) a flow policy uses its learned no-plan token.
-- :class:`WorldModelPlanner`: RoboFlow4D on the last n frames and the task's instruction. Its 2D query points
-  are chosen on the newest frame as in the flow data: gripper pixels (from segmentation and depth) spread
-  over the gripper by farthest-point sampling; with the gripper out of view it plans without points.
+- :class:`WorldModelPlanner`: RoboFlow4D on the last n frames and the task's instruction, in this process or
+  behind ``roboflow4d serve``. Its 2D query points are chosen on the newest frame as in the flow data: gripper
+  pixels (from segmentation and depth) spread over the gripper by farthest-point sampling; with the gripper
+  out of view it plans without points.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 import torch
 
 from roboflow4d.data.tracks import query_points
+from roboflow4d.model.plan_request import LocalPlanner, PlanRequest
 from roboflow4d.model.planning import model_history
 from roboflow4d.policy.data import resize_frames
 
@@ -50,37 +52,48 @@ class PolicyExecutor:
 
 
 class WorldModelPlanner:
-    def __init__(self, model, instruction: str, link_seg_ids: np.ndarray, *, num_samples: int = 1,
+    """RoboFlow4D as the loop's planner. ``backend`` answers plan requests: a model in this process (wrapped in
+    a :class:`~roboflow4d.model.plan_request.LocalPlanner`) or a :class:`~roboflow4d.serve.client.PlannerClient`
+    of a ``roboflow4d serve``; both give the same plans for the same episode seed."""
+
+    def __init__(self, backend, instruction: str, link_seg_ids: np.ndarray, *, num_samples: int = 1,
                  steps: int | None = None, seed: int = 0):
-        self.model, self.instruction = model, instruction
+        self.backend = backend if hasattr(backend, "spec") else LocalPlanner(backend)
+        self.spec = self.backend.spec
+        self.instruction = instruction
         self.link_seg_ids = link_seg_ids
-        self.history = model.config.history
+        self.history = self.spec.history
         # the loop then passes the episode's first observation as the oldest of history (see loop/runner.py)
-        self.first_frame = model.config.history_first_frame
+        self.first_frame = self.spec.first_frame
         self.num_samples, self.steps = num_samples, steps
-        self.generator = torch.Generator().manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
+        self.reseed(seed)
         self.last_query_points: np.ndarray | None = None  # (N, 2) of the last plan; None: planned without
 
     def reseed(self, seed: int) -> None:
-        self.generator.manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(seed)  # the query points' sampling
+        self.noise_seeds = np.random.default_rng([seed, 1])  # one sampling-noise seed per plan
 
     def query_points(self, frame: dict) -> np.ndarray | None:
-        return frame_query_points(frame, self.link_seg_ids, self.model.config.num_points, self.rng)
+        return frame_query_points(frame, self.link_seg_ids, self.spec.num_points, self.rng)
 
-    def camera(self, frame: dict) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """The start frame's camera for a model that uses one (None: the model's training camera)."""
-        if not self.model.config.uses_camera or "intrinsic" not in frame:
-            return None
-        return (torch.from_numpy(np.asarray(frame["intrinsic"], np.float32))[None],
-                torch.from_numpy(np.asarray(frame["extrinsic"], np.float32))[None])
+    def request(self, history: list[dict]) -> PlanRequest:
+        """The plan request of the current moment: the model's frames of ``history``, points on the newest."""
+        frames = model_history(list(history), self.history, self.first_frame)
+        uv = self.last_query_points = self.query_points(frames[-1])
+        camera = frames[-1] if self.spec.uses_camera and "intrinsic" in frames[-1] else {}
+        return PlanRequest(np.stack([f["rgb"] for f in frames]), self.instruction,
+                           None if uv is None else np.asarray(uv, np.float32),
+                           seed=int(self.noise_seeds.integers(2**63)), num_samples=self.num_samples, steps=self.steps,
+                           intrinsic=_array_or_none(camera.get("intrinsic")),
+                           extrinsic=_array_or_none(camera.get("extrinsic")))
 
     def plan(self, history: list[dict]) -> np.ndarray:
-        frames = model_history(list(history), self.history, self.first_frame)
-        images = torch.from_numpy(np.stack([f["rgb"] for f in frames])).permute(0, 3, 1, 2).float() / 255.0
-        uv = self.last_query_points = self.query_points(frames[-1])
-        uv = None if uv is None else torch.from_numpy(uv)[None]
-        plans = self.model.plan(images[None], [self.instruction], uv, num_samples=self.num_samples,
-                                steps=self.steps, generator=self.generator, camera=self.camera(frames[-1]))
-        return plans[0].numpy()
+        return self.backend.plan(self.request(history))
+
+    def close(self) -> None:
+        if hasattr(self.backend, "close"):
+            self.backend.close()
+
+
+def _array_or_none(value) -> np.ndarray | None:
+    return None if value is None else np.asarray(value, np.float32)

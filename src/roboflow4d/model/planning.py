@@ -11,6 +11,7 @@ import torch
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
+from roboflow4d.model.plan_request import ModelSpec, PlanRequest
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
@@ -74,13 +75,29 @@ def model_history(frames: list, n: int, first_frame: bool = False) -> list:
 def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, *, history: list | None = None,
                     points: str | Path | None = None, steps: int | None = None, num_samples: int = 1,
                     seed: int = 0, goal: list[float] | None = None, out: str | Path | None = None,
-                    readout: list[str] | None = None) -> dict:
-    """``goal``: (x, y, z) metres, world frame, for a model that reads its goal from keypoints: where the
-    gripper's points are to end around, in place of the goal it reads."""
-    model = RoboFlow4D.from_pretrained(model_dir, readout=readout)
+                    readout: list[str] | None = None, token_file: str | Path | None = None) -> dict:
+    """``model_dir``: a model folder, or the ``ws://`` URL of a ``roboflow4d serve`` (its token in
+    ``token_file``). ``goal``: (x, y, z) metres, world frame, for a model that reads its goal from keypoints:
+    where the gripper's points are to end around, in place of the goal it reads."""
+    from roboflow4d.serve import is_planner_url
+
+    remote = is_planner_url(str(model_dir))
+    if remote and (goal is not None or readout):
+        raise RoboFlow4DError("--goal and --readout change a model in this process; a served model takes neither")
     if goal is not None and len(goal) != 3:
         raise RoboFlow4DError(f"a goal is three numbers (x y z, metres, world frame), got {len(goal)}")
-    warning = check_instruction(model, instruction)
+    if remote:
+        from roboflow4d.serve.client import client_for
+
+        model, warning = client_for(str(model_dir), token_file), None
+        spec = model.spec
+        if not instruction.strip():
+            raise RoboFlow4DError("the instruction is empty: give the task in words, e.g. --instruction 'pick up "
+                                  "the red cube'")
+    else:
+        model = RoboFlow4D.from_pretrained(model_dir, readout=readout)
+        warning = check_instruction(model, instruction)
+        spec = ModelSpec.of(model, "local")
     frames = [load_image(p) for p in [*(history or []), image]]
     if len({f.shape for f in frames}) != 1:
         raise RoboFlow4DError("the history images and the current image must have the same size")
@@ -88,18 +105,23 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     if h != w:  # every training image is square (a ManiSkill or LIBERO camera); the encoders would squash it
         raise RoboFlow4DError(f"{image} is {w}x{h}: the model was trained on square camera images; crop it to "
                               "the camera's square view first")
-    frames = model_history(frames, model.config.history, model.config.history_first_frame)
-    images = torch.stack(frames)[None]
-    uv = load_points(points, model.config.num_points, (h, w))[None] if points else None
+    frames = model_history(frames, spec.history, spec.first_frame)
+    uv = load_points(points, spec.num_points, (h, w)) if points else None
     start = time.perf_counter()
-    flow = model.plan(images, [instruction], uv, steps=steps, num_samples=num_samples,
-                      generator=torch.Generator().manual_seed(seed),
-                      goal=None if goal is None else torch.tensor([goal], dtype=torch.float32))[0]
+    if remote:
+        request = PlanRequest(torch.stack(frames).permute(0, 2, 3, 1).numpy(), instruction,
+                              None if uv is None else uv.numpy(), seed=seed, num_samples=num_samples, steps=steps)
+        flow = torch.from_numpy(model.plan(request))
+        model.close()
+    else:
+        flow = model.plan(torch.stack(frames)[None], [instruction], None if uv is None else uv[None], steps=steps,
+                          num_samples=num_samples, generator=torch.Generator().manual_seed(seed),
+                          goal=None if goal is None else torch.tensor([goal], dtype=torch.float32))[0]
     latency = time.perf_counter() - start
     result = {"flow": flow.tolist(), "shape": list(flow.shape), "units": "metres, world frame",
               "latency_s": latency, "instruction": instruction, "with_points": uv is not None,
-              "steps": steps or model.config.diffusion.sample_steps, "goal": goal, "warnings": [warning] if warning
-              else []}
+              "steps": steps or (None if remote else model.config.diffusion.sample_steps), "goal": goal,
+              "planner": str(model_dir) if remote else None, "warnings": [warning] if warning else []}
     if out:
         write_json(out, result)
     return result
