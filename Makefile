@@ -16,17 +16,17 @@ setup: $(STAMP) $(VENV)/lavapipe/.checked
 setup-libero: setup $(LIBERO_STAMP)
 
 $(LIBERO_STAMP): $(STAMP)
-	$(BIN)/pip install -q -e '.[maniskill,libero,dev]'
+	$(BIN)/pip install -q -e '.[maniskill,lerobot,libero,dev]'
 	touch $@
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
 # torch first: keep an installed one, otherwise the pinned CPU-friendly release (anything else may pull a
-# multi-GB CUDA build). Then the project with the simulator extra.
+# multi-GB CUDA build). Then the project with the simulator and LeRobot extras.
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install -q torch==$(TORCH_VERSION)
-	$(BIN)/pip install -q -e '.[maniskill,dev]'
+	$(BIN)/pip install -q -e '.[maniskill,lerobot,dev]'
 	touch $@
 
 # A CPU Vulkan driver for SAPIEN where no GPU driver exists (found at run time by roboflow4d.rendering).

@@ -74,6 +74,13 @@ def _cmd_import_libero(args: argparse.Namespace) -> None:
     print(f"{len(written)} episodes in {args.out}")
 
 
+def _cmd_export(args: argparse.Namespace) -> None:
+    from roboflow4d.data.export_lerobot import export_lerobot
+
+    out = export_lerobot(args.demos, args.out, flows=args.flows, fps=args.fps, codec=args.codec)
+    print(f"LeRobotDataset v3 in {out}")
+
+
 def _cmd_goal_views(args: argparse.Namespace) -> None:
     from roboflow4d.data.goal_views import GoalViewsConfig, make_goal_views
 
@@ -107,6 +114,16 @@ def add_commands(sub) -> None:
     p.set_defaults(func=_cmd_import_libero)
 
     d = FlowConfig()
+    p = sub.add_parser("export", help="episodes and their flow plans as a LeRobotDataset v3 (parquet + mp4)")
+    p.add_argument("--format", default="lerobot", choices=["lerobot"])
+    p.add_argument("--demos", required=True, type=Path, help="a folder of episode files (collect, import-libero)")
+    p.add_argument("--flows", type=Path, default=None,
+                   help="a flow file of the same demos: each frame's flow plan becomes observation.flow_plan")
+    p.add_argument("--out", required=True, type=Path, help="a new folder")
+    p.add_argument("--fps", type=float, default=20.0, help="the demos' control rate (ManiSkill and LIBERO: 20)")
+    p.add_argument("--codec", default="libx264", help="the videos' encoder (libx264, libsvtav1, ...)")
+    p.set_defaults(func=_cmd_export)
+
     p = sub.add_parser("make-flows", help="tracked demos -> goal-oriented 3D gripper flow samples (HDF5)")
     p.add_argument("--demos", required=True, nargs="+", type=Path, help="one or more demo folders")
     p.add_argument("--out", required=True, type=Path)
