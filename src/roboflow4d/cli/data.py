@@ -81,6 +81,20 @@ def _cmd_export(args: argparse.Namespace) -> None:
     print(f"LeRobotDataset v3 in {out}")
 
 
+def _cmd_import(args: argparse.Namespace) -> None:
+    from roboflow4d.data.importing import ImportSettings, import_folders
+    from roboflow4d.data.robot import RobotModel
+
+    robot = RobotModel(args.urdf, args.gripper_links, args.tcp_link, args.joint_names)
+    settings = ImportSettings(gripper_open=args.gripper_open,
+                              image_size=None if args.image_size is None else tuple(args.image_size))
+    from roboflow4d.data.importing import recording_folders
+
+    folders = recording_folders(args.recordings)
+    written = import_folders(folders, args.out, robot, settings, fps=args.fps)
+    print(f"{len(written)} episodes in {args.out}; next: roboflow4d make-flows --demos {args.out}")
+
+
 def _cmd_goal_views(args: argparse.Namespace) -> None:
     from roboflow4d.data.goal_views import GoalViewsConfig, make_goal_views
 
@@ -123,6 +137,24 @@ def add_commands(sub) -> None:
     p.add_argument("--fps", type=float, default=20.0, help="the demos' control rate (ManiSkill and LIBERO: 20)")
     p.add_argument("--codec", default="libx264", help="the videos' encoder (libx264, libsvtav1, ...)")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("import", help="recordings made without a simulator -> episodes with 3D gripper tracks "
+                                      "(forward kinematics of the robot's URDF)")
+    p.add_argument("--format", default="folder", choices=["folder"])
+    p.add_argument("--recordings", required=True, type=Path,
+                   help="a recording folder, or a folder of them (the layout: docs/guide.md, 'Your own robot')")
+    p.add_argument("--urdf", required=True, type=Path, help="the robot's URDF (its meshes beside it)")
+    p.add_argument("--gripper-links", nargs="+", required=True, help="the URDF links whose points are tracked")
+    p.add_argument("--tcp-link", required=True, help="the URDF link whose pose is the TCP pose")
+    p.add_argument("--joint-names", nargs="+", default=None,
+                   help="the URDF joints of joints.npy's columns, in order (default: its actuated joints)")
+    p.add_argument("--gripper-open", default="positive", choices=["positive", "negative"],
+                   help="which sign of gripper.npy opens the gripper (recorded in each episode)")
+    p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                   help="resize the frames (the intrinsics are scaled to match); any aspect ratio")
+    p.add_argument("--fps", type=float, default=20.0, help="the rate of frames and states without timestamps")
+    p.add_argument("--out", required=True, type=Path, help="a new folder of episode files")
+    p.set_defaults(func=_cmd_import)
 
     p = sub.add_parser("make-flows", help="tracked demos -> goal-oriented 3D gripper flow samples (HDF5)")
     p.add_argument("--demos", required=True, nargs="+", type=Path, help="one or more demo folders")

@@ -25,8 +25,9 @@ dataset                      shape, dtype           meaning
 Attributes: ``schema_version``, ``env_id``, ``seed``, ``instruction``, ``control_mode``, ``sim_backend``,
 ``camera``, ``links`` (names), ``link_seg_ids`` (L,), ``gripper_seg_ids``, ``config`` (collect config JSON),
 ``gripper_sign`` (+1 where a positive last action dimension opens the gripper, as in ManiSkill; -1 where it
-closes it, as in LIBERO / robosuite; absent means +1). The world frame is the simulator's: the robot base
-frame in the ManiSkill tasks (the Panda base sits at the origin), MuJoCo's world in LIBERO.
+closes it, as in LIBERO / robosuite; absent means +1). The world frame is the simulator's (the ManiSkill
+tables put the Panda's base at x = -0.615 m), MuJoCo's world in LIBERO, and the robot's base frame for
+recordings imported without a simulator (``roboflow4d import``: no segmentation, ``gripper_seg_ids`` empty).
 """
 
 from __future__ import annotations

@@ -55,9 +55,18 @@ def visibility(episode: Episode, points: np.ndarray, tolerance: float) -> tuple[
     h, w = depth.shape[1:]
     rows, cols, inside = pixel_index(uv, h, w)
     t = np.arange(len(points))[:, None]
+    measured = depth[t, rows, cols]
+    if not has_segmentation(episode):  # recorded without a simulator: depth, where measured, is the only check
+        depth_ok = (measured == 0) | (np.abs(measured - z) < tolerance)
+        return uv.astype(np.float32), (inside & depth_ok & (z > 0)).astype(np.float32)
     on_gripper = np.isin(seg[t, rows, cols], episode.gripper_seg_ids)
-    depth_ok = np.abs(depth[t, rows, cols] - z) < tolerance
+    depth_ok = np.abs(measured - z) < tolerance
     return uv.astype(np.float32), (inside & on_gripper & depth_ok & (z > 0)).astype(np.float32)
+
+
+def has_segmentation(episode: Episode) -> bool:
+    """Whether the episode's frames segment the gripper (simulated ones do; imported recordings do not)."""
+    return len(episode.gripper_seg_ids) > 0
 
 
 def _mesh_candidates(episode: Episode, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -127,7 +136,9 @@ def gripper_tracks(episode: Episode, num_points: int, tracks: TrackConfig, filte
     # frame 0 keeps the seeding of files made before points could be chosen in later frames
     rng = np.random.default_rng([tracks.seed, episode.seed] + ([frame] if frame else []))
     source, tracked = tracks.method, None
-    if tracks.method == "mask":
+    if tracks.method == "mask" and not has_segmentation(episode):  # nothing to pick pixels from
+        source = "mesh"
+    elif tracks.method == "mask":
         picked = _mask_candidates(episode, tracks.num_candidates, rng, tracks.min_mask_pixels, frame)
         tracked = _tracked(episode, picked, filters, num_points) if picked is not None else None
         if tracked is None:

@@ -1,0 +1,137 @@
+"""Recordings without a simulator -> episodes: a ManiSkill demo written out as a plain recording folder (a 4:3
+crop of its camera, depth in millimetres, the calibration in the robot's base frame, joint states) and imported
+back gives the simulator's gripper tracks by forward kinematics of the Panda's URDF."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from roboflow4d.config import FilterConfig, TrackConfig
+from roboflow4d.data.episodes import episode_files, read_episode
+from roboflow4d.data.importing import ImportSettings, align, import_folders, read_folder
+from roboflow4d.data.robot import RobotModel
+from roboflow4d.data.tracks import gripper_tracks, track_points
+from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.geometry import invert_pose, transform
+
+JOINTS = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
+
+
+def _panda(links) -> RobotModel:
+    import mani_skill
+
+    urdf = Path(mani_skill.__file__).parent / "assets/robots/panda/panda_v2.urdf"
+    return RobotModel(urdf, list(links), "panda_hand_tcp", JOINTS)
+
+
+def _base_in_world(episode, robot) -> np.ndarray:
+    """The robot base's world pose: the simulator's link pose times the inverse of its base-frame pose."""
+    fk = robot.link_poses(episode.frames["qpos"][:1])[0, 0]
+    return episode.frames["link_poses"][0, 0] @ invert_pose(fk)
+
+
+def write_recording(episode, folder: Path, base: np.ndarray, crop: int = 16) -> None:
+    """The episode as a robot would record it: frames cropped to 4:3 (rows ``crop`` .. H - crop), depth in mm,
+    calibration in the base frame, joints, gripper command and actions per frame."""
+    (folder / "rgb").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    h = episode.frames["rgb"].shape[1]
+    for t, (rgb, depth) in enumerate(zip(episode.frames["rgb"], episode.frames["depth"], strict=True)):
+        Image.fromarray(rgb[crop: h - crop]).save(folder / "rgb" / f"{t:06d}.png")
+        Image.fromarray(depth[crop: h - crop].astype(np.uint16)).save(folder / "depth" / f"{t:06d}.png")
+    intrinsic = episode.frames["intrinsic"][0].astype(np.float64).copy()
+    intrinsic[1, 2] -= crop
+    extrinsic = np.vstack([episode.frames["extrinsic"][0], [0, 0, 0, 1]]) @ base  # base -> camera
+    (folder / "calibration.json").write_text(json.dumps({"intrinsic": intrinsic.tolist(),
+                                                         "extrinsic": extrinsic[:3].tolist()}))
+    (folder / "instruction.txt").write_text(episode.instruction)
+    actions = np.vstack([episode.actions, episode.actions[-1:]])  # one per state
+    np.save(folder / "joints.npy", episode.frames["qpos"])
+    np.save(folder / "gripper.npy", actions[:, -1])
+    np.save(folder / "actions.npy", actions)
+
+
+@pytest.mark.sim
+def test_a_recorded_demo_imported_by_forward_kinematics_has_the_simulators_tracks(push_demos, tmp_path):
+    from roboflow4d.cli import main
+    from roboflow4d.config import FlowConfig
+    from roboflow4d.data.flows import make_flows
+
+    original = read_episode(episode_files(push_demos)[0])
+    robot = _panda(original.links)
+    base = _base_in_world(original, robot)
+    write_recording(original, tmp_path / "rec" / "demo0", base)
+    urdf = robot.path
+    code = main(["import", "--format", "folder", "--recordings", str(tmp_path / "rec"), "--urdf", str(urdf),
+                 "--gripper-links", *original.links, "--tcp-link", "panda_hand_tcp", "--joint-names", *JOINTS,
+                 "--out", str(tmp_path / "imported")])
+    assert code == 0
+    imported = read_episode(episode_files(tmp_path / "imported")[0])
+    assert imported.frames["rgb"].shape[1:3] == (96, 128)  # the 4:3 camera kept
+    # the simulator's exact tracks, in the base frame, against the same link points moved by FK
+    tracks = gripper_tracks(original, 32, TrackConfig(), FilterConfig())
+    exact = transform(tracks.points, invert_pose(base))
+    ours = track_points(imported, tracks.link_index, tracks.local)
+    error = np.linalg.norm(ours - exact, axis=-1)[tracks.visibility > 0]
+    assert np.median(error) < 0.005 and error.max() < 0.01, (np.median(error), error.max())
+    # its own tracks (mesh points, visibility from depth) are seen where the simulator's are
+    own = gripper_tracks(imported, 32, TrackConfig(), FilterConfig())
+    assert own.source == "mesh" and 0.2 < own.visibility.mean() <= 1.0
+    np.testing.assert_allclose(imported.frames["tcp_pose"][:, :3],
+                               transform(original.frames["tcp_pose"][:, :3], invert_pose(base)), atol=1e-4)
+    assert imported.gripper_command.tolist() == original.gripper_command.tolist()
+    # make-flows runs unchanged and cuts the same atomic segments
+    flows = [tmp_path / "a.h5", tmp_path / "b.h5"]
+    for demos, out in ((push_demos, flows[0]), (tmp_path / "imported", flows[1])):
+        make_flows([demos], out, FlowConfig(val_fraction=0.0), progress=False)
+    import h5py
+
+    with h5py.File(flows[0]) as a, h5py.File(flows[1]) as b:
+        first = a["episode"][()] == 0
+        assert a["start_t"][first].tolist() == b["start_t"][()].tolist()
+        assert a["keyframe_t"][first].tolist() == b["keyframe_t"][()].tolist()
+
+
+def test_states_and_frames_are_aligned_by_time():
+    times = np.array([0.0, 0.1, 0.2, 0.3])
+    values = np.array([[0.0], [1.0], [2.0], [3.0]])
+    at = np.array([0.05, 0.2, 0.29])
+    np.testing.assert_allclose(align(values, times, at, interpolate=True)[:, 0], [0.5, 2.0, 2.9])
+    np.testing.assert_array_equal(align(values, times, at, interpolate=False)[:, 0], [0.0, 2.0, 2.0])
+
+
+def _minimal(folder: Path, frames=3, states=3):
+    (folder / "rgb").mkdir(parents=True)
+    for t in range(frames):
+        Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(folder / "rgb" / f"{t:06d}.png")
+    (folder / "instruction.txt").write_text("push")
+    (folder / "calibration.json").write_text(json.dumps({"intrinsic": np.eye(3).tolist(),
+                                                         "extrinsic": np.eye(4)[:3].tolist()}))
+    np.save(folder / "joints.npy", np.zeros((states, 9)))
+    np.save(folder / "gripper.npy", np.ones(states))
+
+
+def test_a_recording_with_missing_or_mismatched_pieces_names_the_fix_and_leaves_nothing(tmp_path):
+    _minimal(tmp_path / "a", frames=3, states=4)
+    with pytest.raises(RoboFlow4DError, match="3 frames and 4 joint states, and no frame_times.npy"):
+        read_folder(tmp_path / "a", 20)
+    _minimal(tmp_path / "b")
+    (tmp_path / "b" / "calibration.json").unlink()
+    with pytest.raises(RoboFlow4DError, match="calibration.json is missing; a recording folder holds"):
+        read_folder(tmp_path / "b", 20)
+    robot = _panda(["panda_hand"])
+    _minimal(tmp_path / "c")
+    _minimal(tmp_path / "d", frames=3, states=2)
+    np.save(tmp_path / "d" / "state_times.npy", np.array([0.0, 0.05]))
+    with pytest.raises(RoboFlow4DError, match="the states \\(0-0.05 s\\) do not cover the frames \\(0-0.1 s\\)"):
+        import_folders([tmp_path / "c", tmp_path / "d"], tmp_path / "out", robot, ImportSettings(), progress=False)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial").exists()
+    with pytest.raises(RoboFlow4DError, match="has no link 'gripper'; its links are"):
+        _panda(["gripper"])
+    with pytest.raises(RoboFlow4DError, match="the recorded joints lack panda_joint7"):
+        RobotModel(robot.path, ["panda_hand"], "panda_hand_tcp", JOINTS[:6])
