@@ -135,3 +135,126 @@ def test_a_recording_with_missing_or_mismatched_pieces_names_the_fix_and_leaves_
         _panda(["gripper"])
     with pytest.raises(RoboFlow4DError, match="the recorded joints lack panda_joint7"):
         RobotModel(robot.path, ["panda_hand"], "panda_hand_tcp", JOINTS[:6])
+
+
+@pytest.mark.sim
+def test_a_lerobot_dataset_imports_back_to_the_simulators_tracks(push_demos, tmp_path):
+    from roboflow4d.cli import main
+    from roboflow4d.data.export_lerobot import export_lerobot
+
+    export_lerobot(push_demos, tmp_path / "lerobot", progress=False)
+    original = read_episode(episode_files(push_demos)[1])
+    robot = _panda(original.links)
+    base = _base_in_world(original, robot)
+    extrinsic = np.vstack([original.frames["extrinsic"][0], [0, 0, 0, 1]]) @ base
+    (tmp_path / "calibration.json").write_text(json.dumps({"intrinsic": original.frames["intrinsic"][0].tolist(),
+                                                           "extrinsic": extrinsic[:3].tolist()}))
+    common = ["import", "--format", "lerobot", "--recordings", str(tmp_path / "lerobot"), "--urdf", str(robot.path),
+              "--gripper-links", *original.links, "--tcp-link", "panda_hand_tcp", "--joint-names", *JOINTS,
+              "--joint-columns", "0:9"]
+    assert main([*common, "--camera", "observation.images.nowhere", "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
+    assert main([*common, "--calibration", str(tmp_path / "calibration.json"), "--out", str(tmp_path / "in")]) == 0
+    imported = read_episode(episode_files(tmp_path / "in")[1])
+    t = original.num_steps  # a LeRobot row per executed step: the last observation is not exported
+    tracks = gripper_tracks(original, 32, TrackConfig(), FilterConfig())
+    exact = transform(tracks.points[:t], invert_pose(base))
+    ours = track_points(imported, tracks.link_index, tracks.local)
+    error = np.linalg.norm(ours - exact, axis=-1)[tracks.visibility[:t] > 0]
+    assert np.median(error) < 0.005, np.median(error)
+    assert imported.instruction == original.instruction and imported.frames["rgb"].shape[0] == t
+    np.testing.assert_array_equal(imported.actions, original.actions[: t - 1])
+
+
+def test_a_lerobot_dataset_without_calibration_says_how_to_give_one(tmp_path):
+    from roboflow4d.data.import_lerobot import lerobot_recordings
+
+    root = tmp_path / "d"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta/info.json").write_text(json.dumps({
+        "codebase_version": "v3.0", "fps": 10, "data_path": "data/x.parquet",
+        "features": {"observation.images.top": {"dtype": "video", "shape": [4, 4, 3]},
+                     "observation.state": {"dtype": "float32", "shape": [9]},
+                     "action": {"dtype": "float32", "shape": [8]}}}))
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({"task_index": [0], "task": ["push"]}), root / "meta/tasks.parquet")
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.table({"episode_index": [0], "length": [1], "dataset_from_index": [0], "dataset_to_index": [1],
+                             **{f"videos/observation.images.top/{c}": [0] for c in ("chunk_index", "file_index")},
+                             **{f"videos/observation.images.top/{c}_timestamp": [0.0] for c in ("from", "to")}}),
+                   root / "meta/episodes/chunk-000/file-000.parquet")
+    with pytest.raises(RoboFlow4DError, match="holds no camera calibration for observation.images.top"):
+        lerobot_recordings(root)
+    with pytest.raises(RoboFlow4DError, match="no feature 'observation.joints'; its features are"):
+        lerobot_recordings(root, state_key="observation.joints")
+
+
+def write_tracks_file(path: Path, episode, tracks, *, metric: bool, scale: float = 1.0) -> None:
+    """The episode as the release's tracker writes it: frames (T, 3, H, W), the points in world frame (or,
+    without ``metric``, in the tracker's scale: camera-frame points times ``scale``), intrinsics, extrinsics,
+    depth in metres, actions."""
+    import h5py
+
+    t = episode.num_steps + 1
+    with h5py.File(path, "w") as f:
+        f.attrs.update(task_text=episode.instruction, image_key="agentview_rgb")
+        g = f.create_group("data/demo_0")
+        g.attrs.update(prompt=episode.instruction, has_tracks=True, point_traj_units="m" if metric else "tracker",
+                       point_traj_coordinate_frame="world" if metric else "camera")
+        g["frames_rgb"] = np.moveaxis(episode.frames["rgb"], -1, 1)
+        g["intrs"] = episode.frames["intrinsic"]
+        g["depth_metric"] = episode.depth_m
+        g["actions"] = episode.actions
+        g["robot_states"] = episode.frames["qpos"]
+        if metric:
+            g["extr"] = episode.frames["extrinsic"]
+            g["point_traj_metric"] = tracks.points
+            g["point_traj"] = tracks.points * 3.0  # the tracker's scale: ignored when the metric key is there
+        else:  # camera-frame points of a static camera, in the tracker's own scale
+            cam = transform(tracks.points, np.vstack([episode.frames["extrinsic"][0], [0, 0, 0, 1]]))
+            g["point_traj"] = cam * scale
+    assert len(tracks.points) == t
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("metric", [True, False])
+def test_a_tracks_file_of_the_release_imports_with_its_own_tracks(push_demos, tmp_path, metric):
+    from roboflow4d.cli import main
+
+    original = read_episode(episode_files(push_demos)[0])
+    tracks = gripper_tracks(original, 32, TrackConfig(), FilterConfig())
+    write_tracks_file(tmp_path / "demo_tracks.hdf5", original, tracks, metric=metric, scale=0.37)
+    assert main(["import", "--format", "tracks", "--recordings", str(tmp_path / "demo_tracks.hdf5"),
+                 "--out", str(tmp_path / "in")]) == 0
+    imported = read_episode(episode_files(tmp_path / "in")[0])
+    back = gripper_tracks(imported, 32, TrackConfig(), FilterConfig())
+    if metric:  # the same world frame: the very points
+        expected = tracks.points
+    else:  # the first camera is the world: the points in the camera frame, in metres
+        expected = transform(tracks.points, np.vstack([original.frames["extrinsic"][0], [0, 0, 0, 1]]))
+    # the same set of points, whatever order make-flows' spreading picks them in
+    distance = np.linalg.norm(back.points[:, :, None] - expected[:, None], axis=-1).min(-1)
+    assert np.median(distance) < 0.005, np.median(distance)
+    assert imported.gripper_command.tolist() == original.gripper_command.tolist()
+    np.testing.assert_array_equal(imported.frames["rgb"], original.frames["rgb"])
+
+
+def test_a_tracks_file_without_scale_or_camera_is_refused(tmp_path):
+    import h5py
+
+    from roboflow4d.data.import_tracks import episodes_from_tracks_file
+
+    with h5py.File(tmp_path / "t.hdf5", "w") as f:
+        g = f.create_group("data/demo_0")
+        g["frames_rgb"] = np.zeros((3, 3, 8, 8), np.uint8)
+        g["point_traj"] = np.ones((3, 4, 3))
+        g["intrs"] = np.eye(3)
+        g.attrs["point_traj_coordinate_frame"] = "camera"
+    with pytest.raises(RoboFlow4DError, match="neither point_traj_metric nor depth to scale it by"):
+        episodes_from_tracks_file(tmp_path / "t.hdf5")
+    with h5py.File(tmp_path / "t.hdf5", "a") as f:
+        del f["data/demo_0/intrs"]
+    with pytest.raises(RoboFlow4DError, match="has no intrinsics"):
+        episodes_from_tracks_file(tmp_path / "t.hdf5")

@@ -82,16 +82,37 @@ def _cmd_export(args: argparse.Namespace) -> None:
 
 
 def _cmd_import(args: argparse.Namespace) -> None:
-    from roboflow4d.data.importing import ImportSettings, import_folders
+    from roboflow4d.data.importing import (
+        ImportSettings,
+        import_recordings,
+        read_folder,
+        recording_folders,
+        write_episodes,
+    )
     from roboflow4d.data.robot import RobotModel
 
-    robot = RobotModel(args.urdf, args.gripper_links, args.tcp_link, args.joint_names)
-    settings = ImportSettings(gripper_open=args.gripper_open,
-                              image_size=None if args.image_size is None else tuple(args.image_size))
-    from roboflow4d.data.importing import recording_folders
+    if args.format == "tracks":
+        from roboflow4d.data.import_tracks import episodes_from_tracks_file
 
-    folders = recording_folders(args.recordings)
-    written = import_folders(folders, args.out, robot, settings, fps=args.fps)
+        episodes = episodes_from_tracks_file(args.recordings, 1.0 if args.gripper_open == "positive" else -1.0)
+        written = write_episodes(episodes, len(episodes), args.out)
+    else:
+        if args.urdf is None or not args.gripper_links or args.tcp_link is None:
+            raise RoboFlow4DError(f"--format {args.format} makes the gripper tracks by forward kinematics: give "
+                                  "--urdf, --gripper-links and --tcp-link")
+        robot = RobotModel(args.urdf, args.gripper_links, args.tcp_link, args.joint_names)
+        settings = ImportSettings(gripper_open=args.gripper_open,
+                                  image_size=None if args.image_size is None else tuple(args.image_size))
+        if args.format == "folder":
+            folders = recording_folders(args.recordings)
+            count, recordings = len(folders), (read_folder(f, args.fps) for f in folders)
+        else:
+            from roboflow4d.data.import_lerobot import lerobot_recordings
+
+            count, recordings = lerobot_recordings(args.recordings, camera=args.camera, state_key=args.state_key,
+                                                   joints=args.joint_columns, gripper_key=args.gripper_key,
+                                                   gripper_index=args.gripper_index, calibration=args.calibration)
+        written = import_recordings(recordings, count, args.out, robot, settings)
     print(f"{len(written)} episodes in {args.out}; next: roboflow4d make-flows --demos {args.out}")
 
 
@@ -140,12 +161,13 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("import", help="recordings made without a simulator -> episodes with 3D gripper tracks "
                                       "(forward kinematics of the robot's URDF)")
-    p.add_argument("--format", default="folder", choices=["folder"])
+    p.add_argument("--format", default="folder", choices=["folder", "lerobot", "tracks"])
     p.add_argument("--recordings", required=True, type=Path,
-                   help="a recording folder, or a folder of them (the layout: docs/guide.md, 'Your own robot')")
-    p.add_argument("--urdf", required=True, type=Path, help="the robot's URDF (its meshes beside it)")
-    p.add_argument("--gripper-links", nargs="+", required=True, help="the URDF links whose points are tracked")
-    p.add_argument("--tcp-link", required=True, help="the URDF link whose pose is the TCP pose")
+                   help="a recording folder or a folder of them (layout: docs/guide.md, 'Your own robot'), a "
+                        "LeRobotDataset v3 folder, or a tracks file of the official release (*_tracks.hdf5)")
+    p.add_argument("--urdf", type=Path, default=None, help="folder, lerobot: the robot's URDF (meshes beside it)")
+    p.add_argument("--gripper-links", nargs="+", default=None, help="folder, lerobot: the URDF links to track")
+    p.add_argument("--tcp-link", default=None, help="folder, lerobot: the URDF link whose pose is the TCP pose")
     p.add_argument("--joint-names", nargs="+", default=None,
                    help="the URDF joints of joints.npy's columns, in order (default: its actuated joints)")
     p.add_argument("--gripper-open", default="positive", choices=["positive", "negative"],
@@ -153,6 +175,15 @@ def add_commands(sub) -> None:
     p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
                    help="resize the frames (the intrinsics are scaled to match); any aspect ratio")
     p.add_argument("--fps", type=float, default=20.0, help="the rate of frames and states without timestamps")
+    p.add_argument("--camera", default=None, help="lerobot: the video key (default: the first)")
+    p.add_argument("--state-key", default="observation.state", help="lerobot: the feature holding the joints")
+    p.add_argument("--joint-columns", default=":", metavar="START:STOP",
+                   help="lerobot: the state's columns that are the joint positions, in --joint-names order")
+    p.add_argument("--gripper-key", default="action", help="lerobot: the feature holding the gripper command")
+    p.add_argument("--gripper-index", type=int, default=-1, help="lerobot: its column")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="lerobot: JSON with 'intrinsic' and 'extrinsic' (robot base -> camera), when the dataset "
+                        "holds none (or to replace its own)")
     p.add_argument("--out", required=True, type=Path, help="a new folder of episode files")
     p.set_defaults(func=_cmd_import)
 

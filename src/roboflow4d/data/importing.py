@@ -175,12 +175,7 @@ def read_folder(folder: str | Path, fps: float) -> RecordedDemo:
         return path
 
     instruction = need("instruction.txt").read_text().strip()
-    try:
-        calibration = json.loads(need("calibration.json").read_text())
-        intrinsic = np.asarray(calibration["intrinsic"], np.float64)
-        extrinsic = np.asarray(calibration["extrinsic"], np.float64)
-    except (ValueError, KeyError) as err:
-        raise RoboFlow4DError(f"{folder}/calibration.json needs 'intrinsic' and 'extrinsic' ({err})") from err
+    intrinsic, extrinsic = read_calibration(need("calibration.json"))
     rgb = _read_frames(folder)
     depth = _read_depth(folder / "depth", len(rgb)) if (folder / "depth").is_dir() else None
     joints = np.load(need("joints.npy"))
@@ -237,10 +232,16 @@ def recording_folders(path: str | Path) -> list[Path]:
     return found
 
 
-def import_folders(folders: list[Path], out: str | Path, robot: RobotModel, settings: ImportSettings, *,
-                   fps: float = 20.0, progress: bool = True) -> list[Path]:
-    """``roboflow4d import --format folder``: one episode file per recording folder, into a new folder that
-    takes the name ``out`` only once every recording is in (a bad one leaves nothing behind)."""
+def import_recordings(recordings, count: int, out: str | Path, robot: RobotModel, settings: ImportSettings, *,
+                      progress: bool = True) -> list[Path]:
+    """One episode file per recording (an iterable of :class:`RecordedDemo`, read one at a time)."""
+    episodes = (episode_from_recording(demo, robot, settings, seed=i) for i, demo in enumerate(recordings))
+    return write_episodes(episodes, count, out, progress=progress)
+
+
+def write_episodes(episodes, count: int, out: str | Path, *, progress: bool = True) -> list[Path]:
+    """Episodes (an iterable, made one at a time) into a new folder that takes the name ``out`` only once
+    every one is in: a bad recording leaves nothing behind."""
     import shutil
 
     from tqdm import tqdm
@@ -255,9 +256,8 @@ def import_folders(folders: list[Path], out: str | Path, robot: RobotModel, sett
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
     try:
-        for i, folder in enumerate(tqdm(folders, desc="import", disable=not progress)):
-            write_episode(episode_path(partial, i), episode_from_recording(read_folder(folder, fps), robot, settings,
-                                                                           seed=i))
+        for i, episode in enumerate(tqdm(episodes, total=count, desc="import", disable=not progress)):
+            write_episode(episode_path(partial, i), episode)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
@@ -265,3 +265,20 @@ def import_folders(folders: list[Path], out: str | Path, robot: RobotModel, sett
         out.rmdir()
     partial.rename(out)
     return sorted(out.glob("episode_*.h5"))
+
+
+def import_folders(folders: list[Path], out: str | Path, robot: RobotModel, settings: ImportSettings, *,
+                   fps: float = 20.0, progress: bool = True) -> list[Path]:
+    """``roboflow4d import --format folder``."""
+    return import_recordings((read_folder(f, fps) for f in folders), len(folders), out, robot, settings,
+                             progress=progress)
+
+
+def read_calibration(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(intrinsic 3x3, extrinsic 3x4 base -> camera) from a calibration JSON file."""
+    try:
+        calibration = json.loads(Path(path).read_text())
+        return (np.asarray(calibration["intrinsic"], np.float64),
+                np.asarray(calibration["extrinsic"], np.float64)[:3])
+    except (OSError, ValueError, KeyError) as err:
+        raise RoboFlow4DError(f"{path} needs 'intrinsic' (3x3) and 'extrinsic' (robot base -> camera) ({err})") from err
