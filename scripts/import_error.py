@@ -7,7 +7,10 @@ in the Panda's base frame; `roboflow4d.data.importing`), with and without inject
 (Gaussian, 0.01 rad per joint and frame) and a calibration error (the camera moved 1 cm in a random
 direction and turned 1 degree about a random axis). For the simulator's own tracked points (make-flows'
 choice), it reports the median and 95th percentile over visible points and frames of the 3D error in the
-base frame and of the pixel error of their projections. Writes a JSON record and a markdown table beside it.
+base frame and of the pixel error of their projections. Path (c), tracks from the video (recordings without
+joint states: OpenCV's Lucas-Kanade from the gripper mask of the first frame, lifted with depth), is measured
+on other demos than those its window was chosen on (``--video-first``), against leaving the points where
+they start. Writes a JSON record and a markdown table beside it.
 """
 
 from __future__ import annotations
@@ -53,6 +56,35 @@ def recording(episode, base: np.ndarray, rng, joint_noise: float, shift: float, 
                         actions[:, -1], actions=actions)
 
 
+def video_errors(files: list[Path], seed: int) -> dict:
+    """Path (c) on each demo: every tracked point against the simulator's track of the pixel it started on."""
+    from roboflow4d.data.tracks import visibility
+    from roboflow4d.data.video_tracks import VideoTrackConfig, lk_tracks
+    from roboflow4d.geometry import backproject, transform_each
+
+    tracked, static, alive = [], [], []
+    for path in files:
+        ep = read_episode(path)
+        seg, depth = ep.frames["segmentation"], ep.depth_m
+        mask = np.isin(seg[0], ep.link_seg_ids)
+        points, uv, vis = lk_tracks(ep.frames["rgb"], depth, ep.frames["intrinsic"], ep.frames["extrinsic"], mask,
+                                    np.random.default_rng(seed), VideoTrackConfig())
+        r, c = np.floor(uv[0, :, 1]).astype(int), np.floor(uv[0, :, 0]).astype(int)
+        world = backproject(r, c, depth[0, r, c], ep.frames["intrinsic"][0], ep.frames["extrinsic"][0])
+        link_of = {int(s): i for i, s in enumerate(ep.link_seg_ids)}
+        links = np.array([link_of[int(s)] for s in seg[0, r, c]])
+        exact = track_points(ep, links, transform_each(world, invert_pose(ep.frames["link_poses"][0, links])))
+        seen = visibility(ep, exact, 0.01)[1] > 0
+        tracked.append(np.linalg.norm(points - exact, axis=-1)[seen])
+        static.append(np.linalg.norm(points[:1] - exact, axis=-1)[seen])
+        alive.append(float(vis[-1].mean()))
+    a, b = np.concatenate(tracked), np.concatenate(static)
+    return {"episodes": len(files), "first": files[0].name, "config": VideoTrackConfig().__dict__,
+            "tracked_median_mm": float(np.median(a) * 1e3), "tracked_p90_mm": float(np.quantile(a, 0.9) * 1e3),
+            "static_median_mm": float(np.median(b) * 1e3), "static_p90_mm": float(np.quantile(b, 0.9) * 1e3),
+            "alive_at_end": float(np.mean(alive)), "points": int(len(a))}
+
+
 def main() -> None:
     import mani_skill
 
@@ -60,6 +92,8 @@ def main() -> None:
     parser.add_argument("--demos", required=True, type=Path)
     parser.add_argument("--count", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--video-first", type=int, default=10, help="path (c) runs on demos from this one on")
+    parser.add_argument("--video-count", type=int, default=20)
     parser.add_argument("--out", type=Path, default=Path("docs/results/import.json"))
     args = parser.parse_args()
     start = time.time()
@@ -86,13 +120,19 @@ def main() -> None:
         rows[case] = {"3d_median_mm": float(np.median(d3) * 1e3), "3d_p95_mm": float(np.quantile(d3, 0.95) * 1e3),
                       "pixel_median": float(np.median(px)), "pixel_p95": float(np.quantile(px, 0.95)),
                       "points": int(len(d3))}
-    record = {"demos": str(args.demos), "episodes": len(files), "seed": args.seed, "cases": rows,
+    video = video_errors(episode_files(args.demos)[args.video_first: args.video_first + args.video_count], args.seed)
+    record = {"demos": str(args.demos), "episodes": len(files), "seed": args.seed, "cases": rows, "video": video,
               "image_size": list(read_episode(files[0]).frames["rgb"].shape[1:3]),
               "seconds": time.time() - start, **provenance(["python", *sys.argv])}
     write_json(args.out, record)
     lines = ["| injected error | 3D median (p95), mm | pixels median (p95) |", "| --- | --- | --- |"]
     lines += [f"| {case} | {r['3d_median_mm']:.2f} ({r['3d_p95_mm']:.2f}) | {r['pixel_median']:.2f} "
               f"({r['pixel_p95']:.2f}) |" for case, r in rows.items()]
+    v = video
+    lines += ["", "| path (c): points tracked in the video | 3D median (p90), mm | alive at the end |",
+              "| --- | --- | --- |",
+              f"| tracked | {v['tracked_median_mm']:.1f} ({v['tracked_p90_mm']:.1f}) | {v['alive_at_end']:.2f} |",
+              f"| left where they start | {v['static_median_mm']:.1f} ({v['static_p90_mm']:.1f}) | |"]
     print("\n".join(lines))
     print(f"saved {args.out}")
 

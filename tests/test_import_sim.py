@@ -258,3 +258,37 @@ def test_a_tracks_file_without_scale_or_camera_is_refused(tmp_path):
         del f["data/demo_0/intrs"]
     with pytest.raises(RoboFlow4DError, match="has no intrinsics"):
         episodes_from_tracks_file(tmp_path / "t.hdf5")
+
+
+@pytest.mark.sim
+def test_a_recording_without_joint_states_is_tracked_from_its_video(pick_demos, tmp_path):
+    from roboflow4d.cli import main
+
+    original = read_episode(episode_files(pick_demos)[0])
+    folder = tmp_path / "rec" / "demo0"
+    write_recording(original, folder, np.eye(4), crop=0)  # world frame = the simulator's
+    (folder / "joints.npy").unlink()
+    mask = np.isin(original.frames["segmentation"][0], original.link_seg_ids)
+    Image.fromarray(mask.astype(np.uint8) * 255).save(folder / "mask.png")
+    assert main(["import", "--recordings", str(folder), "--out", str(tmp_path / "in")]) == 0
+    imported = read_episode(episode_files(tmp_path / "in")[0])
+    assert json.loads(imported.config_json)["tracks"] == "video"
+    # each tracked point against the simulator's track of the pixel it started on
+    points = imported.frames["link_poses"][:, :-1, :3, 3]
+    uv0 = points[0]
+    from roboflow4d.geometry import project
+
+    pix, _ = project(uv0[None], original.frames["intrinsic"][:1], original.frames["extrinsic"][:1])
+    r, c = np.floor(pix[0, :, 1]).astype(int), np.floor(pix[0, :, 0]).astype(int)
+    link_of = {int(s): i for i, s in enumerate(original.link_seg_ids)}
+    links = np.array([link_of[int(s)] for s in original.frames["segmentation"][0, r, c]])
+    from roboflow4d.geometry import transform_each
+
+    local = transform_each(uv0, invert_pose(original.frames["link_poses"][0, links]))
+    exact = track_points(original, links, local)
+    tracked = np.median(np.linalg.norm(points - exact, axis=-1))
+    still = np.median(np.linalg.norm(points[:1] - exact, axis=-1))
+    assert tracked <= 0.5 * still, (tracked, still)  # at most half the error of leaving them where they start
+    with pytest.raises(RoboFlow4DError, match="neither joints.npy .* nor mask.png"):
+        (folder / "mask.png").unlink()
+        read_folder(folder, 20)

@@ -97,10 +97,12 @@ def _cmd_import(args: argparse.Namespace) -> None:
         episodes = episodes_from_tracks_file(args.recordings, 1.0 if args.gripper_open == "positive" else -1.0)
         written = write_episodes(episodes, len(episodes), args.out)
     else:
-        if args.urdf is None or not args.gripper_links or args.tcp_link is None:
-            raise RoboFlow4DError(f"--format {args.format} makes the gripper tracks by forward kinematics: give "
-                                  "--urdf, --gripper-links and --tcp-link")
-        robot = RobotModel(args.urdf, args.gripper_links, args.tcp_link, args.joint_names)
+        robot = None  # a folder without joint states is tracked from its video
+        if args.urdf is not None or args.format == "lerobot":
+            if args.urdf is None or not args.gripper_links or args.tcp_link is None:
+                raise RoboFlow4DError("gripper tracks by forward kinematics need --urdf, --gripper-links and "
+                                      "--tcp-link")
+            robot = RobotModel(args.urdf, args.gripper_links, args.tcp_link, args.joint_names)
         settings = ImportSettings(gripper_open=args.gripper_open,
                                   image_size=None if args.image_size is None else tuple(args.image_size))
         if args.format == "folder":

@@ -19,13 +19,13 @@ without an extrinsic take the first camera as the world frame. The robot state g
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from roboflow4d.data.episodes import DEPTH_UNIT, Episode
+from roboflow4d.data.episodes import Episode
+from roboflow4d.data.importing import episode_from_point_tracks
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.geometry import invert_pose
 
@@ -114,23 +114,11 @@ def episodes_from_tracks_file(path: str | Path, gripper_sign: float = 1.0) -> li
 
 
 def _episode(group, name, task, seed, rgb, intrinsic, extrinsic, depth, points, gripper_sign) -> Episode:
-    t, n = points.shape[:2]
-    poses = np.tile(np.eye(4, dtype=np.float32), (t, n + 1, 1, 1))
-    poses[:, :n, :3, 3] = points
-    poses[:, n, :3, 3] = points.mean(1)  # the "TCP": the points' centre
-    actions = np.asarray(group["actions"][()], np.float32)[: t - 1] if "actions" in group else np.zeros((t - 1, 1),
-                                                                                                        np.float32)
-    state = np.asarray(group["robot_states"][()], np.float32)[:t] if "robot_states" in group else np.zeros((t, 1),
-                                                                                                         np.float32)
-    depth_units = np.zeros(rgb.shape[:3], np.int16) if depth is None else \
-        np.where((depth > 0) & (depth < 32), np.round(depth / DEPTH_UNIT), 0).astype(np.int16)
-    frames = {"rgb": rgb.astype(np.uint8), "depth": depth_units, "segmentation": np.zeros(rgb.shape[:3], np.int16),
-              "intrinsic": intrinsic.astype(np.float32), "extrinsic": extrinsic.astype(np.float32), "qpos": state,
-              "qvel": np.zeros_like(state), "tcp_pose": np.zeros((t, 7), np.float32),
-              "finger_opening": np.zeros(t, np.float32), "link_poses": poses}
+    t = len(points)
+    actions = np.asarray(group["actions"][()], np.float32)[: t - 1] if "actions" in group else \
+        np.zeros((t - 1, 1), np.float32)
+    state = np.asarray(group["robot_states"][()], np.float32)[:t] if "robot_states" in group else \
+        np.zeros((t, 1), np.float32)
     config = {"source": name, "tracks": "file", "metric": "point_traj_metric" in group}
-    return Episode(env_id="import:tracks", seed=seed, instruction=str(group.attrs.get("prompt", task)) or task,
-                   control_mode="recorded", sim_backend="none", links=tuple(f"point_{j}" for j in range(n)),
-                   link_seg_ids=np.arange(1, n + 1, dtype=np.int64), gripper_seg_ids=np.zeros(0, np.int64),
-                   frames=frames, mesh_points=np.zeros((n, 1, 3), np.float32), actions=actions,
-                   success=np.zeros(t - 1, bool), config_json=json.dumps(config), gripper_sign=gripper_sign)
+    return episode_from_point_tracks(points.astype(np.float32), rgb, intrinsic, extrinsic, depth, state, actions,
+                                     str(group.attrs.get("prompt", task)) or task, seed, gripper_sign, config)

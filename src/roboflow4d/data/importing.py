@@ -33,12 +33,13 @@ class RecordedDemo:
     frame_times: np.ndarray  # (F,) seconds
     intrinsic: np.ndarray  # (3, 3) pixels, for images of this H x W
     extrinsic: np.ndarray  # (3, 4) robot base -> camera, OpenCV
-    joints: np.ndarray  # (S, J) joint positions, in the robot model's joint order
+    joints: np.ndarray | None  # (S, J) joint positions, in the robot model's joint order; None: track the video
     state_times: np.ndarray  # (S,) seconds
     gripper: np.ndarray  # (S,) the gripper command as recorded
     depth_m: np.ndarray | None = None  # (F, H, W) float32 metres, 0 = none
     actions: np.ndarray | None = None  # (S, A) the commanded actions as recorded; None: next joints + gripper
     control_mode: str = "pd_joint_pos"
+    mask: np.ndarray | None = None  # (H, W) bool: the gripper in the first frame (tracks from the video)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +55,7 @@ class ImportSettings:
 
 
 def _check(demo: RecordedDemo) -> None:
-    f, s = len(demo.rgb), len(demo.joints)
+    f, s = len(demo.rgb), len(demo.state_times)
     where = f"{demo.name}: "
     if demo.rgb.ndim != 4 or demo.rgb.shape[-1] != 3 or demo.rgb.dtype != np.uint8:
         raise RoboFlow4DError(where + f"frames must be (F, H, W, 3) uint8 RGB, got {demo.rgb.dtype} {demo.rgb.shape}")
@@ -62,9 +63,15 @@ def _check(demo: RecordedDemo) -> None:
         raise RoboFlow4DError(where + f"{f} frame(s): an episode needs at least two")
     if len(demo.frame_times) != f:
         raise RoboFlow4DError(where + f"{f} frames but {len(demo.frame_times)} frame timestamps")
-    if len(demo.state_times) != s or len(demo.gripper) != s:
-        raise RoboFlow4DError(where + f"{s} joint states but {len(demo.state_times)} state timestamps and "
-                              f"{len(demo.gripper)} gripper commands: give one of each per state")
+    if (demo.joints is not None and len(demo.joints) != s) or len(demo.gripper) != s:
+        raise RoboFlow4DError(where + f"{s} state timestamps but {len(demo.gripper)} gripper commands"
+                              + ("" if demo.joints is None else f" and {len(demo.joints)} joint states")
+                              + ": give one of each per state")
+    if demo.joints is None and (demo.mask is None or demo.depth_m is None):
+        raise RoboFlow4DError(where + "no joint states: tracks then come from the video, which needs mask.png (the "
+                              "gripper in the first frame) and depth; or give joints.npy and --urdf")
+    if demo.mask is not None and demo.mask.shape != demo.rgb.shape[1:3]:
+        raise RoboFlow4DError(where + f"the mask is {demo.mask.shape}, the frames {demo.rgb.shape[1:3]}")
     if demo.actions is not None and len(demo.actions) != s:
         raise RoboFlow4DError(where + f"{len(demo.actions)} actions for {s} states: give one per state")
     for name, times in (("frame", demo.frame_times), ("state", demo.state_times)):
@@ -112,24 +119,39 @@ def _tcp_pose(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([poses[:, :3, 3], quats], 1).astype(np.float32)
 
 
-def episode_from_recording(demo: RecordedDemo, robot: RobotModel, settings: ImportSettings,
+def episode_from_recording(demo: RecordedDemo, robot: RobotModel | None, settings: ImportSettings,
                            seed: int) -> Episode:
     _check(demo)
     at = demo.frame_times
-    joints = align(demo.joints, demo.state_times, at, interpolate=True)
     sign = 1.0 if settings.gripper_open == "positive" else -1.0
     gripper = align(demo.gripper[:, None], demo.state_times, at, interpolate=False)[:, 0]
+    joints = None if demo.joints is None else align(demo.joints, demo.state_times, at, interpolate=True)
     if demo.actions is not None:
         actions = align(demo.actions, demo.state_times, at, interpolate=False)[:-1]
-    else:  # absolute joint targets: the next frame's joints, then the gripper command
+    elif joints is not None:  # absolute joint targets: the next frame's joints, then the gripper command
         actions = np.concatenate([joints[1:], gripper[:-1, None]], 1)
+    else:
+        actions = gripper[:-1, None]
     rgb, depth, intrinsic = resize_images(demo.rgb, demo.depth_m, demo.intrinsic, settings.image_size)
-    poses = robot.link_poses(joints)  # (F, L+1, 4, 4): gripper links then the TCP, base frame
     extrinsic = np.asarray(demo.extrinsic, np.float32)[:3]
     f = len(rgb)
-    dt = np.diff(at)
+    rng = np.random.default_rng([settings.seed, seed])
+    config = {"source": demo.name, **dataclasses.asdict(settings)}
+    if joints is None:  # path (c): follow the masked gripper pixels through the video
+        from roboflow4d.data.video_tracks import lk_tracks
+
+        mask = resize_mask(demo.mask, rgb.shape[1:3])
+        points, _, _ = lk_tracks(rgb, depth, np.repeat(intrinsic[None], f, 0), np.repeat(extrinsic[None], f, 0),
+                                 mask, rng)
+        return episode_from_point_tracks(points, rgb, intrinsic, extrinsic, depth, np.zeros((f, 1), np.float32),
+                                         actions, demo.instruction, seed, sign, {**config, "tracks": "video"},
+                                         control_mode=demo.control_mode)
+    if robot is None:
+        raise RoboFlow4DError(f"{demo.name}: joint states need the robot's kinematics: give --urdf, --gripper-links "
+                              "and --tcp-link")
+    poses = robot.link_poses(joints)  # (F, L+1, 4, 4): gripper links then the TCP, base frame
     qvel = np.zeros_like(joints)
-    qvel[1:] = np.diff(joints, axis=0) / dt[:, None]
+    qvel[1:] = np.diff(joints, axis=0) / np.diff(at)[:, None]
     origins = poses[:, :-1, :3, 3]
     opening = np.linalg.norm(origins[:, -1] - origins[:, -2], axis=-1) if origins.shape[1] >= 2 else np.zeros(f)
     frames = {"rgb": rgb, "depth": _depth_units(depth, rgb.shape[:3]),
@@ -137,10 +159,8 @@ def episode_from_recording(demo: RecordedDemo, robot: RobotModel, settings: Impo
               "intrinsic": np.repeat(intrinsic[None], f, 0), "extrinsic": np.repeat(extrinsic[None], f, 0),
               "qpos": joints.astype(np.float32), "qvel": qvel.astype(np.float32), "tcp_pose": _tcp_pose(poses[:, -1]),
               "finger_opening": opening.astype(np.float32), "link_poses": poses}
-    rng = np.random.default_rng([settings.seed, seed])
-    config = {"source": demo.name, "tracks": IMPORT_TRACK_SOURCE, "urdf": robot.path.name,
-              "links": robot.links, "tcp_link": robot.tcp_link, "joint_names": robot.joint_names,
-              **dataclasses.asdict(settings)}
+    config.update(tracks=IMPORT_TRACK_SOURCE, urdf=robot.path.name, links=robot.links, tcp_link=robot.tcp_link,
+                  joint_names=robot.joint_names)
     return Episode(env_id=f"import:{robot.path.stem}", seed=seed, instruction=demo.instruction,
                    control_mode=demo.control_mode, sim_backend="none", links=tuple(robot.links),
                    link_seg_ids=np.arange(1, len(robot.links) + 1, dtype=np.int64),
@@ -148,6 +168,44 @@ def episode_from_recording(demo: RecordedDemo, robot: RobotModel, settings: Impo
                    mesh_points=robot.mesh_points(settings.mesh_points_per_link, rng),
                    actions=actions.astype(np.float32), success=np.zeros(f - 1, bool),
                    config_json=json.dumps(config), gripper_sign=sign)
+
+
+def episode_from_point_tracks(points: np.ndarray, rgb: np.ndarray, intrinsic: np.ndarray, extrinsic: np.ndarray,
+                              depth_m: np.ndarray | None, state: np.ndarray, actions: np.ndarray, instruction: str,
+                              seed: int, gripper_sign: float, config: dict, *,
+                              control_mode: str = "recorded") -> Episode:
+    """An episode whose tracks are given points (F, N, 3): each point is a "link" of its own, posed by a
+    translation to where the point is, with one mesh point at its origin, so make-flows tracks exactly them;
+    the "TCP" is their centre. ``intrinsic`` (3, 3) or (F, 3, 3), ``extrinsic`` (3, 4) or (F, 3, 4)."""
+    f, n = points.shape[:2]
+    poses = np.tile(np.eye(4, dtype=np.float32), (f, n + 1, 1, 1))
+    poses[:, :n, :3, 3] = points
+    poses[:, n, :3, 3] = points.mean(1)
+    tcp = np.zeros((f, 7), np.float32)
+    tcp[:, :3], tcp[:, 3] = points.mean(1), 1.0
+
+    def per_frame(m):
+        m = np.asarray(m, np.float32)
+        return np.repeat(m[None], f, 0) if m.ndim == 2 else m[:f]
+
+    frames = {"rgb": rgb.astype(np.uint8), "depth": _depth_units(depth_m, rgb.shape[:3]),
+              "segmentation": np.zeros(rgb.shape[:3], np.int16), "intrinsic": per_frame(intrinsic),
+              "extrinsic": per_frame(np.asarray(extrinsic)[..., :3, :]), "qpos": state.astype(np.float32),
+              "qvel": np.zeros_like(state, dtype=np.float32), "tcp_pose": tcp,
+              "finger_opening": np.zeros(f, np.float32), "link_poses": poses}
+    return Episode(env_id=f"import:{config.get('tracks', 'points')}", seed=seed, instruction=instruction,
+                   control_mode=control_mode, sim_backend="none", links=tuple(f"point_{j}" for j in range(n)),
+                   link_seg_ids=np.arange(1, n + 1, dtype=np.int64), gripper_seg_ids=np.zeros(0, np.int64),
+                   frames=frames, mesh_points=np.zeros((n, 1, 3), np.float32), actions=actions.astype(np.float32),
+                   success=np.zeros(f - 1, bool), config_json=json.dumps(config), gripper_sign=gripper_sign)
+
+
+def resize_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    if mask.shape == tuple(shape):
+        return mask.astype(bool)
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize(shape[::-1], Image.NEAREST)) > 127
 
 
 def _depth_units(depth: np.ndarray | None, shape) -> np.ndarray:
@@ -161,8 +219,9 @@ def _depth_units(depth: np.ndarray | None, shape) -> np.ndarray:
 
 FOLDER_LAYOUT = """a recording folder holds: instruction.txt; calibration.json ({"intrinsic": 3x3, "extrinsic": \
 3x4 or 4x4 robot base -> camera, OpenCV}); rgb/*.png (or rgb.mp4); optionally depth/*.png (uint16, mm) or \
-depth/*.npy (float32, m); joints.npy (S, J); gripper.npy (S,); optionally actions.npy (S, A), frame_times.npy \
-(F,) and state_times.npy (S,) in seconds (without them both run at --fps, one state per frame)"""
+depth/*.npy (float32, m); joints.npy (S, J), or mask.png (the gripper in the first frame, with depth: tracks from \
+the video); gripper.npy (S,); optionally actions.npy (S, A), frame_times.npy (F,) and state_times.npy (S,) in \
+seconds (without them both run at --fps, one state per frame)"""
 
 
 def read_folder(folder: str | Path, fps: float) -> RecordedDemo:
@@ -178,17 +237,26 @@ def read_folder(folder: str | Path, fps: float) -> RecordedDemo:
     intrinsic, extrinsic = read_calibration(need("calibration.json"))
     rgb = _read_frames(folder)
     depth = _read_depth(folder / "depth", len(rgb)) if (folder / "depth").is_dir() else None
-    joints = np.load(need("joints.npy"))
+    joints = np.load(folder / "joints.npy") if (folder / "joints.npy").is_file() else None
+    mask = None
+    if (folder / "mask.png").is_file():
+        from PIL import Image
+
+        mask = np.asarray(Image.open(folder / "mask.png").convert("L")) > 127
+    if joints is None and mask is None:
+        raise RoboFlow4DError(f"{folder}: neither joints.npy (tracks by forward kinematics) nor mask.png (tracks "
+                              f"from the video); {FOLDER_LAYOUT}")
     gripper = np.load(need("gripper.npy")).reshape(-1)
     actions = np.load(folder / "actions.npy") if (folder / "actions.npy").is_file() else None
     frame_times = _times(folder / "frame_times.npy", len(rgb), fps)
-    state_times = _times(folder / "state_times.npy", len(joints), fps)
+    states = len(gripper) if joints is None else len(joints)
+    state_times = _times(folder / "state_times.npy", states, fps)
     if not (folder / "frame_times.npy").is_file() and not (folder / "state_times.npy").is_file() \
-            and len(rgb) != len(joints):
-        raise RoboFlow4DError(f"{folder}: {len(rgb)} frames and {len(joints)} joint states, and no frame_times.npy / "
+            and len(rgb) != states:
+        raise RoboFlow4DError(f"{folder}: {len(rgb)} frames and {states} joint states, and no frame_times.npy / "
                               "state_times.npy to align them by: give the timestamps, or one state per frame")
     return RecordedDemo(folder.name, instruction, rgb, frame_times, intrinsic, extrinsic, joints, state_times,
-                        gripper, depth, actions)
+                        gripper, depth, actions, mask=mask)
 
 
 def _times(path: Path, count: int, fps: float) -> np.ndarray:
@@ -232,7 +300,7 @@ def recording_folders(path: str | Path) -> list[Path]:
     return found
 
 
-def import_recordings(recordings, count: int, out: str | Path, robot: RobotModel, settings: ImportSettings, *,
+def import_recordings(recordings, count: int, out: str | Path, robot: RobotModel | None, settings: ImportSettings, *,
                       progress: bool = True) -> list[Path]:
     """One episode file per recording (an iterable of :class:`RecordedDemo`, read one at a time)."""
     episodes = (episode_from_recording(demo, robot, settings, seed=i) for i, demo in enumerate(recordings))
@@ -267,7 +335,7 @@ def write_episodes(episodes, count: int, out: str | Path, *, progress: bool = Tr
     return sorted(out.glob("episode_*.h5"))
 
 
-def import_folders(folders: list[Path], out: str | Path, robot: RobotModel, settings: ImportSettings, *,
+def import_folders(folders: list[Path], out: str | Path, robot: RobotModel | None, settings: ImportSettings, *,
                    fps: float = 20.0, progress: bool = True) -> list[Path]:
     """``roboflow4d import --format folder``."""
     return import_recordings((read_folder(f, fps) for f in folders), len(folders), out, robot, settings,
