@@ -104,8 +104,8 @@ def test_a_dataset_with_a_missing_piece_is_refused_with_what_is_missing(publishe
     with pytest.raises(RoboFlow4DError, match="the video .* of episode 0 is missing"):
         LeRobotDataset(published).episode(0)
     info = json.loads((published / "meta/info.json").read_text())
-    (published / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v2.1"}))
-    with pytest.raises(RoboFlow4DError, match="codebase_version v2.1; this reads v3.0"):
+    (published / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v1.6"}))
+    with pytest.raises(RoboFlow4DError, match="codebase_version v1.6; this reads v3.0 and v2.1"):
         LeRobotDataset(published)
     (published / "meta/info.json").unlink()
     with pytest.raises(RoboFlow4DError, match="is not a LeRobot dataset: meta/info.json is missing"):
@@ -159,3 +159,31 @@ def test_export_writes_the_published_layout_and_reads_back(push_demos, push_flow
         from roboflow4d.data.export_lerobot import export_lerobot
 
         export_lerobot(push_demos, out, progress=False)
+
+
+def test_a_v21_dataset_is_read_episode_by_episode(tmp_path):
+    root = tmp_path / "v21"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta/tasks.jsonl").write_text('{"task_index": 0, "task": "stack the cups"}\n')
+    (root / "meta/episodes.jsonl").write_text('{"episode_index": 0, "tasks": ["stack the cups"], "length": 3}\n'
+                                              '{"episode_index": 1, "tasks": ["stack the cups"], "length": 2}\n')
+    for e, n in ((0, 3), (1, 2)):
+        (root / "data/chunk-000").mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table({"observation.state": pa.array([[float(e), float(i)] for i in range(n)],
+                                                               pa.list_(pa.float32())),
+                                 "timestamp": pa.array([i / FPS for i in range(n)], pa.float32()),
+                                 "frame_index": list(range(n)), "episode_index": [e] * n, "index": list(range(n)),
+                                 "task_index": [0] * n}), root / f"data/chunk-000/episode_{e:06d}.parquet")
+        _video(root / f"videos/chunk-000/{CAM}/episode_{e:06d}.mp4", _frames(n, e))
+    (root / "meta/info.json").write_text(json.dumps({
+        "codebase_version": "v2.1", "fps": FPS, "chunks_size": 1000,
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        "features": {"observation.state": {"dtype": "float32", "shape": [2]},
+                     CAM: {"dtype": "video", "shape": [48, 64, 3]}}}))
+    data = LeRobotDataset(root)
+    second = data.episode(1)
+    assert data.num_episodes == 2 and second.tasks == ["stack the cups"]
+    np.testing.assert_array_equal(second.features["observation.state"], [[1, 0], [1, 1]])
+    assert second.videos[CAM].shape == (2, 48, 64, 3)
+    assert np.abs(second.videos[CAM].astype(int) - _frames(2, 1)).mean() < 3

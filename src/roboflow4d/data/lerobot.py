@@ -1,4 +1,5 @@
-"""LeRobotDataset v3 on disk, read and written with pyarrow and PyAV (no lerobot package).
+"""LeRobotDataset v3 on disk, read and written with pyarrow and PyAV (no lerobot package); v2.1 is read too
+(one data and one video file per episode, ``meta/episodes.jsonl`` and ``meta/tasks.jsonl``).
 
 The layout (``codebase_version`` "v3.0"), relative to the dataset root:
 
@@ -104,18 +105,21 @@ class LeRobotDataset:
             self.info = json.loads(info_path.read_text())
         except ValueError as err:
             raise RoboFlow4DError(f"{info_path} is not JSON ({err})") from err
-        version = str(self.info.get("codebase_version", "?"))
-        if not version.startswith("v3"):
-            raise RoboFlow4DError(f"{self.root} is a LeRobot dataset of codebase_version {version}; this reads v3.0 "
-                                  "(convert it with lerobot's convert_dataset_v21_to_v30)")
+        self.version = str(self.info.get("codebase_version", "?"))
+        if not self.version.startswith(("v3", "v2.1")):
+            raise RoboFlow4DError(f"{self.root} is a LeRobot dataset of codebase_version {self.version}; this reads "
+                                  "v3.0 and v2.1 (convert it with lerobot's conversion scripts)")
         for key in ("fps", "features", "data_path"):
             if key not in self.info:
-                raise RoboFlow4DError(f"{info_path} lacks {key!r}: is it a LeRobot v3 info file?")
+                raise RoboFlow4DError(f"{info_path} lacks {key!r}: is it a LeRobot info file?")
         self.fps = float(self.info["fps"])
         self.features: dict[str, dict] = self.info["features"]
         self.video_keys = [k for k, v in self.features.items() if v.get("dtype") == "video"]
-        self.tasks = self._read_tasks()
-        self.episodes = self._read_episodes()
+        if self.version.startswith("v2"):
+            self.tasks, self.episodes = self._read_v21()
+        else:
+            self.tasks = self._read_tasks()
+            self.episodes = self._read_episodes()
         self._data_cache: dict[tuple[int, int], object] = {}
 
     def _read_tasks(self) -> dict[int, str]:
@@ -146,6 +150,29 @@ class LeRobotDataset:
         rows = table.select(keep).to_pylist()
         return sorted(rows, key=lambda r: r["episode_index"])
 
+    def _read_v21(self) -> tuple[dict[int, str], list[dict]]:
+        """v2.1: ``meta/tasks.jsonl``, ``meta/episodes.jsonl`` and one data and video file per episode; its
+        episodes as v3 metadata rows that name their own files (a video holds its episode alone)."""
+        def lines(name: str) -> list[dict]:
+            path = self.root / "meta" / name
+            if not path.is_file():
+                raise RoboFlow4DError(f"{self.root}: meta/{name} is missing")
+            return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+        tasks = {int(t["task_index"]): str(t["task"]) for t in lines("tasks.jsonl")}
+        chunk = int(self.info.get("chunks_size", 1000))
+        rows = []
+        for e in sorted(lines("episodes.jsonl"), key=lambda r: r["episode_index"]):
+            index, length = int(e["episode_index"]), int(e["length"])
+            names = {"episode_chunk": index // chunk, "episode_index": index}
+            row = {"episode_index": index, "tasks": list(e.get("tasks", [])), "length": length,
+                   "_data_path": self.info["data_path"].format(**names)}
+            for key in self.video_keys:
+                row[f"_video_path/{key}"] = self.info["video_path"].format(video_key=key, **names)
+                row[f"videos/{key}/from_timestamp"], row[f"videos/{key}/to_timestamp"] = 0.0, length / self.fps
+            rows.append(row)
+        return tasks, rows
+
     @property
     def num_episodes(self) -> int:
         return len(self.episodes)
@@ -160,7 +187,9 @@ class LeRobotDataset:
     def _rows(self, meta: dict):
         """The episode's frame rows, from the data file its metadata names (or, lacking that, any)."""
         pa, pq = _pyarrow()
-        if "data/chunk_index" in meta and meta["data/chunk_index"] is not None:
+        if "_data_path" in meta:  # v2.1
+            paths = [self.root / meta["_data_path"]]
+        elif "data/chunk_index" in meta and meta["data/chunk_index"] is not None:
             path = self.root / self.info["data_path"].format(chunk_index=meta["data/chunk_index"],
                                                               file_index=meta["data/file_index"])
             paths = [path]
@@ -201,8 +230,12 @@ class LeRobotDataset:
         return out
 
     def _frames(self, key: str, meta: dict, length: int) -> np.ndarray:
-        path = self.root / self.info.get("video_path", VIDEO_PATH).format(
-            video_key=key, chunk_index=meta[f"videos/{key}/chunk_index"], file_index=meta[f"videos/{key}/file_index"])
+        if f"_video_path/{key}" in meta:  # v2.1
+            path = self.root / meta[f"_video_path/{key}"]
+        else:
+            path = self.root / self.info.get("video_path", VIDEO_PATH).format(
+                video_key=key, chunk_index=meta[f"videos/{key}/chunk_index"],
+                file_index=meta[f"videos/{key}/file_index"])
         if not path.is_file():
             raise RoboFlow4DError(f"{self.root}: the video {path} of episode {meta['episode_index']} is missing")
         start, stop = float(meta[f"videos/{key}/from_timestamp"]), float(meta[f"videos/{key}/to_timestamp"])
