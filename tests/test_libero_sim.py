@@ -189,3 +189,37 @@ def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
         assert result.succeeded
     finally:
         scene.close()
+
+
+def test_a_libero_demo_goes_out_as_lerobot_and_in_as_a_release_tracks_file(scene, rollout, tmp_path):
+    import h5py
+
+    from roboflow4d.config import CollectConfig, FilterConfig, TrackConfig
+    from roboflow4d.data.collect_libero import _episode
+    from roboflow4d.data.episodes import episode_files, read_episode, write_episode
+    from roboflow4d.data.export_lerobot import export_lerobot
+    from roboflow4d.data.import_tracks import episodes_from_tracks_file
+    from roboflow4d.data.lerobot import LeRobotDataset
+    from roboflow4d.data.tracks import gripper_tracks
+
+    episode = _episode(scene, CollectConfig(env_id=ENV), 0, rollout.actions, rollout.states, rollout.success,
+                       scene.gripper_mesh_points(64, seed=0))
+    write_episode(tmp_path / "demos" / "episode_000000.h5", episode)
+    episode = read_episode(episode_files(tmp_path / "demos")[0])
+    back = LeRobotDataset(export_lerobot(tmp_path / "demos", tmp_path / "lerobot", progress=False)).episode(0)
+    np.testing.assert_array_equal(back.features["action"], episode.actions)
+    assert back.tasks == [scene.task.instruction] and back.length == episode.num_steps
+    tracks = gripper_tracks(episode, 16, TrackConfig(), FilterConfig())
+    with h5py.File(tmp_path / "libero_tracks.hdf5", "w") as f:  # the release's layout
+        f.attrs.update(task_text=scene.task.instruction, image_key="agentview_rgb")
+        g = f.create_group("data/demo_0")
+        g.attrs.update(prompt=scene.task.instruction, has_tracks=True, point_traj_units="m",
+                       point_traj_coordinate_frame="world")
+        g["frames_rgb"] = np.moveaxis(episode.frames["rgb"], -1, 1)
+        g["intrs"], g["extr"] = episode.frames["intrinsic"], episode.frames["extrinsic"]
+        g["point_traj_metric"], g["actions"] = tracks.points, episode.actions
+    [imported] = episodes_from_tracks_file(tmp_path / "libero_tracks.hdf5", gripper_sign=-1.0)
+    again = gripper_tracks(imported, 16, TrackConfig(), FilterConfig())
+    distance = np.linalg.norm(again.points[:, :, None] - tracks.points[:, None], axis=-1).min(-1)
+    assert np.median(distance) < 0.005
+    assert imported.gripper_command.tolist() == episode.gripper_command.tolist()
