@@ -172,26 +172,9 @@ def test_loop_env_starts_episodes_from_initial_states_and_refuses_what_it_cannot
         make_loop_env(ENV, episodes=1, seed=0, planner="oracle", max_steps=280)
 
 
-def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
-    from roboflow4d.envs.libero import LiberoScene
-    from roboflow4d.envs.libero_expert import MAX_GRASP_WIDTH, PickPlaceExpert, run_expert
-
-    scene = LiberoScene("libero_spatial/0")  # "pick up the black bowl between the plate and the ramekin ..."
-    try:
-        scene.reset_random(0)
-        expert = PickPlaceExpert(scene)
-        bowl = expert._points(expert.object_name)
-        grasp, _ = expert._grasp_plan(bowl)
-        centre = (bowl[:, :2].max(0) + bowl[:, :2].min(0)) / 2
-        assert np.ptp(bowl[:, 0]) > MAX_GRASP_WIDTH  # too wide for the fingers: a rim grasp
-        assert np.linalg.norm(grasp[:2] - centre) > 0.03  # at the rim, not the centre
-        result = run_expert(scene, max_steps=scene.task.max_steps)
-        assert result.succeeded
-    finally:
-        scene.close()
-
-
 def test_a_libero_demo_goes_out_as_lerobot_and_in_as_a_release_tracks_file(scene, rollout, tmp_path):
+    # (before the test that opens a scene of its own: once another scene has been opened and closed, this
+    # module's scene renders garbage depth; a robosuite offscreen-context matter not fixed here)
     import h5py
 
     from roboflow4d.config import CollectConfig, FilterConfig, TrackConfig
@@ -223,3 +206,23 @@ def test_a_libero_demo_goes_out_as_lerobot_and_in_as_a_release_tracks_file(scene
     distance = np.linalg.norm(again.points[:, :, None] - tracks.points[:, None], axis=-1).min(-1)
     assert np.median(distance) < 0.005
     assert imported.gripper_command.tolist() == episode.gripper_command.tolist()
+
+
+def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
+    from roboflow4d.envs.libero import LiberoScene
+    from roboflow4d.envs.libero_expert import MAX_GRASP_WIDTH, PickPlaceExpert, run_expert
+
+    scene = LiberoScene("libero_spatial/0")  # "pick up the black bowl between the plate and the ramekin ..."
+    try:
+        scene.reset_random(0)
+        expert = PickPlaceExpert(scene)
+        bowl = expert._points(expert.object_name)
+        grasp, _ = expert._grasp_plan(bowl)
+        centre = (bowl[:, :2].max(0) + bowl[:, :2].min(0)) / 2
+        assert np.ptp(bowl[:, 0]) > MAX_GRASP_WIDTH  # too wide for the fingers: a rim grasp
+        assert np.linalg.norm(grasp[:2] - centre) > 0.03  # at the rim, not the centre
+        result = run_expert(scene, max_steps=scene.task.max_steps)
+        assert result.succeeded
+    finally:
+        scene.close()
+
