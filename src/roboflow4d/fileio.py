@@ -31,6 +31,31 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         tmp.unlink(missing_ok=True)
 
 
+@contextlib.contextmanager
+def new_folder(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary folder beside ``path`` to fill; it takes the name ``path`` only if the block finishes,
+    and is removed if it fails, so ``path`` is either complete or absent. ``path`` must be new or empty."""
+    import shutil
+
+    from roboflow4d.errors import RoboFlow4DError
+
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise RoboFlow4DError(f"{path} exists and is not empty: give a new --out")
+    partial = path.with_name(path.name + ".partial")
+    if partial.exists():  # left by a killed run
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
+    try:
+        yield partial
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    if path.exists():
+        path.rmdir()
+    partial.rename(path)
+
+
 def write_json(path: str | Path, data: Any) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(to_jsonable(data), indent=2, sort_keys=True) + "\n")

@@ -94,7 +94,8 @@ def _cmd_import(args: argparse.Namespace) -> None:
     if args.format == "tracks":
         from roboflow4d.data.import_tracks import episodes_from_tracks_file
 
-        episodes = episodes_from_tracks_file(args.recordings, 1.0 if args.gripper_open == "positive" else -1.0)
+        sign = ImportSettings(gripper_open=args.gripper_open).gripper_sign
+        episodes = episodes_from_tracks_file(args.recordings, sign)
         written = write_episodes(episodes, len(episodes), args.out)
     else:
         robot = None  # a folder without joint states is tracked from its video

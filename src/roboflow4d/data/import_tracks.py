@@ -27,7 +27,7 @@ import numpy as np
 from roboflow4d.data.episodes import Episode
 from roboflow4d.data.importing import episode_from_point_tracks
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.geometry import invert_pose
+from roboflow4d.geometry import invert_pose, pixel_index, project
 
 
 def _first(group: h5py.Group, prefix: str):
@@ -46,29 +46,23 @@ def _per_frame(matrix: np.ndarray | None, t: int, shape: tuple[int, int]) -> np.
     return np.repeat(matrix[:1], t, 0) if len(matrix) == 1 else matrix[:t]
 
 
-def _metric_points(group: h5py.Group, name: str, intrinsic: np.ndarray, to_camera: np.ndarray,
+def _metric_points(group: h5py.Group, name: str, intrinsic: np.ndarray, extrinsic: np.ndarray,
                    depth: np.ndarray | None) -> np.ndarray:
     if "point_traj_metric" in group:
         return np.asarray(group["point_traj_metric"][()], np.float64)
-    points = np.asarray(group["point_traj"][()], np.float64)
+    points = np.asarray(group["point_traj"][()], np.float64)[: len(intrinsic)]  # the frames' own
     if str(group.attrs.get("point_traj_units", "")).lower() in ("m", "meter", "meters", "metre", "metres"):
         return points
     if depth is None:
         raise RoboFlow4DError(f"{name}: point_traj is in the tracker's own scale and the file has neither "
                               "point_traj_metric nor depth to scale it by: re-export the tracks with metric depth")
-    cam = np.einsum("tij,tnj->tni", to_camera[:, :3, :3], points) + to_camera[:, None, :3, 3]
-    uv = np.einsum("tij,tnj->tni", intrinsic, cam)
-    z = cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cols, rows = np.floor(uv[..., 0] / z).astype(int), np.floor(uv[..., 1] / z).astype(int)
-    h, w = depth.shape[1:]
-    inside = (z > 0) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-    t = np.broadcast_to(np.arange(len(points))[:, None], z.shape)
-    measured = depth[t[inside], rows[inside], cols[inside]]
-    ratio = measured[measured > 0] / z[inside][measured > 0]
-    if len(ratio) < 10:
+    uv, z = project(points, intrinsic, extrinsic)
+    rows, cols, inside = pixel_index(uv, *depth.shape[1:])
+    measured = depth[np.arange(len(points))[:, None], rows, cols]
+    usable = inside & (z > 0) & (measured > 0)
+    if usable.sum() < 10:
         raise RoboFlow4DError(f"{name}: too few tracked points land on measured depth to find the scale")
-    scale = float(np.median(ratio))
+    scale = float(np.median(measured[usable] / z[usable]))
     return points * scale  # a scale about the tracker's camera: exact for camera-frame points
 
 
@@ -107,8 +101,7 @@ def episodes_from_tracks_file(path: str | Path, gripper_sign: float = 1.0) -> li
                 extrinsic = np.repeat(np.eye(4)[None, :3], t, 0)
             depth = _first(group, "depth")
             depth = None if depth is None else depth.reshape(t, *depth.shape[-2:]).astype(np.float32)
-            to_camera = np.concatenate([extrinsic, np.tile([[[0, 0, 0, 1]]], (t, 1, 1))], 1)
-            points = _metric_points(group, name, intrinsic, to_camera, depth)[:t]
+            points = _metric_points(group, name, intrinsic, extrinsic, depth)[:t]
             out.append(_episode(group, name, task, i, rgb, intrinsic, extrinsic, depth, points, gripper_sign))
         return out
 

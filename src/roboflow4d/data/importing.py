@@ -53,6 +53,11 @@ class ImportSettings:
         if self.gripper_open not in ("positive", "negative"):
             raise RoboFlow4DError(f"--gripper-open is 'positive' or 'negative', got {self.gripper_open!r}")
 
+    @property
+    def gripper_sign(self) -> float:
+        """The episode's ``gripper_sign``: +1 where a positive command opens the gripper."""
+        return 1.0 if self.gripper_open == "positive" else -1.0
+
 
 def _check(demo: RecordedDemo) -> None:
     f, s = len(demo.rgb), len(demo.state_times)
@@ -123,7 +128,6 @@ def episode_from_recording(demo: RecordedDemo, robot: RobotModel | None, setting
                            seed: int) -> Episode:
     _check(demo)
     at = demo.frame_times
-    sign = 1.0 if settings.gripper_open == "positive" else -1.0
     gripper = align(demo.gripper[:, None], demo.state_times, at, interpolate=False)[:, 0]
     joints = None if demo.joints is None else align(demo.joints, demo.state_times, at, interpolate=True)
     if demo.actions is not None:
@@ -144,8 +148,8 @@ def episode_from_recording(demo: RecordedDemo, robot: RobotModel | None, setting
         points, _, _ = lk_tracks(rgb, depth, np.repeat(intrinsic[None], f, 0), np.repeat(extrinsic[None], f, 0),
                                  mask, rng)
         return episode_from_point_tracks(points, rgb, intrinsic, extrinsic, depth, np.zeros((f, 1), np.float32),
-                                         actions, demo.instruction, seed, sign, {**config, "tracks": "video"},
-                                         control_mode=demo.control_mode)
+                                         actions, demo.instruction, seed, settings.gripper_sign,
+                                         {**config, "tracks": "video"}, control_mode=demo.control_mode)
     if robot is None:
         raise RoboFlow4DError(f"{demo.name}: joint states need the robot's kinematics: give --urdf, --gripper-links "
                               "and --tcp-link")
@@ -154,20 +158,12 @@ def episode_from_recording(demo: RecordedDemo, robot: RobotModel | None, setting
     qvel[1:] = np.diff(joints, axis=0) / np.diff(at)[:, None]
     origins = poses[:, :-1, :3, 3]
     opening = np.linalg.norm(origins[:, -1] - origins[:, -2], axis=-1) if origins.shape[1] >= 2 else np.zeros(f)
-    frames = {"rgb": rgb, "depth": _depth_units(depth, rgb.shape[:3]),
-              "segmentation": np.zeros(rgb.shape[:3], np.int16),
-              "intrinsic": np.repeat(intrinsic[None], f, 0), "extrinsic": np.repeat(extrinsic[None], f, 0),
-              "qpos": joints.astype(np.float32), "qvel": qvel.astype(np.float32), "tcp_pose": _tcp_pose(poses[:, -1]),
-              "finger_opening": opening.astype(np.float32), "link_poses": poses}
     config.update(tracks=IMPORT_TRACK_SOURCE, urdf=robot.path.name, links=robot.links, tcp_link=robot.tcp_link,
                   joint_names=robot.joint_names)
-    return Episode(env_id=f"import:{robot.path.stem}", seed=seed, instruction=demo.instruction,
-                   control_mode=demo.control_mode, sim_backend="none", links=tuple(robot.links),
-                   link_seg_ids=np.arange(1, len(robot.links) + 1, dtype=np.int64),
-                   gripper_seg_ids=np.zeros(0, np.int64), frames=frames,
-                   mesh_points=robot.mesh_points(settings.mesh_points_per_link, rng),
-                   actions=actions.astype(np.float32), success=np.zeros(f - 1, bool),
-                   config_json=json.dumps(config), gripper_sign=sign)
+    return _recorded_episode(f"import:{robot.path.stem}", rgb, depth, intrinsic, extrinsic, robot.links, poses,
+                             robot.mesh_points(settings.mesh_points_per_link, rng), joints, qvel,
+                             _tcp_pose(poses[:, -1]), opening, actions, demo.instruction, seed,
+                             settings.gripper_sign, config, demo.control_mode)
 
 
 def episode_from_point_tracks(points: np.ndarray, rgb: np.ndarray, intrinsic: np.ndarray, extrinsic: np.ndarray,
@@ -183,6 +179,18 @@ def episode_from_point_tracks(points: np.ndarray, rgb: np.ndarray, intrinsic: np
     poses[:, n, :3, 3] = points.mean(1)
     tcp = np.zeros((f, 7), np.float32)
     tcp[:, :3], tcp[:, 3] = points.mean(1), 1.0
+    return _recorded_episode(f"import:{config.get('tracks', 'points')}", rgb, depth_m, intrinsic, extrinsic,
+                             [f"point_{j}" for j in range(n)], poses, np.zeros((n, 1, 3), np.float32), state,
+                             np.zeros_like(state), tcp, np.zeros(f), actions, instruction, seed, gripper_sign,
+                             config, control_mode)
+
+
+def _recorded_episode(env_id: str, rgb, depth_m, intrinsic, extrinsic, links, link_poses, mesh_points, qpos, qvel,
+                      tcp_pose, opening, actions, instruction: str, seed: int, gripper_sign: float, config: dict,
+                      control_mode: str) -> Episode:
+    """An episode recorded without a simulator: no segmentation (``gripper_seg_ids`` empty), the camera per
+    frame, ``link_poses`` (F, L+1, 4, 4) of ``links`` then the TCP."""
+    f = len(rgb)
 
     def per_frame(m):
         m = np.asarray(m, np.float32)
@@ -190,14 +198,14 @@ def episode_from_point_tracks(points: np.ndarray, rgb: np.ndarray, intrinsic: np
 
     frames = {"rgb": rgb.astype(np.uint8), "depth": _depth_units(depth_m, rgb.shape[:3]),
               "segmentation": np.zeros(rgb.shape[:3], np.int16), "intrinsic": per_frame(intrinsic),
-              "extrinsic": per_frame(np.asarray(extrinsic)[..., :3, :]), "qpos": state.astype(np.float32),
-              "qvel": np.zeros_like(state, dtype=np.float32), "tcp_pose": tcp,
-              "finger_opening": np.zeros(f, np.float32), "link_poses": poses}
-    return Episode(env_id=f"import:{config.get('tracks', 'points')}", seed=seed, instruction=instruction,
-                   control_mode=control_mode, sim_backend="none", links=tuple(f"point_{j}" for j in range(n)),
-                   link_seg_ids=np.arange(1, n + 1, dtype=np.int64), gripper_seg_ids=np.zeros(0, np.int64),
-                   frames=frames, mesh_points=np.zeros((n, 1, 3), np.float32), actions=actions.astype(np.float32),
-                   success=np.zeros(f - 1, bool), config_json=json.dumps(config), gripper_sign=gripper_sign)
+              "extrinsic": per_frame(np.asarray(extrinsic)[..., :3, :]), "qpos": np.asarray(qpos, np.float32),
+              "qvel": np.asarray(qvel, np.float32), "tcp_pose": np.asarray(tcp_pose, np.float32),
+              "finger_opening": np.asarray(opening, np.float32), "link_poses": np.asarray(link_poses, np.float32)}
+    return Episode(env_id=env_id, seed=seed, instruction=instruction, control_mode=control_mode, sim_backend="none",
+                   links=tuple(links), link_seg_ids=np.arange(1, len(links) + 1, dtype=np.int64),
+                   gripper_seg_ids=np.zeros(0, np.int64), frames=frames, mesh_points=mesh_points,
+                   actions=np.asarray(actions, np.float32), success=np.zeros(f - 1, bool),
+                   config_json=json.dumps(config), gripper_sign=gripper_sign)
 
 
 def resize_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -310,29 +318,15 @@ def import_recordings(recordings, count: int, out: str | Path, robot: RobotModel
 def write_episodes(episodes, count: int, out: str | Path, *, progress: bool = True) -> list[Path]:
     """Episodes (an iterable, made one at a time) into a new folder that takes the name ``out`` only once
     every one is in: a bad recording leaves nothing behind."""
-    import shutil
-
     from tqdm import tqdm
 
     from roboflow4d.data.episodes import episode_path, write_episode
+    from roboflow4d.fileio import new_folder
 
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise RoboFlow4DError(f"{out} exists and is not empty: give a new --out")
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
-    try:
+    with new_folder(out) as partial:
         for i, episode in enumerate(tqdm(episodes, total=count, desc="import", disable=not progress)):
             write_episode(episode_path(partial, i), episode)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    if out.exists():
-        out.rmdir()
-    partial.rename(out)
-    return sorted(out.glob("episode_*.h5"))
+    return sorted(Path(out).glob("episode_*.h5"))
 
 
 def import_folders(folders: list[Path], out: str | Path, robot: RobotModel | None, settings: ImportSettings, *,

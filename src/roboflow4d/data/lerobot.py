@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -120,7 +119,7 @@ class LeRobotDataset:
         else:
             self.tasks = self._read_tasks()
             self.episodes = self._read_episodes()
-        self._data_cache: dict[tuple[int, int], object] = {}
+        self._data_cache: dict[Path, object] = {}
 
     def _read_tasks(self) -> dict[int, str]:
         _, pq = _pyarrow()
@@ -147,8 +146,16 @@ class LeRobotDataset:
         if missing:
             raise RoboFlow4DError(f"{self.root}: the episodes metadata lacks {', '.join(missing)}")
         keep = [c for c in table.column_names if not c.startswith("stats/")]
-        rows = table.select(keep).to_pylist()
-        return sorted(rows, key=lambda r: r["episode_index"])
+        rows = sorted(table.select(keep).to_pylist(), key=lambda r: r["episode_index"])
+        for row in rows:  # each episode's own files; without data/chunk_index, its rows are looked for in all
+            chunked = row.get("data/chunk_index") is not None
+            row["_data_path"] = self.info["data_path"].format(
+                chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]) if chunked else None
+            for key in self.video_keys:
+                row[f"_video_path/{key}"] = self.info.get("video_path", VIDEO_PATH).format(
+                    video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+                    file_index=row[f"videos/{key}/file_index"])
+        return rows
 
     def _read_v21(self) -> tuple[dict[int, str], list[dict]]:
         """v2.1: ``meta/tasks.jsonl``, ``meta/episodes.jsonl`` and one data and video file per episode; its
@@ -177,24 +184,15 @@ class LeRobotDataset:
     def num_episodes(self) -> int:
         return len(self.episodes)
 
-    def _data_files(self):
-        _, pq = _pyarrow()
-        files = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
-        if not files:
-            raise RoboFlow4DError(f"{self.root}: no data/chunk-*/file-*.parquet")
-        return files, pq
-
     def _rows(self, meta: dict):
         """The episode's frame rows, from the data file its metadata names (or, lacking that, any)."""
         pa, pq = _pyarrow()
-        if "_data_path" in meta:  # v2.1
+        if meta["_data_path"] is not None:
             paths = [self.root / meta["_data_path"]]
-        elif "data/chunk_index" in meta and meta["data/chunk_index"] is not None:
-            path = self.root / self.info["data_path"].format(chunk_index=meta["data/chunk_index"],
-                                                              file_index=meta["data/file_index"])
-            paths = [path]
         else:
-            paths, _ = self._data_files()
+            paths = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
+            if not paths:
+                raise RoboFlow4DError(f"{self.root}: no data/chunk-*/file-*.parquet")
         tables = []
         for path in paths:
             if not path.is_file():
@@ -202,10 +200,8 @@ class LeRobotDataset:
             if path not in self._data_cache:
                 self._data_cache = {path: pq.read_table(path)}  # one file at a time in memory
             table = self._data_cache[path]
-            mask = pa.compute.equal(table["episode_index"], meta["episode_index"])
-            tables.append(table.filter(mask))
-        rows = pa.concat_tables(tables)
-        return rows.sort_by("frame_index")
+            tables.append(table.filter(pa.compute.equal(table["episode_index"], meta["episode_index"])))
+        return pa.concat_tables(tables).sort_by("frame_index")
 
     def episode(self, position: int, *, videos: bool = True) -> LeRobotEpisode:
         """The ``position``-th episode (in episode_index order): its features and decoded video frames."""
@@ -230,12 +226,7 @@ class LeRobotDataset:
         return out
 
     def _frames(self, key: str, meta: dict, length: int) -> np.ndarray:
-        if f"_video_path/{key}" in meta:  # v2.1
-            path = self.root / meta[f"_video_path/{key}"]
-        else:
-            path = self.root / self.info.get("video_path", VIDEO_PATH).format(
-                video_key=key, chunk_index=meta[f"videos/{key}/chunk_index"],
-                file_index=meta[f"videos/{key}/file_index"])
+        path = self.root / meta[f"_video_path/{key}"]
         if not path.is_file():
             raise RoboFlow4DError(f"{self.root}: the video {path} of episode {meta['episode_index']} is missing")
         start, stop = float(meta[f"videos/{key}/from_timestamp"]), float(meta[f"videos/{key}/to_timestamp"])
@@ -289,14 +280,12 @@ def encode_video(path: Path, frames: np.ndarray, fps: float, *, codec: str = "li
 
 
 def _stats(values: np.ndarray, *, image: bool = False) -> dict:
-    if image:  # per channel, in [0, 1], shaped (3, 1, 1) as lerobot keeps them
-        x = values.reshape(-1, 3).astype(np.float64) / 255.0
-        shape = (3, 1, 1)
-        return {"min": x.min(0).reshape(shape).tolist(), "max": x.max(0).reshape(shape).tolist(),
-                "mean": x.mean(0).reshape(shape).tolist(), "std": x.std(0).reshape(shape).tolist(),
-                "count": [len(values)]}
-    x = values.reshape(len(values), -1).astype(np.float64)
-    shape = values.shape[1:] or (1,)
+    """min, max, mean, std and count of a feature over its frames; an image's per channel, in [0, 1], shaped
+    (3, 1, 1) as lerobot keeps them."""
+    if image:
+        x, shape = values.reshape(-1, 3).astype(np.float64) / 255.0, (3, 1, 1)
+    else:
+        x, shape = values.reshape(len(values), -1).astype(np.float64), values.shape[1:] or (1,)
     return {"min": x.min(0).reshape(shape).tolist(), "max": x.max(0).reshape(shape).tolist(),
             "mean": x.mean(0).reshape(shape).tolist(), "std": x.std(0).reshape(shape).tolist(),
             "count": [len(values)]}
@@ -321,39 +310,36 @@ class EpisodeToWrite:
 
 
 def write_lerobot(root: str | Path, episodes: list[EpisodeToWrite], *, fps: float, features: dict[str, dict],
-                  robot_type: str = "unknown", codec: str = "libx264", progress=None) -> Path:
+                  robot_type: str = "unknown", codec: str = "libx264") -> Path:
     """Write ``episodes`` as one LeRobotDataset v3 (one data file, one video file per camera), into a new
     folder that takes the name ``root`` only once complete. ``features``: the non-index features, each
     ``{"dtype", "shape", "names"}`` (video keys get their ``info`` here)."""
+    from roboflow4d.fileio import new_folder
+
     pa, pq = _pyarrow()
-    root = Path(root)
-    if root.exists() and any(root.iterdir()):
-        raise RoboFlow4DError(f"{root} exists and is not empty: give a new --out (an export never writes into "
-                              "another dataset)")
     if not episodes:
         raise RoboFlow4DError("no episodes to write")
-    tmp = root.with_name(root.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
     task_index = {t: i for i, t in enumerate(dict.fromkeys(e.task for e in episodes))}
     features = {k: dict(v) for k, v in features.items()}
     video_keys = [k for k, v in features.items() if v["dtype"] == "video"]
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in features if k not in video_keys}
+    # per feature, each episode's (T, *shape) values: the data columns, or a camera's frames
+    values: dict[str, list[np.ndarray]] = {k: [] for k in features}
     index_columns: dict[str, list[np.ndarray]] = {k: [] for k in INDEX_FEATURES}
     rows, start = [], 0
-    video_time = dict.fromkeys(video_keys, 0.0)
-    video_frames: dict[str, list[np.ndarray]] = {k: [] for k in video_keys}
-    per_feature: dict[str, list[np.ndarray]] = {k: [] for k in features}
-    for e, episode in enumerate(episodes if progress is None else progress(episodes)):
+    for e, episode in enumerate(episodes):
         length = len(next(iter(episode.features.values())))
-        for key in columns:
-            values = np.asarray(episode.features[key], dtype=NUMERIC[features[key]["dtype"]])
-            if values.shape != (length, *features[key]["shape"]) and values.shape != (length,):
-                raise RoboFlow4DError(f"episode {e}: {key} has shape {values.shape}, expected "
-                                      f"({length}, {', '.join(map(str, features[key]['shape']))})")
-            columns[key].append(values.reshape(length, *features[key]["shape"]))
-            per_feature[key].append(columns[key][-1])
+        for key in features:
+            if key in video_keys:
+                column = episode.videos[key]
+                if len(column) != length:
+                    raise RoboFlow4DError(f"episode {e}: {len(column)} frames of {key} for {length} rows")
+            else:
+                column = np.asarray(episode.features[key], dtype=NUMERIC[features[key]["dtype"]])
+                if column.shape != (length, *features[key]["shape"]) and column.shape != (length,):
+                    raise RoboFlow4DError(f"episode {e}: {key} has shape {column.shape}, expected "
+                                          f"({length}, {', '.join(map(str, features[key]['shape']))})")
+                column = column.reshape(length, *features[key]["shape"])
+            values[key].append(column)
         index_columns["timestamp"].append((np.arange(length) / fps).astype(np.float32))
         index_columns["frame_index"].append(np.arange(length, dtype=np.int64))
         index_columns["episode_index"].append(np.full(length, e, np.int64))
@@ -361,45 +347,36 @@ def write_lerobot(root: str | Path, episodes: list[EpisodeToWrite], *, fps: floa
         index_columns["task_index"].append(np.full(length, task_index[episode.task], np.int64))
         row = {"episode_index": e, "tasks": [episode.task], "length": length, "data/chunk_index": 0,
                "data/file_index": 0, "dataset_from_index": start, "dataset_to_index": start + length}
-        for key in video_keys:
-            frames = episode.videos[key]
-            if len(frames) != length:
-                raise RoboFlow4DError(f"episode {e}: {len(frames)} frames of {key} for {length} rows")
+        for key in video_keys:  # every camera's video holds the episodes one after another
             row.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
-                        f"videos/{key}/from_timestamp": video_time[key],
-                        f"videos/{key}/to_timestamp": video_time[key] + length / fps})
-            video_time[key] += length / fps
-            video_frames[key].append(frames)
-            per_feature[key].append(frames)
+                        f"videos/{key}/from_timestamp": start / fps,
+                        f"videos/{key}/to_timestamp": (start + length) / fps})
         row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
         for key in features:
-            for stat, value in _stats(per_feature[key][-1], image=key in video_keys).items():
+            for stat, value in _stats(values[key][-1], image=key in video_keys).items():
                 row[f"stats/{key}/{stat}"] = np.asarray(value, np.float64).reshape(-1).tolist()
         rows.append(row)
         start += length
-    data = {k: _fixed_shape_column(np.concatenate(v)) for k, v in columns.items()}
-    data.update({k: pa.array(np.concatenate(v)) for k, v in index_columns.items()})
-    path = tmp / DATA_PATH.format(chunk_index=0, file_index=0)
-    path.parent.mkdir(parents=True)
-    pq.write_table(pa.table(data), path)
-    for key in video_keys:
-        info = encode_video(tmp / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0),
-                            np.concatenate(video_frames[key]), fps, codec=codec)
-        features[key]["info"] = info
-    path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
-    path.parent.mkdir(parents=True)
-    pq.write_table(pa.Table.from_pylist(rows), path)
-    pq.write_table(pa.table({"task_index": list(task_index.values()), "task": list(task_index)}),
-                   tmp / "meta" / "tasks.parquet")
-    stats = {k: _stats(np.concatenate(v), image=k in video_keys) for k, v in per_feature.items()}
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
-            "total_frames": start, "total_tasks": len(task_index), "chunks_size": 1000,
-            "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": fps,
-            "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if video_keys else None, "features": {**features, **INDEX_FEATURES}}
-    (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
-    (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
-    if root.exists():
-        root.rmdir()  # empty, checked above
-    tmp.rename(root)
-    return root
+    with new_folder(root) as tmp:
+        data = {k: _fixed_shape_column(np.concatenate(v)) for k, v in values.items() if k not in video_keys}
+        data.update({k: pa.array(np.concatenate(v)) for k, v in index_columns.items()})
+        path = tmp / DATA_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True)
+        pq.write_table(pa.table(data), path)
+        for key in video_keys:
+            features[key]["info"] = encode_video(tmp / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0),
+                                                 np.concatenate(values[key]), fps, codec=codec)
+        path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True)
+        pq.write_table(pa.Table.from_pylist(rows), path)
+        pq.write_table(pa.table({"task_index": list(task_index.values()), "task": list(task_index)}),
+                       tmp / "meta" / "tasks.parquet")
+        stats = {k: _stats(np.concatenate(v), image=k in video_keys) for k, v in values.items()}
+        info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
+                "total_frames": start, "total_tasks": len(task_index), "chunks_size": 1000,
+                "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": fps,
+                "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH,
+                "video_path": VIDEO_PATH if video_keys else None, "features": {**features, **INDEX_FEATURES}}
+        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+        (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+    return Path(root)

@@ -56,11 +56,11 @@ def visibility(episode: Episode, points: np.ndarray, tolerance: float) -> tuple[
     rows, cols, inside = pixel_index(uv, h, w)
     t = np.arange(len(points))[:, None]
     measured = depth[t, rows, cols]
-    if not has_segmentation(episode):  # recorded without a simulator: depth, where measured, is the only check
-        depth_ok = (measured == 0) | (np.abs(measured - z) < tolerance)
-        return uv.astype(np.float32), (inside & depth_ok & (z > 0)).astype(np.float32)
-    on_gripper = np.isin(seg[t, rows, cols], episode.gripper_seg_ids)
     depth_ok = np.abs(measured - z) < tolerance
+    if has_segmentation(episode):
+        on_gripper = np.isin(seg[t, rows, cols], episode.gripper_seg_ids)
+    else:  # recorded without a simulator: depth, where measured, is the only check
+        on_gripper, depth_ok = True, depth_ok | (measured == 0)
     return uv.astype(np.float32), (inside & on_gripper & depth_ok & (z > 0)).astype(np.float32)
 
 
@@ -135,10 +135,9 @@ def gripper_tracks(episode: Episode, num_points: int, tracks: TrackConfig, filte
     ``num_points`` tracks after filtering falls back to mesh points (``mesh_fallback``)."""
     # frame 0 keeps the seeding of files made before points could be chosen in later frames
     rng = np.random.default_rng([tracks.seed, episode.seed] + ([frame] if frame else []))
-    source, tracked = tracks.method, None
-    if tracks.method == "mask" and not has_segmentation(episode):  # nothing to pick pixels from
-        source = "mesh"
-    elif tracks.method == "mask":
+    # without segmentation (an imported recording) there are no gripper pixels to pick: mesh points
+    source, tracked = tracks.method if has_segmentation(episode) else "mesh", None
+    if source == "mask":
         picked = _mask_candidates(episode, tracks.num_candidates, rng, tracks.min_mask_pixels, frame)
         tracked = _tracked(episode, picked, filters, num_points) if picked is not None else None
         if tracked is None:

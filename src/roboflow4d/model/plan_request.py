@@ -137,9 +137,8 @@ def run_request(model, request: PlanRequest) -> np.ndarray:
     if model.config.uses_camera and request.intrinsic is not None:
         camera = (torch.from_numpy(np.asarray(request.intrinsic, np.float32))[None],
                   torch.from_numpy(np.asarray(request.extrinsic, np.float32)[:3])[None])
-    with torch.no_grad():
-        plans = model.plan(images[None], [request.instruction], uv, num_samples=request.num_samples,
-                           steps=request.steps, generator=torch.Generator().manual_seed(request.seed), camera=camera)
+    plans = model.plan(images[None], [request.instruction], uv, num_samples=request.num_samples,
+                       steps=request.steps, generator=torch.Generator().manual_seed(request.seed), camera=camera)
     return plans[0].numpy()
 
 

@@ -49,12 +49,16 @@ def load_points(path: str | Path, num_points: int, image_size: tuple[int, int] |
     return torch.from_numpy(points.astype(np.float32))
 
 
-def check_instruction(model: RoboFlow4D, instruction: str) -> str | None:
-    """Refuse an empty instruction; a warning (None: none) when it is longer than the model reads, unless the
-    model was trained on that very instruction (it learned from the same cut)."""
+def refuse_empty(instruction: str) -> None:
     if not instruction.strip():
         raise RoboFlow4DError("the instruction is empty: give the task in words, e.g. --instruction 'pick up the "
                               "red cube'")
+
+
+def check_instruction(model: RoboFlow4D, instruction: str) -> str | None:
+    """Refuse an empty instruction; a warning (None: none) when it is longer than the model reads, unless the
+    model was trained on that very instruction (it learned from the same cut)."""
+    refuse_empty(instruction)
     kept = model.observation.readable_instruction(instruction)
     trained = (getattr(model, "trained_on", None) or {}).get("instructions") or []
     if kept != instruction and instruction not in trained:
@@ -89,11 +93,9 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     if remote:
         from roboflow4d.serve.client import client_for
 
+        refuse_empty(instruction)
         model, warning = client_for(str(model_dir), token_file), None
         spec = model.spec
-        if not instruction.strip():
-            raise RoboFlow4DError("the instruction is empty: give the task in words, e.g. --instruction 'pick up "
-                                  "the red cube'")
     else:
         model = RoboFlow4D.from_pretrained(model_dir, readout=readout)
         warning = check_instruction(model, instruction)

@@ -67,18 +67,19 @@ class PlanService:
             return connection.respond(http.HTTPStatus.UNAUTHORIZED,
                                       "missing or wrong token: send the header 'Authorization: Bearer TOKEN' with "
                                       "the token of the server's --token-file\n")
-        if request.path.split("?")[0] == "/health":
+        path = request.path.split("?")[0]
+        if path == "/health":
             response = connection.respond(http.HTTPStatus.OK, json.dumps(self.health()) + "\n")
             del response.headers["Content-Type"]
             response.headers["Content-Type"] = "application/json"
             return response
-        if request.path.split("?")[0] != "/":
+        if path != "/":
             return connection.respond(http.HTTPStatus.NOT_FOUND, "plan requests go to / and health checks to "
                                                                  "/health\n")
         return None
 
     def answer(self, data) -> tuple[dict, object | None]:
-        """A message -> (the reply if it is refused, else None; the checked request)."""
+        """A message -> (its reply so far: the refusal, or just its id; the checked request, or None)."""
         rid = None
         try:
             message = protocol.decode(data)
