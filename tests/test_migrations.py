@@ -72,15 +72,21 @@ def test_version_1_weight_names_become_the_goal_modules():
 
 
 def test_the_reproductions_recorded_world_stages_are_still_the_current_preset():
-    """The records of docs/results/maniskill/ were written with config version 1: they must still read as
-    the cpu-tiny preset, or `make reproduce-maniskill` would train every world model and arm again."""
+    """The world records of docs/results/maniskill/ must still read as the current preset they name (a
+    recipe's, or cpu-tiny), however old their config version, or `make reproduce-maniskill` would train every
+    world model and arm again."""
     from roboflow4d.fileio import to_jsonable
+    from roboflow4d.recipes import get_recipe
     from roboflow4d.reproduce.stages import _normalised
 
     records = sorted((RECORDS.parent / "maniskill").glob("*/world.json"))
     assert len(records) == 3
-    current = to_jsonable(dataclasses.asdict(preset("cpu-tiny")))
+    versions = []
     for record in records:
         settings = json.loads(record.read_text())["settings"]
-        assert "config_version" not in settings["defaults"]["preset"]  # written by version 1
+        recipe = settings["defaults"].get("recipe")
+        current = to_jsonable(dataclasses.asdict(preset(get_recipe(recipe).preset if recipe else "cpu-tiny")))
+        versions.append(settings["defaults"]["preset"].get("config_version", 1))
         assert _normalised(settings)["defaults"]["preset"] == current, record
+    assert 1 in versions  # records written by version 1 still migrate
+
