@@ -103,6 +103,16 @@ def test_each_plan_is_compared_with_the_reference_for_the_same_points_and_left_u
     assert referenced.take_errors() == []
 
 
+def test_a_plan_error_carries_the_references_scene_offset_where_the_oracle_measured_one():
+    referenced = ReferencedPlanner(RandomPlanner(), FixedReference(np.zeros((1, 5, 4, 3), np.float32)))
+    referenced.reseed(0)
+    referenced.plan([])
+    assert "scene_offset" not in referenced.take_errors()[0]  # none measured (LIBERO's oracle-less frames)
+    referenced.reference.last_scene_offset = 0.123456
+    referenced.plan([])
+    assert referenced.take_errors()[0]["scene_offset"] == 0.12346
+
+
 def test_a_plan_without_points_or_without_a_reference_is_not_measured_but_still_used():
     planner = RandomPlanner()
     referenced = ReferencedPlanner(planner, FixedReference(None))
@@ -131,6 +141,18 @@ def test_plan_errors_are_summarised_over_all_plans_and_per_atomic_task():
     assert summary["0"]["plans"] == 2 and summary["0"]["goal_error"]["mean"] == pytest.approx(0.015)
     assert summary["1"]["horizon_l2"]["median"] == pytest.approx(0.05)
     assert summarise_plan_errors([{"plan_errors": []}]) == {}
+    assert "matched" not in summary  # no scene offsets recorded
+
+
+def test_the_summary_also_gives_the_plans_whose_reference_holds():
+    plans = [{"horizon_l2": 0.01, "goal_error": 0.01, "atomic_task": 0, "scene_offset": 0.0},
+             {"horizon_l2": 0.30, "goal_error": 0.25, "atomic_task": 1, "scene_offset": 0.08},  # a failed grasp
+             {"horizon_l2": 0.04, "goal_error": 0.03, "atomic_task": 1, "scene_offset": 0.02}]  # at the bound
+    summary = summarise_plan_errors([{"plan_errors": plans}])
+    assert summary["1"]["plans"] == 2 and summary["1"]["goal_error"]["median"] == pytest.approx(0.14)
+    matched = summary["matched"]
+    assert matched["all"]["plans"] == 2 and matched["1"]["plans"] == 1
+    assert matched["1"]["goal_error"]["median"] == pytest.approx(0.03)
 
 
 def test_eval_refuses_an_offset_without_a_planner_and_plan_error_without_a_world_model(tmp_path):
@@ -198,3 +220,33 @@ def test_the_in_loop_error_rung_draws_its_lengths_from_an_eval_with_plan_errors(
     (tmp_path / "cut.json").write_text('{"episodes": [')
     with pytest.raises(RoboFlow4DError, match="is not an eval results file"):
         in_loop_goal_errors(tmp_path / "cut.json")
+
+
+def test_the_in_loop_error_rung_draws_only_from_plans_whose_reference_holds_where_offsets_are_recorded(tmp_path):
+    import json
+
+    from roboflow4d.loop.ladder import in_loop_goal_errors
+
+    results = tmp_path / "model.json"
+    plans = [{"goal_error": 0.02, "horizon_l2": 0.03, "atomic_task": 0, "scene_offset": 0.001},
+             {"goal_error": 0.25, "horizon_l2": 0.3, "atomic_task": 1, "scene_offset": 0.09}]
+    results.write_text(json.dumps({"episodes": [{"seed": 1000, "plan_errors": plans}]}))
+    assert in_loop_goal_errors(results) == (0.02,)
+    results.write_text(json.dumps({"episodes": [{"seed": 1000, "plan_errors": plans[1:]}]}))
+    with pytest.raises(RoboFlow4DError, match="no plan's oracle reference holds"):
+        in_loop_goal_errors(results)
+
+
+def test_the_oracles_scene_offset_is_the_largest_object_distance_from_the_experts_frame():
+    from roboflow4d.loop.oracle import ExpertReplay, OraclePlanner
+
+    oracle = OraclePlanner.__new__(OraclePlanner)  # no simulator: only the comparison
+    objects = np.zeros((3, 2, 3), np.float32)
+    objects[2, 1] = [0.0, 0.3, 0.4]  # frame 2: the cube carried away
+    oracle.expert = ExpertReplay(np.zeros((3, 1, 4, 4)), np.zeros((3, 3)), np.zeros(3), [(0, 2)], objects)
+    frame = {"object_positions": np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], np.float32)}
+    assert oracle.scene_offset(frame, 0) == 0.0
+    assert oracle.scene_offset(frame, 2) == pytest.approx(0.5)  # the cube still on the table
+    assert oracle.scene_offset({}, 2) is None
+    with pytest.raises(RoboFlow4DError, match="3 object positions, the expert's replay 2"):
+        oracle.scene_offset({"object_positions": np.zeros((3, 3))}, 0)

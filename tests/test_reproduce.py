@@ -83,6 +83,13 @@ class FakeCommands:
             summary = {"planner_latency_s": {"median": 0.01 if with_planner else None},
                        "policy_latency_s": {"median": 0.02}, "planner_calls_per_episode": 3.0,
                        "milestones": {"is_grasped": 4 if with_planner else 2}}
+            if "--plan-error" in command:
+                def stats(plans, goal):
+                    return {"plans": plans, "goal_error": {"median": goal, "mean": goal},
+                            "horizon_l2": {"median": goal + 0.01, "mean": goal + 0.01}}
+                summary["plan_error"] = {"all": stats(9, 0.05), "0": stats(5, 0.02), "1": stats(4, 0.12),
+                                         "matched": {"all": stats(7, 0.03), "0": stats(5, 0.02),
+                                                     "1": stats(2, 0.045)}}
             out = _arg(command, "--out")
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps({"meta": meta, "episodes": episodes, "summary": summary}))
@@ -182,6 +189,9 @@ def test_report_pairs_each_flow_arm_with_its_base_on_the_same_seeds(tmp_path, fa
     assert "1/4 = 25%" in base and "| 31% |" in base
     progress = report.split("## How far the episodes got")[1]
     assert "- PushCube-v1 dp none: is_grasped 2/4" in progress and "- PushCube-v1 dp model: is_grasped 4/4" in progress
+    plan_error = report.split("## Plan error in the loop")[1].splitlines()
+    carry = next(line for line in plan_error if line.startswith("| PushCube-v1 | dp | 1 |"))
+    assert carry == "| PushCube-v1 | dp | 1 | 4 | 12.0 cm | 2 | 4.5 cm | 5.5 cm |"
 
 
 def test_another_thread_or_worker_count_reruns_nothing(tmp_path, fake):

@@ -206,6 +206,13 @@ def link_poses(env) -> np.ndarray:
                      for n in (*GRIPPER_LINKS, TCP_LINK)]).astype(np.float32)
 
 
+def object_positions(env) -> np.ndarray:
+    """World positions (A, 3) of the scene's actors (the table, the objects, any goal marker), in the scene's
+    own order, the same for every env of one task: what the oracle compares to tell whether the expert's
+    replay still describes the scene (:mod:`roboflow4d.loop.plan_error`)."""
+    return np.stack([_np(actor.pose.p)[0] for actor in env.unwrapped.scene.actors.values()]).astype(np.float32)
+
+
 def observe(env, obs) -> dict[str, np.ndarray]:
     """Everything recorded per observation frame, batch dimension removed."""
     u = env.unwrapped

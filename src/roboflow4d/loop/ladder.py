@@ -16,18 +16,27 @@ from pathlib import Path
 import numpy as np
 
 from roboflow4d.errors import RoboFlow4DError
+from roboflow4d.loop.plan_error import SCENE_MATCH
 
 
 def in_loop_goal_errors(results: str | Path) -> tuple[float, ...]:
-    """The goal errors (metres) of every plan in an ``eval --plan-error`` results file: a world model's own
-    in-loop error distribution, for the ladder's rung of it (``eval --plan-offset-from``)."""
+    """The goal errors (metres) of the plans in an ``eval --plan-error`` results file: a world model's own
+    in-loop error distribution, for the ladder's rung of it (``eval --plan-offset-from``). Where the plans
+    record their scene offset, only those whose reference holds (:data:`~roboflow4d.loop.plan_error.
+    SCENE_MATCH`): elsewhere the oracle's plan is no reference and the "error" no error."""
     path = Path(results)
     try:
         episodes = json.loads(path.read_text())["episodes"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise RoboFlow4DError(f"{path} is not an eval results file ({err}); give the --out of an eval run "
                               "with --plan-error") from err
-    errors = tuple(float(p["goal_error"]) for e in episodes for p in e.get("plan_errors", []))
+    plans = [p for e in episodes for p in e.get("plan_errors", [])]
+    if any("scene_offset" in p for p in plans):
+        plans = [p for p in plans if p.get("scene_offset", float("inf")) <= SCENE_MATCH]
+        if not plans:
+            raise RoboFlow4DError(f"{path}: no plan's oracle reference holds (every scene was more than "
+                                  f"{SCENE_MATCH * 100:g} cm from the expert's): there are no errors to draw from")
+    errors = tuple(float(p["goal_error"]) for p in plans)
     if not errors:
         raise RoboFlow4DError(f"{path} holds no plan errors: run its eval with --plan-error")
     return errors

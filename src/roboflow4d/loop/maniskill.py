@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roboflow4d.envs.maniskill import INSTRUCTIONS, _np, gripper_info, make_env, observe
+from roboflow4d.envs.maniskill import INSTRUCTIONS, _np, gripper_info, make_env, object_positions, observe
 
 
 def is_milestone(key: str) -> bool:
@@ -30,7 +30,7 @@ class ManiSkillLoopEnv:
         if self._gripper is None:
             self._gripper = gripper_info(self.env, points_per_link=1, seed=0)
         self._reached = {}
-        return observe(self.env, obs)
+        return self._observe(obs)
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
         obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32)[None])
@@ -38,7 +38,12 @@ class ManiSkillLoopEnv:
             value = _np(info[key])
             if value.dtype == bool and value.size == 1:
                 self._reached[key] = self._reached.get(key, False) or bool(value.reshape(-1)[0])
-        return observe(self.env, obs), bool(_np(info["success"]).reshape(-1)[0])
+        return self._observe(obs), bool(_np(info["success"]).reshape(-1)[0])
+
+    def _observe(self, obs) -> dict:
+        """The frame record, with the scene's object positions (privileged; for the oracle's reference only:
+        neither the planner nor the policy reads them)."""
+        return {**observe(self.env, obs), "object_positions": object_positions(self.env)}
 
     def milestones(self) -> dict[str, bool]:
         """Each milestone flag of the task (:func:`is_milestone`): whether it was true at any step since

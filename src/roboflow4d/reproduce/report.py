@@ -49,7 +49,8 @@ def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
                     row.update(successes=k, episodes=n, rate=k / n, wilson=wilson_interval(k, n),
                                planner_ms=summary["planner_latency_s"]["median"],
                                policy_ms=summary["policy_latency_s"]["median"], hours=record["seconds"] / 3600,
-                               milestones=summary.get("milestones") or {})
+                               milestones=summary.get("milestones") or {},
+                               plan_error=summary.get("plan_error") or {})
                     train = current_record(results, stages[f"policy-{policy}-{flow}"], work)
                     if train is not None:
                         row.update(val_mse=train["result"]["mse"], train_hours=train["seconds"] / 3600)
@@ -281,6 +282,35 @@ def reported_tasks(config: ReproduceConfig, results: Path) -> tuple[str, ...]:
     return tuple(tasks + [t for t in config.tasks if t not in tasks])
 
 
+def _plan_error_section(rows: list[dict]) -> list[str]:
+    """The plan arms' in-loop plan errors (``eval --plan-error``) per atomic task: over all plans, and over
+    those whose oracle reference holds (loop/plan_error.py)."""
+    measured = [r for r in rows if r.get("plan_error")]
+    if not measured:
+        return []
+    lines = ["", "## Plan error in the loop", "",
+             "Each plan of the world model against the oracle's plan from the same state and points: the goal "
+             "error (the distance between the two plans' centroids at the goal keyframe) and the horizon L2, "
+             "medians, per atomic task of the expert (0: the first). The oracle matches the robot's state only; "
+             "where the scene has left the expert's (a grasp that failed: the gripper closed, the cube still on "
+             "the table) its plan is no reference, so the errors are also given over the plans whose scene was "
+             "within 2 cm of the expert's.", "",
+             "| task | policy | atomic task | plans | goal error | reference holds: plans | goal error | "
+             "horizon L2 |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+
+    def cm(stats: dict | None, key: str) -> str:
+        return "-" if not stats else f"{stats[key]['median'] * 100:.1f} cm"
+
+    for r in measured:
+        summary, matched = r["plan_error"], r["plan_error"].get("matched", {})
+        for task in (k for k in summary if k not in ("all", "matched")):
+            held = matched.get(task)
+            lines.append(f"| {r['task']} | {r['policy']} | {task} | {summary[task]['plans']} | "
+                         f"{cm(summary[task], 'goal_error')} | {held['plans'] if held else '-'} | "
+                         f"{cm(held, 'goal_error')} | {cm(held, 'horizon_l2')} |")
+    return lines
+
+
 def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     from roboflow4d.fileio import atomic_path
 
@@ -387,6 +417,7 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
                   "and still).", ""]
         lines += [f"- {r['task']} {r['policy']} {r['flow']}: "
                   + ", ".join(f"{k} {v}/{r['episodes']}" for k, v in r["milestones"].items()) for r in progress]
+    lines += _plan_error_section(rows)
     notes = record_notes(config, work, results)
     if notes:
         lines += ["", "## Notes on the records", ""] + [f"- {line}" for line in notes]
