@@ -137,6 +137,26 @@ def test_a_recording_with_missing_or_mismatched_pieces_names_the_fix_and_leaves_
         RobotModel(robot.path, ["panda_hand"], "panda_hand_tcp", JOINTS[:6])
 
 
+def test_meshes_named_by_ros_package_urls_are_found_in_the_package_above_the_urdf(tmp_path):
+    package = tmp_path / "arm_description"
+    (package / "urdf").mkdir(parents=True)
+    (package / "meshes").mkdir()
+    urdf = package / "urdf" / "arm.urdf"
+    urdf.write_text('<robot name="arm"><link name="base"/><link name="hand"><visual><geometry>'
+                    '<mesh filename="package://arm_description/meshes/hand.stl"/></geometry></visual></link>'
+                    '<joint name="j" type="revolute"><parent link="base"/><child link="hand"/><axis xyz="0 0 1"/>'
+                    '<limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>')
+    robot = RobotModel(urdf, ["hand"], "hand")
+    assert robot.mesh_path("package://arm_description/meshes/hand.stl") == package / "meshes" / "hand.stl"
+    assert robot.mesh_path("../meshes/hand.stl") == package / "meshes" / "hand.stl"
+    with pytest.raises(RoboFlow4DError, match="the mesh package://arm_description/meshes/hand.stl of link 'hand' is "
+                                              "not at .*arm_description/meshes/hand.stl"):
+        robot.mesh_points(4, np.random.default_rng(0))
+    (package / "meshes" / "hand.stl").write_text("not a mesh")
+    with pytest.raises(RoboFlow4DError, match="cannot read the mesh .*hand.stl of link 'hand'"):
+        robot.mesh_points(4, np.random.default_rng(0))
+
+
 @pytest.mark.sim
 def test_a_lerobot_dataset_imports_back_to_the_simulators_tracks(push_demos, tmp_path):
     from roboflow4d.cli import main

@@ -208,6 +208,63 @@ def test_a_libero_demo_goes_out_as_lerobot_and_in_as_a_release_tracks_file(scene
     assert imported.gripper_command.tolist() == episode.gripper_command.tolist()
 
 
+def test_a_libero_demo_exported_as_lerobot_imports_back_by_forward_kinematics(scene, tmp_path):
+    # (before the test that opens a scene of its own, as above.) LIBERO's Panda is an MJCF; robosuite ships a
+    # URDF of the same arm, whose base frame sits 0.333 m below the MJCF's link 1 and whose hand is turned
+    # about its axis against LIBERO's gripper body: each link's fixed mount is read from the first frame, and
+    # every later frame is forward kinematics alone
+    import json
+    from pathlib import Path
+
+    import robosuite
+
+    from roboflow4d.cli import main
+    from roboflow4d.config import CollectConfig, FilterConfig, TrackConfig
+    from roboflow4d.data.collect_libero import _episode
+    from roboflow4d.data.episodes import episode_files, read_episode, write_episode
+    from roboflow4d.data.export_lerobot import export_lerobot
+    from roboflow4d.data.robot import RobotModel
+    from roboflow4d.data.tracks import gripper_tracks, track_points
+    from roboflow4d.envs.libero_expert import run_expert
+    from roboflow4d.geometry import invert_pose, transform
+
+    urdf = Path(robosuite.__file__).parent / "models/assets/bullet_data/panda_description/urdf/panda_arm_hand.urdf"
+    links = ["panda_hand", "panda_leftfinger", "panda_rightfinger"]  # LIBERO's GRIPPER_LINKS, in order
+    scene.reset_random(1)
+    rollout = run_expert(scene, max_steps=40)
+    episode = _episode(scene, CollectConfig(env_id=ENV), 1, rollout.actions, rollout.states, rollout.success,
+                       scene.gripper_mesh_points(64, seed=0))
+    write_episode(tmp_path / "demos" / "episode_000000.h5", episode)
+    episode = read_episode(episode_files(tmp_path / "demos")[0])
+    # the URDF's base in LIBERO's world, from link 3 (a frame both models share) at the episode's end
+    data, model = scene.sim.data, scene.sim.model
+    body = model.body_name2id("robot0_link3")
+    link3 = np.eye(4)
+    link3[:3, :3], link3[:3, 3] = data.body_xmat[body].reshape(3, 3), data.body_xpos[body]
+    fk3 = RobotModel(urdf, ["panda_link3"], "panda_hand").link_poses(scene.proprio()["qpos"][None, :8])[0, 0]
+    base = link3 @ invert_pose(fk3)
+    extrinsic = np.vstack([episode.frames["extrinsic"][0], [0, 0, 0, 1]]) @ base  # base -> camera
+    (tmp_path / "calibration.json").write_text(json.dumps({"intrinsic": episode.frames["intrinsic"][0].tolist(),
+                                                           "extrinsic": extrinsic[:3].tolist()}))
+    export_lerobot(tmp_path / "demos", tmp_path / "lerobot", progress=False)
+    assert main(["import", "--format", "lerobot", "--recordings", str(tmp_path / "lerobot"), "--urdf", str(urdf),
+                 "--gripper-links", *links, "--tcp-link", "panda_hand", "--joint-columns", "0:8",
+                 "--gripper-open", "negative", "--calibration", str(tmp_path / "calibration.json"),
+                 "--out", str(tmp_path / "in")]) == 0
+    imported = read_episode(episode_files(tmp_path / "in")[0])
+    t = episode.num_steps  # a LeRobot row per executed step
+    tracks = gripper_tracks(episode, 32, TrackConfig(), FilterConfig())
+    mount = invert_pose(imported.frames["link_poses"][0, :3]) @ invert_pose(base) @ episode.frames["link_poses"][0, :3]
+    local = transform_each(tracks.local, mount[tracks.link_index])  # the points in the URDF's link frames
+    ours = track_points(imported, tracks.link_index, local)[1:]
+    exact = transform(tracks.points[1:t], invert_pose(base))
+    error = np.linalg.norm(ours - exact, axis=-1)[tracks.visibility[1:t] > 0]
+    travel = np.linalg.norm(episode.frames["tcp_pose"][t - 1, :3] - episode.frames["tcp_pose"][0, :3])
+    assert travel > 0.1 and np.median(error) < 0.005, (travel, np.median(error))
+    assert imported.gripper_command.tolist() == episode.gripper_command[: t - 1].tolist()
+    assert imported.instruction == scene.task.instruction
+
+
 def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
     from roboflow4d.envs.libero import LiberoScene
     from roboflow4d.envs.libero_expert import MAX_GRASP_WIDTH, PickPlaceExpert, run_expert

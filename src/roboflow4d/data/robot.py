@@ -62,6 +62,18 @@ class RobotModel:
                 out[t, i] = self.urdf.get_transform(frame_to=link, frame_from=base)
         return out
 
+    def mesh_path(self, filename: str) -> Path:
+        """Where a mesh named in the URDF is: ``package://PKG/rel`` in the folder PKG above the URDF (ROS's
+        package layout: ``PKG/urdf/robot.urdf`` beside ``PKG/meshes``), or beside it; ``file://`` and
+        relative names as they are, the latter from the URDF's folder."""
+        if filename.startswith("package://"):
+            package, _, relative = filename.removeprefix("package://").partition("/")
+            for folder in self.path.resolve().parents:
+                if folder.name == package:
+                    return folder / relative
+            return (self.path.parent / package / relative).resolve()
+        return (self.path.parent / filename.removeprefix("file://")).resolve()
+
     def mesh_points(self, per_link: int, rng: np.random.Generator) -> np.ndarray:
         """(L, per_link, 3) points sampled on each link's visual meshes, in the link's frame."""
         import trimesh
@@ -73,10 +85,16 @@ class RobotModel:
                 mesh = visual.geometry.mesh if visual.geometry is not None else None
                 if mesh is None:
                     continue
-                path = (self.path.parent / mesh.filename.removeprefix("package://")).resolve()
+                path = self.mesh_path(mesh.filename)
                 if not path.is_file():
                     raise RoboFlow4DError(f"the mesh {mesh.filename} of link {link!r} is not at {path}")
-                loaded = trimesh.load(str(path), force="mesh")
+                try:
+                    loaded = trimesh.load(str(path), force="mesh")
+                except Exception as err:  # a format trimesh cannot read, or a broken file
+                    raise RoboFlow4DError(f"cannot read the mesh {path} of link {link!r} ({type(err).__name__}: "
+                                          f"{err})") from err
+                if len(getattr(loaded, "faces", ())) == 0:
+                    raise RoboFlow4DError(f"cannot read the mesh {path} of link {link!r}: it has no faces")
                 if mesh.scale is not None:
                     loaded.apply_scale(mesh.scale)
                 if visual.origin is not None:
