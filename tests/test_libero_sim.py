@@ -210,9 +210,9 @@ def test_a_libero_demo_goes_out_as_lerobot_and_in_as_a_release_tracks_file(scene
 
 def test_a_libero_demo_exported_as_lerobot_imports_back_by_forward_kinematics(scene, tmp_path):
     # (before the test that opens a scene of its own, as above.) LIBERO's Panda is an MJCF; robosuite ships a
-    # URDF of the same arm, whose base frame sits 0.333 m above the MJCF's link 0 (and 0.1 m aside) and whose hand is turned
-    # about its axis against LIBERO's gripper body: each link's fixed mount is read from the first frame, and
-    # every later frame is forward kinematics alone
+    # URDF of the same arm, whose base frame sits 0.333 m above the MJCF's link 0 (and 0.1 m aside) and whose
+    # hand is turned about its axis against LIBERO's gripper body: each link's fixed mount is read from the
+    # first frame, and every later frame is forward kinematics alone
     import json
     from pathlib import Path
 
