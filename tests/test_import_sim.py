@@ -66,6 +66,7 @@ def test_a_recorded_demo_imported_by_forward_kinematics_has_the_simulators_track
     robot = _panda(original.links)
     base = _base_in_world(original, robot)
     write_recording(original, tmp_path / "rec" / "demo0", base)
+    write_recording(read_episode(episode_files(push_demos)[1]), tmp_path / "rec" / "demo1", base)
     urdf = robot.path
     code = main(["import", "--format", "folder", "--recordings", str(tmp_path / "rec"), "--urdf", str(urdf),
                  "--gripper-links", *original.links, "--tcp-link", "panda_hand_tcp", "--joint-names", *JOINTS,
@@ -92,9 +93,24 @@ def test_a_recorded_demo_imported_by_forward_kinematics_has_the_simulators_track
     import h5py
 
     with h5py.File(flows[0]) as a, h5py.File(flows[1]) as b:
-        first = a["episode"][()] == 0
-        assert a["start_t"][first].tolist() == b["start_t"][()].tolist()
-        assert a["keyframe_t"][first].tolist() == b["keyframe_t"][()].tolist()
+        first, ours_first = a["episode"][()] == 0, b["episode"][()] == 0
+        assert a["start_t"][first].tolist() == b["start_t"][ours_first].tolist()
+        assert a["keyframe_t"][first].tolist() == b["keyframe_t"][ours_first].tolist()
+    # and the world model and a policy train on them unchanged
+    from tiny import TINY, TINY_POLICY
+
+    from roboflow4d.model.train import train_flow
+    from roboflow4d.policy.train import train_policy
+    from roboflow4d.training import TrainConfig
+
+    split = tmp_path / "c.h5"  # one episode trains, one validates
+    make_flows([tmp_path / "imported"], split, FlowConfig(val_fraction=0.5), progress=False)
+    steps = TrainConfig(steps=2, batch_size=2, warmup=1, save_every=2, eval_every=2, log_every=1)
+    assert (train_flow(split, tmp_path / "world", TINY, steps, progress=False) / "model.safetensors").is_file()
+    config = TINY_POLICY.replace(action_dim=imported.actions.shape[1], state_dim=9 + 7)
+    policy = train_policy(tmp_path / "imported", tmp_path / "policy", config, steps, flow="oracle", flows=split,
+                          progress=False)
+    assert (policy / "policy.safetensors").is_file()
 
 
 def test_states_and_frames_are_aligned_by_time():
