@@ -250,3 +250,54 @@ def test_the_oracles_scene_offset_is_the_largest_object_distance_from_the_expert
     assert oracle.scene_offset({}, 2) is None
     with pytest.raises(RoboFlow4DError, match="3 object positions, the expert's replay 2"):
         oracle.scene_offset({"object_positions": np.zeros((3, 3))}, 0)
+
+
+def test_the_given_goal_planner_gives_the_world_model_the_references_goal_for_the_same_points():
+    import torch
+
+    from roboflow4d.loop.adapters import WorldModelPlanner
+    from roboflow4d.loop.ladder import GivenGoalPlanner
+    from roboflow4d.model.plan_request import LocalPlanner
+
+    class GoalModel:
+        """Plans that end at the goal it is given (or at the origin for its own reading)."""
+
+        config = type("C", (), {"history": 1, "history_first_frame": False, "num_points": 5, "num_keyframes": 4,
+                                "uses_camera": False, "image_size": 16})()
+
+        def __init__(self):
+            self.goals = []
+
+        def plan(self, images, instructions, uv, *, num_samples, steps, generator, camera, goal=None):
+            self.goals.append(None if goal is None else goal.clone())
+            end = torch.zeros(3) if goal is None else goal[0]
+            return end.expand(1, num_samples, 5, 4, 3).clone()
+
+    model = GoalModel()
+    world = WorldModelPlanner(LocalPlanner(model), "pick", np.array([1]))
+    world.query_points = lambda frame: np.full((5, 2), 3.0, np.float32)
+    reference = np.zeros((1, 5, 4, 3), np.float32)
+    reference[0, :, -1] = [[0.1, 0.2, 0.3]] * 4 + [[0.6, 0.2, 0.3]]  # centroid (0.2, 0.2, 0.3)
+    given = GivenGoalPlanner(world, FixedReference(reference))
+    given.reseed(0)
+    frame = {"rgb": np.zeros((16, 16, 3), np.uint8)}
+    plans = given.plan([frame])
+    np.testing.assert_allclose(model.goals[0].numpy(), [[0.2, 0.2, 0.3]], atol=1e-6)
+    np.testing.assert_allclose(plans[0, 0, -1], [0.2, 0.2, 0.3], atol=1e-6)
+    assert given.reference.seen[0] is given.last_query_points  # the reference saw the model's own points
+    given.reference.plan_value = None  # no reference from this frame: the model's own reading
+    given.plan([frame])
+    assert model.goals[1] is None
+
+
+def test_eval_refuses_a_given_goal_for_a_planner_that_reads_none(tmp_path):
+    from roboflow4d.evaluate.closed_loop import _check_given_goal
+
+    with pytest.raises(RoboFlow4DError, match="--given-goal gives a world model in this process the oracle's goal"):
+        _check_given_goal("oracle")
+    folder = tmp_path / "model"
+    folder.mkdir()
+    (folder / "config.json").write_text('{"model": {"goal": null}}')
+    (folder / "model.safetensors").write_bytes(b"")
+    with pytest.raises(RoboFlow4DError, match="reads no goal"):
+        _check_given_goal(folder)

@@ -71,7 +71,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
                          sim_backend=args.sim_backend, readout=args.readout, plan_offset=args.plan_offset,
                          plan_offset_from=args.plan_offset_from,
                          plan_error=args.plan_error, planner_token_file=args.planner_token_file,
-                         made_by=provenance(args.argv))
+                         given_goal=args.given_goal, made_by=provenance(args.argv))
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 
@@ -147,6 +147,9 @@ def add_commands(sub) -> None:
     p.add_argument("--plan-error", action="store_true",
                    help="compare each plan with the oracle's from the same state and points (ManiSkill; in the "
                         "results per plan and per atomic task)")
+    p.add_argument("--given-goal", action="store_true",
+                   help="give the world model the oracle's goal in place of its own reading (ManiSkill; a model "
+                        "with a goal): what a perfect goal reading would be worth")
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("eval-suite", help="closed-loop evaluation over a LIBERO suite, in the paper's table layout")

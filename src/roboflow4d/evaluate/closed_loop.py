@@ -159,6 +159,7 @@ class EvalJob:
     plan_offset: float | tuple[float, ...] | None = None
     plan_offset_from: str | None = None  # the results file the several lengths came from
     plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
+    given_goal: bool = False  # the world model given the oracle's goal in place of its reading (loop/ladder.py)
     weights: tuple[tuple[str, str], ...] = ()  # (what, SHA-256 digest) of the weights evaluated
     planner_token_file: str | None = None  # a served planner's token (never in the results)
 
@@ -195,6 +196,8 @@ class EvalJob:
             meta["plan_offset"] = self.plan_offset
         if self.plan_error:
             meta["plan_error"] = True
+        if self.given_goal:
+            meta["given_goal"] = "oracle"
         if self.weights:
             meta["weights_sha256"] = dict(self.weights)
         return meta if self.sim_backend == "cpu" else {**meta, "sim_backend": self.sim_backend}
@@ -288,6 +291,13 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
             # (the oracle compiles nothing)
             plan = world.plan([first])[0] if isinstance(world, WorldModelPlanner) else None
             executor.act([first], plan)
+        if job.given_goal:
+            from roboflow4d.loop.ladder import GivenGoalPlanner
+            from roboflow4d.loop.oracle import OraclePlanner
+
+            world = GivenGoalPlanner(world, OraclePlanner(job.env_id, env.link_seg_ids,
+                                                          num_points=world.spec.num_points,
+                                                          num_keyframes=world.spec.num_keyframes))
         if job.plan_offset is not None:
             from roboflow4d.loop.ladder import OffsetPlanner
 
@@ -345,13 +355,27 @@ def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, pro
         raise failed[0]
 
 
+def _check_given_goal(planner) -> None:
+    """``--given-goal`` needs a world model of this process that reads a goal (its FlowDiT takes one)."""
+    if planner is None or str(planner) == ORACLE or is_planner_url(planner):
+        raise RoboFlow4DError("--given-goal gives a world model in this process the oracle's goal: give --planner "
+                              "MODEL_FOLDER")
+    from roboflow4d.checkpoint import read_model_meta
+
+    folder = model_folder(Path(planner), "config.json")
+    meta = read_model_meta(folder, weights_name="model.safetensors", config_name="config.json",
+                           what="RoboFlow4D model")
+    if not meta.get("model", {}).get("goal"):
+        raise RoboFlow4DError(f"--given-goal replaces a goal reading: {folder} reads no goal (its config has none)")
+
+
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
                          seed: int, loop: LoopConfig, out: str | Path, video_dir: str | Path | None = None,
                          video_episodes: int = 2, progress: bool = True, compile: bool = False,
                          workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None,
                          plan_offset: float | None = None, plan_offset_from: str | Path | None = None,
                          plan_error: bool = False, planner_token_file: str | Path | None = None,
-                         made_by: dict | None = None) -> dict:
+                         given_goal: bool = False, made_by: dict | None = None) -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
     rounding, a minute or two of compilation before the first episode). ``workers`` > 1 runs the episodes
@@ -363,9 +387,11 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     plan-error ladder, :mod:`roboflow4d.loop.ladder`); ``plan_offset_from``: instead, an ``eval --plan-error``
     results file whose plans' goal errors give the lengths, one drawn per plan; ``plan_error``: each plan
     compared with the oracle's from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the
-    episodes and summarised; ``planner`` may be a ``ws://`` URL of ``roboflow4d serve`` (its token, if it
-    needs one, in ``planner_token_file``); ``made_by``: the command, machine and date of the last call
-    (:func:`roboflow4d.fileio.provenance`), kept in the finished results file beside ``meta``."""
+    episodes and summarised; ``given_goal``: the world model is given the oracle's goal in place of its own
+    reading (:class:`~roboflow4d.loop.ladder.GivenGoalPlanner`); ``planner`` may be a ``ws://`` URL of
+    ``roboflow4d serve`` (its token, if it needs one, in ``planner_token_file``); ``made_by``: the command,
+    machine and date of the last call (:func:`roboflow4d.fileio.provenance`), kept in the finished results
+    file beside ``meta``."""
     if plan_offset_from is not None:
         from roboflow4d.loop.ladder import in_loop_goal_errors
 
@@ -378,6 +404,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         raise RoboFlow4DError(f"--plan-offset is a length in metres, >= 0; got {plan_offset}")
     if plan_error and (planner is None or str(planner) == ORACLE):
         raise RoboFlow4DError("--plan-error compares a world model's plans with the oracle's: give --planner MODEL")
+    if given_goal:
+        _check_given_goal(planner)
     if workers < 1:
         raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
     if episodes < 1:
@@ -393,7 +421,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),
                   plan_offset, None if plan_offset_from is None else str(plan_offset_from), plan_error,
-                  EvalJob.weights_of(str(policy), str(planner) if planner else None, token_file), token_file)
+                  given_goal, EvalJob.weights_of(str(policy), str(planner) if planner else None, token_file),
+                  token_file)
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first

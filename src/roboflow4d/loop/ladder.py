@@ -6,6 +6,11 @@ an error distribution, e.g. a world model's own in-loop errors) and a direction 
 first keyframe (where the gripper is now) stays; keyframe k of K moves by k / (K - 1) of the offset, so the
 plan bends smoothly towards the wrong goal. Offsets come from a generator of their own, reseeded with each
 episode, so the wrapped planner draws exactly what it draws unwrapped, and length 0 gives its plans unchanged.
+
+:class:`GivenGoalPlanner` is the other end: the world model's own plans, but with the oracle's goal given to
+its FlowDiT in place of the goal it reads (a model with a goal module, ``eval --given-goal``). How far it
+gets says how much a perfect goal reading would be worth to this world model, and so whether the reading or
+the rest of the plan holds it back.
 """
 
 from __future__ import annotations
@@ -78,3 +83,41 @@ class OffsetPlanner:
         plans = np.asarray(self.planner.plan(history))
         length = self.lengths[self.rng.integers(len(self.lengths))] if len(self.lengths) > 1 else self.lengths[0]
         return offset_plans(plans, random_offset(float(length), self.rng))
+
+
+class GivenGoalPlanner:
+    """``world``'s plans (a :class:`~roboflow4d.loop.adapters.WorldModelPlanner` of a goal model in this
+    process) with the goal of ``reference``'s plan from the same state and points (an oracle) given in
+    place of the model's reading: the centroid of the reference's points at its goal keyframe. Without query
+    points or a reference from this frame the model plans on its own reading."""
+
+    def __init__(self, world, reference):
+        self.planner, self.reference = world, reference
+
+    def __getattr__(self, name):  # history, first_frame, last_query_points, spec: the world model planner's
+        if name in ("planner", "reference"):
+            raise AttributeError(name)
+        return getattr(self.planner, name)
+
+    def reseed(self, seed: int) -> None:
+        self.planner.reseed(seed)
+        self.reference.reseed(seed)
+
+    def plan(self, history: list) -> np.ndarray:
+        from roboflow4d.model.plan_request import check_request, run_request
+
+        request = self.planner.request(history)
+        backend = self.planner.backend
+        goal = None
+        if request.query_points is not None and self.reference.expert is not None:
+            try:
+                goal = self.reference.plan(history, uv=request.query_points)[0][:, -1].mean(0)
+            except RoboFlow4DError:  # no reference from this frame: the model's own reading
+                goal = None
+        check_request(request, backend.spec)
+        return run_request(backend.model, request, goal)
+
+    def close(self) -> None:
+        for planner in (self.planner, self.reference):
+            if hasattr(planner, "close"):
+                planner.close()

@@ -128,8 +128,10 @@ def check_request(request: PlanRequest, spec: ModelSpec) -> None:
         _refuse("give both the intrinsic and the extrinsic of the current frame, or neither")
 
 
-def run_request(model, request: PlanRequest) -> np.ndarray:
-    """The model's plans (S, N, K, 3), metres, world frame, for a request :func:`check_request` accepted."""
+def run_request(model, request: PlanRequest, goal: np.ndarray | None = None) -> np.ndarray:
+    """The model's plans (S, N, K, 3), metres, world frame, for a request :func:`check_request` accepted;
+    ``goal`` (3,), metres, world frame: given to a goal model in place of its own reading (the ladder's
+    rung of a perfect reading, :mod:`roboflow4d.loop.ladder`; not part of the service's protocol)."""
     images = torch.from_numpy(np.ascontiguousarray(request.images)).permute(0, 3, 1, 2)
     images = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
     uv = None if request.query_points is None else torch.from_numpy(np.asarray(request.query_points))[None]
@@ -138,7 +140,8 @@ def run_request(model, request: PlanRequest) -> np.ndarray:
         camera = (torch.from_numpy(np.asarray(request.intrinsic, np.float32))[None],
                   torch.from_numpy(np.asarray(request.extrinsic, np.float32)[:3])[None])
     plans = model.plan(images[None], [request.instruction], uv, num_samples=request.num_samples,
-                       steps=request.steps, generator=torch.Generator().manual_seed(request.seed), camera=camera)
+                       steps=request.steps, generator=torch.Generator().manual_seed(request.seed), camera=camera,
+                       goal=None if goal is None else torch.as_tensor(goal, dtype=torch.float32).reshape(1, 3))
     return plans[0].numpy()
 
 
