@@ -275,6 +275,22 @@ def test_a_tracks_file_of_the_release_imports_with_its_own_tracks(push_demos, tm
     assert np.median(distance) < 0.005, np.median(distance)
     assert imported.gripper_command.tolist() == original.gripper_command.tolist()
     np.testing.assert_array_equal(imported.frames["rgb"], original.frames["rgb"])
+    if metric:  # and the same flow samples: cut at the same frames, each of its points moving as one of ours
+        import h5py
+
+        from roboflow4d.config import FlowConfig
+        from roboflow4d.data.flows import make_flows
+
+        # the file carries the points chosen in the first frame: the original's flows are made of those too
+        config = FlowConfig(val_fraction=0.0, tracks=TrackConfig(query_frame="first"))
+        for demos, out in ((push_demos, tmp_path / "a.h5"), (tmp_path / "in", tmp_path / "b.h5")):
+            make_flows([demos], out, config, progress=False)
+        with h5py.File(tmp_path / "a.h5") as a, h5py.File(tmp_path / "b.h5") as b:
+            first = a["episode"][()] == 0
+            assert a["keyframe_t"][first].tolist() == b["keyframe_t"][()].tolist()
+            ours, theirs = a["flow"][()][first], b["flow"][()]  # (S, N, K, 3)
+        apart = np.linalg.norm(theirs[:, :, None] - ours[:, None], axis=-1).max(-1).min(-1)  # (S, N)
+        assert np.median(apart) < 0.005, np.median(apart)
 
 
 def test_a_tracks_file_without_scale_or_camera_is_refused(tmp_path):
