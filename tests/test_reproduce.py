@@ -529,3 +529,18 @@ def test_a_fix_of_a_tasks_frames_reruns_every_collect_of_that_task(tmp_path):
     collects = [s for s in stages.plan_stages(config, "PickCube-v1", tmp_path) if s.commands[0][0] == "collect"]
     assert sorted(s.name for s in collects) == ["collect", "test-demos", "world-demos"]
     assert all(s.settings(tmp_path)["defaults"] == stages.FRAME_FIXES["PickCube-v1"] for s in collects)
+
+
+def test_an_evals_part_files_of_other_settings_are_moved_aside_with_it(tmp_path, fake):
+    _run(tmp_path)
+    work = (tmp_path / "work").resolve()
+    stage = next(s for s in stages.plan_stages(CONFIG, "PushCube-v1", work) if s.name == "eval-dp-model")
+    part = stage.output.with_name(f"{stage.output.stem}.part0{stage.output.suffix}")
+    part.write_text('{"meta": {"policy": "earlier weights"}, "episodes": []}')  # an interrupted earlier run's
+    (tmp_path / "results/maniskill/PushCube-v1/eval-dp-model.json").unlink()
+    fake.calls.clear()
+    _run(tmp_path, only=["eval-dp-model"])
+    assert fake.calls == ["eval"] and not part.exists()
+    [aside] = part.parent.glob(f"{part.name}.earlier-*")
+    assert "earlier weights" in aside.read_text()
+    assert len(list(part.parent.glob(f"{stage.output.name}.earlier-*"))) == 1  # the results file too

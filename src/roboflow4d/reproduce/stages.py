@@ -423,13 +423,17 @@ def claim_output(stage: Stage, work: Path, log=print) -> None:
         return
     marker = _marker(output)
     settings = stage.settings(work)
-    if output.exists():
+    # an eval's part files (``OUT.partW.json``, beside OUT while its workers run) belong to the output
+    parts = sorted(output.parent.glob(f"{output.stem}.part*{output.suffix}")) if output.suffix else []
+    if output.exists() or parts:
         same = marker.is_file() and same_settings(json.loads(marker.read_text()), settings)
         if same:
             return
-        aside = output.with_name(f"{output.name}.earlier-{time.strftime('%Y%m%d-%H%M%S')}")
-        output.rename(aside)
-        log(f"[{stage.task}] {stage.name}: {output.name} was made with other settings, moved to {aside.name}")
+        stamp = time.strftime('%Y%m%d-%H%M%S')
+        for path in [output, *parts] if output.exists() else parts:
+            aside = path.with_name(f"{path.name}.earlier-{stamp}")
+            path.rename(aside)
+            log(f"[{stage.task}] {stage.name}: {path.name} was made with other settings, moved to {aside.name}")
     write_json(marker, settings)
 
 
