@@ -34,7 +34,9 @@ def summary(result: dict) -> dict:
             "wilson": [round(x, 3) for x in wilson_interval(k, n)],
             "plans_per_episode": result["summary"].get("planner_calls_per_episode"),
             "median_plan_age": sorted(ages)[len(ages) // 2] if ages else None,
-            "milestones": result["summary"].get("milestones")}
+            "milestones": result["summary"].get("milestones"),
+            "plan_error": result["summary"].get("plan_error"),  # eval --plan-error: per atomic task, all and matched
+            "seconds": round(sum(e.get("seconds", 0.0) for e in result["episodes"]), 1)}
 
 
 def main(argv: list[str] | None = None) -> int:

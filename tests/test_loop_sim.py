@@ -191,9 +191,9 @@ def test_plan_error_compares_every_plan_of_the_world_model_with_the_oracles(trai
     assert errors[0]["atomic_task"] == 0  # at reset the expert is reaching
     assert all(0 <= e["goal_error"] <= e["horizon_l2"] < 2.0 for e in errors)
     assert summary["plan_error"]["all"]["plans"] == len(errors)
-    # at reset the scene is the expert's own (same seed): its objects where the expert's are
-    assert errors[0]["scene_offset"] < 1e-3 and all(e["scene_offset"] >= 0 for e in errors)
-    assert summary["plan_error"]["matched"]["all"]["plans"] >= 1
+    # PushCube has no grasp flags to disagree: every reference holds
+    assert all(e["grasp_agrees"] is True for e in errors)
+    assert summary["plan_error"]["matched"]["all"]["plans"] == len(errors)
 
 
 def test_eval_with_a_served_planner_runs_the_same_episodes_as_in_process(trained, tmp_path):

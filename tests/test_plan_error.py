@@ -103,14 +103,14 @@ def test_each_plan_is_compared_with_the_reference_for_the_same_points_and_left_u
     assert referenced.take_errors() == []
 
 
-def test_a_plan_error_carries_the_references_scene_offset_where_the_oracle_measured_one():
+def test_a_plan_error_says_whether_the_robot_held_what_the_expert_held_where_the_oracle_knows():
     referenced = ReferencedPlanner(RandomPlanner(), FixedReference(np.zeros((1, 5, 4, 3), np.float32)))
     referenced.reseed(0)
     referenced.plan([])
-    assert "scene_offset" not in referenced.take_errors()[0]  # none measured (LIBERO's oracle-less frames)
-    referenced.reference.last_scene_offset = 0.123456
+    assert "grasp_agrees" not in referenced.take_errors()[0]  # not known (frames without grasp flags)
+    referenced.reference.last_grasp_agrees = False
     referenced.plan([])
-    assert referenced.take_errors()[0]["scene_offset"] == 0.12346
+    assert referenced.take_errors()[0]["grasp_agrees"] is False
 
 
 def test_a_plan_without_points_or_without_a_reference_is_not_measured_but_still_used():
@@ -145,9 +145,9 @@ def test_plan_errors_are_summarised_over_all_plans_and_per_atomic_task():
 
 
 def test_the_summary_also_gives_the_plans_whose_reference_holds():
-    plans = [{"horizon_l2": 0.01, "goal_error": 0.01, "atomic_task": 0, "scene_offset": 0.0},
-             {"horizon_l2": 0.30, "goal_error": 0.25, "atomic_task": 1, "scene_offset": 0.08},  # a failed grasp
-             {"horizon_l2": 0.04, "goal_error": 0.03, "atomic_task": 1, "scene_offset": 0.02}]  # at the bound
+    plans = [{"horizon_l2": 0.01, "goal_error": 0.01, "atomic_task": 0, "grasp_agrees": True},
+             {"horizon_l2": 0.30, "goal_error": 0.25, "atomic_task": 1, "grasp_agrees": False},  # a failed grasp
+             {"horizon_l2": 0.04, "goal_error": 0.03, "atomic_task": 1, "grasp_agrees": True}]
     summary = summarise_plan_errors([{"plan_errors": plans}])
     assert summary["1"]["plans"] == 2 and summary["1"]["goal_error"]["median"] == pytest.approx(0.14)
     matched = summary["matched"]
@@ -208,10 +208,11 @@ def test_the_in_loop_error_rung_draws_its_lengths_from_an_eval_with_plan_errors(
         {"seed": 1000, "plan_errors": [{"goal_error": 0.02, "horizon_l2": 0.03, "atomic_task": 0},
                                        {"goal_error": 0.05, "horizon_l2": 0.06, "atomic_task": 1}]},
         {"seed": 1001, "plan_errors": [{"goal_error": 0.01, "horizon_l2": 0.01, "atomic_task": 0}]}]}))
-    assert in_loop_goal_errors(results) == (0.02, 0.05, 0.01)
+    assert in_loop_goal_errors(results) == ((0, (0.02, 0.01)), (1, (0.05,)))
     meta = EvalJob("PickCube-v1", "p", "oracle", LoopConfig(), 1000, plan_offset=in_loop_goal_errors(results),
                    plan_offset_from=str(results)).meta()["plan_offset"]
     assert meta["lengths"] == 3 and meta["median"] == 0.02 and meta["from"] == str(results)
+    assert meta["per_atomic_task"] == {"0": {"lengths": 2, "median": 0.015}, "1": {"lengths": 1, "median": 0.05}}
     assert len(meta["sha256"]) == 64  # other errors, another digest: results never mix
     without = tmp_path / "base.json"
     without.write_text(json.dumps({"episodes": [{"seed": 1000}]}))
@@ -222,34 +223,49 @@ def test_the_in_loop_error_rung_draws_its_lengths_from_an_eval_with_plan_errors(
         in_loop_goal_errors(tmp_path / "cut.json")
 
 
-def test_the_in_loop_error_rung_draws_only_from_plans_whose_reference_holds_where_offsets_are_recorded(tmp_path):
+def test_the_in_loop_error_rung_draws_only_from_plans_whose_reference_holds_where_that_is_recorded(tmp_path):
     import json
 
     from roboflow4d.loop.ladder import in_loop_goal_errors
 
     results = tmp_path / "model.json"
-    plans = [{"goal_error": 0.02, "horizon_l2": 0.03, "atomic_task": 0, "scene_offset": 0.001},
-             {"goal_error": 0.25, "horizon_l2": 0.3, "atomic_task": 1, "scene_offset": 0.09}]
+    plans = [{"goal_error": 0.02, "horizon_l2": 0.03, "atomic_task": 0, "grasp_agrees": True},
+             {"goal_error": 0.25, "horizon_l2": 0.3, "atomic_task": 1, "grasp_agrees": False}]
     results.write_text(json.dumps({"episodes": [{"seed": 1000, "plan_errors": plans}]}))
-    assert in_loop_goal_errors(results) == (0.02,)
+    assert in_loop_goal_errors(results) == ((0, (0.02,)),)
     results.write_text(json.dumps({"episodes": [{"seed": 1000, "plan_errors": plans[1:]}]}))
     with pytest.raises(RoboFlow4DError, match="no plan's oracle reference holds"):
         in_loop_goal_errors(results)
 
 
-def test_the_oracles_scene_offset_is_the_largest_object_distance_from_the_experts_frame():
+def test_each_plan_of_the_in_loop_rung_draws_its_length_from_its_own_atomic_tasks_errors():
+    class Segmented(RandomPlanner):
+        def plan(self, history):
+            self.last_segment = len(history) % 2  # the atomic task the "oracle" cut this plan from
+            return super().plan(history)
+
+    base, wrapped = Segmented(), OffsetPlanner(Segmented(), ((0, (0.01,)), (1, (0.05, 0.05))))
+    base.reseed(3)
+    wrapped.reseed(3)
+    for history in ([], [1], [1, 2], [1]):
+        shift = (wrapped.plan(history) - base.plan(history))[0, 0, -1]
+        assert np.linalg.norm(shift) == pytest.approx(0.05 if len(history) % 2 else 0.01, abs=1e-6)
+    fallback = OffsetPlanner(Segmented(), ((1, (0.05,)),))  # task 0 has no errors of its own: all of them
+    assert np.linalg.norm((fallback.plan([]) - Segmented().plan([]))[0, 0, -1]) == pytest.approx(0.05, abs=1e-6)
+
+
+def test_the_oracles_grasp_agreement_compares_the_tasks_grasp_flags_with_the_experts_frame():
     from roboflow4d.loop.oracle import ExpertReplay, OraclePlanner
 
     oracle = OraclePlanner.__new__(OraclePlanner)  # no simulator: only the comparison
-    objects = np.zeros((3, 2, 3), np.float32)
-    objects[2, 1] = [0.0, 0.3, 0.4]  # frame 2: the cube carried away
-    oracle.expert = ExpertReplay(np.zeros((3, 1, 4, 4)), np.zeros((3, 3)), np.zeros(3), [(0, 2)], objects)
-    frame = {"object_positions": np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], np.float32)}
-    assert oracle.scene_offset(frame, 0) == 0.0
-    assert oracle.scene_offset(frame, 2) == pytest.approx(0.5)  # the cube still on the table
-    assert oracle.scene_offset({}, 2) is None
-    with pytest.raises(RoboFlow4DError, match="3 object positions, the expert's replay 2"):
-        oracle.scene_offset({"object_positions": np.zeros((3, 3))}, 0)
+    grasps = np.array([[False], [True], [True]])  # the expert grasps at frame 1
+    oracle.expert = ExpertReplay(np.zeros((3, 1, 4, 4)), np.zeros((3, 3)), np.zeros(3), [(0, 2)], grasps)
+    missed = {"grasp_flags": np.array([False])}  # the gripper closed on nothing
+    assert oracle.grasp_agrees(missed, 0) is True and oracle.grasp_agrees(missed, 2) is False
+    assert oracle.grasp_agrees({"grasp_flags": np.array([True])}, 2) is True
+    assert oracle.grasp_agrees({}, 2) is None
+    with pytest.raises(RoboFlow4DError, match="2 grasp flags, the expert's replay 1"):
+        oracle.grasp_agrees({"grasp_flags": np.array([True, False])}, 0)
 
 
 def test_the_given_goal_planner_gives_the_world_model_the_references_goal_for_the_same_points():

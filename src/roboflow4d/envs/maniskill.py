@@ -206,11 +206,12 @@ def link_poses(env) -> np.ndarray:
                      for n in (*GRIPPER_LINKS, TCP_LINK)]).astype(np.float32)
 
 
-def object_positions(env) -> np.ndarray:
-    """World positions (A, 3) of the scene's actors (the table, the objects, any goal marker), in the scene's
-    own order, the same for every env of one task: what the oracle compares to tell whether the expert's
-    replay still describes the scene (:mod:`roboflow4d.loop.plan_error`)."""
-    return np.stack([_np(actor.pose.p)[0] for actor in env.unwrapped.scene.actors.values()]).astype(np.float32)
+def grasp_flags(env) -> np.ndarray:
+    """The task's own grasp flags now (its ``evaluate()`` keys that name a grasp, in their order: PickCube's
+    ``is_grasped``, StackCube's ``is_cubeA_grasped``; none for PushCube), as a bool array: what the oracle
+    compares to tell whether the expert's replay still describes the scene (:mod:`roboflow4d.loop.plan_error`)."""
+    flags = env.unwrapped.evaluate()
+    return np.array([bool(_np(v).reshape(-1)[0]) for k, v in flags.items() if "grasp" in k], dtype=bool)
 
 
 def observe(env, obs) -> dict[str, np.ndarray]:

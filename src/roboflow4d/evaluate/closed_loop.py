@@ -155,8 +155,9 @@ class EvalJob:
     video_episodes: int = 2
     sim_backend: str = "cpu"  # "cpu" or "gpu", as resolved by loop_sim_backend
     readout: tuple[str, ...] = ()  # key=value: how the planner's goal reader is read (--readout)
-    # metres: each plan's goal moved this far (loop/ladder.py); several: one of them drawn per plan
-    plan_offset: float | tuple[float, ...] | None = None
+    # metres: each plan's goal moved this far (loop/ladder.py); ((atomic task, lengths), ...): one of its
+    # task's lengths drawn per plan (a world model's in-loop errors)
+    plan_offset: float | tuple | None = None
     plan_offset_from: str | None = None  # the results file the several lengths came from
     plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
     given_goal: bool = False  # the world model given the oracle's goal in place of its reading (loop/ladder.py)
@@ -185,13 +186,19 @@ class EvalJob:
         # another simulator gives other episodes; the CPU one is left unsaid, as in results made before the option
         if self.readout:
             meta["readout"] = list(self.readout)
-        if isinstance(self.plan_offset, tuple):  # an error distribution: its source, size and a digest
+        if isinstance(self.plan_offset, tuple):  # error distributions: their source, sizes and a digest
             import hashlib
 
-            lengths = np.asarray(self.plan_offset)
-            meta["plan_offset"] = {"from": self.plan_offset_from, "lengths": len(lengths),
-                                   "median": float(np.median(lengths)),
-                                   "sha256": hashlib.sha256(lengths.astype("<f8").tobytes()).hexdigest()}
+            per_task = {str(task): np.asarray(values) for task, values in self.plan_offset}
+            pooled = np.concatenate(list(per_task.values()))
+            digest = hashlib.sha256()
+            for task, values in per_task.items():
+                digest.update(task.encode() + values.astype("<f8").tobytes())
+            meta["plan_offset"] = {"from": self.plan_offset_from, "lengths": len(pooled),
+                                   "median": float(np.median(pooled)),
+                                   "per_atomic_task": {t: {"lengths": len(v), "median": float(np.median(v))}
+                                                       for t, v in per_task.items()},
+                                   "sha256": digest.hexdigest()}
         elif self.plan_offset is not None:
             meta["plan_offset"] = self.plan_offset
         if self.plan_error:
@@ -400,7 +407,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         plan_offset = in_loop_goal_errors(plan_offset_from)
     if plan_offset is not None and planner is None:
         raise RoboFlow4DError("--plan-offset moves a planner's plans: give --planner (e.g. oracle)")
-    if plan_offset is not None and not np.all(np.asarray(plan_offset) >= 0):
+    if isinstance(plan_offset, (int, float)) and not plan_offset >= 0:
         raise RoboFlow4DError(f"--plan-offset is a length in metres, >= 0; got {plan_offset}")
     if plan_error and (planner is None or str(planner) == ORACLE):
         raise RoboFlow4DError("--plan-error compares a world model's plans with the oracle's: give --planner MODEL")

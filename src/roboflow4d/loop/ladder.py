@@ -21,14 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.loop.plan_error import SCENE_MATCH
+from roboflow4d.loop.plan_error import reference_holds
 
 
-def in_loop_goal_errors(results: str | Path) -> tuple[float, ...]:
-    """The goal errors (metres) of the plans in an ``eval --plan-error`` results file: a world model's own
-    in-loop error distribution, for the ladder's rung of it (``eval --plan-offset-from``). Where the plans
-    record their scene offset, only those whose reference holds (:data:`~roboflow4d.loop.plan_error.
-    SCENE_MATCH`): elsewhere the oracle's plan is no reference and the "error" no error."""
+def in_loop_goal_errors(results: str | Path) -> tuple[tuple[int, tuple[float, ...]], ...]:
+    """The goal errors (metres) of the plans in an ``eval --plan-error`` results file, per atomic task:
+    ((task, errors), ...), a world model's own in-loop error distribution for the ladder's rung of it
+    (``eval --plan-offset-from``). Where the plans record whether their reference holds, only those that do
+    (:func:`~roboflow4d.loop.plan_error.reference_holds`): elsewhere the oracle's plan is no reference and the
+    "error" no error."""
     path = Path(results)
     try:
         episodes = json.loads(path.read_text())["episodes"]
@@ -36,15 +37,15 @@ def in_loop_goal_errors(results: str | Path) -> tuple[float, ...]:
         raise RoboFlow4DError(f"{path} is not an eval results file ({err}); give the --out of an eval run "
                               "with --plan-error") from err
     plans = [p for e in episodes for p in e.get("plan_errors", [])]
-    if any("scene_offset" in p for p in plans):
-        plans = [p for p in plans if p.get("scene_offset", float("inf")) <= SCENE_MATCH]
-        if not plans:
-            raise RoboFlow4DError(f"{path}: no plan's oracle reference holds (every scene was more than "
-                                  f"{SCENE_MATCH * 100:g} cm from the expert's): there are no errors to draw from")
-    errors = tuple(float(p["goal_error"]) for p in plans)
-    if not errors:
+    if not plans:
         raise RoboFlow4DError(f"{path} holds no plan errors: run its eval with --plan-error")
-    return errors
+    if any("grasp_agrees" in p for p in plans):
+        plans = reference_holds(plans)
+        if not plans:
+            raise RoboFlow4DError(f"{path}: no plan's oracle reference holds (the robot never held what the expert "
+                                  "held): there are no errors to draw from")
+    tasks = sorted({int(p["atomic_task"]) for p in plans})
+    return tuple((t, tuple(float(p["goal_error"]) for p in plans if int(p["atomic_task"]) == t)) for t in tasks)
 
 
 def random_offset(length: float, rng: np.random.Generator) -> np.ndarray:
@@ -61,13 +62,16 @@ def offset_plans(plans: np.ndarray, offset: np.ndarray) -> np.ndarray:
 
 
 class OffsetPlanner:
-    """``planner``'s plans with their goal moved by a random offset (see the module docstring)."""
+    """``planner``'s plans with their goal moved by a random offset (see the module docstring). ``lengths``:
+    one length, several (one drawn per plan), or several per atomic task (``((task, lengths), ...)`` as
+    :func:`in_loop_goal_errors` gives them: each plan's length is drawn from the errors of the atomic task
+    the wrapped oracle cut it from, its ``last_segment``; a task without errors of its own draws from all)."""
 
-    def __init__(self, planner, lengths: float | list[float] | tuple[float, ...], seed: int = 0):
-        lengths = np.atleast_1d(np.asarray(lengths, dtype=np.float64))
-        if lengths.size == 0 or not np.isfinite(lengths).all() or (lengths < 0).any():
-            raise RoboFlow4DError(f"plan offsets must be lengths >= 0 in metres, got {lengths.tolist()}")
-        self.planner, self.lengths = planner, lengths
+    def __init__(self, planner, lengths, seed: int = 0):
+        per_task = dict(lengths) if _is_per_task(lengths) else {None: lengths}
+        self.lengths = {task: _checked_lengths(values) for task, values in per_task.items()}
+        self.pooled = np.concatenate(list(self.lengths.values()))
+        self.planner = planner
         self.rng = np.random.default_rng([seed, 7])
 
     def __getattr__(self, name):  # history, first_frame, close: the wrapped planner's
@@ -81,8 +85,22 @@ class OffsetPlanner:
 
     def plan(self, history: list) -> np.ndarray:
         plans = np.asarray(self.planner.plan(history))
-        length = self.lengths[self.rng.integers(len(self.lengths))] if len(self.lengths) > 1 else self.lengths[0]
+        lengths = self.lengths.get(getattr(self.planner, "last_segment", None), self.pooled) \
+            if None not in self.lengths else self.lengths[None]
+        length = lengths[self.rng.integers(len(lengths))] if len(lengths) > 1 else lengths[0]
         return offset_plans(plans, random_offset(float(length), self.rng))
+
+
+def _is_per_task(lengths) -> bool:
+    return isinstance(lengths, (tuple, list)) and len(lengths) > 0 and all(
+        isinstance(x, (tuple, list)) and len(x) == 2 and not np.isscalar(x[1]) for x in lengths)
+
+
+def _checked_lengths(values) -> np.ndarray:
+    lengths = np.atleast_1d(np.asarray(values, dtype=np.float64))
+    if lengths.size == 0 or not np.isfinite(lengths).all() or (lengths < 0).any():
+        raise RoboFlow4DError(f"plan offsets must be lengths >= 0 in metres, got {lengths.tolist()}")
+    return lengths
 
 
 class GivenGoalPlanner:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roboflow4d.envs.maniskill import INSTRUCTIONS, _np, gripper_info, make_env, object_positions, observe
+from roboflow4d.envs.maniskill import INSTRUCTIONS, _np, grasp_flags, gripper_info, make_env, observe
 
 
 def is_milestone(key: str) -> bool:
@@ -41,9 +41,9 @@ class ManiSkillLoopEnv:
         return self._observe(obs), bool(_np(info["success"]).reshape(-1)[0])
 
     def _observe(self, obs) -> dict:
-        """The frame record, with the scene's object positions (privileged; for the oracle's reference only:
-        neither the planner nor the policy reads them)."""
-        return {**observe(self.env, obs), "object_positions": object_positions(self.env)}
+        """The frame record, with the task's grasp flags (privileged; for the oracle's reference only: neither
+        the planner nor the policy reads them)."""
+        return {**observe(self.env, obs), "grasp_flags": grasp_flags(self.env)}
 
     def milestones(self) -> dict[str, bool]:
         """Each milestone flag of the task (:func:`is_milestone`): whether it was true at any step since

@@ -26,7 +26,7 @@ import numpy as np
 
 from roboflow4d.config import FlowConfig
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times
-from roboflow4d.envs.maniskill import _np, link_poses, make_env, object_positions, plan_demo
+from roboflow4d.envs.maniskill import _np, grasp_flags, link_poses, make_env, plan_demo
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.geometry import backproject, invert_pose, transform_each
 from roboflow4d.loop.adapters import frame_query_points
@@ -36,12 +36,12 @@ class ExpertReplay:
     """The motion-planned solution of one seed, replayed without rendering."""
 
     def __init__(self, link_poses: np.ndarray, tcp: np.ndarray, opening: np.ndarray,
-                 segments: list[tuple[int, int]], objects: np.ndarray | None = None):
+                 segments: list[tuple[int, int]], grasps: np.ndarray | None = None):
         self.link_poses = link_poses  # (T+1, L, 4, 4) world poses of GRIPPER_LINKS
         self.tcp = tcp  # (T+1, 3)
         self.opening = opening  # (T+1,) finger opening, metres
         self.segments = segments  # inclusive frame ranges of the atomic tasks
-        self.objects = objects  # (T+1, A, 3) the scene's actor positions (object_positions), if recorded
+        self.grasps = grasps  # (T+1, G) the task's grasp flags (grasp_flags), if recorded
 
     @classmethod
     def solve(cls, env, seed: int, segment_config) -> ExpertReplay | None:
@@ -53,15 +53,16 @@ class ExpertReplay:
 
         def record():
             poses = link_poses(env)  # the gripper links, then the TCP
-            return poses[:-1], poses[-1, :3, 3], float(_np(robot.get_qpos())[0, -2:].sum()), object_positions(env)
+            return poses[:-1], poses[-1, :3, 3], float(_np(robot.get_qpos())[0, -2:].sum()), grasp_flags(env)
 
         frames = [record()]
         for action in actions:
             env.step(action[None])
             frames.append(record())
-        poses, tcp, opening, objects = (np.asarray(x, dtype=np.float32) for x in zip(*frames, strict=True))
+        poses, tcp, opening, grasps = zip(*frames, strict=True)
+        poses, tcp, opening = (np.asarray(x, dtype=np.float32) for x in (poses, tcp, opening))
         segments = atomic_segments(gripper_signal(actions[:, -1]), segment_config)
-        return cls(poses, tcp, opening, segments, objects)
+        return cls(poses, tcp, opening, segments, np.asarray(grasps, dtype=bool))
 
     def match(self, tcp: np.ndarray, opening: float) -> int:
         """The expert frame nearest to a robot state (TCP position and finger opening, metres)."""
@@ -90,9 +91,9 @@ class OraclePlanner:
         self.expert: ExpertReplay | None = None
         self.rng = np.random.default_rng(seed)
         self.last_segment: int | None = None  # the expert's atomic task (its index) the last plan was cut from
-        # how far the scene's objects were from the expert's at the frame the last plan was cut from (metres,
-        # the largest over the actors); None where the frame carries no object positions
-        self.last_scene_offset: float | None = None
+        # whether the robot held what the expert held at the frame the last plan was cut from (the task's
+        # grasp flags agree); None where the frame carries no grasp flags
+        self.last_grasp_agrees: bool | None = None
 
     def reseed(self, seed: int) -> None:
         """A new episode on ``seed``: solve it with the motion planner."""
@@ -117,25 +118,25 @@ class OraclePlanner:
         link = np.array([int(np.flatnonzero(self.link_seg_ids == s)[0]) for s in seg])
         local = transform_each(world, invert_pose(frame["link_poses"][link]))  # each point in its link's frame
         start = self.expert.match(frame["tcp_pose"][:3], float(frame["finger_opening"]))
-        self.last_scene_offset = self.scene_offset(frame, start)
+        self.last_grasp_agrees = self.grasp_agrees(frame, start)
         s, e = self.expert.remaining_segment(start)
         self.last_segment = [end for _, end in self.expert.segments].index(e)
         times = keyframe_times(s, e, self.num_keyframes, self.flow.gamma, self.flow.keyframe_warp)
         points = transform_each(local, self.expert.link_poses[times][:, link])  # (K, N, 3)
         return points.transpose(1, 0, 2)[None].astype(np.float32)
 
-    def scene_offset(self, frame: dict, expert_frame: int) -> float | None:
-        """The largest distance (metres) between the scene's actors in ``frame`` and in the expert's replay at
-        ``expert_frame``; None where either lacks object positions. Large where the policy's scene has left
-        the expert's (a grasp that failed: the robot's state matches the carry, the cube is still on the
-        table), and there the expert's plan is no reference for what the robot should do."""
-        if "object_positions" not in frame or self.expert is None or self.expert.objects is None:
+    def grasp_agrees(self, frame: dict, expert_frame: int) -> bool | None:
+        """Whether the task's grasp flags in ``frame`` are the expert's at ``expert_frame``; None where either
+        lacks them. The match is by the robot's state alone, so after a grasp that failed the closed gripper
+        matches the expert's carry while the cube is still on the table: there the flags disagree, and the
+        expert's plan is no reference for what the robot should do."""
+        if "grasp_flags" not in frame or self.expert is None or self.expert.grasps is None:
             return None
-        here, expert = np.asarray(frame["object_positions"]), self.expert.objects[expert_frame]
+        here, expert = np.asarray(frame["grasp_flags"], bool), self.expert.grasps[expert_frame]
         if here.shape != expert.shape:
-            raise RoboFlow4DError(f"the frame has {len(here)} object positions, the expert's replay {len(expert)}: "
-                                  "they must come from the same task")
-        return float(np.linalg.norm(here - expert, axis=-1).max())
+            raise RoboFlow4DError(f"the frame has {here.size} grasp flags, the expert's replay {expert.size}: they "
+                                  "must come from the same task")
+        return bool((here == expert).all())
 
     def close(self) -> None:
         self.env.close()

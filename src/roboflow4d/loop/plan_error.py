@@ -7,14 +7,14 @@ plan, asks the oracle for its plan from the same frame and points, and keeps per
 mean distance of the points at the last keyframe, as ``eval-flow`` reports it), ``goal_error`` (the distance
 between the two plans' centroids at the last keyframe: where the gripper is sent), ``atomic_task`` (the
 index of the expert's atomic task the reference was cut from: 0 the first, e.g. PickCube's reach) and, on
-ManiSkill, ``scene_offset``: how far the scene's objects were from the expert's at the matched frame.
+ManiSkill, ``grasp_agrees``: whether the robot held what the expert held at the matched frame (the task's
+grasp flags, e.g. PickCube's ``is_grasped``, agree).
 
-The oracle matches the robot's state only, so where the policy's scene has left the expert's its plan is no
+The oracle matches the robot's state only, so where the scene has left the expert's its plan is no
 reference: after a grasp that failed, the closed gripper matches the expert's carry while the cube is still
 on the table, and a world model that plans a new reach is "wrong" by the whole carry. The summary therefore
-gives every error twice: over all plans, and over the plans whose reference holds (``scene_offset`` at most
-:data:`SCENE_MATCH`). The reference is computed in the planner's call, so planner latency includes it
-(milliseconds).
+gives every error twice: over all plans, and over the plans whose reference holds (``grasp_agrees``). The
+reference is computed in the planner's call, so planner latency includes it (milliseconds).
 """
 
 from __future__ import annotations
@@ -22,8 +22,6 @@ from __future__ import annotations
 import numpy as np
 
 from roboflow4d.errors import RoboFlow4DError
-
-SCENE_MATCH = 0.02  # metres: a reference holds where no object is further than this from the expert's
 
 
 def plan_errors(plan: np.ndarray, reference: np.ndarray) -> dict[str, float]:
@@ -65,9 +63,9 @@ class ReferencedPlanner:
                 return plans
             sample = plans.reshape(-1, *plans.shape[-3:])[0]
             error = {**plan_errors(sample, reference), "atomic_task": self.reference.last_segment}
-            offset = getattr(self.reference, "last_scene_offset", None)
-            if offset is not None:
-                error["scene_offset"] = round(offset, 5)
+            agrees = getattr(self.reference, "last_grasp_agrees", None)
+            if agrees is not None:
+                error["grasp_agrees"] = agrees
             self.errors.append(error)
         return plans
 
@@ -79,12 +77,17 @@ class ReferencedPlanner:
 
 def summarise_plan_errors(episodes: list[dict]) -> dict:
     """Median and mean of each error over all plans, and per atomic task: {"all": {...}, "0": {...}, ...};
-    where plans carry ``scene_offset``, the same over the plans whose reference holds, under "matched"."""
+    where plans carry ``grasp_agrees``, the same over the plans whose reference holds, under "matched"."""
     plans = [p for e in episodes for p in e.get("plan_errors", [])]
     summary = _summarise(plans)
-    if summary and any("scene_offset" in p for p in plans):
-        summary["matched"] = _summarise([p for p in plans if p.get("scene_offset", float("inf")) <= SCENE_MATCH])
+    if summary and any("grasp_agrees" in p for p in plans):
+        summary["matched"] = _summarise(reference_holds(plans))
     return summary
+
+
+def reference_holds(plans: list[dict]) -> list[dict]:
+    """The plans whose oracle reference holds: those that record ``grasp_agrees`` and agree."""
+    return [p for p in plans if p.get("grasp_agrees") is True]
 
 
 def _summarise(plans: list[dict]) -> dict:

@@ -178,9 +178,11 @@ def ladder_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
     rows = [{"offset_cm": r * 100, **_paired_row(records[r], exact)} for r, _ in names]
     model = stages.get(f"ladder-{config.ladder_policy}-model")
     record = None if model is None else current_record(results, model, work)
-    if model is not None:  # the world model's own in-loop goal errors, one drawn per plan
-        median = None if record is None else record["result"]["meta"]["plan_offset"]["median"]
-        rows.append({"offset_cm": None if median is None else median * 100, "in_loop": True,
+    if model is not None:  # the world model's own in-loop goal errors, one drawn per plan (per atomic task)
+        offset = None if record is None else record["result"]["meta"]["plan_offset"]
+        rows.append({"offset_cm": None if offset is None else offset["median"] * 100, "in_loop": True,
+                     "per_task_cm": {} if offset is None else {t: v["median"] * 100 for t, v in
+                                                              offset.get("per_atomic_task", {}).items()},
                      **_paired_row(record, exact)})
     return rows
 
@@ -188,6 +190,9 @@ def ladder_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
 def _ladder_label(row: dict) -> str:
     if not row.get("in_loop"):
         return f"{row['offset_cm']:g} cm"
+    if row.get("per_task_cm"):
+        tasks = " / ".join(f"{v:.1f}" for _, v in sorted(row["per_task_cm"].items()))
+        return f"the world model's in-loop errors, per atomic task (medians {tasks} cm)"
     median = "" if row["offset_cm"] is None else f", median {row['offset_cm']:.1f} cm"
     return f"the world model's in-loop errors{median}"
 
@@ -292,9 +297,9 @@ def _plan_error_section(rows: list[dict]) -> list[str]:
              "Each plan of the world model against the oracle's plan from the same state and points: the goal "
              "error (the distance between the two plans' centroids at the goal keyframe) and the horizon L2, "
              "medians, per atomic task of the expert (0: the first). The oracle matches the robot's state only; "
-             "where the scene has left the expert's (a grasp that failed: the gripper closed, the cube still on "
-             "the table) its plan is no reference, so the errors are also given over the plans whose scene was "
-             "within 2 cm of the expert's.", "",
+             "where the robot does not hold what the expert holds (a grasp that failed: the gripper closed, the "
+             "cube still on the table) its plan is no reference, so the errors are also given over the plans "
+             "whose task grasp flags agree with the expert's.", "",
              "| task | policy | atomic task | plans | goal error | reference holds: plans | goal error | "
              "horizon L2 |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
 
