@@ -414,6 +414,9 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
                          f"{lo:.0%}-{hi:.0%} | {r['plans']:.1f} | {_paired_cell(r)} |")
         if image is not None:
             lines += ["", f"![success against the goal offset](../images/{image.name})"]
+        if (results / task / "diagnostics.md").is_file():
+            lines += ["", f"What the ladder says of the world model's plans, with the arms that tell its causes "
+                          f"apart: [{task}/diagnostics.md](maniskill/{task}/diagnostics.md)."]
     progress = [r for r in rows if r.get("milestones")]
     if progress:
         lines += ["", "## How far the episodes got", "",
