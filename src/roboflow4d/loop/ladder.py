@@ -85,8 +85,10 @@ class OffsetPlanner:
 
     def plan(self, history: list) -> np.ndarray:
         plans = np.asarray(self.planner.plan(history))
-        lengths = self.lengths.get(getattr(self.planner, "last_segment", None), self.pooled) \
-            if None not in self.lengths else self.lengths[None]
+        if None in self.lengths:  # the same lengths for every plan
+            lengths = self.lengths[None]
+        else:  # the lengths of the atomic task the oracle cut this plan from
+            lengths = self.lengths.get(getattr(self.planner, "last_segment", None), self.pooled)
         length = lengths[self.rng.integers(len(lengths))] if len(lengths) > 1 else lengths[0]
         return offset_plans(plans, random_offset(float(length), self.rng))
 
