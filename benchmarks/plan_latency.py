@@ -30,6 +30,7 @@ import json
 import platform
 import resource
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -407,10 +408,14 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    report = {"device": args.device, "torch": torch.__version__, "threads": torch.get_num_threads(),
+    from roboflow4d.fileio import provenance
+
+    started = time.perf_counter()
+    report = {**provenance(["python", *sys.argv]), "device": args.device, "torch": torch.__version__,
+              "threads": torch.get_num_threads(),
               "machine": platform.processor() or platform.machine(),
               "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
-              "matmul_flops_per_s": matmul_rate(args.device), "plans": [], "date": time.strftime("%Y-%m-%d")}
+              "matmul_flops_per_s": matmul_rate(args.device), "plans": []}
     if "shipped" in args.sections:
         report["shipped"] = shipped_rows(*args.shipped, args.repeats, args.flows, args.samples, not args.no_compile)
         print(table(report["shipped"]["plan"] + report["shipped"]["chunk"],
@@ -444,6 +449,7 @@ def main() -> None:
         print(table(report["loop"], ["mode", "episodes", "control_step_ms", "planner_ms", "policy_chunk_ms",
                                      "plans_per_episode"]))
     report["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    report["wall_s"] = round(time.perf_counter() - started, 1)
     if args.device == "cuda":
         report["peak_cuda_mb"] = torch.cuda.max_memory_allocated() / 2**20
     args.out.parent.mkdir(parents=True, exist_ok=True)
