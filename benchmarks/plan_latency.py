@@ -413,7 +413,6 @@ def main() -> None:
     started = time.perf_counter()
     report = {**provenance(["python", *sys.argv]), "device": args.device, "torch": torch.__version__,
               "threads": torch.get_num_threads(),
-              "machine": platform.processor() or platform.machine(),
               "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
               "matmul_flops_per_s": matmul_rate(args.device), "plans": []}
     if "shipped" in args.sections:
