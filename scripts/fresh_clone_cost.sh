@@ -9,6 +9,7 @@ work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 git clone -q "$repo" "$work/roboflow4d"
 cd "$work/roboflow4d"
+commit=$(git rev-parse --short HEAD)  # the commit tested, whatever the checkout does meanwhile
 start=$(date +%s)
 make test > "$work/test.log" 2>&1 || { tail -30 "$work/test.log"; exit 1; }
 test_s=$(( $(date +%s) - start ))
@@ -18,7 +19,7 @@ demo_s=$(( $(date +%s) - start ))
 summary=$(grep -E "^[0-9]+ passed" "$work/test.log" | tail -1)
 demo_line=$(grep -iE "succe" "$work/demo.log" | head -1 || true)
 cd "$repo"
-.venv/bin/python - "$out" "$test_s" "$demo_s" "$summary" "$demo_line" "$(git rev-parse --short HEAD)" <<'PY'
+.venv/bin/python - "$out" "$test_s" "$demo_s" "$summary" "$demo_line" "$commit" <<'PY'
 import json, sys
 from roboflow4d.fileio import provenance, write_json
 out, test_s, demo_s, summary, demo_line, commit = sys.argv[1:]

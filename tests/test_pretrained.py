@@ -50,6 +50,10 @@ def no_network(monkeypatch):
 
     monkeypatch.setattr(socket.socket, "connect", refuse)
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    import huggingface_hub.constants
+
+    # read once at import: without this the hub client retries the refused connection for ~20 s first
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
 
 
 def test_pretrained_encoders_load_from_folders_and_a_saved_model_needs_neither_them_nor_the_network(tmp_path,
