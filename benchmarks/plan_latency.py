@@ -202,7 +202,9 @@ def plan_rows(name: str, device: str, repeats: int, cfg_scale: float, compiled: 
 
 
 def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
-    """horizon_l2 of each sampler setting against the reference sampler (DDIM 100) on the same samples."""
+    """horizon_l2 of each sampler setting against the reference sampler (DDIM 100) on the same samples. A model
+    trained on the high-noise timesteps only (``train_t_min`` > 0, as the shipped one) refuses every step
+    count that reaches below them: then only its own one-step sampler, against the truth alone."""
     from torch.utils.data import DataLoader
 
     from roboflow4d.data.dataset import FlowDataset, collate_samples
@@ -216,14 +218,18 @@ def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
         with_sampler(model, sampler)
         return model.plan(*args, steps=steps, generator=torch.Generator().manual_seed(0))[:, 0]
 
-    reference = plan("ddim", 100)
+    settings = [("ddim", 100), ("ddim", 20), ("ddim", 10), ("ddim", 5), ("ddim", 2), ("ddim", 1), ("dpm", 10),
+                ("dpm", 5)]
+    if model.config.diffusion.train_t_min > 0:
+        settings = [(model.config.diffusion.sampler, model.config.diffusion.sample_steps)]
+    reference = None if len(settings) == 1 else plan("ddim", 100)
     rows = []
-    for sampler, steps in [("ddim", 100), ("ddim", 20), ("ddim", 10), ("ddim", 5), ("ddim", 2), ("ddim", 1),
-                           ("dpm", 10), ("dpm", 5)]:
+    for sampler, steps in settings:
         pred = plan(sampler, steps)
         rows.append({"sampler": sampler, "steps": steps, "cfg_scale": model.config.diffusion.cfg_scale,
                      "horizon_l2": flow_errors(pred, batch["flow"])["horizon_l2"].mean().item(),
-                     "vs_reference": flow_errors(pred, reference)["horizon_l2"].mean().item()})
+                     "vs_reference": None if reference is None else
+                     flow_errors(pred, reference)["horizon_l2"].mean().item()})
     with_sampler(model, model.config.diffusion.sampler)
     return rows
 

@@ -208,7 +208,7 @@ def test_a_libero_demo_goes_out_as_lerobot_and_in_as_a_release_tracks_file(scene
     assert imported.gripper_command.tolist() == episode.gripper_command.tolist()
 
 
-def test_a_libero_demo_exported_as_lerobot_imports_back_by_forward_kinematics(scene, tmp_path):
+def test_a_libero_demo_as_lerobot_and_as_a_recording_folder_imports_back_by_forward_kinematics(scene, tmp_path):
     # (before the test that opens a scene of its own, as above.) LIBERO's Panda is an MJCF; robosuite ships a
     # URDF of the same arm, whose base frame sits 0.333 m above the MJCF's link 0 (and 0.1 m aside) and whose
     # hand is turned about its axis against LIBERO's gripper body: each link's fixed mount is read from the
@@ -263,6 +263,21 @@ def test_a_libero_demo_exported_as_lerobot_imports_back_by_forward_kinematics(sc
     assert travel > 0.1 and np.median(error) < 0.005, (travel, np.median(error))
     assert imported.gripper_command.tolist() == episode.gripper_command[: t - 1].tolist()
     assert imported.instruction == scene.task.instruction
+    # the same demo as a plain recording folder: a 4:3 crop of the camera, depth in mm, joints by name (the
+    # URDF's second finger joint mimics the first, so LIBERO's own value for it is not read)
+    from recordings import write_recording
+
+    write_recording(episode, tmp_path / "rec" / "demo0", base)
+    joints = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
+    assert main(["import", "--format", "folder", "--recordings", str(tmp_path / "rec"), "--urdf", str(urdf),
+                 "--gripper-links", *links, "--tcp-link", "panda_hand", "--joint-names", *joints,
+                 "--gripper-open", "negative", "--out", str(tmp_path / "folder")]) == 0
+    recorded = read_episode(episode_files(tmp_path / "folder")[0])
+    assert recorded.frames["rgb"].shape[1:3] == (96, 128)
+    ours = track_points(recorded, tracks.link_index, local)[1:]
+    exact = transform(tracks.points[1:], invert_pose(base))
+    error = np.linalg.norm(ours - exact, axis=-1)[tracks.visibility[1:] > 0]
+    assert np.median(error) < 0.005, np.median(error)
 
 
 def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
