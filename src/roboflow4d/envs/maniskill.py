@@ -206,11 +206,12 @@ def link_poses(env) -> np.ndarray:
                      for n in (*GRIPPER_LINKS, TCP_LINK)]).astype(np.float32)
 
 
-def grasp_flags(env) -> np.ndarray:
+def grasp_flags(env, info: dict | None = None) -> np.ndarray:
     """The task's own grasp flags now (its ``evaluate()`` keys that name a grasp, in their order: PickCube's
     ``is_grasped``, StackCube's ``is_cubeA_grasped``; none for PushCube), as a bool array: what the oracle
-    compares to tell whether the expert's replay still describes the scene (:mod:`roboflow4d.loop.plan_error`)."""
-    flags = env.unwrapped.evaluate()
+    compares to tell whether the expert's replay still describes the scene (:mod:`roboflow4d.loop.plan_error`).
+    ``info``: the last ``step``'s, which holds them already (else the task evaluates itself, as after a reset)."""
+    flags = env.unwrapped.evaluate() if info is None else info
     return np.array([bool(_np(v).reshape(-1)[0]) for k, v in flags.items() if "grasp" in k], dtype=bool)
 
 

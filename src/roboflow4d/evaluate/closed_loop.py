@@ -298,25 +298,24 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
             # (the oracle compiles nothing)
             plan = world.plan([first])[0] if isinstance(world, WorldModelPlanner) else None
             executor.act([first], plan)
-        if job.given_goal:
-            from roboflow4d.loop.ladder import GivenGoalPlanner
+        reference = None  # one oracle for --given-goal and --plan-error: the expert is solved once per episode
+        if job.given_goal or job.plan_error:
             from roboflow4d.loop.oracle import OraclePlanner
 
-            world = GivenGoalPlanner(world, OraclePlanner(job.env_id, env.link_seg_ids,
-                                                          num_points=world.spec.num_points,
-                                                          num_keyframes=world.spec.num_keyframes))
+            reference = OraclePlanner(job.env_id, env.link_seg_ids, num_points=world.spec.num_points,
+                                      num_keyframes=world.spec.num_keyframes)
+        if job.given_goal:
+            from roboflow4d.loop.ladder import GivenGoalPlanner
+
+            world = GivenGoalPlanner(world, reference)
         if job.plan_offset is not None:
             from roboflow4d.loop.ladder import OffsetPlanner
 
             world = OffsetPlanner(world, job.plan_offset)
         if job.plan_error:
-            from roboflow4d.loop.oracle import OraclePlanner
             from roboflow4d.loop.plan_error import ReferencedPlanner
 
-            spec = world.spec
-            world = ReferencedPlanner(world, OraclePlanner(job.env_id, env.link_seg_ids,
-                                                           num_points=spec.num_points,
-                                                           num_keyframes=spec.num_keyframes))
+            world = ReferencedPlanner(world, reference)
         label = "eval" if position == 0 else f"eval {position}"
         for episode_seed in tqdm(seeds, desc=label, disable=not progress, position=position):
             executor.reseed(episode_seed)

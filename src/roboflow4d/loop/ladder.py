@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.loop.plan_error import reference_holds
+from roboflow4d.loop.plan_error import WithReference, reference_holds
 
 
 def in_loop_goal_errors(results: str | Path) -> tuple[tuple[int, tuple[float, ...]], ...]:
@@ -105,39 +105,13 @@ def _checked_lengths(values) -> np.ndarray:
     return lengths
 
 
-class GivenGoalPlanner:
-    """``world``'s plans (a :class:`~roboflow4d.loop.adapters.WorldModelPlanner` of a goal model in this
+class GivenGoalPlanner(WithReference):
+    """``planner``'s plans (a :class:`~roboflow4d.loop.adapters.WorldModelPlanner` of a goal model in this
     process) with the goal of ``reference``'s plan from the same state and points (an oracle) given in
     place of the model's reading: the centroid of the reference's points at its goal keyframe. Without query
     points or a reference from this frame the model plans on its own reading."""
 
-    def __init__(self, world, reference):
-        self.planner, self.reference = world, reference
-
-    def __getattr__(self, name):  # history, first_frame, last_query_points, spec: the world model planner's
-        if name in ("planner", "reference"):
-            raise AttributeError(name)
-        return getattr(self.planner, name)
-
-    def reseed(self, seed: int) -> None:
-        self.planner.reseed(seed)
-        self.reference.reseed(seed)
-
     def plan(self, history: list) -> np.ndarray:
-        from roboflow4d.model.plan_request import check_request, run_request
-
         request = self.planner.request(history)
-        backend = self.planner.backend
-        goal = None
-        if request.query_points is not None and self.reference.expert is not None:
-            try:
-                goal = self.reference.plan(history, uv=request.query_points)[0][:, -1].mean(0)
-            except RoboFlow4DError:  # no reference from this frame: the model's own reading
-                goal = None
-        check_request(request, backend.spec)
-        return run_request(backend.model, request, goal)
-
-    def close(self) -> None:
-        for planner in (self.planner, self.reference):
-            if hasattr(planner, "close"):
-                planner.close()
+        reference = self.reference_plan(history, request.query_points)
+        return self.planner.backend.plan(request, goal=None if reference is None else reference[:, -1].mean(0))

@@ -38,12 +38,12 @@ class ManiSkillLoopEnv:
             value = _np(info[key])
             if value.dtype == bool and value.size == 1:
                 self._reached[key] = self._reached.get(key, False) or bool(value.reshape(-1)[0])
-        return self._observe(obs), bool(_np(info["success"]).reshape(-1)[0])
+        return self._observe(obs, info), bool(_np(info["success"]).reshape(-1)[0])
 
-    def _observe(self, obs) -> dict:
+    def _observe(self, obs, info: dict | None = None) -> dict:
         """The frame record, with the task's grasp flags (privileged; for the oracle's reference only: neither
-        the planner nor the policy reads them)."""
-        return {**observe(self.env, obs), "grasp_flags": grasp_flags(self.env)}
+        the planner nor the policy reads them); ``info``: the step's, which already holds them."""
+        return {**observe(self.env, obs), "grasp_flags": grasp_flags(self.env, info)}
 
     def milestones(self) -> dict[str, bool]:
         """Each milestone flag of the task (:func:`is_milestone`): whether it was true at any step since

@@ -51,14 +51,14 @@ class ExpertReplay:
         env.reset(seed=seed)
         robot = env.unwrapped.agent.robot
 
-        def record():
+        def record(info=None):
             poses = link_poses(env)  # the gripper links, then the TCP
-            return poses[:-1], poses[-1, :3, 3], float(_np(robot.get_qpos())[0, -2:].sum()), grasp_flags(env)
+            return (poses[:-1], poses[-1, :3, 3], float(_np(robot.get_qpos())[0, -2:].sum()),
+                    grasp_flags(env, info))
 
         frames = [record()]
         for action in actions:
-            env.step(action[None])
-            frames.append(record())
+            frames.append(record(env.step(action[None])[-1]))
         poses, tcp, opening, grasps = zip(*frames, strict=True)
         poses, tcp, opening = (np.asarray(x, dtype=np.float32) for x in (poses, tcp, opening))
         segments = atomic_segments(gripper_signal(actions[:, -1]), segment_config)
@@ -90,16 +90,19 @@ class OraclePlanner:
         self.flow = flow or FlowConfig()
         self.expert: ExpertReplay | None = None
         self.rng = np.random.default_rng(seed)
+        self._seed: int | None = None  # the seed the expert was solved for
         self.last_segment: int | None = None  # the expert's atomic task (its index) the last plan was cut from
         # whether the robot held what the expert held at the frame the last plan was cut from (the task's
         # grasp flags agree); None where the frame carries no grasp flags
         self.last_grasp_agrees: bool | None = None
 
     def reseed(self, seed: int) -> None:
-        """A new episode on ``seed``: solve it with the motion planner."""
+        """A new episode on ``seed``: solve it with the motion planner (once, when several wrappers share this
+        oracle and each reseeds it)."""
         self.rng = np.random.default_rng(seed)
-        self.expert = ExpertReplay.solve(self.env, seed, self.flow.segments)
-        self._seed = seed
+        if seed != self._seed:
+            self.expert = ExpertReplay.solve(self.env, seed, self.flow.segments)
+            self._seed = seed
 
     def plan(self, history: list[dict], uv: np.ndarray | None = None) -> np.ndarray:
         """The expert's plan from the newest frame of ``history``, for the query points ``uv`` (N, 2) on it
@@ -139,4 +142,6 @@ class OraclePlanner:
         return bool((here == expert).all())
 
     def close(self) -> None:
-        self.env.close()
+        if self.env is not None:  # shared by wrappers that each close it
+            self.env.close()
+            self.env = None

@@ -31,14 +31,15 @@ def plan_errors(plan: np.ndarray, reference: np.ndarray) -> dict[str, float]:
     return {"horizon_l2": round(horizon, 5), "goal_error": round(goal, 5)}
 
 
-class ReferencedPlanner:
-    """``planner``'s plans, unchanged, each compared with ``reference``'s (an oracle) from the same state."""
+class WithReference:
+    """A planner wrapped together with ``reference``, an oracle that plans from the same state: the base of
+    the wrappers that compare with its plans (:class:`ReferencedPlanner`) or borrow from them
+    (:class:`~roboflow4d.loop.ladder.GivenGoalPlanner`). Reseeding and closing reach both."""
 
     def __init__(self, planner, reference):
         self.planner, self.reference = planner, reference
-        self.errors: list[dict] = []
 
-    def __getattr__(self, name):  # history, first_frame: the wrapped planner's
+    def __getattr__(self, name):  # history, first_frame, last_query_points, spec: the wrapped planner's
         if name in ("planner", "reference"):
             raise AttributeError(name)
         return getattr(self.planner, name)
@@ -46,6 +47,32 @@ class ReferencedPlanner:
     def reseed(self, seed: int) -> None:
         self.planner.reseed(seed)
         self.reference.reseed(seed)
+
+    def reference_plan(self, history: list, uv: np.ndarray | None) -> np.ndarray | None:
+        """The reference's plan (N, K, 3) for the query points ``uv`` on the newest frame; None without points,
+        without an expert for this episode, or where the oracle has no plan from this frame."""
+        if uv is None or self.reference.expert is None:
+            return None
+        try:
+            return self.reference.plan(history, uv=uv)[0]
+        except RoboFlow4DError:
+            return None
+
+    def close(self) -> None:
+        for planner in (self.planner, self.reference):
+            if hasattr(planner, "close"):
+                planner.close()
+
+
+class ReferencedPlanner(WithReference):
+    """``planner``'s plans, unchanged, each compared with ``reference``'s (an oracle) from the same state."""
+
+    def __init__(self, planner, reference):
+        super().__init__(planner, reference)
+        self.errors: list[dict] = []
+
+    def reseed(self, seed: int) -> None:
+        super().reseed(seed)
         self.errors = []
 
     def take_errors(self) -> list[dict]:
@@ -55,24 +82,16 @@ class ReferencedPlanner:
 
     def plan(self, history: list) -> np.ndarray:
         plans = np.asarray(self.planner.plan(history))
-        uv = getattr(self.planner, "last_query_points", None)
-        if uv is not None and self.reference.expert is not None:
-            try:
-                reference = self.reference.plan(history, uv=uv)[0]
-            except RoboFlow4DError:  # no reference from this frame: the plan stands, unmeasured
-                return plans
-            sample = plans.reshape(-1, *plans.shape[-3:])[0]
-            error = {**plan_errors(sample, reference), "atomic_task": self.reference.last_segment}
-            agrees = getattr(self.reference, "last_grasp_agrees", None)
-            if agrees is not None:
-                error["grasp_agrees"] = agrees
-            self.errors.append(error)
+        reference = self.reference_plan(history, getattr(self.planner, "last_query_points", None))
+        if reference is None:  # no reference from this frame: the plan stands, unmeasured
+            return plans
+        sample = plans.reshape(-1, *plans.shape[-3:])[0]
+        error = {**plan_errors(sample, reference), "atomic_task": self.reference.last_segment}
+        agrees = getattr(self.reference, "last_grasp_agrees", None)
+        if agrees is not None:
+            error["grasp_agrees"] = agrees
+        self.errors.append(error)
         return plans
-
-    def close(self) -> None:
-        for planner in (self.planner, self.reference):
-            if hasattr(planner, "close"):
-                planner.close()
 
 
 def summarise_plan_errors(episodes: list[dict]) -> dict:

@@ -152,6 +152,7 @@ class LocalPlanner:
         self.model = model
         self.spec = ModelSpec.of(model, model_id)
 
-    def plan(self, request: PlanRequest) -> np.ndarray:
+    def plan(self, request: PlanRequest, goal: np.ndarray | None = None) -> np.ndarray:
+        """``goal``: see :func:`run_request` (only a model in this process takes one)."""
         check_request(request, self.spec)
-        return run_request(self.model, request)
+        return run_request(self.model, request, goal)
