@@ -72,6 +72,31 @@ def test_pickcube_reports_its_progress_flags_and_forgets_them_on_reset():
     assert flags == {"is_grasped": False, "is_obj_placed": False} and after_reset == {}
 
 
+def test_nothing_is_held_at_a_reset_whatever_the_scene_held_before():
+    """At a reset the task's contact query still reads the contacts of what ran before (the motion planner's
+    solve, the last episode's grasp): the reset frames of the expert's replay and of the loop say no grasp."""
+    from roboflow4d.config import FlowConfig
+    from roboflow4d.envs.maniskill import make_env, plan_demo
+    from roboflow4d.loop.maniskill import ManiSkillLoopEnv
+    from roboflow4d.loop.oracle import ExpertReplay
+
+    planning = make_env("PickCube-v1", render=False)
+    env = ManiSkillLoopEnv("PickCube-v1", max_steps=200)
+    try:
+        expert = ExpertReplay.solve(planning, 1000, FlowConfig().segments)  # frame 0 read "grasped" before the fix
+        assert not expert.grasps[0].any() and expert.grasps.any()
+        env.reset(1000)
+        held = False
+        for action in plan_demo(planning, 1000):  # the expert's episode, stepped in the loop's env
+            frame, _ = env.step(action)
+            held = held or bool(frame["grasp_flags"].all())
+        after = env.reset(1001)
+    finally:
+        env.close()
+        planning.close()
+    assert held and after["grasp_flags"].shape == (1,) and not after["grasp_flags"].any()
+
+
 def test_eval_runs_episodes_deterministically_and_resumes(trained, tmp_path):
     world, policy = trained
     loop = LoopConfig(replan="every", replan_every=3, max_steps=6)

@@ -304,16 +304,61 @@ def test_the_given_goal_planner_gives_the_world_model_the_references_goal_for_th
     given.reference.plan_value = None  # no reference from this frame: the model's own reading
     given.plan([frame])
     assert model.goals[1] is None
+    given.reference.plan_value = reference
+    model.plan = lambda *a, goal=None, **k: torch.ones(1, 1, 5, 4, 3)  # plans that ignore the goal they are given
+    snapped = GivenGoalPlanner(world, FixedReference(reference), snap=True)
+    snapped.reseed(0)
+    np.testing.assert_allclose(snapped.plan([frame])[0, :, -1].mean(0), [0.2, 0.2, 0.3], atol=1e-6)
 
 
-def test_eval_refuses_a_given_goal_for_a_planner_that_reads_none(tmp_path):
-    from roboflow4d.evaluate.closed_loop import _check_given_goal
+def test_snapping_bends_each_plan_to_end_at_the_goal_and_keeps_where_it_starts():
+    from roboflow4d.loop.ladder import snap_to_goal
 
-    with pytest.raises(RoboFlow4DError, match="--given-goal gives a world model in this process the oracle's goal"):
-        _check_given_goal("oracle")
+    rng = np.random.default_rng(0)
+    plans = rng.normal(size=(2, 5, 4, 3)).astype(np.float32)  # two samples
+    goal = np.array([0.3, -0.1, 0.2])
+    snapped = snap_to_goal(plans, goal)
+    assert snapped.shape == plans.shape and snapped.dtype == plans.dtype
+    np.testing.assert_allclose(snapped[:, :, 0], plans[:, :, 0])  # the gripper's points where they are now
+    np.testing.assert_allclose(snapped[:, :, -1].mean(1), [goal, goal], atol=1e-6)  # each sample ends there
+    # a rigid shift per keyframe: the points' layout around their centroid is kept
+    centred = snapped - snapped.mean(1, keepdims=True)
+    np.testing.assert_allclose(centred, plans - plans.mean(1, keepdims=True), atol=1e-6)
+    np.testing.assert_allclose(snap_to_goal(snapped, goal), snapped, atol=1e-6)  # on the goal already: unchanged
+
+
+def test_the_snapped_planner_ends_the_models_plans_at_its_own_reading():
+    from roboflow4d.loop.adapters import WorldModelPlanner
+    from roboflow4d.loop.ladder import SnappedPlanner
+
+    class Backend:
+        spec = type("S", (), {"history": 1, "first_frame": False, "num_points": 3, "uses_camera": False})()
+
+        def plan(self, request, goal=None):
+            assert goal is None
+            return np.ones((1, 3, 4, 3), np.float32)
+
+        def read_goal(self, request):
+            return np.array([0.0, 0.5, 0.0])
+
+    world = WorldModelPlanner(Backend(), "pick", np.array([1]))
+    world.query_points = lambda frame: np.full((3, 2), 3.0, np.float32)
+    snapped = SnappedPlanner(world)
+    snapped.reseed(0)
+    plans = snapped.plan([{"rgb": np.zeros((16, 16, 3), np.uint8)}])
+    np.testing.assert_allclose(plans[0, :, -1].mean(0), [0.0, 0.5, 0.0], atol=1e-6)
+    np.testing.assert_allclose(plans[0, :, 0], 1.0)
+
+
+@pytest.mark.parametrize("option", ["--given-goal", "--snap-goal"])
+def test_eval_refuses_a_goal_option_for_a_planner_that_reads_none(tmp_path, option):
+    from roboflow4d.evaluate.closed_loop import _check_goal_model
+
+    with pytest.raises(RoboFlow4DError, match=f"{option} changes the goal of a world model in this process"):
+        _check_goal_model("oracle", option)
     folder = tmp_path / "model"
     folder.mkdir()
     (folder / "config.json").write_text('{"model": {"goal": null}}')
     (folder / "model.safetensors").write_bytes(b"")
-    with pytest.raises(RoboFlow4DError, match="reads no goal"):
-        _check_given_goal(folder)
+    with pytest.raises(RoboFlow4DError, match=f"{option} works on a goal reading: .* reads no goal"):
+        _check_goal_model(folder, option)

@@ -71,7 +71,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
                          sim_backend=args.sim_backend, readout=args.readout, plan_offset=args.plan_offset,
                          plan_offset_from=args.plan_offset_from,
                          plan_error=args.plan_error, planner_token_file=args.planner_token_file,
-                         given_goal=args.given_goal, made_by=provenance(args.argv))
+                         given_goal=args.given_goal, snap_goal=args.snap_goal, made_by=provenance(args.argv))
     print(Path(out).with_suffix(".md").read_text())
     print(f"results in {out}")
 
@@ -150,6 +150,9 @@ def add_commands(sub) -> None:
     p.add_argument("--given-goal", action="store_true",
                    help="give the world model the oracle's goal in place of its own reading (ManiSkill; a model "
                         "with a goal): what a perfect goal reading would be worth")
+    p.add_argument("--snap-goal", action="store_true",
+                   help="bend each plan to end exactly at the goal its FlowDiT was given (its reading, or with "
+                        "--given-goal the oracle's): what a FlowDiT that followed its goal would be worth")
     p.set_defaults(func=_cmd_eval)
 
     p = sub.add_parser("eval-suite", help="closed-loop evaluation over a LIBERO suite, in the paper's table layout")

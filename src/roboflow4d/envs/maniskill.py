@@ -210,9 +210,12 @@ def grasp_flags(env, info: dict | None = None) -> np.ndarray:
     """The task's own grasp flags now (its ``evaluate()`` keys that name a grasp, in their order: PickCube's
     ``is_grasped``, StackCube's ``is_cubeA_grasped``; none for PushCube), as a bool array: what the oracle
     compares to tell whether the expert's replay still describes the scene (:mod:`roboflow4d.loop.plan_error`).
-    ``info``: the last ``step``'s, which holds them already (else the task evaluates itself, as after a reset)."""
-    flags = env.unwrapped.evaluate() if info is None else info
-    return np.array([bool(_np(v).reshape(-1)[0]) for k, v in flags.items() if "grasp" in k], dtype=bool)
+    ``info``: the last ``step``'s, which holds them. Without it (just after a reset) every flag is False:
+    nothing is held when an episode starts, and the task's contact query then still reads the contacts of
+    whatever the scene did before the reset (a motion planner's solve, the last episode)."""
+    if info is not None:
+        return np.array([bool(_np(v).reshape(-1)[0]) for k, v in info.items() if "grasp" in k], dtype=bool)
+    return np.zeros(sum("grasp" in k for k in env.unwrapped.evaluate()), dtype=bool)
 
 
 def observe(env, obs) -> dict[str, np.ndarray]:

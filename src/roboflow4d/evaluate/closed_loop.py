@@ -161,6 +161,7 @@ class EvalJob:
     plan_offset_from: str | None = None  # the results file the several lengths came from
     plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
     given_goal: bool = False  # the world model given the oracle's goal in place of its reading (loop/ladder.py)
+    snap_goal: bool = False  # each plan snapped onto the goal its FlowDiT was given (loop/ladder.py)
     weights: tuple[tuple[str, str], ...] = ()  # (what, SHA-256 digest) of the weights evaluated
     planner_token_file: str | None = None  # a served planner's token (never in the results)
 
@@ -205,6 +206,8 @@ class EvalJob:
             meta["plan_error"] = True
         if self.given_goal:
             meta["given_goal"] = "oracle"
+        if self.snap_goal:
+            meta["snap_goal"] = True
         if self.weights:
             meta["weights_sha256"] = dict(self.weights)
         return meta if self.sim_backend == "cpu" else {**meta, "sim_backend": self.sim_backend}
@@ -307,7 +310,11 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
         if job.given_goal:
             from roboflow4d.loop.ladder import GivenGoalPlanner
 
-            world = GivenGoalPlanner(world, reference)
+            world = GivenGoalPlanner(world, reference, snap=job.snap_goal)
+        elif job.snap_goal:
+            from roboflow4d.loop.ladder import SnappedPlanner
+
+            world = SnappedPlanner(world)
         if job.plan_offset is not None:
             from roboflow4d.loop.ladder import OffsetPlanner
 
@@ -361,10 +368,11 @@ def _run_in_workers(job: EvalJob, seeds: list[int], out: Path, workers: int, pro
         raise failed[0]
 
 
-def _check_given_goal(planner) -> None:
-    """``--given-goal`` needs a world model of this process that reads a goal (its FlowDiT takes one)."""
+def _check_goal_model(planner, option: str) -> None:
+    """``--given-goal`` and ``--snap-goal`` need a world model of this process that reads a goal (its FlowDiT
+    takes one)."""
     if planner is None or str(planner) == ORACLE or is_planner_url(planner):
-        raise RoboFlow4DError("--given-goal gives a world model in this process the oracle's goal: give --planner "
+        raise RoboFlow4DError(f"{option} changes the goal of a world model in this process: give --planner "
                               "MODEL_FOLDER")
     from roboflow4d.checkpoint import read_model_meta
 
@@ -372,7 +380,7 @@ def _check_given_goal(planner) -> None:
     meta = read_model_meta(folder, weights_name="model.safetensors", config_name="config.json",
                            what="RoboFlow4D model")
     if not meta.get("model", {}).get("goal"):
-        raise RoboFlow4DError(f"--given-goal replaces a goal reading: {folder} reads no goal (its config has none)")
+        raise RoboFlow4DError(f"{option} works on a goal reading: {folder} reads no goal (its config has none)")
 
 
 def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | None, *, episodes: int,
@@ -381,7 +389,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
                          workers: int = 1, sim_backend: str = "cpu", readout: list[str] | None = None,
                          plan_offset: float | None = None, plan_offset_from: str | Path | None = None,
                          plan_error: bool = False, planner_token_file: str | Path | None = None,
-                         given_goal: bool = False, made_by: dict | None = None) -> dict:
+                         given_goal: bool = False, snap_goal: bool = False, made_by: dict | None = None) -> dict:
     """Closed-loop episodes ``seed``, ``seed + 1``, ... (see the module docstring). ``compile``: the fast
     inference path of :mod:`roboflow4d.model.fast` for the policy and the planner (same results to float
     rounding, a minute or two of compilation before the first episode). ``workers`` > 1 runs the episodes
@@ -394,7 +402,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     results file whose plans' goal errors give the lengths, one drawn per plan; ``plan_error``: each plan
     compared with the oracle's from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the
     episodes and summarised; ``given_goal``: the world model is given the oracle's goal in place of its own
-    reading (:class:`~roboflow4d.loop.ladder.GivenGoalPlanner`); ``planner`` may be a ``ws://`` URL of
+    reading (:class:`~roboflow4d.loop.ladder.GivenGoalPlanner`); ``snap_goal``: each plan snapped onto the goal
+    its FlowDiT was given (:func:`~roboflow4d.loop.ladder.snap_to_goal`); ``planner`` may be a ``ws://`` URL of
     ``roboflow4d serve`` (its token, if it needs one, in ``planner_token_file``); ``made_by``: the command,
     machine and date of the last call (:func:`roboflow4d.fileio.provenance`), kept in the finished results
     file beside ``meta``."""
@@ -410,8 +419,9 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
         raise RoboFlow4DError(f"--plan-offset is a length in metres, >= 0; got {plan_offset}")
     if plan_error and (planner is None or str(planner) == ORACLE):
         raise RoboFlow4DError("--plan-error compares a world model's plans with the oracle's: give --planner MODEL")
-    if given_goal:
-        _check_given_goal(planner)
+    for option, on in (("--given-goal", given_goal), ("--snap-goal", snap_goal)):
+        if on:
+            _check_goal_model(planner, option)
     if workers < 1:
         raise RoboFlow4DError(f"workers must be >= 1, got {workers}")
     if episodes < 1:
@@ -427,8 +437,8 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     job = EvalJob(env_id, str(policy), str(planner) if planner else None, loop, seed, compile,
                   None if video_dir is None else str(video_dir), video_episodes, sim_backend, tuple(readout or ()),
                   plan_offset, None if plan_offset_from is None else str(plan_offset_from), plan_error,
-                  given_goal, EvalJob.weights_of(str(policy), str(planner) if planner else None, token_file),
-                  token_file)
+                  given_goal, snap_goal, EvalJob.weights_of(str(policy), str(planner) if planner else None,
+                                                            token_file), token_file)
     meta = job.meta()
     done = _finished_episodes(out, meta)
     if _part_files(out):  # an interrupted parallel run: its episodes move into the results file first
