@@ -98,8 +98,12 @@ def test_each_plan_is_compared_with_the_reference_for_the_same_points_and_left_u
     np.testing.assert_array_equal(referenced.plan([]), expected)
     assert referenced.reference.seen[0] is referenced.planner.last_query_points
     [error] = referenced.take_errors()
+    # the plan lies 5 cm from its reference, (0, -3, -4) cm: "along" is that offset's part along the travel
+    travel = reference[0, :, -1].mean(0) - reference[0, :, 0].mean(0)
+    along = float(np.array([0.0, -0.03, -0.04]) @ travel / np.linalg.norm(travel))
     assert error == {"horizon_l2": pytest.approx(0.05, abs=1e-5), "goal_error": pytest.approx(0.05, abs=1e-5),
-                     "atomic_task": 1}
+                     "goal_offset": pytest.approx([0.0, -0.03, -0.04], abs=1e-5),
+                     "goal_along": pytest.approx(along, abs=1e-5), "atomic_task": 1}
     assert referenced.take_errors() == []
 
 
@@ -130,6 +134,28 @@ def test_goal_error_is_the_centroids_distance_and_never_above_the_mean_point_err
     assert errors["goal_error"] <= errors["horizon_l2"]
     assert errors["goal_error"] == pytest.approx(np.linalg.norm(plan[:, -1].mean(0) - reference[:, -1].mean(0)),
                                                  abs=1e-5)
+
+
+def test_the_goal_offset_says_whether_a_plan_falls_short_of_its_reference_or_overshoots():
+    reference = np.zeros((3, 4, 3))
+    reference[:, :, 2] = np.linspace(0.0, 0.2, 4)  # straight up, 20 cm
+    short = reference.copy()
+    short[:, -1, 2] = 0.15
+    short[:, -1, 0] = 0.02  # 5 cm short and 2 cm aside
+    errors = plan_errors(short, reference)
+    assert errors["goal_along"] == pytest.approx(-0.05, abs=1e-5)
+    assert errors["goal_offset"] == pytest.approx([0.02, 0.0, -0.05], abs=1e-5)
+    assert plan_errors(reference + [0, 0, 0.01], reference)["goal_along"] == pytest.approx(0.01, abs=1e-5)
+
+
+def test_systematic_errors_keep_their_mean_vector_and_random_ones_lose_it():
+    rng = np.random.default_rng(0)
+    random = [{"horizon_l2": 0.03, "goal_error": 0.03, "atomic_task": 0,
+               "goal_offset": list(0.03 * v / np.linalg.norm(v))} for v in rng.normal(size=(400, 3))]
+    systematic = [{**p, "atomic_task": 1, "goal_offset": [0.0, 0.0, -0.03]} for p in random]
+    summary = summarise_plan_errors([{"plan_errors": random + systematic}])
+    assert summary["0"]["goal_bias"]["length"] < 0.005  # a mean of random directions is near zero
+    assert summary["1"]["goal_bias"] == {"vector": [0.0, 0.0, -0.03], "length": 0.03}
 
 
 def test_plan_errors_are_summarised_over_all_plans_and_per_atomic_task():

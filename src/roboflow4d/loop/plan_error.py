@@ -5,7 +5,9 @@ Offline accuracy (``eval-flow``) measures a world model on the demonstrations' s
 from wherever the policy got to. :class:`ReferencedPlanner` wraps the world model's planner and, after each
 plan, asks the oracle for its plan from the same frame and points, and keeps per plan: ``horizon_l2`` (the
 mean distance of the points at the last keyframe, as ``eval-flow`` reports it), ``goal_error`` (the distance
-between the two plans' centroids at the last keyframe: where the gripper is sent), ``atomic_task`` (the
+between the two plans' centroids at the last keyframe: where the gripper is sent), ``goal_offset`` (that
+difference as a vector, world frame) and ``goal_along`` (its signed part along the reference's travel, from
+its first keyframe's centroid to its last: negative where the plan falls short), ``atomic_task`` (the
 index of the expert's atomic task the reference was cut from: 0 the first, e.g. PickCube's reach) and, on
 ManiSkill, ``grasp_agrees``: whether the robot held what the expert held at the matched frame (the task's
 grasp flags, e.g. PickCube's ``is_grasped``, agree).
@@ -13,8 +15,10 @@ grasp flags, e.g. PickCube's ``is_grasped``, agree).
 The oracle matches the robot's state only, so where the scene has left the expert's its plan is no
 reference: after a grasp that failed, the closed gripper matches the expert's carry while the cube is still
 on the table, and a world model that plans a new reach is "wrong" by the whole carry. The summary therefore
-gives every error twice: over all plans, and over the plans whose reference holds (``grasp_agrees``). The
-reference is computed in the planner's call, so planner latency includes it (milliseconds).
+gives every error twice: over all plans, and over the plans whose reference holds (``grasp_agrees``). Beside
+the error lengths it gives their mean vector, ``goal_bias``: random errors average out over many plans,
+systematic ones do not. The reference is computed in the planner's call, so planner latency includes it
+(milliseconds).
 """
 
 from __future__ import annotations
@@ -27,8 +31,11 @@ from roboflow4d.errors import RoboFlow4DError
 def plan_errors(plan: np.ndarray, reference: np.ndarray) -> dict[str, float]:
     """Errors of one plan (N, K, 3) against its reference (N, K, 3), metres."""
     horizon = float(np.linalg.norm(plan[:, -1] - reference[:, -1], axis=-1).mean())
-    goal = float(np.linalg.norm(plan[:, -1].mean(0) - reference[:, -1].mean(0)))
-    return {"horizon_l2": round(horizon, 5), "goal_error": round(goal, 5)}
+    offset = (plan[:, -1].mean(0) - reference[:, -1].mean(0)).astype(np.float64)
+    travel = (reference[:, -1].mean(0) - reference[:, 0].mean(0)).astype(np.float64)
+    along = float(offset @ travel / np.linalg.norm(travel)) if np.linalg.norm(travel) > 1e-6 else 0.0
+    return {"horizon_l2": round(horizon, 5), "goal_error": round(float(np.linalg.norm(offset)), 5),
+            "goal_offset": [round(float(v), 5) for v in offset], "goal_along": round(along, 5)}
 
 
 class WithReference:
@@ -113,9 +120,15 @@ def _summarise(plans: list[dict]) -> dict:
     """{"all": stats, "<atomic task>": stats, ...} of ``plans``; {} for none."""
     def stats(group: list[dict]) -> dict:
         out = {"plans": len(group)}
-        for key in ("horizon_l2", "goal_error"):
-            values = [p[key] for p in group]
-            out[key] = {"median": float(np.median(values)), "mean": float(np.mean(values))}
+        for key in ("horizon_l2", "goal_error", "goal_along"):
+            values = [p[key] for p in group if key in p]  # records made before goal_along lack it
+            if values:
+                out[key] = {"median": float(np.median(values)), "mean": float(np.mean(values))}
+        offsets = [p["goal_offset"] for p in group if "goal_offset" in p]
+        if offsets:
+            bias = np.mean(offsets, axis=0)
+            out["goal_bias"] = {"vector": [round(float(v), 5) for v in bias],
+                                "length": round(float(np.linalg.norm(bias)), 5)}
         return out
 
     tasks = sorted({p["atomic_task"] for p in plans})
