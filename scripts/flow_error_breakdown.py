@@ -10,12 +10,13 @@ the episode's next atomic task (1), median over the samples that have one. For a
 keypoints, the distance in the table plane from the goal centroid to the nearest keypoint, beside the same
 for the keypoints of a sample half the split away (another scene): whether a keypoint follows the goal;
 with a goal (``ModelConfig.goal``), also how far the goal read from the keypoints (given to the FlowDiT) is from
-the true goal centroid, in 3D. With ``--given-goal`` (models with a goal) every plan is given
-the true goal centroid in place of the goal the model reads: how good the plans would be, were the goal
-read exactly, for a FlowDiT trained on the goals it read. Each atomic task's samples are also grouped by
-how far into the task they start (:func:`task_progress`): a plan that starts near its task's end has
-little left to get wrong, so its error beside the static baseline's tells whether the model sees that it
-is nearly there.
+the true goal centroid, in 3D, the mean of that offset (its bias, world frame) and the slope of the read height
+against the true one (below 1: heights pulled toward their mean). With ``--given-goal`` (models with a goal)
+every plan is given the true goal centroid in place of the goal the model reads: how good the plans would be,
+were the goal read exactly, for a FlowDiT trained on the goals it read. Each atomic task's samples are also
+grouped by how far into the task they start (:func:`task_progress`): a plan that starts near its task's end has
+little left to get wrong, so its error beside the static baseline's tells whether the model sees that it is
+nearly there.
 
 usage: python scripts/flow_error_breakdown.py --model DIR --flows FILE.h5 [--split val] [--max-samples 400]
                                               [--given-goal]
@@ -91,7 +92,8 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
             axis = following - true_goal
             lean[k] = float((predicted - true_goal) @ axis / max(float(axis @ axis), 1e-12))
     nearest = _nearest_keypoint(torch.cat(keypoints).numpy(), ends[chosen]) if keypoints else None
-    read_error = (np.linalg.norm(torch.cat(read_goals).numpy() - ends[chosen], axis=-1) if read_goals else None)
+    read_offset = torch.cat(read_goals).numpy() - ends[chosen] if read_goals else None
+    read_error = np.linalg.norm(read_offset, axis=-1) if read_goals else None
     rows = []
     groups = [("all", np.ones_like(segments, dtype=bool))] + [
         (f"segment {s}", segments == s) for s in np.unique(segments)]
@@ -117,6 +119,10 @@ def breakdown(model_dir: str, flows: str, split: str, max_samples: int, seed: in
             rows[-1]["keypoint_to_goal_xy_m_each"] = np.median(nearest["each"][keep], 0).tolist()
         if read_error is not None:
             rows[-1]["read_goal_error_m"] = float(read_error[keep].mean())
+            rows[-1]["read_goal_bias_m"] = read_offset[keep].mean(0).round(5).tolist()
+            true_z = ends[chosen][keep, 2]
+            if keep.sum() > 2 and np.ptp(true_z) > 1e-3:  # read height against true height: 1 reads them all
+                rows[-1]["read_height_slope"] = float(np.polyfit(true_z, true_z + read_offset[keep, 2], 1)[0])
     return rows
 
 
@@ -210,10 +216,14 @@ def main() -> None:
                   f"| {_cm(r['other_scene_keypoint_to_goal_xy_m'])} | {_cm(r['keypoint_to_goal_3d_m'])} | {each} |")
     if "read_goal_error_m" in rows[0]:
         print()
-        print("| samples | the goal read from the keypoints, 3D error (cm) | centroid error of the plan (cm) |")
-        print("| --- | --- | --- |")
+        print("| samples | the goal read from the keypoints, 3D error (cm) | its mean offset x y z (cm) "
+              "| read height / true height (slope) | centroid error of the plan (cm) |")
+        print("| --- | --- | --- | --- | --- |")
         for r in rows:
-            print(f"| {r['samples']} | {_cm(r['read_goal_error_m'])} | {_cm(r['centroid_error_m'])} |")
+            bias = " ".join(f"{100 * v:+.1f}" for v in r["read_goal_bias_m"])
+            slope = f"{r['read_height_slope']:.2f}" if "read_height_slope" in r else "-"
+            print(f"| {r['samples']} | {_cm(r['read_goal_error_m'])} | {bias} | {slope} "
+                  f"| {_cm(r['centroid_error_m'])} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split,
                               "given_goal": args.given_goal, "rows": rows})

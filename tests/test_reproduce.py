@@ -23,9 +23,10 @@ from roboflow4d.reproduce import driver as rp
 from roboflow4d.reproduce import report as rr
 from roboflow4d.reproduce import stages
 
-# the per-atomic-task loop rule: the ratio ablation then pairs r = 2 and r = 1 against it
+# the per-atomic-task loop rule: the ratio ablation then pairs r = 2 and r = 1 against it; the model arm's
+# policy learns on the world model's plans (the paper's protocol; the default, exact flows, is tested alone)
 CONFIG = stages.ReproduceConfig(tasks=("PushCube-v1",), policies=("dp",), flows=("none", "model"), episodes=4,
-                                ratios=(2, 1), plan_every=None)
+                                ratios=(2, 1), plan_every=None, plan_policy="model")
 
 
 def _arg(command: list[str], name: str) -> Path:
@@ -430,7 +431,7 @@ def test_a_driver_stopped_by_sigterm_stops_the_stage_it_runs(tmp_path):
 @pytest.mark.recipes
 def test_each_task_trains_its_recipe_and_measures_it_on_the_sealed_test_file(tmp_path, fake):
     config = stages.ReproduceConfig(tasks=("PickCube-v1",), policies=("dit",), flows=("none", "model", "oracle"),
-                                    episodes=4, ladder_offsets=(0.0,))
+                                    episodes=4, ladder_offsets=(0.0,), plan_policy="model")
     lines = []
     rp.reproduce(config, tmp_path / "work", tmp_path / "results", dry_run=True, log=lines.append)
     commands = {line.split("]")[1].split(":")[0].strip(): line for line in lines if line.startswith("[")}
@@ -500,6 +501,28 @@ def test_the_sealed_table_runs_every_arm_on_the_sealed_seeds_the_headline_with_e
     report = (tmp_path / "results/maniskill.md").read_text()
     # one earlier run per training seed
     assert "| PushCube-v1 | dit | model | seed 0: 3/4, seed 1: 3/4 | 75% ± 0 | +4 / -0 (p = 0.12) | 2 |" in report
+
+
+@pytest.mark.recipes
+def test_by_default_the_model_arm_runs_the_oracle_arms_policy_and_snaps_a_goal_models_plans(tmp_path):
+    config = stages.ReproduceConfig(tasks=("PickCube-v1",), policies=("dit",), ratios=(), sealed=True,
+                                    headline=(("PickCube-v1", "dit"),), training_seeds=(0, 1))
+    work = tmp_path / "work"
+    planned = {s.name: s for s in stages.plan_stages(config, "PickCube-v1", work)}
+    trainings = [name for name in planned if name.startswith("policy-")]
+    # no policy learns the world model's plans; the oracle arm's policy gets the headline's second seed
+    assert trainings == ["policy-dit-none", "policy-dit-oracle", "policy-dit-none-seed1", "policy-dit-oracle-seed1"]
+    assert "plan-flows" not in planned  # nor are its flows made
+    model_arm = planned["eval-dit-model"].commands[0]
+    assert _arg(model_arm, "--policy") == work / "PickCube-v1/policy/dit-oracle"
+    assert "--snap-goal" in model_arm and "--plan-error" in model_arm  # the pick-goal world model reads a goal
+    assert planned["eval-dit-model"].needs[0] is planned["policy-dit-oracle"]
+    sealed = planned["sealed-dit-model-seed1"]
+    assert _arg(sealed.commands[0], "--policy") == work / "PickCube-v1/policy/dit-oracle-seed1"
+    assert sealed.needs[0] is planned["policy-dit-oracle-seed1"]
+    push = {s.name: s for s in stages.plan_stages(stages.ReproduceConfig(tasks=("PushCube-v1",)), "PushCube-v1",
+                                                  work)}
+    assert "--snap-goal" not in push["eval-dit-model"].commands[0]  # the push recipe reads no goal
 
 
 def test_the_plan_arms_replan_every_chunk_and_the_ablation_pairs_the_other_rules_against_it(tmp_path, fake):

@@ -15,6 +15,7 @@ from roboflow4d.reproduce.stages import (
     ReproduceConfig,
     current_record,
     plan_stages,
+    policy_stage,
     record_path,
     same_settings,
 )
@@ -51,7 +52,7 @@ def report_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
                                policy_ms=summary["policy_latency_s"]["median"], hours=record["seconds"] / 3600,
                                milestones=summary.get("milestones") or {},
                                plan_error=summary.get("plan_error") or {})
-                    train = current_record(results, stages[f"policy-{policy}-{flow}"], work)
+                    train = current_record(results, policy_stage(stages, policy, flow), work)
                     if train is not None:
                         row.update(val_mse=train["result"]["mse"], train_hours=train["seconds"] / 3600)
                     if flow != "none" and base is not None:

@@ -37,6 +37,11 @@ class ReproduceConfig:
     # plans it lifted PickCube's dit from 14 to 26 of 50 and took PushCube's from 38 back to 45 (base 47)
     # (docs/results/maniskill/TASK/plan_timing.json).
     plan_every: int | None = 1
+    # What the model arm's policy learns on: "oracle", exact flows (the oracle arm's own policy, run on the
+    # world model's plans), or "model", the frozen world model's plans (the paper's protocol). On PickCube's
+    # development seeds the policy trained on exact flows used plans better (dit: 6 against 3 of 50 on the
+    # model's plans, 25 against 12 on exact plans; PickCube-v1/diagnostics.md).
+    plan_policy: str = "oracle"
     ablation_task: str = "PushCube-v1"  # the fast/slow ratio r ablation runs here, with dp and model plans
     # r: whole action chunks executed per plan, beside the table's rule and the per-atomic-task rule; counted in
     # control steps, r < the chunk length would cut every chunk short (PushCube-v1/diagnostics.md)
@@ -158,31 +163,44 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     world_stages, train_world, plan_flows = _world_stages(config, task, root, collect, make_flows)
     stages = [collect, make_flows, *world_stages]
     evaluations: dict[str, Stage] = {}
-    for policy in config.policies:
-        for flow in config.flows:
-            arm = f"{policy}-{flow}"
-            run = root / "policy" / arm
-            source = {"none": "none", "oracle": "oracle"}.get(flow, f"model:{world / 'model'}")
-            policy_flows = plan_flows if flow == "model" else make_flows  # plans: of the world model's settings
-            train = Stage(task, f"policy-{arm}", [
+    trainings: dict[str, Stage] = {}
+
+    def training(policy: str, trained_on: str) -> Stage:
+        """The policy trained on ``trained_on`` flows ("none", "oracle" or "model"), made once per task."""
+        name = f"{policy}-{trained_on}"
+        if name not in trainings:
+            run = root / "policy" / name
+            source = {"none": "none", "oracle": "oracle"}.get(trained_on, f"model:{world / 'model'}")
+            policy_flows = plan_flows if trained_on == "model" else make_flows  # plans: the world model's settings
+            trainings[name] = Stage(task, f"policy-{name}", [
                 ["train-policy", "--demos", str(demos), "--flows", str(policy_flows.artifact), "--policy", policy,
                  "--flow", source,
                  "--steps", str(config.policy_steps), "--batch-size", "64", "--seed", str(config.seed),
                  "--out", str(run), *threads],
                 ["eval-policy", "--run", str(run), "--out", str(run / "eval_val.json")],
             ], run / "model" / "policy.safetensors", run / "eval_val.json",
-                [policy_flows] + ([train_world] if flow == "model" else []), output=run)
+                [policy_flows] + ([train_world] if trained_on == "model" else []), output=run)
+            stages.append(trainings[name])
+        return trainings[name]
+
+    snap = _reads_a_goal(task)
+    for policy in config.policies:
+        for flow in config.flows:
+            arm = f"{policy}-{flow}"
+            train = training(policy, config.plan_policy if flow == "model" else flow)
             out = root / "eval" / f"{arm}.json"
             planner = {"none": [], "oracle": ["--planner", "oracle"]}.get(flow, ["--planner", str(world / "model")])
-            # the world model's plans are each compared with the oracle's from the same state (plan error)
-            measured = ["--plan-error"] if flow == "model" else []
-            core = ["eval", "--env", task, "--policy", str(run), *planner, "--episodes", str(config.episodes),
+            # the world model's plans are each compared with the oracle's from the same state (plan error); a
+            # world model that reads a goal has its plans end there (eval --snap-goal: the FlowDiT alone ends
+            # them centimetres from the goal it is given; PickCube-v1/diagnostics.md)
+            measured = (["--plan-error"] + (["--snap-goal"] if snap else [])) if flow == "model" else []
+            core = ["eval", "--env", task, "--policy", str(train.output), *planner, "--episodes", str(config.episodes),
                     "--seed", str(config.eval_seed), "--max-steps", str(STEP_BUDGETS.get(task, 100)), "--out",
                     str(out), "--workers", str(config.workers), *measured]
             rule = loop_rule(config.plan_every) if flow != "none" else []
             evaluate = Stage(task, f"eval-{arm}", [[*core, *rule]], out, out,
                              [train] + ([train_world] if flow == "model" else []), output=out)
-            stages += [train, evaluate]
+            stages.append(evaluate)
             evaluations[arm] = evaluate
             if task == config.ladder_task and arm == f"{config.ladder_policy}-oracle":
                 stages += ladder_stages(evaluate, root, train, config.ladder_offsets,
@@ -220,23 +238,26 @@ def sealed_stages(config: ReproduceConfig, task: str, root: Path, planned: list[
     headline = config.headline_policy(task)
     policies = (headline,) if task in config.headline_only and headline else config.policies
     out_stages = []
+    seeded: dict[str, Stage] = {}
     for policy in policies:
         for flow in config.flows:
             arm = f"{policy}-{flow}"
             seeds = config.training_seeds if policy == headline and flow in ("none", "model") else (config.seed,)
             for seed in seeds:
-                train = by_name[f"policy-{arm}"]
+                train = policy_stage(by_name, policy, flow)
                 suffix = "" if seed == config.seed else f"-seed{seed}"
-                if suffix:  # the same training with another seed, into its own folder
-                    run = root / "policy" / f"{arm}{suffix}"
+                name = f"{train.name}{suffix}"
+                if suffix and name not in seeded:  # the same training with another seed, into its own folder
+                    run = train.output.with_name(f"{train.output.name}{suffix}")
                     commands = [_with_value(_with_value(c, "--seed", str(seed)), "--out", str(run))
                                 if c[0] == "train-policy" else _with_value(c, "--run", str(run))
                                 for c in train.commands]
                     commands = [_with_value(c, "--out", str(run / "eval_val.json")) if c[0] == "eval-policy" else c
                                 for c in commands]
-                    train = Stage(task, f"policy-{arm}{suffix}", commands, run / "model" / "policy.safetensors",
-                                  run / "eval_val.json", train.needs, output=run)
-                    out_stages.append(train)
+                    seeded[name] = Stage(task, name, commands, run / "model" / "policy.safetensors",
+                                         run / "eval_val.json", train.needs, output=run)
+                    out_stages.append(seeded[name])
+                train = seeded.get(name, train)
                 development = by_name[f"eval-{arm}"].commands[0]
                 out = root / "eval" / f"{SEALED_PREFIX}{arm}{suffix}.json"
                 command = _with_value(_with_value(_with_value(development, "--seed", str(config.sealed_seed)),
@@ -245,6 +266,18 @@ def sealed_stages(config: ReproduceConfig, task: str, root: Path, planned: list[
                 out_stages.append(Stage(task, f"{SEALED_PREFIX}{arm}{suffix}", [command], out, out,
                                         [train, *by_name[f"eval-{arm}"].needs[1:]], output=out))
     return out_stages
+
+
+def _reads_a_goal(task: str) -> bool:
+    """Whether the task's world model (its recipe's preset) reads a goal (``ModelConfig.goal``)."""
+    recipe = recipe_of_task(task)
+    return recipe is not None and preset(recipe.preset).goal is not None
+
+
+def policy_stage(stages: dict[str, Stage], policy: str, flow: str) -> Stage:
+    """The training stage of the policy that arm ``policy``-``flow`` runs (:attr:`ReproduceConfig.plan_policy`:
+    the model arm may run the oracle arm's policy)."""
+    return stages[f"eval-{policy}-{flow}"].needs[0]
 
 
 def _with_value(command: list[str], option: str, value: str) -> list[str]:
@@ -306,7 +339,9 @@ def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage
          "--train-flows", str(flows.artifact), "--out", str(out)]], out, out, [train_world, test_flows], output=out)
     stages += [*views, train_world, test_demos, test_flows, world_test]
     plan_flows = make_flows
-    if recipe.first_frame:  # the policies' demos with the model's history: its oldest frame the episode's first
+    if recipe.first_frame and config.plan_policy == "model":
+        # the policies' demos with the model's history (its oldest frame the episode's first), for a policy
+        # that learns the world model's plans
         plan_flows = _make_flows_stage(task, "plan-flows", collect, root / "plan-flows.h5",
                                        ("--query-frame", "first", "--first-frame"))
         stages.append(plan_flows)
