@@ -27,6 +27,8 @@ Prints a markdown table and, with --out, writes it as JSON. Sampling uses the mo
 from __future__ import annotations
 
 import argparse
+import sys
+import time
 
 import h5py
 import numpy as np
@@ -35,7 +37,7 @@ from torch.utils.data import DataLoader, Subset
 
 from roboflow4d.data.dataset import FlowDataset, collate_samples
 from roboflow4d.evaluate.flow_metrics import flow_errors
-from roboflow4d.fileio import write_json
+from roboflow4d.fileio import provenance, write_json
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
@@ -182,6 +184,7 @@ def main() -> None:
                         help="give every plan the true goal centroid (models with a goal)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    start = time.time()
     rows = breakdown(args.model, args.flows, args.split, args.max_samples, given_goal=args.given_goal)
     print("| samples | count | start error (m) | horizon L2 (m) | displacement error at the goal (m) "
           "| centroid error at the goal (m) | static (m) | lean to the next goal |")
@@ -226,7 +229,8 @@ def main() -> None:
                   f"| {_cm(r['centroid_error_m'])} |")
     if args.out:
         write_json(args.out, {"model": args.model, "flows": args.flows, "split": args.split,
-                              "given_goal": args.given_goal, "rows": rows})
+                              "given_goal": args.given_goal, "rows": rows, "seconds": time.time() - start,
+                              **provenance(["python", *sys.argv])})
 
 
 if __name__ == "__main__":
