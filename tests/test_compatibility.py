@@ -72,6 +72,10 @@ def test_demo_names_the_tasks_it_has_checkpoints_for(tmp_path, capsys):
     assert shipped_pair("PushCube-v1") == (PLANNER, POLICY)
     assert main(["demo", "--task", "PickCub-v1", "--out", str(tmp_path / "d")]) != 0
     assert "unknown or unsupported env id 'PickCub-v1'" in capsys.readouterr().err
-    with pytest.raises(RoboFlow4DError, match="no checkpoints of StackCube-v1 are shipped; --task one of PushCube-v1"):
+    pick_planner, pick_policy = shipped_pair("PickCube-v1")
+    assert (pick_planner.name, pick_policy.name) == ("pickcube-pick-goal", "pickcube-dit-cpu-tiny")
+    check_loop_models("PickCube-v1", pick_policy, pick_planner)  # the PickCube pair passes on its own task
+    with pytest.raises(RoboFlow4DError, match="no checkpoints of StackCube-v1 are shipped; --task one of PickCube-v1, "
+                                              "PushCube-v1"):
         shipped_pair("StackCube-v1")
     assert not (tmp_path / "d").exists()

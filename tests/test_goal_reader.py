@@ -508,3 +508,36 @@ def test_a_saved_reader_is_read_another_way_by_readout_options_at_load_time(tmp_
     model_with_camera(GOAL_TINY).save_pretrained(tmp_path / "pointer")
     with pytest.raises(RoboFlow4DError, match="--readout sets how a goal reader is read: .* has none"):
         RoboFlow4D.from_pretrained(tmp_path / "pointer", readout=["glimpse_spread=1.5"])
+
+
+def test_snapped_plans_end_at_the_goal_the_model_reads_or_is_given_and_start_where_they_did():
+    model = model_with_camera(READER_TINY).eval()
+    batch = tiny_batch()
+    images, instruction, uv = batch["images"], batch["instruction"], batch["query_uv"]
+
+    def plan(**kwargs):
+        return model.plan(images, instruction, uv, num_samples=2, generator=torch.Generator().manual_seed(0),
+                          **kwargs)
+
+    free, snapped = plan(), plan(snap=True)
+    read = model.read_goal(images, instruction, uv)
+    torch.testing.assert_close(snapped[:, :, :, -1].mean(2), read[:, None].expand(3, 2, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(snapped[:, :, :, 0], free[:, :, :, 0])  # where the points are now
+    assert (free[:, :, :, -1].mean(2) - read[:, None]).norm(dim=-1).min() > 1e-3  # the FlowDiT alone ends elsewhere
+    given = torch.tensor([[0.1, -0.1, 0.2]]).expand(3, 3)
+    torch.testing.assert_close(plan(goal=given, snap=True)[:, :, :, -1].mean(2), given[:, None].expand(3, 2, 3),
+                               atol=1e-5, rtol=0)
+    with pytest.raises(RoboFlow4DError, match="snapping bends plans onto the goal a model reads: this model reads"):
+        RoboFlow4D(READER_TINY.replace(goal=None)).plan(images, instruction, uv, snap=True)
+
+
+def test_snapping_moves_each_keyframe_rigidly_and_leaves_a_plan_at_its_goal_unchanged():
+    from roboflow4d.model.goal.module import snap_to_goal
+
+    plans = torch.randn(2, 3, 5, 4, 3, generator=torch.Generator().manual_seed(0))
+    goal = torch.tensor([[0.3, -0.1, 0.2], [0.0, 0.0, 0.5]])
+    snapped = snap_to_goal(plans, goal)
+    torch.testing.assert_close(snapped[:, :, :, -1].mean(2), goal[:, None].expand(2, 3, 3))
+    centred = snapped - snapped.mean(2, keepdim=True)  # the points' layout about their centroid, per keyframe
+    torch.testing.assert_close(centred, plans - plans.mean(2, keepdim=True))
+    torch.testing.assert_close(snap_to_goal(snapped, goal), snapped)

@@ -308,10 +308,11 @@ def test_the_given_goal_planner_gives_the_world_model_the_references_goal_for_th
                                 "uses_camera": False, "image_size": 16})()
 
         def __init__(self):
-            self.goals = []
+            self.goals, self.snaps = [], []
 
-        def plan(self, images, instructions, uv, *, num_samples, steps, generator, camera, goal=None):
+        def plan(self, images, instructions, uv, *, num_samples, steps, generator, camera, goal=None, snap=False):
             self.goals.append(None if goal is None else goal.clone())
+            self.snaps.append(snap)
             end = torch.zeros(3) if goal is None else goal[0]
             return end.expand(1, num_samples, 5, 4, 3).clone()
 
@@ -330,50 +331,34 @@ def test_the_given_goal_planner_gives_the_world_model_the_references_goal_for_th
     given.reference.plan_value = None  # no reference from this frame: the model's own reading
     given.plan([frame])
     assert model.goals[1] is None
-    given.reference.plan_value = reference
-    model.plan = lambda *a, goal=None, **k: torch.ones(1, 1, 5, 4, 3)  # plans that ignore the goal they are given
+    assert model.snaps == [False, False]
     snapped = GivenGoalPlanner(world, FixedReference(reference), snap=True)
     snapped.reseed(0)
-    np.testing.assert_allclose(snapped.plan([frame])[0, :, -1].mean(0), [0.2, 0.2, 0.3], atol=1e-6)
+    snapped.plan([frame])
+    np.testing.assert_allclose(model.goals[2].numpy(), [[0.2, 0.2, 0.3]], atol=1e-6)
+    assert model.snaps[2] is True  # snapped onto the goal it was given
 
 
-def test_snapping_bends_each_plan_to_end_at_the_goal_and_keeps_where_it_starts():
-    from roboflow4d.loop.ladder import snap_to_goal
-
-    rng = np.random.default_rng(0)
-    plans = rng.normal(size=(2, 5, 4, 3)).astype(np.float32)  # two samples
-    goal = np.array([0.3, -0.1, 0.2])
-    snapped = snap_to_goal(plans, goal)
-    assert snapped.shape == plans.shape and snapped.dtype == plans.dtype
-    np.testing.assert_allclose(snapped[:, :, 0], plans[:, :, 0])  # the gripper's points where they are now
-    np.testing.assert_allclose(snapped[:, :, -1].mean(1), [goal, goal], atol=1e-6)  # each sample ends there
-    # a rigid shift per keyframe: the points' layout around their centroid is kept
-    centred = snapped - snapped.mean(1, keepdims=True)
-    np.testing.assert_allclose(centred, plans - plans.mean(1, keepdims=True), atol=1e-6)
-    np.testing.assert_allclose(snap_to_goal(snapped, goal), snapped, atol=1e-6)  # on the goal already: unchanged
-
-
-def test_the_snapped_planner_ends_the_models_plans_at_its_own_reading():
+def test_the_snapped_planner_asks_the_model_to_snap_onto_its_own_reading():
     from roboflow4d.loop.adapters import WorldModelPlanner
     from roboflow4d.loop.ladder import SnappedPlanner
 
     class Backend:
         spec = type("S", (), {"history": 1, "first_frame": False, "num_points": 3, "uses_camera": False})()
 
-        def plan(self, request, goal=None):
-            assert goal is None
-            return np.ones((1, 3, 4, 3), np.float32)
+        def __init__(self):
+            self.calls = []
 
-        def read_goal(self, request):
-            return np.array([0.0, 0.5, 0.0])
+        def plan(self, request, goal=None, snap=False):
+            self.calls.append((goal, snap))
+            return np.ones((1, 3, 4, 3), np.float32)
 
     world = WorldModelPlanner(Backend(), "pick", np.array([1]))
     world.query_points = lambda frame: np.full((3, 2), 3.0, np.float32)
     snapped = SnappedPlanner(world)
     snapped.reseed(0)
-    plans = snapped.plan([{"rgb": np.zeros((16, 16, 3), np.uint8)}])
-    np.testing.assert_allclose(plans[0, :, -1].mean(0), [0.0, 0.5, 0.0], atol=1e-6)
-    np.testing.assert_allclose(plans[0, :, 0], 1.0)
+    snapped.plan([{"rgb": np.zeros((16, 16, 3), np.uint8)}])
+    assert world.backend.calls == [(None, True)]  # the model's own reading, snapped onto
 
 
 @pytest.mark.parametrize("option", ["--given-goal", "--snap-goal"])

@@ -48,3 +48,37 @@ def test_loading_a_model_warns_of_nothing(capfd):
     RoboFlow4D.from_pretrained(ROOT / "checkpoints" / "pushcube-cpu-tiny")
     err = capfd.readouterr().err
     assert "token_id" not in err and "Warning" not in err, err
+
+
+PICK = load_file(str(Path(__file__).parent / "data" / "shipped_reference_pickcube.safetensors"))
+
+
+def _pick_inputs() -> tuple[torch.Tensor, list[str], torch.Tensor]:
+    history = PICK["history"].permute(0, 3, 1, 2)[None].float() / 255.0
+    return history, [bytes(PICK["instruction"].tolist()).decode()], PICK["query_uv"][None]
+
+
+def test_the_shipped_pickcube_world_model_plans_a_carry_as_it_was_shipped_near_the_truth():
+    model = RoboFlow4D.from_pretrained(ROOT / "checkpoints" / "pickcube-pick-goal")
+    history, instruction, uv = _pick_inputs()
+    plan = model.plan(history, instruction, uv, snap=True, generator=torch.Generator().manual_seed(0))[0, 0]
+    torch.testing.assert_close(plan, PICK["plan"], atol=TOLERANCE, rtol=0)
+    torch.testing.assert_close(plan[:, -1].mean(0), model.read_goal(history, instruction, uv)[0], atol=1e-5,
+                               rtol=0)  # the loop's plans end at the goal the model reads
+    # a real carry sample, to a goal 23 cm up: the plan ends nearer where the points went than the static
+    # baseline (9.9 against 17.3 cm; the goal is read 9 cm low, the height shortfall of the diagnostics page;
+    # over the sealed test file the model is at 1/3.6 of static, eval_test.json)
+    truth = PICK["flow"]
+    error, static = ((x[:, -1] - truth[:, -1]).norm(dim=-1).mean() for x in (plan, truth[:, :1].expand_as(truth)))
+    assert static > 0.15 and error < 0.6 * static, (error, static)
+
+
+def test_the_shipped_pickcube_policy_acts_as_it_was_shipped():
+    policy = FlowPolicy.from_pretrained(ROOT / "checkpoints" / "pickcube-dit-cpu-tiny")
+    images = PICK["rgb"].permute(0, 3, 1, 2)[None].float() / 255.0
+    chunk = policy.act({"images": images, "state": PICK["state"][None]}, PICK["plan"][None],
+                       generator=torch.Generator().manual_seed(0))[0]
+    torch.testing.assert_close(chunk, PICK["chunk"], atol=TOLERANCE, rtol=0)
+    other = policy.act({"images": images, "state": PICK["state"][None]}, PICK["plan"][None] + 0.05,
+                       generator=torch.Generator().manual_seed(0))[0]
+    assert (other - chunk).abs().max() > 10 * TOLERANCE  # the chunk follows the plan

@@ -14,7 +14,7 @@ the rest of the plan holds it back.
 
 With ``snap`` (``eval --snap-goal``), either planner's plans are bent so that their points' centroid at the
 last keyframe is exactly the goal the FlowDiT was given (the oracle's, or the model's own reading), as
-:func:`offset_plans` bends them: whether a FlowDiT that followed its goal condition exactly would pay.
+:func:`offset_plans` bends them (:func:`~roboflow4d.model.goal.module.snap_to_goal`).
 """
 
 from __future__ import annotations
@@ -109,16 +109,9 @@ def _checked_lengths(values) -> np.ndarray:
     return lengths
 
 
-def snap_to_goal(plans: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """``plans`` (S, N, K, 3), each moved as :func:`offset_plans` moves them, by the offset that puts its
-    points' centroid at the last keyframe on ``goal`` (3,): the first keyframe stays, the last ends there."""
-    offsets = np.asarray(goal, np.float64) - plans[:, :, -1].mean(1)
-    return np.stack([offset_plans(p, o) for p, o in zip(plans, offsets, strict=True)])
-
-
 class SnappedPlanner:
     """``planner``'s plans (a :class:`~roboflow4d.loop.adapters.WorldModelPlanner` of a goal model in this
-    process), each snapped onto the model's own goal reading for the same request (:func:`snap_to_goal`)."""
+    process), each snapped onto the model's own goal reading (:func:`~roboflow4d.model.goal.module.snap_to_goal`)."""
 
     def __init__(self, planner):
         self.planner = planner
@@ -129,9 +122,7 @@ class SnappedPlanner:
         return getattr(self.planner, name)
 
     def plan(self, history: list) -> np.ndarray:
-        request = self.planner.request(history)
-        plans = self.planner.backend.plan(request)
-        return snap_to_goal(plans, self.planner.backend.read_goal(request))
+        return self.planner.backend.plan(self.planner.request(history), snap=True)
 
 
 class GivenGoalPlanner(WithReference):
@@ -139,7 +130,7 @@ class GivenGoalPlanner(WithReference):
     process) with the goal of ``reference``'s plan from the same state and points (an oracle) given in
     place of the model's reading: the centroid of the reference's points at its goal keyframe. Without query
     points or a reference from this frame the model plans on its own reading. ``snap``: each plan is then
-    snapped onto the goal it was given (:func:`snap_to_goal`; onto its own reading where it had none)."""
+    snapped onto the goal it was given (onto its own reading where it had none)."""
 
     def __init__(self, planner, reference, snap: bool = False):
         super().__init__(planner, reference)
@@ -149,7 +140,4 @@ class GivenGoalPlanner(WithReference):
         request = self.planner.request(history)
         reference = self.reference_plan(history, request.query_points)
         goal = None if reference is None else reference[:, -1].mean(0)
-        plans = self.planner.backend.plan(request, goal=goal)
-        if not self.snap:
-            return plans
-        return snap_to_goal(plans, self.planner.backend.read_goal(request) if goal is None else goal)
+        return self.planner.backend.plan(request, goal=goal, snap=self.snap)

@@ -128,26 +128,11 @@ def check_request(request: PlanRequest, spec: ModelSpec) -> None:
         _refuse("give both the intrinsic and the extrinsic of the current frame, or neither")
 
 
-def run_request(model, request: PlanRequest, goal: np.ndarray | None = None) -> np.ndarray:
+def run_request(model, request: PlanRequest, goal: np.ndarray | None = None, snap: bool = False) -> np.ndarray:
     """The model's plans (S, N, K, 3), metres, world frame, for a request :func:`check_request` accepted;
     ``goal`` (3,), metres, world frame: given to a goal model in place of its own reading (the ladder's
-    rung of a perfect reading, :mod:`roboflow4d.loop.ladder`; not part of the service's protocol)."""
-    images, uv, camera = _request_tensors(model, request)
-    plans = model.plan(images, [request.instruction], uv, num_samples=request.num_samples,
-                       steps=request.steps, generator=torch.Generator().manual_seed(request.seed), camera=camera,
-                       goal=None if goal is None else torch.as_tensor(goal, dtype=torch.float32).reshape(1, 3))
-    return plans[0].numpy()
-
-
-def read_request_goal(model, request: PlanRequest) -> np.ndarray:
-    """A goal model's own goal reading (3,), metres, world frame, for a request: where it tells its FlowDiT
-    the points are to end (:meth:`~roboflow4d.model.roboflow4d.RoboFlow4D.read_goal`)."""
-    images, uv, camera = _request_tensors(model, request)
-    return model.read_goal(images, [request.instruction], uv, camera=camera)[0].numpy()
-
-
-def _request_tensors(model, request: PlanRequest) -> tuple:
-    """A request's images (1, n, 3, H, W) in [0, 1], query points (1, N, 2) or None, and camera or None."""
+    rung of a perfect reading, :mod:`roboflow4d.loop.ladder`); ``snap``: each plan bent to end at the goal
+    (:meth:`~roboflow4d.model.roboflow4d.RoboFlow4D.plan`). Neither is part of the service's protocol."""
     images = torch.from_numpy(np.ascontiguousarray(request.images)).permute(0, 3, 1, 2)
     images = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
     uv = None if request.query_points is None else torch.from_numpy(np.asarray(request.query_points))[None]
@@ -155,7 +140,11 @@ def _request_tensors(model, request: PlanRequest) -> tuple:
     if model.config.uses_camera and request.intrinsic is not None:
         camera = (torch.from_numpy(np.asarray(request.intrinsic, np.float32))[None],
                   torch.from_numpy(np.asarray(request.extrinsic, np.float32)[:3])[None])
-    return images[None], uv, camera
+    plans = model.plan(images[None], [request.instruction], uv, num_samples=request.num_samples,
+                       steps=request.steps, generator=torch.Generator().manual_seed(request.seed), camera=camera,
+                       goal=None if goal is None else torch.as_tensor(goal, dtype=torch.float32).reshape(1, 3),
+                       snap=snap)
+    return plans[0].numpy()
 
 
 class LocalPlanner:
@@ -165,12 +154,7 @@ class LocalPlanner:
         self.model = model
         self.spec = ModelSpec.of(model, model_id)
 
-    def plan(self, request: PlanRequest, goal: np.ndarray | None = None) -> np.ndarray:
-        """``goal``: see :func:`run_request` (only a model in this process takes one)."""
+    def plan(self, request: PlanRequest, goal: np.ndarray | None = None, snap: bool = False) -> np.ndarray:
+        """``goal``, ``snap``: see :func:`run_request` (only a model in this process takes them)."""
         check_request(request, self.spec)
-        return run_request(self.model, request, goal)
-
-    def read_goal(self, request: PlanRequest) -> np.ndarray:
-        """The model's own goal reading for a request (a model with a goal; :func:`read_request_goal`)."""
-        check_request(request, self.spec)
-        return read_request_goal(self.model, request)
+        return run_request(self.model, request, goal, snap)

@@ -32,7 +32,7 @@ from roboflow4d.model.encoders import (
 )
 from roboflow4d.model.flow_dit import FlowDiT
 from roboflow4d.model.goal.config import ReadoutConfig
-from roboflow4d.model.goal.module import Goal, GoalDraw, GoalEncoding
+from roboflow4d.model.goal.module import Goal, GoalDraw, GoalEncoding, snap_to_goal
 from roboflow4d.model.layers import timestep_embedding
 from roboflow4d.model.migrations import rename_v1_weights
 
@@ -337,19 +337,24 @@ class RoboFlow4D(nn.Module):
              num_samples: int = 1, steps: int | None = None, cfg_scale: float | None = None,
              generator: torch.Generator | None = None,
              camera: tuple[torch.Tensor, torch.Tensor] | None = None,
-             goal: torch.Tensor | None = None) -> torch.Tensor:
+             goal: torch.Tensor | None = None, snap: bool = False) -> torch.Tensor:
         """Flow plans (B, S, N, K, 3) in metres, world frame; the observation is encoded once, then only
         the DiT runs. ``camera`` (a model that uses one: camera-space flows or a goal's keypoints): the start
         frame's pixel intrinsics (B, 3, 3) and world -> camera extrinsics (B, 3, 4); None: the camera the
         model was trained with. ``goal`` (B, 3), metres, world frame (a model with a goal): where
         the gripper's points are to end around (the mean of the points at the last keyframe), given to the
-        FlowDiT in place of the goal the model reads from its keypoints; None: the goal it reads."""
+        FlowDiT in place of the goal the model reads from its keypoints; None: the goal it reads. ``snap`` (a
+        model with a goal): each plan bent to end exactly at that goal (:func:`snap_to_goal`; the FlowDiT alone
+        ends its plans near it, centimetres off)."""
+        if snap and self.goal is None:
+            raise RoboFlow4DError("snapping bends plans onto the goal a model reads: this model reads none")
         cfg = self.config.diffusion
         w = cfg.cfg_scale if cfg_scale is None else cfg_scale
         b = images.shape[0]
         query_uv, has_points = self._query_points(query_uv, None, b, images.device)
         frame = self.flow_frame(query_uv, has_points, tuple(images.shape[-2:]), camera)
-        condition = self.encode(images, instructions, query_uv, has_points, camera, goal).repeat(num_samples)
+        encoded = self.encode(images, instructions, query_uv, has_points, camera, goal)
+        condition = encoded.repeat(num_samples)
         if w != 0:
             condition = condition.cat(self.null_condition(condition))
         shape = (b * num_samples, self.config.num_points, self.config.num_keyframes, 3)
@@ -365,7 +370,10 @@ class RoboFlow4D(nn.Module):
         x0 = diffusion.sample(denoise, shape, self._sampler, steps, generator=generator, device=images.device)
         if frame is not None:
             frame = tuple(f.repeat_interleave(num_samples, 0) for f in frame)
-        return self.denormalise(x0, frame).view(b, num_samples, *shape[1:])
+        plans = self.denormalise(x0, frame).view(b, num_samples, *shape[1:])
+        if snap:
+            plans = snap_to_goal(plans, goal if goal is not None else self.denormalise(encoded.goal.reading.goal))
+        return plans
 
     def _check_trained_timesteps(self, steps: int) -> None:
         """Refuse a step count whose timesteps reach below the range the model was trained on (checked

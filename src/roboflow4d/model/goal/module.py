@@ -32,6 +32,16 @@ class GoalDraw(NamedTuple):
     shift: torch.Tensor | None  # (B, 2, pixels) how far the reader's glimpse is moved
 
 
+def snap_to_goal(plans: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """``plans`` (B, S, N, K, 3) bent onto ``goal`` (B, 3): keyframe k of K moved by k / (K - 1) of the
+    offset that puts the points' centroid at the last keyframe on the goal. The first keyframe (where the
+    points are now) stays, each keyframe moves rigidly, and a plan that ends at its goal is unchanged."""
+    k = plans.shape[-2]
+    weights = torch.arange(k, dtype=plans.dtype, device=plans.device) / max(k - 1, 1)
+    offset = goal[:, None].to(plans.dtype) - plans[:, :, :, -1].mean(2)  # (B, S, 3)
+    return plans + weights[:, None] * offset[:, :, None, None]
+
+
 class GoalEncoding(NamedTuple):
     tokens: torch.Tensor  # (B, K + 1, C) the keypoints' and the goal's memory tokens
     t3d: torch.Tensor  # (B, C) T_3D with the keypoints' and the goal's condition terms added
