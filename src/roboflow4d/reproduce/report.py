@@ -335,7 +335,12 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         + ", ".join(f"{t} {STEP_BUDGETS.get(t, 100)}" for t in config.tasks) + ";",
         "sync loop; " + (f"the plan arms get a new plan every {config.plan_every} action chunk(s) (below)"
                          if config.plan_every else "a new plan per atomic task")
-        + ". Paper: the published success rates (their budgets and models).",
+        + "; " + ("the model arm runs the oracle arm's policy (trained on exact flows) on the world model's "
+                  "plans, snapped onto its goal reading where it reads one (PickCube-v1/diagnostics.md)"
+                  if config.plan_policy == "oracle" else
+                  "the model arm's policy is trained on the frozen world model's plans (the paper's protocol)")
+        + ". Paper: the published success rates (their budgets and models; the paper trains the model arm's "
+          "policy on the frozen world model's plans).",
         "",
         "| task | policy | flow | success | 95% Wilson | vs base, same seeds (McNemar p) | paper | held-out MSE |"
         " planner / policy ms | train + eval h |",
