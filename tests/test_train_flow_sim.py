@@ -117,3 +117,23 @@ def test_plan_from_image_files(tiny_model, push_flows, tmp_path, capsys):
     (tmp_path / "bad.json").write_text(json.dumps([[1, 2]]))
     assert main([*args, "--points", str(tmp_path / "bad.json")]) == 2
     assert f"the model plans for {n} points, the file has 1" in capsys.readouterr().err
+
+
+def test_training_refuses_instructions_its_text_encoder_would_read_alike_before_writing_anything(push_flows,
+                                                                                                 tmp_path):
+    import h5py
+    import numpy as np
+
+    flows = tmp_path / "two_tasks.h5"
+    shutil.copy(push_flows, flows)
+    with h5py.File(flows, "r+") as f:  # two LIBERO-Spatial tasks, alike in their first 31 bytes
+        one, other = ("pick up the black bowl next to the ramekin and place it on the plate",
+                      "pick up the black bowl next to the cookie box and place it on the plate")
+        names = np.where(np.arange(len(f["episode"])) % 2 == 0, one, other)
+        f["instruction"][...] = names.astype(object)
+    with pytest.raises(RoboFlow4DError, match=r"read the same to the world model's text encoder .* "
+                                              r"--set text_max_length=72 or more"):
+        train_flow(flows, tmp_path / "run", TINY, _config(), progress=False)
+    assert not (tmp_path / "run").exists()
+    train_flow(flows, tmp_path / "long", TINY.replace(text_max_length=72), dataclasses.replace(_config(), steps=1),
+               progress=False)  # long enough: it trains

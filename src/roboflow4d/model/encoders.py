@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.hub import load_pretrained
 from roboflow4d.model.config import ModelConfig
 from roboflow4d.model.layers import Attention, AttentionPool, fourier_features, mlp
@@ -31,6 +32,39 @@ class ByteTokenizer:
             data = [b + 2 for b in text.encode("utf-8")][: max_length - 1] + [1]
             ids[i, : len(data)] = torch.tensor(data)
         return ids
+
+
+def readable_instruction(config: ModelConfig, text: str, tokenizer=None) -> str:
+    """The part of ``text`` a world model of ``config`` reads: ``text_max_length`` tokens of its tokenizer
+    (``tokenizer``, for a model with ``text_weights``), or of bytes, the end-of-text token taking one."""
+    if config.text_weights:
+        if tokenizer is None:
+            from transformers import AutoTokenizer
+
+            tokenizer = load_pretrained(AutoTokenizer.from_pretrained, config.text_weights,
+                                        "SigLIP tokenizer (--text-weights)")
+        ids = tokenizer(text, truncation=True, max_length=config.text_max_length)["input_ids"]
+        full = tokenizer(text)["input_ids"]
+        return text if len(ids) == len(full) else tokenizer.decode(ids, skip_special_tokens=True)
+    return byte_readable(text, config.text_max_length)
+
+
+def byte_readable(text: str, max_length: int) -> str:
+    """The part of ``text`` that :class:`ByteTokenizer` keeps at ``max_length`` (the end-of-text token takes one)."""
+    return text.encode("utf-8")[: max_length - 1].decode("utf-8", errors="ignore")
+
+
+def check_told_apart(instructions, read, what: str) -> None:
+    """Refuse to train on instructions that read the same to a text encoder (``read``: instruction -> the part
+    of it the encoder reads): a model trained on them could not tell their tasks apart."""
+    seen: dict[str, str] = {}
+    for instruction in sorted(set(instructions)):
+        kept = read(instruction)
+        if kept in seen:
+            longest = max(len(i.encode("utf-8")) for i in instructions)
+            raise RoboFlow4DError(f"{seen[kept]!r} and {instruction!r} read the same to the {what}'s text encoder "
+                                  f"({kept!r}): train it with --set text_max_length={longest + 1} or more")
+        seen[kept] = instruction
 
 
 def _dinov2(config: ModelConfig, hf_config: dict | None = None):
@@ -129,14 +163,9 @@ class ObservationEncoder(nn.Module):
 
     def readable_instruction(self, text: str) -> str:
         """The part of ``text`` this encoder reads (its tokenizer keeps ``text_max_length`` tokens)."""
-        if self.config.text_weights:
-            if self.tokenizer is None:
-                self._tokenize([text], "cpu")
-            ids = self.tokenizer(text, truncation=True, max_length=self.config.text_max_length)["input_ids"]
-            full = self.tokenizer(text)["input_ids"]
-            return text if len(ids) == len(full) else self.tokenizer.decode(ids, skip_special_tokens=True)
-        kept = text.encode("utf-8")[: self.config.text_max_length - 1]  # the end-of-text token takes one
-        return kept.decode("utf-8", errors="ignore")
+        if self.config.text_weights and self.tokenizer is None:
+            self._tokenize([text], "cpu")
+        return readable_instruction(self.config, text, self.tokenizer)
 
     def encode_text(self, texts: list[str], device) -> torch.Tensor:
         return self.text_proj(_features(self.siglip.get_text_features(**self._tokenize(texts, device))))

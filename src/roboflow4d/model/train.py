@@ -14,6 +14,7 @@ from roboflow4d.data.goal_views import GoalViewDataset
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import output_folder
 from roboflow4d.model.config import ModelConfig
+from roboflow4d.model.encoders import check_told_apart, readable_instruction
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.training import TrainConfig, fit, record_run
 
@@ -84,6 +85,8 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     (:mod:`roboflow4d.data.goal_views`); ``start_views``: one of ``goal-views --frame carry``, whose
     views the start frame's glimpse head (``goal.reader.start_head``) also learns from. ``stop_after``
     ends early (for tests)."""
+    instructions = FlowDataset(flow_file, "train").instructions()
+    check_told_apart(instructions, lambda text: readable_instruction(model_config, text), "world model")
     out = output_folder(out)
     reader = model_config.goal.reader if model_config.goal is not None else None
     if goal_views is not None and reader is None:
@@ -110,7 +113,7 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     record_run(out, run, "model", config)
     torch.manual_seed(config.seed)
     model = RoboFlow4D(model_config)
-    model.trained_on = {"instructions": train_set.instructions()}
+    model.trained_on = {"instructions": instructions}
     stats = train_set.stats
     mean, std = stats["position_mean"], stats["position_std"]
     if model_config.flow_space == "camera":

@@ -92,16 +92,23 @@ class ImageEncoder(nn.Module):
 
 
 class TextEncoder(nn.Module):
-    """Instructions -> (B, dim): mean of byte embeddings (padding excluded)."""
+    """Instructions -> (B, dim): each byte's embedding plus its position's, through a small per-byte MLP, then
+    averaged over the bytes (padding excluded). The positions make it read order: a plain mean of byte
+    embeddings reads "stack the left bowl on the right bowl" as "stack the right bowl on the left bowl"
+    (two LIBERO-90 tasks)."""
 
     def __init__(self, dim: int, max_length: int):
         super().__init__()
         self.max_length = max_length
-        self.embed = nn.EmbeddingBag(ByteTokenizer.vocab_size, dim, mode="mean", padding_idx=0)
+        self.embed = nn.Embedding(ByteTokenizer.vocab_size, dim, padding_idx=0)
+        self.position = nn.Embedding(max_length, dim)
+        self.mix = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
     def forward(self, texts: list[str]) -> torch.Tensor:
         ids = ByteTokenizer()(texts, self.max_length).to(self.embed.weight.device)
-        return self.embed(ids)
+        kept = (ids > 0).unsqueeze(-1).float()
+        tokens = self.mix(self.embed(ids) + self.position.weight[: ids.shape[1]])
+        return (tokens * kept).sum(1) / kept.sum(1).clamp(min=1.0)
 
 
 class FlowEncoder(nn.Module):

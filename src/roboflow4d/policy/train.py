@@ -17,6 +17,7 @@ from torch.utils.data import DataLoader
 from roboflow4d.data.dataset import collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import output_folder
+from roboflow4d.model.encoders import byte_readable, check_told_apart
 from roboflow4d.policy.config import PolicyConfig
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.plans import cached_plans
@@ -77,6 +78,8 @@ def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train
     if config.use_flow:
         n, k = train_set.plans.shape[1:3]
         config = config.replace(num_points=int(n), num_keyframes=int(k))
+    if config.use_language:
+        check_told_apart(train_set.instructions, lambda text: byte_readable(text, config.text_max_length), "policy")
     run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
            "demos": str(demos), "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
     record_run(out, run, "policy", train)
