@@ -20,8 +20,8 @@ def problems() -> dict[tuple[str, str], dict]:
         suite = benchmark.get_benchmark_dict()[name]()
         for i in range(suite.n_tasks):
             task = suite.get_task(i)
-            found[name, task.name] = robosuite_parse_problem(os.path.join(get_libero_path("bddl_files"), task.problem_folder,
-                                                                  task.bddl_file))
+            bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+            found[name, task.name] = robosuite_parse_problem(bddl)
     return found
 
 

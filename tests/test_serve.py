@@ -250,3 +250,22 @@ def test_serve_refuses_a_public_address_without_a_token_and_a_missing_model(tmp_
     assert "--host 0.0.0.0 listens beyond this machine: give --token-file" in capsys.readouterr().err
     assert main(["serve", "--model", str(tmp_path / "none")]) == 2
     assert "none" in capsys.readouterr().err
+
+
+def test_a_service_started_to_snap_ends_every_plan_at_the_goal_the_model_reads_and_says_so():
+    from tiny import READER_TINY, model_with_camera
+
+    from roboflow4d.serve.server import serve_model
+
+    goal_model = model_with_camera(READER_TINY).eval()
+    request = _request(size=48)
+    request.images = request.images[:READER_TINY.history]
+    request.query_points = request.query_points[:READER_TINY.num_points]
+    service = PlanService(goal_model, "goal-0", snap=True)
+    assert service.spec.model_id == "goal-0+snap"  # eval results of snapped and plain plans never mix
+    plans, _ = service.plan(request)
+    images = torch.from_numpy(request.images).permute(0, 3, 1, 2)[None].float() / 255.0
+    read = goal_model.read_goal(images, [request.instruction], torch.from_numpy(request.query_points)[None])[0]
+    np.testing.assert_allclose(plans[0, :, -1].mean(0), read.numpy(), atol=1e-5)
+    with pytest.raises(RoboFlow4DError, match="--snap-goal ends plans at the goal a model reads: .* reads none"):
+        serve_model("checkpoints/pushcube-cpu-tiny", "127.0.0.1", 0, snap=True)

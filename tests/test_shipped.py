@@ -82,3 +82,28 @@ def test_the_shipped_pickcube_policy_acts_as_it_was_shipped():
     other = policy.act({"images": images, "state": PICK["state"][None]}, PICK["plan"][None] + 0.05,
                        generator=torch.Generator().manual_seed(0))[0]
     assert (other - chunk).abs().max() > 10 * TOLERANCE  # the chunk follows the plan
+
+
+def test_plan_with_snap_goal_ends_the_shipped_pickcube_plan_at_its_reading(tmp_path, capsys):
+    import json
+
+    from PIL import Image
+
+    from roboflow4d.cli import main
+
+    paths = []
+    for i, frame in enumerate(PICK["history"].numpy()):
+        paths.append(tmp_path / f"frame{i}.png")
+        Image.fromarray(frame).save(paths[-1])
+    (tmp_path / "points.json").write_text(json.dumps(PICK["query_uv"].tolist()))
+    instruction = bytes(PICK["instruction"].tolist()).decode()
+    args = ["plan", "--model", str(ROOT / "checkpoints" / "pickcube-pick-goal"), "--history", str(paths[0]),
+            "--image", str(paths[1]), "--instruction", instruction, "--points", str(tmp_path / "points.json")]
+    assert main([*args, "--snap-goal", "--out", str(tmp_path / "plan.json")]) == 0
+    flow = torch.tensor(json.loads((tmp_path / "plan.json").read_text())["flow"])[0]
+    torch.testing.assert_close(flow, PICK["plan"], atol=TOLERANCE, rtol=0)  # the loop's plan, from image files
+    args[2] = str(ROOT / "checkpoints" / "pushcube-cpu-tiny")
+    capsys.readouterr()
+    assert main([*args[:3], "--image", str(paths[1]), "--instruction", "push the cube to the goal region",
+                 "--snap-goal", "--out", str(tmp_path / "push.json")]) != 0
+    assert "snapping bends plans onto the goal a model reads: this model reads none" in capsys.readouterr().err

@@ -15,7 +15,8 @@ def _cmd_plan(args: argparse.Namespace) -> None:
 
     result = plan_from_files(args.model or args.planner, args.image, args.instruction, history=args.history,
                              points=args.points, steps=args.steps, num_samples=args.num_samples, seed=args.seed,
-                             goal=args.goal, out=args.out, readout=args.readout, token_file=args.token_file)
+                             goal=args.goal, out=args.out, readout=args.readout, token_file=args.token_file,
+                             snap=args.snap_goal)
     for warning in result["warnings"]:
         print(warning, file=sys.stderr)
     print(f"plan {result['shape']} in {result['latency_s'] * 1000:.1f} ms -> {args.out}")
@@ -25,7 +26,7 @@ def _cmd_serve(args: argparse.Namespace) -> None:
     from roboflow4d.serve.server import serve_model
 
     serve_model(args.model, args.host, args.port, token_file=args.token_file, compile=args.compile,
-                max_request_bytes=args.max_request_mb * 2**20)
+                max_request_bytes=args.max_request_mb * 2**20, snap=args.snap_goal)
 
 
 def _cmd_info(args: argparse.Namespace) -> None:
@@ -56,6 +57,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
         return
     print(f"report in {reproduce(config, work, args.results, only=args.only, dry_run=args.dry_run)}")
 
+def snap_argument(p) -> None:
+    p.add_argument("--snap-goal", action="store_true",
+                   help="end every plan exactly at the goal the model reads (a model with a goal; the shipped "
+                        "PickCube planner is evaluated so)")
+
+
 def add_commands(sub) -> None:
     """plan, serve, info, reproduce, demo."""
     p = sub.add_parser("plan", help="one flow plan for one observation")
@@ -76,6 +83,7 @@ def add_commands(sub) -> None:
     p.add_argument("--goal", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="metres, world frame: where the gripper's points are to end around, in place of the goal "
                         "the model reads (a model with a goal)")
+    snap_argument(p)
     p.add_argument("--out", type=Path, default=Path("outputs/plan.json"))
     p.set_defaults(func=_cmd_plan)
 
@@ -87,6 +95,7 @@ def add_commands(sub) -> None:
                    help="a file holding a secret token every request must carry ('Authorization: Bearer TOKEN')")
     p.add_argument("--max-request-mb", type=float, default=16.0, help="larger requests are refused")
     p.add_argument("--compile", action="store_true", help="compile the planner (torch.compile) before serving")
+    snap_argument(p)
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("info", help="parameter count of a model preset, by module")

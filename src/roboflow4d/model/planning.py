@@ -79,15 +79,18 @@ def model_history(frames: list, n: int, first_frame: bool = False) -> list:
 def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, *, history: list | None = None,
                     points: str | Path | None = None, steps: int | None = None, num_samples: int = 1,
                     seed: int = 0, goal: list[float] | None = None, out: str | Path | None = None,
-                    readout: list[str] | None = None, token_file: str | Path | None = None) -> dict:
+                    readout: list[str] | None = None, token_file: str | Path | None = None,
+                    snap: bool = False) -> dict:
     """``model_dir``: a model folder, or the ``ws://`` URL of a ``roboflow4d serve`` (its token in
     ``token_file``). ``goal``: (x, y, z) metres, world frame, for a model that reads its goal from keypoints:
-    where the gripper's points are to end around, in place of the goal it reads."""
+    where the gripper's points are to end around, in place of the goal it reads; ``snap``: the plans end
+    exactly at that goal (:meth:`~roboflow4d.model.roboflow4d.RoboFlow4D.plan`)."""
     from roboflow4d.serve import is_planner_url
 
     remote = is_planner_url(str(model_dir))
-    if remote and (goal is not None or readout):
-        raise RoboFlow4DError("--goal and --readout change a model in this process; a served model takes neither")
+    if remote and (goal is not None or readout or snap):
+        raise RoboFlow4DError("--goal, --readout and --snap-goal change a model in this process; a served model "
+                              "takes none of them (start it with `roboflow4d serve --snap-goal` to snap)")
     if goal is not None and len(goal) != 3:
         raise RoboFlow4DError(f"a goal is three numbers (x y z, metres, world frame), got {len(goal)}")
     if remote:
@@ -118,11 +121,12 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     else:
         flow = model.plan(torch.stack(frames)[None], [instruction], None if uv is None else uv[None], steps=steps,
                           num_samples=num_samples, generator=torch.Generator().manual_seed(seed),
-                          goal=None if goal is None else torch.tensor([goal], dtype=torch.float32))[0]
+                          goal=None if goal is None else torch.tensor([goal], dtype=torch.float32), snap=snap)[0]
     latency = time.perf_counter() - start
     result = {"flow": flow.tolist(), "shape": list(flow.shape), "units": "metres, world frame",
               "latency_s": latency, "instruction": instruction, "with_points": uv is not None,
               "steps": steps or (None if remote else model.config.diffusion.sample_steps), "goal": goal,
+              "snap": snap,
               "planner": str(model_dir) if remote else None, "warnings": [warning] if warning else []}
     if out:
         write_json(out, result)

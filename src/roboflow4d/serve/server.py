@@ -45,9 +45,10 @@ class PlanService:
     """One model behind the websocket endpoint: requests checked, then planned one at a time."""
 
     def __init__(self, model, model_id: str, *, token: str | None = None,
-                 max_request_bytes: int = protocol.MAX_REQUEST_BYTES):
-        self.model, self.token, self.max_request_bytes = model, token, max_request_bytes
-        self.spec = ModelSpec.of(model, model_id)
+                 max_request_bytes: int = protocol.MAX_REQUEST_BYTES, snap: bool = False):
+        self.model, self.token, self.max_request_bytes, self.snap = model, token, max_request_bytes, snap
+        # snapped plans are other plans: the id says so, and results of the two never mix
+        self.spec = ModelSpec.of(model, f"{model_id}+snap" if snap else model_id)
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="roboflow4d-serve")
         self.served = 0
 
@@ -92,7 +93,7 @@ class PlanService:
 
     def plan(self, request):
         start = time.perf_counter()
-        plans = run_request(self.model, request)
+        plans = run_request(self.model, request, snap=self.snap)
         return plans, time.perf_counter() - start
 
     async def handle(self, connection) -> None:
@@ -162,8 +163,10 @@ def serve_forever(service: PlanService, host: str, port: int, *, log=print) -> N
 
 
 def serve_model(model_dir: str | Path, host: str, port: int, *, token_file: str | Path | None = None,
-                compile: bool = False, max_request_bytes: int = protocol.MAX_REQUEST_BYTES) -> None:
-    """``roboflow4d serve``: load the model (refusing a bad folder or binding before anything listens)."""
+                compile: bool = False, max_request_bytes: int = protocol.MAX_REQUEST_BYTES,
+                snap: bool = False) -> None:
+    """``roboflow4d serve``: load the model (refusing a bad folder or binding before anything listens);
+    ``snap``: every plan ends at the goal the model reads (a model with a goal)."""
     from roboflow4d.evaluate.compatibility import PLANNER_CONFIG, model_folder
     from roboflow4d.fileio import file_digest
     from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -174,12 +177,14 @@ def serve_model(model_dir: str | Path, host: str, port: int, *, token_file: str 
         raise RoboFlow4DError(f"--port must be 0 to 65535, got {port}")
     folder = model_folder(model_dir, PLANNER_CONFIG)
     model = RoboFlow4D.from_pretrained(folder).eval()
+    if snap and model.goal is None:
+        raise RoboFlow4DError(f"--snap-goal ends plans at the goal a model reads: {folder} reads none")
     if compile:
         from roboflow4d.model.fast import optimise_for_planning
 
         model = optimise_for_planning(model)
     service = PlanService(model, file_digest(folder / "model.safetensors"), token=token,
-                          max_request_bytes=int(max_request_bytes))
+                          max_request_bytes=int(max_request_bytes), snap=snap)
     serve_forever(service, host, port)
 
 
