@@ -235,7 +235,7 @@ def test_plan_through_a_served_model_equals_plan_in_process(model, tmp_path):
     served = RoboFlow4D.from_pretrained(tmp_path / "m").eval()
     with BackgroundServer(_service(served)) as server:
         remote = plan_from_files(server.url, tmp_path / "f1.png", "push the cube", **kwargs)
-        with pytest.raises(RoboFlow4DError, match="a served model takes neither"):
+        with pytest.raises(RoboFlow4DError, match="a served model takes none of them"):
             plan_from_files(server.url, tmp_path / "f1.png", "push", goal=[0, 0, 0])
         code = main(["plan", "--planner", server.url, "--image", str(tmp_path / "f1.png"), "--instruction", "push",
                      "--out", str(tmp_path / "plan.json")])
