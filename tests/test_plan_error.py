@@ -339,9 +339,8 @@ def test_the_given_goal_planner_gives_the_world_model_the_references_goal_for_th
     assert model.snaps[2] is True  # snapped onto the goal it was given
 
 
-def test_the_snapped_planner_asks_the_model_to_snap_onto_its_own_reading():
+def test_a_snapping_loop_planner_asks_the_model_to_snap_onto_its_own_reading():
     from roboflow4d.loop.adapters import WorldModelPlanner
-    from roboflow4d.loop.ladder import SnappedPlanner
 
     class Backend:
         spec = type("S", (), {"history": 1, "first_frame": False, "num_points": 3, "uses_camera": False})()
@@ -353,12 +352,11 @@ def test_the_snapped_planner_asks_the_model_to_snap_onto_its_own_reading():
             self.calls.append((goal, snap))
             return np.ones((1, 3, 4, 3), np.float32)
 
-    world = WorldModelPlanner(Backend(), "pick", np.array([1]))
-    world.query_points = lambda frame: np.full((3, 2), 3.0, np.float32)
-    snapped = SnappedPlanner(world)
-    snapped.reseed(0)
-    snapped.plan([{"rgb": np.zeros((16, 16, 3), np.uint8)}])
-    assert world.backend.calls == [(None, True)]  # the model's own reading, snapped onto
+    for snap in (False, True):
+        world = WorldModelPlanner(Backend(), "pick", np.array([1]), snap=snap)
+        world.query_points = lambda frame: np.full((3, 2), 3.0, np.float32)
+        world.plan([{"rgb": np.zeros((16, 16, 3), np.uint8)}])
+        assert world.backend.calls == [(None, snap)]  # with snap: the model's own reading, snapped onto
 
 
 @pytest.mark.parametrize("option", ["--given-goal", "--snap-goal"])

@@ -296,7 +296,7 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
         elif model is not None:
             local = job.compile and not is_planner_url(job.planner)  # a served model is compiled by its server
             world = WorldModelPlanner(optimise_for_planning(model) if local else model, env.instruction,
-                                      env.link_seg_ids, num_samples=job.loop.plan_samples)
+                                      env.link_seg_ids, num_samples=job.loop.plan_samples, snap=job.snap_goal)
         if job.compile:  # compile now: a first plan that takes a minute would count as a planner timeout
             # (the oracle compiles nothing)
             plan = world.plan([first])[0] if isinstance(world, WorldModelPlanner) else None
@@ -311,10 +311,6 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
             from roboflow4d.loop.ladder import GivenGoalPlanner
 
             world = GivenGoalPlanner(world, reference, snap=job.snap_goal)
-        elif job.snap_goal:
-            from roboflow4d.loop.ladder import SnappedPlanner
-
-            world = SnappedPlanner(world)
         if job.plan_offset is not None:
             from roboflow4d.loop.ladder import OffsetPlanner
 
@@ -403,7 +399,7 @@ def evaluate_closed_loop(env_id: str, policy: str | Path, planner: str | Path | 
     compared with the oracle's from the same state (:mod:`roboflow4d.loop.plan_error`), per plan in the
     episodes and summarised; ``given_goal``: the world model is given the oracle's goal in place of its own
     reading (:class:`~roboflow4d.loop.ladder.GivenGoalPlanner`); ``snap_goal``: each plan snapped onto the goal
-    its FlowDiT was given (:func:`~roboflow4d.loop.ladder.snap_to_goal`); ``planner`` may be a ``ws://`` URL of
+    its FlowDiT was given (:func:`~roboflow4d.model.goal.module.snap_to_goal`); ``planner`` may be a ``ws://`` URL of
     ``roboflow4d serve`` (its token, if it needs one, in ``planner_token_file``); ``made_by``: the command,
     machine and date of the last call (:func:`roboflow4d.fileio.provenance`), kept in the finished results
     file beside ``meta``."""

@@ -54,10 +54,12 @@ class PolicyExecutor:
 class WorldModelPlanner:
     """RoboFlow4D as the loop's planner. ``backend`` answers plan requests: a model in this process (wrapped in
     a :class:`~roboflow4d.model.plan_request.LocalPlanner`) or a :class:`~roboflow4d.serve.client.PlannerClient`
-    of a ``roboflow4d serve``; both give the same plans for the same episode seed."""
+    of a ``roboflow4d serve``; both give the same plans for the same episode seed. ``snap`` (a goal model in
+    this process): each plan ends at the goal the model reads (``eval --snap-goal``; a served model snaps
+    when its server was started so)."""
 
     def __init__(self, backend, instruction: str, link_seg_ids: np.ndarray, *, num_samples: int = 1,
-                 steps: int | None = None, seed: int = 0):
+                 steps: int | None = None, seed: int = 0, snap: bool = False):
         self.backend = backend if hasattr(backend, "spec") else LocalPlanner(backend)
         self.spec = self.backend.spec
         self.instruction = instruction
@@ -65,7 +67,7 @@ class WorldModelPlanner:
         self.history = self.spec.history
         # the loop then passes the episode's first observation as the oldest of history (see loop/runner.py)
         self.first_frame = self.spec.first_frame
-        self.num_samples, self.steps = num_samples, steps
+        self.num_samples, self.steps, self.snap = num_samples, steps, snap
         self.reseed(seed)
         self.last_query_points: np.ndarray | None = None  # (N, 2) of the last plan; None: planned without
 
@@ -88,6 +90,8 @@ class WorldModelPlanner:
                            extrinsic=_array_or_none(camera.get("extrinsic")))
 
     def plan(self, history: list[dict]) -> np.ndarray:
+        if self.snap:
+            return self.backend.plan(self.request(history), snap=True)
         return self.backend.plan(self.request(history))
 
     def close(self) -> None:

@@ -12,9 +12,8 @@ its FlowDiT in place of the goal it reads (a model with a goal module, ``eval --
 gets says how much a perfect goal reading would be worth to this world model, and so whether the reading or
 the rest of the plan holds it back.
 
-With ``snap`` (``eval --snap-goal``), either planner's plans are bent so that their points' centroid at the
-last keyframe is exactly the goal the FlowDiT was given (the oracle's, or the model's own reading), as
-:func:`offset_plans` bends them (:func:`~roboflow4d.model.goal.module.snap_to_goal`).
+With ``snap`` (``eval --given-goal --snap-goal``) its plans are bent so that their points' centroid at the
+last keyframe is exactly the oracle's goal (:func:`~roboflow4d.model.goal.module.snap_to_goal`).
 """
 
 from __future__ import annotations
@@ -107,22 +106,6 @@ def _checked_lengths(values) -> np.ndarray:
     if lengths.size == 0 or not np.isfinite(lengths).all() or (lengths < 0).any():
         raise RoboFlow4DError(f"plan offsets must be lengths >= 0 in metres, got {lengths.tolist()}")
     return lengths
-
-
-class SnappedPlanner:
-    """``planner``'s plans (a :class:`~roboflow4d.loop.adapters.WorldModelPlanner` of a goal model in this
-    process), each snapped onto the model's own goal reading (:func:`~roboflow4d.model.goal.module.snap_to_goal`)."""
-
-    def __init__(self, planner):
-        self.planner = planner
-
-    def __getattr__(self, name):  # history, first_frame, reseed, close, spec: the wrapped planner's
-        if name == "planner":
-            raise AttributeError(name)
-        return getattr(self.planner, name)
-
-    def plan(self, history: list) -> np.ndarray:
-        return self.planner.backend.plan(self.planner.request(history), snap=True)
 
 
 class GivenGoalPlanner(WithReference):
