@@ -10,6 +10,7 @@ from roboflow4d.model.config import ModelConfig, preset
 from roboflow4d.model.encoders import byte_readable, check_told_apart, readable_instruction
 from roboflow4d.policy.encoders import TextEncoder
 
+pytestmark = pytest.mark.sim  # reads the installed LIBERO benchmark (the libero extra, make setup-libero)
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 LONG_ENOUGH = 96  # the longest instruction is 88 bytes, and the end-of-text token takes one
 

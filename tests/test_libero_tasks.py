@@ -7,6 +7,7 @@ import pytest
 from roboflow4d.envs.libero_tasks import CLOSE, OPEN, PLACE, PUSH, TURN_ON, Step, task_steps
 from roboflow4d.errors import RoboFlow4DError
 
+pytestmark = pytest.mark.sim  # reads the installed LIBERO benchmark (the libero extra, make setup-libero)
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 
 
