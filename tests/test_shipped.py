@@ -33,15 +33,18 @@ def test_the_shipped_world_model_plans_as_it_was_shipped():
     assert (plan[:, -1] - plan[:, 0]).norm(dim=-1).mean() > 0.01
 
 
-def test_the_shipped_policy_acts_as_it_was_shipped():
-    policy = FlowPolicy.from_pretrained(ROOT / "checkpoints" / "pushcube-dp-cpu-tiny")
-    images, _ = _observation()
-    chunk = policy.act({"images": images, "state": REFERENCE["state"][None]}, REFERENCE["plan"][None],
-                       generator=torch.Generator().manual_seed(0))[0]
-    torch.testing.assert_close(chunk, REFERENCE["chunk"], atol=TOLERANCE, rtol=0)
-    other = policy.act({"images": images, "state": REFERENCE["state"][None]}, REFERENCE["plan"][None] + 0.05,
-                       generator=torch.Generator().manual_seed(0))[0]
+def _acts_as_shipped(folder: str, images: torch.Tensor, reference: dict) -> None:
+    """The shipped policy's chunk on the stored plan is the stored chunk, and it follows the plan."""
+    policy = FlowPolicy.from_pretrained(ROOT / "checkpoints" / folder)
+    observation = {"images": images, "state": reference["state"][None]}
+    chunk = policy.act(observation, reference["plan"][None], generator=torch.Generator().manual_seed(0))[0]
+    torch.testing.assert_close(chunk, reference["chunk"], atol=TOLERANCE, rtol=0)
+    other = policy.act(observation, reference["plan"][None] + 0.05, generator=torch.Generator().manual_seed(0))[0]
     assert (other - chunk).abs().max() > 10 * TOLERANCE  # the chunk follows the plan
+
+
+def test_the_shipped_policy_acts_as_it_was_shipped():
+    _acts_as_shipped("pushcube-dp-cpu-tiny", _observation()[0], REFERENCE)
 
 
 def test_loading_a_model_warns_of_nothing(capfd):
@@ -74,14 +77,7 @@ def test_the_shipped_pickcube_world_model_plans_a_carry_as_it_was_shipped_near_t
 
 
 def test_the_shipped_pickcube_policy_acts_as_it_was_shipped():
-    policy = FlowPolicy.from_pretrained(ROOT / "checkpoints" / "pickcube-dit-cpu-tiny")
-    images = PICK["rgb"].permute(0, 3, 1, 2)[None].float() / 255.0
-    chunk = policy.act({"images": images, "state": PICK["state"][None]}, PICK["plan"][None],
-                       generator=torch.Generator().manual_seed(0))[0]
-    torch.testing.assert_close(chunk, PICK["chunk"], atol=TOLERANCE, rtol=0)
-    other = policy.act({"images": images, "state": PICK["state"][None]}, PICK["plan"][None] + 0.05,
-                       generator=torch.Generator().manual_seed(0))[0]
-    assert (other - chunk).abs().max() > 10 * TOLERANCE  # the chunk follows the plan
+    _acts_as_shipped("pickcube-dit-cpu-tiny", PICK["rgb"].permute(0, 3, 1, 2)[None].float() / 255.0, PICK)
 
 
 def test_plan_with_snap_goal_ends_the_shipped_pickcube_plan_at_its_reading(tmp_path, capsys):

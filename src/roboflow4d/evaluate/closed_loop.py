@@ -161,7 +161,7 @@ class EvalJob:
     plan_offset_from: str | None = None  # the results file the several lengths came from
     plan_error: bool = False  # each plan compared with the oracle's from the same state (loop/plan_error.py)
     given_goal: bool = False  # the world model given the oracle's goal in place of its reading (loop/ladder.py)
-    snap_goal: bool = False  # each plan snapped onto the goal its FlowDiT was given (loop/ladder.py)
+    snap_goal: bool = False  # each plan ends at the goal its FlowDiT was given (RoboFlow4D.plan's snap)
     weights: tuple[tuple[str, str], ...] = ()  # (what, SHA-256 digest) of the weights evaluated
     planner_token_file: str | None = None  # a served planner's token (never in the results)
 

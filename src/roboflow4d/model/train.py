@@ -85,15 +85,18 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     (:mod:`roboflow4d.data.goal_views`); ``start_views``: one of ``goal-views --frame carry``, whose
     views the start frame's glimpse head (``goal.reader.start_head``) also learns from. ``stop_after``
     ends early (for tests)."""
-    instructions = FlowDataset(flow_file, "train").instructions()
-    check_told_apart(instructions, lambda text: readable_instruction(model_config, text), "world model")
-    out = output_folder(out)
     reader = model_config.goal.reader if model_config.goal is not None else None
     if goal_views is not None and reader is None:
         raise RoboFlow4DError("--goal-views trains a goal reader: use --preset pick-goal, or set goal.reader")
     if start_views is not None and (goal_views is None or not reader.start_head):
         raise RoboFlow4DError("--start-views trains the start frame's glimpse head beside the goal views: it needs "
                               "--goal-views and goal.reader.start_head=true (--preset pick-goal has both)")
+    train_set = (FlowDataset(flow_file, "train") if goal_views is None
+                 else GoalViewDataset(flow_file, goal_views, "train", start_views))
+    instructions = train_set.instructions()
+    # before anything is written: a model of this config could not tell these tasks apart
+    check_told_apart(instructions, lambda text: readable_instruction(model_config, text), "world model")
+    out = output_folder(out)
     saved = out / "train_config.json"
     views = {"goal_views": _path_or_none(goal_views), "start_views": _path_or_none(start_views)}
     if saved.exists():
@@ -101,8 +104,6 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
         if any(before.get(key) != path for key, path in views.items()):
             raise RoboFlow4DError(f"{out} holds a run trained with other goal views: resume it with its own "
                                   "--goal-views and --start-views, or use another --out")
-    train_set = (FlowDataset(flow_file, "train") if goal_views is None
-                 else GoalViewDataset(flow_file, goal_views, "train", start_views))
     val_set = FlowDataset(flow_file, "val")
     # The data decides N, K, n and the teacher's width; the preset decides everything else.
     model_config = model_config.replace(num_points=train_set.num_points, num_keyframes=train_set.num_keyframes,
