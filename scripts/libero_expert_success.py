@@ -1,6 +1,7 @@
 """Success rate of the scripted LIBERO expert per task, from random initial placements (no rendering).
 
-    python scripts/libero_expert_success.py --suite libero_object --tasks 0 1 2 --seeds 10 --out FILE.json
+    python scripts/libero_expert_success.py --suite libero_object --tasks 0 1 2 --seeds 10 --first-seed 100 \
+        --out FILE.json
 
 Seed s draws the task's initial placement as ``roboflow4d collect`` does for demo seed s; each seed tries the
 grasp variants in turn, as a collection does. The JSON has, per task, the seeds that succeeded, the variant
@@ -21,6 +22,7 @@ from roboflow4d.data.collect_libero import official_info, rollout_demo
 from roboflow4d.data.libero_hdf5 import write_demos
 from roboflow4d.envs.libero import LiberoScene, get_task, suite_size
 from roboflow4d.envs.libero_expert import GRASP_VARIANTS, run_expert
+from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import write_json
 
 
@@ -55,7 +57,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", required=True)
     parser.add_argument("--tasks", type=int, nargs="*", default=None)
-    parser.add_argument("--seeds", type=int, default=10, help="placements per task (seeds 0..N-1)")
+    parser.add_argument("--seeds", type=int, default=10, help="placements per task")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="the first placement seed (the expert was tuned on seeds 0-4; 100 on are untouched)")
     parser.add_argument("--out", required=True)
     parser.add_argument("--demos", default=None, help="folder for the official-schema demo files")
     args = parser.parse_args()
@@ -64,11 +68,16 @@ def main() -> None:
     for index in tasks:
         env_id = f"{args.suite}/{index}"
         get_task(env_id)
-        results.append(task_rate(env_id, range(args.seeds), args.demos))
+        try:
+            results.append(task_rate(env_id, range(args.first_seed, args.first_seed + args.seeds), args.demos))
+        except RoboFlow4DError as err:  # a step the expert has no skill for: the task is in the table, at 0
+            results.append({"env": env_id, "instruction": get_task(env_id).instruction, "successes": 0,
+                            "tried": args.seeds, "first_variant": 0, "runs": [], "error": str(err), "seconds": 0.0})
         r = results[-1]
         print(f"{env_id}: {r['successes']}/{r['tried']} ({r['seconds']:.0f} s)", flush=True)
         write_json(args.out, {"command": "python scripts/libero_expert_success.py " + " ".join(
-            ["--suite", args.suite, "--tasks", *map(str, tasks), "--seeds", str(args.seeds), "--out", args.out]
+            ["--suite", args.suite, "--tasks", *map(str, tasks), "--seeds", str(args.seeds),
+             "--first-seed", str(args.first_seed), "--out", args.out]
             + (["--demos", args.demos] if args.demos else [])),
             "date": date.today().isoformat(), "machine": f"{platform.machine()}, {platform.python_version()}",
             "tasks": results})

@@ -110,7 +110,9 @@ def test_the_scripted_expert_solves_the_task_from_a_random_placement(scene):
     assert result.actions.shape == (len(result.success), 7)
     assert len(result.states) == len(result.actions) + 1
     closes = result.actions[:, -1] > 0
-    assert closes.any() and not closes[0] and not closes[-1]  # opens, grasps, releases
+    # comes open and grasps; the rollout ends at the task's success, which LIBERO may count while the can,
+    # still held, already touches the basket's inside
+    assert closes.any() and not closes[0]
 
 
 def test_the_official_schema_file_round_trips_and_imports_to_the_same_frames(scene, rollout, tmp_path):
@@ -282,13 +284,13 @@ def test_a_libero_demo_as_lerobot_and_as_a_recording_folder_imports_back_by_forw
 
 def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
     from roboflow4d.envs.libero import LiberoScene
-    from roboflow4d.envs.libero_expert import MAX_GRASP_WIDTH, PickPlaceExpert, run_expert
+    from roboflow4d.envs.libero_expert import MAX_GRASP_WIDTH, TaskExpert, run_expert
 
     scene = LiberoScene("libero_spatial/0")  # "pick up the black bowl between the plate and the ramekin ..."
     try:
         scene.reset_random(0)
-        expert = PickPlaceExpert(scene)
-        bowl = expert._points(expert.object_name)
+        expert = TaskExpert(scene)
+        bowl = expert._points(expert.steps[0].subject)
         grasp, _ = expert._grasp_plan(bowl)
         centre = (bowl[:, :2].max(0) + bowl[:, :2].min(0)) / 2
         assert np.ptp(bowl[:, 0]) > MAX_GRASP_WIDTH  # too wide for the fingers: a rim grasp

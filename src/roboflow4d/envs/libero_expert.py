@@ -1,15 +1,27 @@
-"""A scripted pick-and-place expert for LIBERO from privileged simulator state (object poses, OSC control).
+"""A scripted expert for LIBERO from privileged simulator state (object poses, joint states, OSC control).
 
 The official LIBERO demonstrations are human teleoperation and cannot be downloaded here; this expert makes
-demonstrations of the pick-and-place tasks ("pick up the X and place it in/on the Y": all of LIBERO-Object
-and most of LIBERO-Spatial). It reads the two objects of interest of the task (``obj_of_interest``: the one to
-move, then the target), and runs a fixed sequence of waypoints with a proportional controller on the grip
-site: above the object, down to the grasp, close, lift, above the target, down, open, up. The grasp closes
-across the object's narrower horizontal side (the gripper turns about the vertical to match it).
+demonstrations instead. A task is read off its BDDL goal as steps (:func:`roboflow4d.envs.libero_tasks.task_steps`:
+place, push, open, close, turn on, turn off), done one after another; each step's waypoints are planned when
+it starts, from the poses of that moment, and run with a proportional controller on the grip site:
+
+- **place** X on / in Y (an object, or a region: a burner, a drawer's inside, the cabinet's top): above X,
+  down to the grasp, close, lift, over Y, down, open, up. The grasp closes across X's narrower horizontal side
+  (the hand turns about the vertical to match it); an object wider than the open gripper (a bowl) is held by
+  its rim on the side facing the robot. X's centre, not the hand, goes over Y.
+- **push** X to a region is done as a placement onto it. LIBERO's one pushed object, a plate, sits 0.7 m out,
+  where the arm cannot reach the table's height on its far side to push it (the elbow is straight), and its
+  collision shape is one convex disk, so fingers cannot push its rim from inside either; held by the rim it
+  is lifted and set down on the region, which often slips (the record gives the rate).
+- **open** a drawer: the hand turns to point into the drawer, its fingers closing vertically, grasps the
+  handle (the drawer's part that stands out furthest along the way it opens), pulls it out along its slide and
+  lets go. **close** a drawer: the closed hand, pointing down, pushes its front back in.
+- **turn on / off** a stove: the hand grasps the knob's grip above its hinge and turns about the vertical.
 
 In clutter the hand can meet a neighbouring object on the way down; :data:`GRASP_VARIANTS` are the grasps that
 a collection tries in turn (the same start, replayed), keeping the first that succeeds. It is an expert for
-making data, not a baseline: it sees the true object poses.
+making data, not a baseline: it sees the true poses. A step it has no skill for (a hinged door) is refused
+with an error that names it.
 """
 
 from __future__ import annotations
@@ -19,12 +31,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from roboflow4d.envs.libero import LiberoScene
+from roboflow4d.envs.libero_tasks import CLOSE, OPEN, PLACE, PUSH, TURN_OFF, TURN_ON, Step, task_steps
 from roboflow4d.errors import RoboFlow4DError
 
-OPEN, CLOSE = -1.0, 1.0
+OPENED, CLOSED = -1.0, 1.0  # the gripper action: open, close
 MAX_GRASP_WIDTH = 0.07  # metres: wider objects are held by the rim (the Panda opens to 0.08)
 POS_SCALE = 0.05  # metres per unit action (OSC_POSE output_max)
 ROT_SCALE = 0.5  # radians per unit action
+ROT_TOLERANCE = 0.05  # radians: a waypoint's orientation is reached
 
 
 @dataclass(frozen=True)
@@ -44,6 +58,27 @@ class ExpertConfig:
     grasp_shift: float = 0.0  # metres along the closing direction (room for the hand beside a neighbour)
     rim_inset: float = 0.012  # metres inside the rim that a rim grasp closes on (the wall's middle)
     rim_depth: float = 0.02  # metres below the rim's top that a rim grasp holds it
+    handle_standoff: float = 0.10  # metres out from a drawer's handle that the hand lines up before going in
+    drawer_pull: float = 0.17  # metres a drawer is pulled out (LIBERO's drawers slide 0.16 and are open beyond 0.14)
+    retreat: float = 0.15  # metres the hand comes back towards the robot after letting go of a drawer's handle
+    knob_turn: float = 1.2  # radians a stove knob is turned (on beyond 0.5, the hinge stops at 2.1)
+
+
+@dataclass(frozen=True)
+class Move:
+    """Go to ``pos`` (and turn to ``rot``, when given) with the gripper command ``gripper``."""
+
+    pos: np.ndarray
+    gripper: float
+    rot: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Hold:
+    """Stay for ``steps`` control steps with the gripper command ``gripper`` (to close or open it)."""
+
+    steps: int
+    gripper: float
 
 
 def _axis_angle(rot: np.ndarray) -> np.ndarray:
@@ -66,46 +101,129 @@ def _rot_z(theta: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
-class PickPlaceExpert:
-    """Closed-loop waypoint controller; :meth:`act` gives the next 7-D action, None when it has finished."""
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix of ``angle`` radians about ``axis`` (Rodrigues)."""
+    k = _unit(np.asarray(axis, dtype=np.float64))
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+class TaskExpert:
+    """Closed-loop waypoint controller for a task's steps; :meth:`act` gives the next 7-D action, None when
+    every step has run."""
 
     def __init__(self, scene: LiberoScene, config: ExpertConfig | None = None):
         self.scene, self.config = scene, config or ExpertConfig()
-        objects = list(getattr(scene.env.env, "obj_of_interest", []))
-        if len(objects) != 2:
-            raise RoboFlow4DError(
-                f"{scene.task.env_id}: the scripted expert does pick-and-place between two objects of interest; "
-                f"this task has {objects}"
-            )
-        self.object_name, self.target_name = objects
+        self.steps = task_steps(scene.env.env.parsed_problem)
+        for step in self.steps:  # a step without a skill is refused now, before anything runs
+            if step.kind in (OPEN, CLOSE) and self._is_hinge(step):
+                raise RoboFlow4DError(f"{scene.task.env_id}: the scripted expert cannot {step.kind} a hinged door "
+                                      f"({step.subject})")
 
     # ---- privileged geometry -----------------------------------------------------------------------
-    def _points(self, name: str) -> np.ndarray:
-        """World corners of the bounding boxes of every geom of an object (all its bodies)."""
-        sim = self.scene.sim
-        mj, data = sim.model._model, sim.data._data
-        obj = self.scene.env.env.objects_dict.get(name) or self.scene.env.env.fixtures_dict.get(name)
-        root = sim.model.body_name2id(obj.root_body)
+    def _bodies(self, root: int) -> set[int]:
+        """A body and every body below it."""
+        mj = self.scene.sim.model._model
         bodies = {root}
-        for b in range(mj.nbody):  # the object's subtree
+        for b in range(mj.nbody):
             parent = b
             while parent not in bodies and parent != 0:
                 parent = mj.body_parentid[parent]
             if parent in bodies:
                 bodies.add(b)
+        return bodies
+
+    def _geom_points(self, bodies: set[int], *, solid: bool = False) -> np.ndarray:
+        """World corners of the bounding boxes of the geoms of ``bodies`` (a mesh: its vertices, exact);
+        ``solid``: only the geoms that collide."""
+        sim = self.scene.sim
+        mj, data = sim.model._model, sim.data._data
         corners = []
         signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
         for g in np.flatnonzero(np.isin(mj.geom_bodyid, list(bodies))):
-            if mj.geom_type[g] == 7 and mj.geom_dataid[g] >= 0:  # a mesh: its own vertices, exact
+            if solid and not (mj.geom_contype[g] or mj.geom_conaffinity[g]):
+                continue
+            if mj.geom_type[g] == 7 and mj.geom_dataid[g] >= 0:
                 m = mj.geom_dataid[g]
                 local = mj.mesh_vert[mj.mesh_vertadr[m]: mj.mesh_vertadr[m] + mj.mesh_vertnum[m]]
             else:  # a primitive: the corners of its bounding box
                 local = mj.geom_aabb[g, :3] + signs * mj.geom_aabb[g, 3:]
             rot = data.geom_xmat[g].reshape(3, 3)
             corners.append(local @ rot.T + data.geom_xpos[g])
-        if not corners:
+        return np.concatenate(corners) if corners else np.zeros((0, 3))
+
+    def _points(self, name: str) -> np.ndarray:
+        """World corners of every geom of an object or fixture (all its bodies)."""
+        env = self.scene.env.env
+        obj = env.objects_dict.get(name) or env.fixtures_dict.get(name)
+        if obj is None:
+            raise RoboFlow4DError(f"{self.scene.task.env_id}: no object or fixture named {name!r}")
+        points = self._geom_points(self._bodies(self.scene.sim.model.body_name2id(obj.root_body)))
+        if not len(points):
             raise RoboFlow4DError(f"{name} has no geoms to locate")
-        return np.concatenate(corners)
+        return points
+
+    def _is_region(self, name: str) -> bool:
+        env = self.scene.env.env
+        return name not in env.objects_dict and name not in env.fixtures_dict and name in env.object_sites_dict
+
+    def _region_box(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """A region's centre and horizontal half extents in the world (its site's box, turned)."""
+        data = self.scene.sim.data
+        site = self.scene.env.env.object_sites_dict[name]
+        rot = np.asarray(data.get_site_xmat(name)).reshape(3, 3)
+        half = np.abs(rot @ np.asarray(site.size, dtype=np.float64))
+        return np.asarray(data.get_site_xpos(name), dtype=np.float64).copy(), half
+
+    def _place_point(self, target: str) -> np.ndarray:
+        """Where the held object's centre goes down to: over the target's footprint centre, at its top (a
+        region: the top of its own body's geoms inside it, or its centre where nothing is)."""
+        if not self._is_region(target):
+            pts = self._points(target)
+            centre_xy = _footprint_centre(pts)
+            return np.array([centre_xy[0], centre_xy[1], pts[:, 2].max()])
+        centre, half = self._region_box(target)
+        mj = self.scene.sim.model._model
+        body = mj.site_bodyid[self.scene.sim.model.site_name2id(target)]
+        pts = self._geom_points({body}, solid=True)
+        inside = pts[np.all(np.abs(pts[:, :2] - centre[:2]) <= half[:2], axis=1)] if len(pts) else pts
+        top = inside[:, 2].max() if len(inside) else centre[2]
+        return np.array([centre[0], centre[1], top])
+
+    def _robot_base_xy(self) -> np.ndarray:
+        return self.scene.sim.data.body_xpos[self.scene.sim.model.body_name2id("robot0_base")][:2].copy()
+
+    def _towards_base(self, point: np.ndarray, distance: float) -> np.ndarray:
+        """``point`` moved ``distance`` horizontally towards the robot's base."""
+        return point + np.array([*_unit(self._robot_base_xy() - point[:2]) * distance, 0.0])
+
+    def _out_from_under(self, name: str, pts: np.ndarray, rise: float) -> float:
+        """How far towards the robot an object must be carried before it can rise by ``rise`` without meeting
+        what is above it (0 when nothing is)."""
+        sim = self.scene.sim
+        mj, data = sim.model._model, sim.data._data
+        env = self.scene.env.env
+        own = self._bodies(sim.model.body_name2id(env.get_object(name).root_body))
+        robot = self._bodies(sim.model.body_name2id("robot0_base"))
+        geoms = [g for g in range(mj.ngeom) if (mj.geom_contype[g] or mj.geom_conaffinity[g])
+                 and mj.geom_bodyid[g] not in own | robot and mj.geom_bodyid[g] != 0]
+        half = np.stack([np.abs(data.geom_xmat[g].reshape(3, 3)) @ mj.geom_aabb[g, 3:] for g in geoms])
+        centre = np.stack([data.geom_xpos[g] + data.geom_xmat[g].reshape(3, 3) @ mj.geom_aabb[g, :3] for g in geoms])
+        low, high = centre - half, centre + half
+        lo, hi = pts.min(0), pts.max(0)
+        way = _unit(self._robot_base_xy() - (lo[:2] + hi[:2]) / 2)
+        for out in np.arange(0.0, 0.30, 0.02):
+            shift = way * out
+            above = ((low[:, 2] < hi[2] + rise) & (high[:, 2] > hi[2] + 0.005)
+                     & np.all(low[:, :2] < hi[:2] + shift + 0.01, axis=1)
+                     & np.all(high[:, :2] > lo[:2] + shift - 0.01, axis=1))
+            if not above.any():
+                return float(out)
+        return 0.0
 
     def _grasp_plan(self, pts: np.ndarray) -> tuple[np.ndarray, float]:
         """Grasp position of the grip site and the yaw of the closing direction: across the object's narrow
@@ -118,67 +236,180 @@ class PickPlaceExpert:
         narrow = vecs[:, 0]  # the footprint's principal axis of least spread
         width = np.ptp(xy @ narrow)
         if width > MAX_GRASP_WIDTH:
-            base = self.scene.sim.data.body_xpos[self.scene.sim.model.body_name2id("robot0_base")][:2]
-            towards = (base - centre_xy) / np.linalg.norm(base - centre_xy)
+            towards = _unit(self._robot_base_xy() - centre_xy)
             rim = np.max(xy @ towards)  # the rim's distance from the centre on the robot's side
             point = centre_xy + towards * (rim - self.config.rim_inset)
             return np.array([point[0], point[1], top - self.config.rim_depth]), float(np.arctan2(*towards[::-1]))
         z = max(top - self.config.grasp_depth, (top + bottom) / 2, bottom + self.config.min_grasp_height)
         return np.array([centre_xy[0], centre_xy[1], z]), float(np.arctan2(narrow[1], narrow[0]))
 
-    def _place_point(self) -> np.ndarray:
-        pts = self._points(self.target_name)
-        centre_xy = _footprint_centre(pts)
-        return np.array([centre_xy[0], centre_xy[1], pts[:, 2].max()])
+    def _joint(self, step: Step) -> tuple[str, object]:
+        """The joint a drawer region or a knob's fixture moves, and the fixture's LIBERO object (its ranges)."""
+        env = self.scene.env.env
+        if step.subject in env.object_sites_dict:
+            site = env.object_sites_dict[step.subject]
+            return site.joints[0], env.get_object(site.parent_name)
+        fixture = env.get_object(step.subject)
+        mj = self.scene.sim.model._model
+        bodies = self._bodies(self.scene.sim.model.body_name2id(fixture.root_body))
+        moving = [j for j in range(mj.njnt) if mj.jnt_bodyid[j] in bodies and mj.jnt_type[j] in (2, 3)]
+        if len(moving) != 1:
+            raise RoboFlow4DError(f"{self.scene.task.env_id}: {step.subject} has {len(moving)} joints, the expert "
+                                  f"can {step.kind} only a fixture with one")
+        return self.scene.sim.model.joint_id2name(moving[0]), fixture
+
+    def _is_hinge(self, step: Step) -> bool:
+        joint, _ = self._joint(step)
+        sim = self.scene.sim
+        return int(sim.model._model.jnt_type[sim.model.joint_name2id(joint)]) == 3
 
     # ---- control -----------------------------------------------------------------------------------
     def _tcp(self) -> tuple[np.ndarray, np.ndarray]:
         pose = self.scene.link_poses()[-1].astype(np.float64)
         return pose[:3, 3], pose[:3, :3]
 
-    def reset(self) -> None:
-        _, rot = self._tcp()
-        pts = self._points(self.object_name)
-        grasp, narrow_yaw = self._grasp_plan(pts)
-        # Fingers close along the grip site's x axis: turn about the vertical so that it lies along the narrow
-        # side, by the smaller of the two equivalent turns.
-        closing = rot[:, 0]
-        turn = narrow_yaw + self.config.yaw_offset - np.arctan2(closing[1], closing[0])
-        turn = (turn + np.pi / 2) % np.pi - np.pi / 2
-        self._grasp_rot = _rot_z(turn) @ rot
-        grasp = grasp + self.config.grasp_shift * self._grasp_rot[:, 0] * np.array([1.0, 1.0, 0.0])
-        self._rot = self._grasp_rot
+    def _turned(self, rot: np.ndarray, yaw: float) -> np.ndarray:
+        """``rot`` turned about the vertical so that its closing direction (x) lies along ``yaw``, by the
+        smaller of the two equivalent turns."""
+        turn = yaw - np.arctan2(rot[1, 0], rot[0, 0])
+        return _rot_z((turn + np.pi / 2) % np.pi - np.pi / 2) @ rot
+
+    def _place(self, step: Step) -> list:
         cfg = self.config
+        _, rot = self._tcp()
+        pts = self._points(step.subject)
+        grasp, narrow_yaw = self._grasp_plan(pts)
+        grasp_rot = self._turned(self._down, narrow_yaw + cfg.yaw_offset)
+        grasp = grasp + cfg.grasp_shift * grasp_rot[:, 0] * np.array([1.0, 1.0, 0.0])
         held_offset = grasp[:2] - _footprint_centre(pts)  # the object's centre goes over the target
-        place = self._place_point() + np.array([*held_offset, 0.0])
+        place = self._place_point(step.target) + np.array([*held_offset, 0.0])
         carry_z = max(grasp[2] + cfg.lift, place[2] + cfg.place_height + 0.08)
-        self._waypoints = [
-            ("move", grasp + [0, 0, cfg.hover], OPEN),
-            ("move", grasp, OPEN),
-            ("hold", cfg.close_steps, CLOSE),
-            ("move", np.array([grasp[0], grasp[1], carry_z]), CLOSE),
-            ("move", np.array([place[0], place[1], carry_z]), CLOSE),
-            ("move", place + [0, 0, cfg.place_height], CLOSE),
-            ("hold", cfg.open_steps, OPEN),
-            ("move", place + [0, 0, cfg.place_height + 0.1], OPEN),
+        # under something (an open drawer above it): out from under it, towards the robot, before going up
+        out = self._out_from_under(step.subject, pts, carry_z - grasp[2])
+        lifted = self._towards_base(grasp + [0, 0, 0.01], out)
+        return [
+            Move(grasp + [0, 0, cfg.hover], OPENED, grasp_rot),
+            Move(grasp, OPENED),
+            Hold(cfg.close_steps, CLOSED),
+            *([Move(grasp + [0, 0, 0.01], CLOSED), Move(lifted, CLOSED)] if out else []),
+            Move(np.array([lifted[0], lifted[1], carry_z]), CLOSED),
+            Move(np.array([place[0], place[1], carry_z]), CLOSED),
+            Move(place + [0, 0, cfg.place_height], CLOSED),
+            Hold(cfg.open_steps, OPENED),
+            Move(place + [0, 0, cfg.place_height + 0.1], OPENED),
         ]
-        self._index, self._count = 0, 0
+
+    def _drawer(self, step: Step) -> list:
+        cfg = self.config
+        sim = self.scene.sim
+        joint, fixture = self._joint(step)
+        mj, data = sim.model._model, sim.data._data
+        j = sim.model.joint_name2id(joint)
+        opens = min(fixture.object_properties["articulation"]["default_open_ranges"]) < 0
+        axis = data.xmat[mj.jnt_bodyid[j]].reshape(3, 3) @ mj.jnt_axis[j]
+        out = _unit((-axis if opens else axis)[:2])  # the way the drawer slides out, horizontal
+        pts = self._geom_points({int(mj.jnt_bodyid[j])}, solid=True)
+        reach = pts[:, :2] @ out
+        handle = pts[reach >= reach.max() - 0.015]  # what stands out furthest: the handle's bar
+        centre = np.array([*_footprint_centre(handle), (handle[:, 2].max() + handle[:, 2].min()) / 2])
+        face = centre[:2] @ out  # the handle's front
+        qpos = float(data.qpos[mj.jnt_qposadr[j]])
+        # pointing into the drawer, the fingers closing vertically: the hand turned about the vertical so that it
+        # closes along the slide, then tipped forward by a right angle (the least turn there is). Closing too:
+        # pushed from above, the forearm meets the cabinet's top.
+        level = self._turned(self._down, float(np.arctan2(out[1], out[0])))
+        rot = _rotation(np.cross([0.0, 0.0, -1.0], [*-out, 0.0]), np.pi / 2) @ level
+        along = np.array([*out, 0.0])
+        if step.kind == OPEN:
+            grip = centre  # the pads either side of the bar, above and below it
+            end = grip + along * cfg.drawer_pull
+            moves = [Move(grip + along * cfg.handle_standoff + [0, 0, 0.05], OPENED, rot),
+                     Move(grip + along * cfg.handle_standoff, OPENED), Move(grip, OPENED),
+                     Hold(cfg.close_steps, CLOSED), Move(end, CLOSED), Hold(cfg.open_steps, OPENED)]
+            gripper = OPENED
+        else:
+            touch = np.array([*(centre[:2] + out * (reach.max() - face + 0.01)), centre[2]])  # fingertips on the bar
+            end = touch - along * (abs(qpos) + 0.01)  # the drawer's travel out, and a little more
+            start = touch + along * cfg.handle_standoff
+            moves = [Hold(cfg.close_steps, CLOSED), Move(start + [0, 0, 0.05], CLOSED, rot), Move(start, CLOSED),
+                     Move(touch, CLOSED), Move(end, CLOSED)]
+            gripper = CLOSED
+        back = end + along * 0.06
+        return [
+            *moves,
+            Move(back, gripper),
+            # back towards the robot before turning down: rising and turning out there straightens the arm (the
+            # elbow at its limit), where the controller cannot bring it back
+            Move(self._towards_base(back, cfg.retreat), gripper),
+            Move(self._towards_base(back + [0, 0, 0.10], cfg.retreat), gripper, level),
+        ]
+
+    def _knob(self, step: Step) -> list:
+        cfg = self.config
+        sim = self.scene.sim
+        joint, _ = self._joint(step)
+        mj, data = sim.model._model, sim.data._data
+        j = sim.model.joint_name2id(joint)
+        anchor = np.asarray(data.xanchor[j], dtype=np.float64)
+        pts = self._geom_points({int(mj.jnt_bodyid[j])}, solid=True)
+        near = pts[np.linalg.norm(pts[:, :2] - anchor[:2], axis=1) < 0.06]
+        top = near[:, 2].max()
+        grip = pts[pts[:, 2] > top - 0.01]  # the grip standing up on the knob
+        xy = grip[:, :2] - grip[:, :2].mean(0)
+        _, vecs = np.linalg.eigh(xy.T @ xy)
+        across = vecs[:, 0]  # the grip's thin side
+        rot = self._turned(self._down, float(np.arctan2(across[1], across[0])))
+        at = np.array([anchor[0], anchor[1], top - 0.015])
+        turn = cfg.knob_turn if step.kind == TURN_ON else -cfg.knob_turn
+        return [
+            Move(at + [0, 0, cfg.hover], OPENED, rot),
+            Move(at, OPENED),
+            Hold(cfg.close_steps, CLOSED),
+            Move(at, CLOSED, _rot_z(turn) @ rot),
+            Hold(cfg.open_steps, OPENED),
+            Move(at + [0, 0, cfg.hover], OPENED),
+        ]
+
+    def _plan(self, step: Step) -> list:
+        if step.kind in (PLACE, PUSH):  # a push is a placement (see the module's doc)
+            return self._place(step)
+        if step.kind in (OPEN, CLOSE):
+            return self._drawer(step)
+        if step.kind in (TURN_ON, TURN_OFF):
+            return self._knob(step)
+        raise RoboFlow4DError(f"{self.scene.task.env_id}: the scripted expert has no skill for {step.kind!r}")
+
+    def reset(self) -> None:
+        _, self._down = self._tcp()  # the hand's start: pointing down, the orientation every step turns from
+        self._rot = self._down
+        self._next, self._queue, self._count = 0, [], 0
 
     def act(self) -> np.ndarray | None:
         cfg = self.config
-        while self._index < len(self._waypoints):
-            kind, target, gripper = self._waypoints[self._index]
+        while True:
+            if not self._queue:
+                if self._next == len(self.steps):
+                    return None
+                self._queue = self._plan(self.steps[self._next])
+                self._next += 1
+            waypoint = self._queue[0]
             pos, rot = self._tcp()
-            done = (self._count >= target) if kind == "hold" else (
-                np.linalg.norm(target - pos) < cfg.tolerance or self._count >= cfg.max_waypoint_steps)
+            if isinstance(waypoint, Move) and waypoint.rot is not None:
+                self._rot = waypoint.rot
+            error = _axis_angle(self._rot @ rot.T)
+            if isinstance(waypoint, Hold):
+                done = self._count >= waypoint.steps
+            else:
+                done = self._count >= cfg.max_waypoint_steps or (
+                    np.linalg.norm(waypoint.pos - pos) < cfg.tolerance and np.linalg.norm(error) < ROT_TOLERANCE)
             if done:
-                self._index, self._count = self._index + 1, 0
+                self._queue, self._count = self._queue[1:], 0
                 continue
             self._count += 1
-            move = np.zeros(3) if kind == "hold" else np.clip(cfg.gain * (target - pos) / POS_SCALE, -1, 1)
-            turn = np.clip(cfg.gain * _axis_angle(self._rot @ rot.T) / ROT_SCALE, -1, 1)
-            return np.concatenate([move, turn, [gripper]])
-        return None
+            move = np.zeros(3) if isinstance(waypoint, Hold) else np.clip(cfg.gain * (waypoint.pos - pos) / POS_SCALE,
+                                                                           -1, 1)
+            turn = np.clip(cfg.gain * error / ROT_SCALE, -1, 1)
+            return np.concatenate([move, turn, [waypoint.gripper]])
 
 
 GRASP_VARIANTS = (ExpertConfig(), ExpertConfig(grasp_shift=0.015), ExpertConfig(grasp_shift=-0.015),
@@ -198,7 +429,7 @@ class ExpertRollout:
 
 def run_expert(scene: LiberoScene, *, max_steps: int, config: ExpertConfig | None = None) -> ExpertRollout:
     """Run the expert from the scene's current state (no rendering) until success, its end, or ``max_steps``."""
-    expert = PickPlaceExpert(scene, config)
+    expert = TaskExpert(scene, config)
     expert.reset()
     actions, states, success = [], [scene.get_state()], []
     extra = -1

@@ -1,0 +1,58 @@
+"""The scripted LIBERO expert's skills beyond pick-and-place, each on a real task read off its BDDL goal:
+opening a drawer, turning on the stove, two placements in a row, and the clear refusal of a hinged door."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero", reason="LIBERO is an extra: make setup-libero")
+
+from roboflow4d.errors import RoboFlow4DError  # noqa: E402
+
+pytestmark = pytest.mark.sim
+
+
+def _run(env_id: str, seed: int):
+    from roboflow4d.envs.libero import LiberoScene
+    from roboflow4d.envs.libero_expert import run_expert
+
+    scene = LiberoScene(env_id)
+    try:
+        scene.reset_random(seed)
+        goal = scene.env.env.parsed_problem["goal_state"]
+        before = [bool(scene.env.env._eval_predicate(p)) for p in goal]
+        rollout = run_expert(scene, max_steps=scene.task.max_steps)
+        after = [bool(scene.env.env._eval_predicate(p)) for p in goal]
+        return rollout, before, after
+    finally:
+        scene.close()
+
+
+def test_the_expert_opens_a_drawer_by_its_handle():
+    rollout, before, after = _run("libero_goal/0", 0)  # "open the middle drawer of the cabinet"
+    assert before == [False] and after == [True] and rollout.succeeded
+    closes = rollout.actions[:, -1] > 0
+    assert not closes[0] and closes[-1]  # comes open, and holds the handle while the pull opens the drawer
+    pulled = rollout.actions[closes, :3]
+    assert np.linalg.norm(pulled.mean(0)) > 0.3  # the held hand moves (a pull), not only grips
+
+
+def test_the_expert_turns_the_stove_on():
+    rollout, before, after = _run("libero_goal/7", 0)  # "turn on the stove"
+    assert before == [False] and after == [True] and rollout.succeeded
+    turns = np.abs(rollout.actions[:, 5])  # the hand turns about the vertical while it holds the knob
+    assert turns[rollout.actions[:, -1] > 0].max() > 0.5
+
+
+def test_the_expert_does_two_placements_in_the_goals_order():
+    rollout, before, after = _run("libero_10/4", 0)  # the white mug on the left plate, the other on the right
+    assert before == [False, False] and after == [True, True] and rollout.succeeded
+    grasps = np.flatnonzero(np.diff((rollout.actions[:, -1] > 0).astype(int)) == 1)
+    assert len(grasps) == 2  # closes twice: one grasp per mug
+
+
+def test_a_hinged_door_is_refused_by_name():
+    with pytest.raises(RoboFlow4DError, match=r"libero_10/9: the scripted expert cannot close a hinged door "
+                                              r"\(microwave_1\)"):
+        _run("libero_10/9", 0)  # "put the yellow and white mug in the microwave and close it"
