@@ -291,7 +291,7 @@ def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
         scene.reset_random(0)
         expert = TaskExpert(scene)
         bowl = expert._points(expert.steps[0].subject)
-        grasp, _ = expert._grasp_plan(bowl)
+        grasp, _ = expert._grasp_plan(expert.steps[0].subject, bowl)
         centre = (bowl[:, :2].max(0) + bowl[:, :2].min(0)) / 2
         assert np.ptp(bowl[:, 0]) > MAX_GRASP_WIDTH  # too wide for the fingers: a rim grasp
         assert np.linalg.norm(grasp[:2] - centre) > 0.03  # at the rim, not the centre

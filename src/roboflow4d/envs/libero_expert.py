@@ -38,7 +38,18 @@ OPENED, CLOSED = -1.0, 1.0  # the gripper action: open, close
 MAX_GRASP_WIDTH = 0.07  # metres: wider objects are held by the rim (the Panda opens to 0.08)
 POS_SCALE = 0.05  # metres per unit action (OSC_POSE output_max)
 ROT_SCALE = 0.5  # radians per unit action
+# the open hand's body above its fingertips (metres): half its extent along and across the closing direction,
+# and the heights above the grip site it spans (the fingers below are left out: they straddle what they grasp)
+HAND_HALF = (0.11, 0.035)
+HAND_ABOVE = (0.05, 0.16)
+TALL = 0.08  # metres: a wide object taller than this is not a bowl; it may have a handle (:meth:`TaskExpert._handle`)
+HANDLE_FROM = 0.6  # the outer part of a footprint's long axis, as a share of its half-extent on that side
+HANDLE_THICKNESS = 0.03  # metres: a handle is at most this thick across (and at least this tall)
+# spots of a region tried for a placement, in halves of its half extents: its centre first
+FREE_SPOTS = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+RIM_TURNS = (0.0, np.pi / 4, -np.pi / 4, np.pi / 2, -np.pi / 2)  # sides of a rim grasp tried, from the robot's
 ROT_TOLERANCE = 0.05  # radians: a waypoint's orientation is reached
+VIA_LOOSENESS = 3.0  # a via point's tolerances are this many times a waypoint's (2.4 cm, 0.15 rad)
 
 
 @dataclass(frozen=True)
@@ -60,17 +71,19 @@ class ExpertConfig:
     rim_depth: float = 0.02  # metres below the rim's top that a rim grasp holds it
     handle_standoff: float = 0.10  # metres out from a drawer's handle that the hand lines up before going in
     drawer_pull: float = 0.17  # metres a drawer is pulled out (LIBERO's drawers slide 0.16 and are open beyond 0.14)
-    retreat: float = 0.15  # metres the hand comes back towards the robot after letting go of a drawer's handle
+    retreat: float = 0.15  # metres the hand comes back towards the robot after a drawer, before going home
     knob_turn: float = 1.2  # radians a stove knob is turned (on beyond 0.5, the hinge stops at 2.1)
 
 
 @dataclass(frozen=True)
 class Move:
-    """Go to ``pos`` (and turn to ``rot``, when given) with the gripper command ``gripper``."""
+    """Go to ``pos`` (and turn to ``rot``, when given) with the gripper command ``gripper``; a ``via`` point
+    is passed within a looser tolerance (where the next waypoint corrects what is left)."""
 
     pos: np.ndarray
     gripper: float
     rot: np.ndarray | None = None
+    via: bool = False
 
 
 @dataclass(frozen=True)
@@ -194,6 +207,29 @@ class TaskExpert:
         top = inside[:, 2].max() if len(inside) else centre[2]
         return np.array([centre[0], centre[1], top])
 
+    def _origin(self, name: str) -> np.ndarray:
+        """An object's origin, horizontally: where LIBERO's region predicates look for it."""
+        env = self.scene.env.env
+        return np.asarray(self.scene.sim.data.body_xpos[env.obj_body_id[name]][:2], dtype=np.float64).copy()
+
+    def _free_spot(self, name: str, region: str, footprint: np.ndarray) -> np.ndarray:
+        """Where in a region an object's origin goes down to (at the region's top): its centre, or where
+        something already stands there (a second pot on the burner), the spot of those halfway to its edge
+        where the object's footprint (``footprint``: its points about its origin) meets least of it."""
+        centre, half = self._region_box(region)
+        top = self._place_point(region)[2]
+        low, high = self._obstacles(name)
+        spots = [centre[:2] + half[:2] * np.array([i, j]) / 2 for i, j in FREE_SPOTS]
+        lo_z, hi_z = top + 0.01, top + 0.12
+
+        def met(spot: np.ndarray) -> float:
+            lo = np.array([*(spot + footprint.min(0)), lo_z])
+            hi = np.array([*(spot + footprint.max(0)), hi_z])
+            return float(np.prod(np.clip(np.minimum(high, hi) - np.maximum(low, lo), 0.0, None), axis=1).sum())
+
+        spot = spots[int(np.argmin([met(p) for p in spots]))]
+        return np.array([spot[0], spot[1], top])
+
     def _robot_base_xy(self) -> np.ndarray:
         return self.scene.sim.data.body_xpos[self.scene.sim.model.body_name2id("robot0_base")][:2].copy()
 
@@ -201,19 +237,24 @@ class TaskExpert:
         """``point`` moved ``distance`` horizontally towards the robot's base."""
         return point + np.array([*_unit(self._robot_base_xy() - point[:2]) * distance, 0.0])
 
-    def _out_from_under(self, name: str, pts: np.ndarray, rise: float) -> float:
-        """How far towards the robot an object must be carried before it can rise by ``rise`` without meeting
-        what is above it (0 when nothing is)."""
+    def _obstacles(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World bounding boxes (low, high corners) of the solid geoms of everything but the object ``name``,
+        the robot and the floor."""
         sim = self.scene.sim
         mj, data = sim.model._model, sim.data._data
-        env = self.scene.env.env
-        own = self._bodies(sim.model.body_name2id(env.get_object(name).root_body))
+        own = self._bodies(sim.model.body_name2id(self.scene.env.env.get_object(name).root_body))
         robot = self._bodies(sim.model.body_name2id("robot0_base"))
         geoms = [g for g in range(mj.ngeom) if (mj.geom_contype[g] or mj.geom_conaffinity[g])
                  and mj.geom_bodyid[g] not in own | robot and mj.geom_bodyid[g] != 0]
-        half = np.stack([np.abs(data.geom_xmat[g].reshape(3, 3)) @ mj.geom_aabb[g, 3:] for g in geoms])
-        centre = np.stack([data.geom_xpos[g] + data.geom_xmat[g].reshape(3, 3) @ mj.geom_aabb[g, :3] for g in geoms])
-        low, high = centre - half, centre + half
+        rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
+        half = np.abs(rot) @ mj.geom_aabb[geoms, 3:, None]
+        centre = data.geom_xpos[geoms] + (rot @ mj.geom_aabb[geoms, :3, None])[..., 0]
+        return centre - half[..., 0], centre + half[..., 0]
+
+    def _out_from_under(self, name: str, pts: np.ndarray, rise: float) -> float:
+        """How far towards the robot an object must be carried before it can rise by ``rise`` without meeting
+        what is above it (0 when nothing is)."""
+        low, high = self._obstacles(name)
         lo, hi = pts.min(0), pts.max(0)
         way = _unit(self._robot_base_xy() - (lo[:2] + hi[:2]) / 2)
         for out in np.arange(0.0, 0.30, 0.02):
@@ -225,23 +266,62 @@ class TaskExpert:
                 return float(out)
         return 0.0
 
-    def _grasp_plan(self, pts: np.ndarray) -> tuple[np.ndarray, float]:
+    def _hand_overlap(self, obstacles: tuple[np.ndarray, np.ndarray], grasp: np.ndarray, yaw: float) -> float:
+        """How much of what is around (cubic metres of bounding boxes) the open hand's body would meet, above
+        fingers at ``grasp`` closing along ``yaw``: 0 where it is clear."""
+        along, across = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+        extent = np.abs(along) * HAND_HALF[0] + np.abs(across) * HAND_HALF[1]
+        lo = np.array([*(grasp[:2] - extent), grasp[2] + HAND_ABOVE[0]])
+        hi = np.array([*(grasp[:2] + extent), grasp[2] + HAND_ABOVE[1]])
+        low, high = obstacles
+        return float(np.prod(np.clip(np.minimum(high, hi) - np.maximum(low, lo), 0.0, None), axis=1).sum())
+
+    def _grasp_plan(self, name: str, pts: np.ndarray) -> tuple[np.ndarray, float]:
         """Grasp position of the grip site and the yaw of the closing direction: across the object's narrow
         side; or, for an object wider than the open gripper (a bowl), across its rim on the side facing the
-        robot. ``pts``: the object's points (:meth:`_points`)."""
+        robot (or, where the hand would meet something there, the side nearest it where it meets least).
+        ``pts``: the object's points (:meth:`_points`)."""
         top, bottom = pts[:, 2].max(), pts[:, 2].min()
         centre_xy = _footprint_centre(pts)
         xy = pts[:, :2] - centre_xy
         _, vecs = np.linalg.eigh(xy.T @ xy)
         narrow = vecs[:, 0]  # the footprint's principal axis of least spread
         width = np.ptp(xy @ narrow)
+        if width > MAX_GRASP_WIDTH and top - bottom > TALL:
+            handle = self._handle(xy, pts, vecs[:, 1])
+            if handle is not None:
+                return handle[0] + [*centre_xy, 0.0], handle[1]
         if width > MAX_GRASP_WIDTH:
-            towards = _unit(self._robot_base_xy() - centre_xy)
-            rim = np.max(xy @ towards)  # the rim's distance from the centre on the robot's side
-            point = centre_xy + towards * (rim - self.config.rim_inset)
-            return np.array([point[0], point[1], top - self.config.rim_depth]), float(np.arctan2(*towards[::-1]))
+            facing = float(np.arctan2(*(self._robot_base_xy() - centre_xy)[::-1]))
+            rims = []  # (grasp, yaw) on each side tried, the side facing the robot first
+            for yaw in facing + np.array(RIM_TURNS):
+                towards = np.array([np.cos(yaw), np.sin(yaw)])
+                point = centre_xy + towards * (np.max(xy @ towards) - self.config.rim_inset)  # inside the rim there
+                rims.append((np.array([point[0], point[1], top - self.config.rim_depth]), float(yaw)))
+            obstacles = self._obstacles(name)
+            overlaps = [self._hand_overlap(obstacles, *r) for r in rims]
+            return rims[int(np.argmin(overlaps))]  # the first of the least crowded
         z = max(top - self.config.grasp_depth, (top + bottom) / 2, bottom + self.config.min_grasp_height)
         return np.array([centre_xy[0], centre_xy[1], z]), float(np.arctan2(narrow[1], narrow[0]))
+
+    @staticmethod
+    def _handle(xy: np.ndarray, pts: np.ndarray, long: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """A handle to hold a tall, wide object by (a moka pot): a thin part standing out at one end of the
+        footprint's long axis. Its grip-site position (relative to the footprint centre, horizontally) and the
+        closing yaw, across it; None when neither end is thin."""
+        reach = xy @ long
+        for end in (reach.max(), -reach.min()):
+            sign = 1.0 if end == reach.max() else -1.0
+            part = (sign * reach) > HANDLE_FROM * end
+            thin = np.array([-long[1], long[0]])
+            if part.sum() < 8 or np.ptp(xy[part] @ thin) > HANDLE_THICKNESS:
+                continue
+            z = pts[part, 2]
+            if np.ptp(z) < HANDLE_THICKNESS:
+                continue
+            centre = xy[part].mean(0)
+            return np.array([centre[0], centre[1], (z.max() + z.min()) / 2]), float(np.arctan2(thin[1], thin[0]))
+        return None
 
     def _joint(self, step: Step) -> tuple[str, object]:
         """The joint a drawer region or a knob's fixture moves, and the fixture's LIBERO object (its ranges)."""
@@ -278,25 +358,29 @@ class TaskExpert:
         cfg = self.config
         _, rot = self._tcp()
         pts = self._points(step.subject)
-        grasp, narrow_yaw = self._grasp_plan(pts)
+        grasp, narrow_yaw = self._grasp_plan(step.subject, pts)
         grasp_rot = self._turned(self._down, narrow_yaw + cfg.yaw_offset)
         grasp = grasp + cfg.grasp_shift * grasp_rot[:, 0] * np.array([1.0, 1.0, 0.0])
-        held_offset = grasp[:2] - _footprint_centre(pts)  # the object's centre goes over the target
-        place = self._place_point(step.target) + np.array([*held_offset, 0.0])
+        if self._is_region(step.target):  # the object's origin (what LIBERO checks) onto a free spot of it
+            origin = self._origin(step.subject)
+            place = self._free_spot(step.subject, step.target, pts[:, :2] - origin)
+            place = place + np.array([*(grasp[:2] - origin), 0.0])
+        else:  # the object's centre over the target's
+            place = self._place_point(step.target) + np.array([*(grasp[:2] - _footprint_centre(pts)), 0.0])
         carry_z = max(grasp[2] + cfg.lift, place[2] + cfg.place_height + 0.08)
         # under something (an open drawer above it): out from under it, towards the robot, before going up
         out = self._out_from_under(step.subject, pts, carry_z - grasp[2])
         lifted = self._towards_base(grasp + [0, 0, 0.01], out)
         return [
-            Move(grasp + [0, 0, cfg.hover], OPENED, grasp_rot),
+            Move(grasp + [0, 0, cfg.hover], OPENED, grasp_rot, via=True),
             Move(grasp, OPENED),
             Hold(cfg.close_steps, CLOSED),
-            *([Move(grasp + [0, 0, 0.01], CLOSED), Move(lifted, CLOSED)] if out else []),
-            Move(np.array([lifted[0], lifted[1], carry_z]), CLOSED),
-            Move(np.array([place[0], place[1], carry_z]), CLOSED),
+            *([Move(grasp + [0, 0, 0.01], CLOSED), Move(lifted, CLOSED, via=True)] if out else []),
+            Move(np.array([lifted[0], lifted[1], carry_z]), CLOSED, via=True),
+            Move(np.array([place[0], place[1], carry_z]), CLOSED, via=True),
             Move(place + [0, 0, cfg.place_height], CLOSED),
             Hold(cfg.open_steps, OPENED),
-            Move(place + [0, 0, cfg.place_height + 0.1], OPENED),
+            Move(place + [0, 0, cfg.place_height + 0.1], OPENED, via=True),
         ]
 
     def _drawer(self, step: Step) -> list:
@@ -323,25 +407,26 @@ class TaskExpert:
         if step.kind == OPEN:
             grip = centre  # the pads either side of the bar, above and below it
             end = grip + along * cfg.drawer_pull
-            moves = [Move(grip + along * cfg.handle_standoff + [0, 0, 0.05], OPENED, rot),
+            moves = [Move(grip + along * cfg.handle_standoff + [0, 0, 0.05], OPENED, rot, via=True),
                      Move(grip + along * cfg.handle_standoff, OPENED), Move(grip, OPENED),
-                     Hold(cfg.close_steps, CLOSED), Move(end, CLOSED), Hold(cfg.open_steps, OPENED)]
+                     Hold(cfg.close_steps, CLOSED), Move(end, CLOSED, via=True), Hold(cfg.open_steps, OPENED)]
             gripper = OPENED
         else:
             touch = np.array([*(centre[:2] + out * (reach.max() - face + 0.01)), centre[2]])  # fingertips on the bar
             end = touch - along * (abs(qpos) + 0.01)  # the drawer's travel out, and a little more
             start = touch + along * cfg.handle_standoff
-            moves = [Hold(cfg.close_steps, CLOSED), Move(start + [0, 0, 0.05], CLOSED, rot), Move(start, CLOSED),
-                     Move(touch, CLOSED), Move(end, CLOSED)]
+            moves = [Hold(cfg.close_steps, CLOSED), Move(start + [0, 0, 0.05], CLOSED, rot, via=True),
+                     Move(start, CLOSED), Move(touch, CLOSED), Move(end, CLOSED)]
             gripper = CLOSED
         back = end + along * 0.06
         return [
             *moves,
-            Move(back, gripper),
-            # back towards the robot before turning down: rising and turning out there straightens the arm (the
-            # elbow at its limit), where the controller cannot bring it back
-            Move(self._towards_base(back, cfg.retreat), gripper),
-            Move(self._towards_base(back + [0, 0, 0.10], cfg.retreat), gripper, level),
+            Move(back, gripper, via=True),
+            # back towards the robot before turning down (rising and turning out there straightens the arm, the
+            # elbow at its limit, where the controller cannot bring it back), then to where the hand started:
+            # the next step turns from the arm's own posture, not from a wound-up wrist
+            Move(self._towards_base(back, cfg.retreat), gripper, via=True),
+            Move(self._home, gripper, self._down, via=True),
         ]
 
     def _knob(self, step: Step) -> list:
@@ -362,12 +447,12 @@ class TaskExpert:
         at = np.array([anchor[0], anchor[1], top - 0.015])
         turn = cfg.knob_turn if step.kind == TURN_ON else -cfg.knob_turn
         return [
-            Move(at + [0, 0, cfg.hover], OPENED, rot),
+            Move(at + [0, 0, cfg.hover], OPENED, rot, via=True),
             Move(at, OPENED),
             Hold(cfg.close_steps, CLOSED),
             Move(at, CLOSED, _rot_z(turn) @ rot),
             Hold(cfg.open_steps, OPENED),
-            Move(at + [0, 0, cfg.hover], OPENED),
+            Move(at + [0, 0, cfg.hover], OPENED, via=True),
         ]
 
     def _plan(self, step: Step) -> list:
@@ -380,7 +465,7 @@ class TaskExpert:
         raise RoboFlow4DError(f"{self.scene.task.env_id}: the scripted expert has no skill for {step.kind!r}")
 
     def reset(self) -> None:
-        _, self._down = self._tcp()  # the hand's start: pointing down, the orientation every step turns from
+        self._home, self._down = self._tcp()  # the hand's start: pointing down, the orientation steps turn from
         self._rot = self._down
         self._next, self._queue, self._count = 0, [], 0
 
@@ -400,8 +485,10 @@ class TaskExpert:
             if isinstance(waypoint, Hold):
                 done = self._count >= waypoint.steps
             else:
+                loose = VIA_LOOSENESS if waypoint.via else 1.0
                 done = self._count >= cfg.max_waypoint_steps or (
-                    np.linalg.norm(waypoint.pos - pos) < cfg.tolerance and np.linalg.norm(error) < ROT_TOLERANCE)
+                    np.linalg.norm(waypoint.pos - pos) < cfg.tolerance * loose
+                    and np.linalg.norm(error) < ROT_TOLERANCE * loose)
             if done:
                 self._queue, self._count = self._queue[1:], 0
                 continue
