@@ -1,5 +1,6 @@
 """The scripted LIBERO expert's skills beyond pick-and-place, each on a real task read off its BDDL goal:
-opening a drawer, turning on the stove, two placements in a row, and the clear refusal of a hinged door."""
+opening a drawer, turning on the stove, placements in a row, a bowl under an open drawer, a pot by its handle, and
+the clear refusal of a hinged door."""
 
 from __future__ import annotations
 
@@ -56,3 +57,29 @@ def test_a_hinged_door_is_refused_by_name():
     with pytest.raises(RoboFlow4DError, match=r"libero_10/9: the scripted expert cannot close a hinged door "
                                               r"\(microwave_1\)"):
         _run("libero_10/9", 0)  # "put the yellow and white mug in the microwave and close it"
+
+
+def test_the_expert_opens_a_drawer_then_puts_the_bowl_under_it_inside():
+    # the open drawer overhangs the bowl: the hand grasps the rim on a side clear of it, and the bowl is carried
+    # out from under the drawer before it rises
+    rollout, before, after = _run("libero_goal/3", 0)  # "open the top drawer and put the bowl inside"
+    assert before == [False] and after == [True] and rollout.succeeded
+    assert len(rollout.actions) <= 300  # inside the suite's step budget
+
+
+def test_the_expert_holds_a_moka_pot_by_its_handle():
+    from roboflow4d.envs.libero import LiberoScene
+    from roboflow4d.envs.libero_expert import TaskExpert
+
+    scene = LiberoScene("libero_10/2")  # "turn on the stove and put the moka pot on it"
+    try:
+        scene.reset_random(0)
+        expert = TaskExpert(scene)
+        pot = expert._points("moka_pot_1")
+        grasp, _ = expert._grasp_plan("moka_pot_1", pot)
+        body = scene.sim.data.body_xpos[scene.env.env.obj_body_id["moka_pot_1"]]
+        assert np.linalg.norm(grasp[:2] - body[:2]) > 0.04  # out at the handle, not over the pot
+    finally:
+        scene.close()
+    rollout, before, after = _run("libero_10/2", 0)
+    assert before == [False, False] and after == [True, True] and rollout.succeeded
