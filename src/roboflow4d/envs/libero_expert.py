@@ -45,6 +45,7 @@ HAND_ABOVE = (0.05, 0.16)
 TALL = 0.08  # metres: a wide object taller than this is not a bowl; it may have a handle (:meth:`TaskExpert._handle`)
 HANDLE_FROM = 0.6  # the outer part of a footprint's long axis, as a share of its half-extent on that side
 HANDLE_THICKNESS = 0.03  # metres: a handle is at most this thick across (and at least this tall)
+ELONGATED = 1.5  # a region or footprint this many times longer than wide has a long side to align
 # spots of a region tried for a placement, in halves of its half extents: its centre first
 FREE_SPOTS = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
 RIM_TURNS = (0.0, np.pi / 4, -np.pi / 4, np.pi / 2, -np.pi / 2)  # sides of a rim grasp tried, from the robot's
@@ -215,10 +216,11 @@ class TaskExpert:
     def _free_spot(self, name: str, region: str, footprint: np.ndarray) -> np.ndarray:
         """Where in a region an object's origin goes down to (at the region's top): its centre, or where
         something already stands there (a second pot on the burner), the spot of those halfway to its edge
-        where the object's footprint (``footprint``: its points about its origin) meets least of it."""
+        where the object's footprint (``footprint``: its points about its origin) meets least of it. The region's
+        own fixture (the caddy's walls, the burner) does not count."""
         centre, half = self._region_box(region)
         top = self._place_point(region)[2]
-        low, high = self._obstacles(name)
+        low, high = self._obstacles(name, self.scene.env.env.object_sites_dict[region].parent_name)  # not its own
         spots = [centre[:2] + half[:2] * np.array([i, j]) / 2 for i, j in FREE_SPOTS]
         lo_z, hi_z = top + 0.01, top + 0.12
 
@@ -230,6 +232,19 @@ class TaskExpert:
         spot = spots[int(np.argmin([met(p) for p in spots]))]
         return np.array([spot[0], spot[1], top])
 
+    def _aligning_turn(self, pts: np.ndarray, region: str) -> float:
+        """The turn about the vertical (radians, the smaller way) that lays an elongated object's long side along
+        a narrow region's long side; 0 when either is about as wide as it is long."""
+        _, half = self._region_box(region)
+        if max(half[:2]) < ELONGATED * min(half[:2]):
+            return 0.0
+        xy = pts[:, :2] - _footprint_centre(pts)
+        spread, vecs = np.linalg.eigh(xy.T @ xy)
+        if spread[1] < ELONGATED**2 * spread[0]:
+            return 0.0
+        turn = (0.0 if half[0] > half[1] else np.pi / 2) - np.arctan2(vecs[1, 1], vecs[0, 1])
+        return float((turn + np.pi / 2) % np.pi - np.pi / 2)
+
     def _robot_base_xy(self) -> np.ndarray:
         return self.scene.sim.data.body_xpos[self.scene.sim.model.body_name2id("robot0_base")][:2].copy()
 
@@ -237,12 +252,13 @@ class TaskExpert:
         """``point`` moved ``distance`` horizontally towards the robot's base."""
         return point + np.array([*_unit(self._robot_base_xy() - point[:2]) * distance, 0.0])
 
-    def _obstacles(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """World bounding boxes (low, high corners) of the solid geoms of everything but the object ``name``,
+    def _obstacles(self, *names: str) -> tuple[np.ndarray, np.ndarray]:
+        """World bounding boxes (low, high corners) of the solid geoms of everything but the objects ``names``,
         the robot and the floor."""
         sim = self.scene.sim
         mj, data = sim.model._model, sim.data._data
-        own = self._bodies(sim.model.body_name2id(self.scene.env.env.get_object(name).root_body))
+        own = set().union(*(self._bodies(sim.model.body_name2id(self.scene.env.env.get_object(n).root_body))
+                            for n in names))
         robot = self._bodies(sim.model.body_name2id("robot0_base"))
         geoms = [g for g in range(mj.ngeom) if (mj.geom_contype[g] or mj.geom_conaffinity[g])
                  and mj.geom_bodyid[g] not in own | robot and mj.geom_bodyid[g] != 0]
@@ -361,10 +377,14 @@ class TaskExpert:
         grasp, narrow_yaw = self._grasp_plan(step.subject, pts)
         grasp_rot = self._turned(self._down, narrow_yaw + cfg.yaw_offset)
         grasp = grasp + cfg.grasp_shift * grasp_rot[:, 0] * np.array([1.0, 1.0, 0.0])
+        carry_rot = grasp_rot
         if self._is_region(step.target):  # the object's origin (what LIBERO checks) onto a free spot of it
             origin = self._origin(step.subject)
-            place = self._free_spot(step.subject, step.target, pts[:, :2] - origin)
-            place = place + np.array([*(grasp[:2] - origin), 0.0])
+            turn = self._aligning_turn(pts, step.target)  # a book turned to fit the caddy's slot
+            carry_rot = _rot_z(turn) @ grasp_rot
+            footprint = (pts[:, :2] - origin) @ _rot_z(turn)[:2, :2].T
+            place = self._free_spot(step.subject, step.target, footprint)
+            place = place + np.array([*(_rot_z(turn)[:2, :2] @ (grasp[:2] - origin)), 0.0])
         else:  # the object's centre over the target's
             place = self._place_point(step.target) + np.array([*(grasp[:2] - _footprint_centre(pts)), 0.0])
         carry_z = max(grasp[2] + cfg.lift, place[2] + cfg.place_height + 0.08)
@@ -377,7 +397,7 @@ class TaskExpert:
             Hold(cfg.close_steps, CLOSED),
             *([Move(grasp + [0, 0, 0.01], CLOSED), Move(lifted, CLOSED, via=True)] if out else []),
             Move(np.array([lifted[0], lifted[1], carry_z]), CLOSED, via=True),
-            Move(np.array([place[0], place[1], carry_z]), CLOSED, via=True),
+            Move(np.array([place[0], place[1], carry_z]), CLOSED, carry_rot, via=True),
             Move(place + [0, 0, cfg.place_height], CLOSED),
             Hold(cfg.open_steps, OPENED),
             Move(place + [0, 0, cfg.place_height + 0.1], OPENED, via=True),
