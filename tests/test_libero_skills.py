@@ -1,6 +1,6 @@
 """The scripted LIBERO expert's skills beyond pick-and-place, each on a real task read off its BDDL goal:
-opening a drawer, turning on the stove, placements in a row, a bowl under an open drawer, a pot by its handle, and
-the clear refusal of a hinged door."""
+opening a drawer, turning on the stove, placements in a row, a bowl under an open drawer, a pot by its handle, a
+book turned to fit a slot, and the clear refusal of a hinged door."""
 
 from __future__ import annotations
 
@@ -83,3 +83,10 @@ def test_the_expert_holds_a_moka_pot_by_its_handle():
         scene.close()
     rollout, before, after = _run("libero_10/2", 0)
     assert before == [False, False] and after == [True, True] and rollout.succeeded
+
+
+def test_the_expert_turns_a_book_to_fit_the_caddys_slot():
+    rollout, before, after = _run("libero_10/5", 100)  # "pick up the book and place it in the back compartment ..."
+    assert before == [False] and after == [True] and rollout.succeeded
+    held = rollout.actions[:, -1] > 0
+    assert np.abs(rollout.actions[held, 5]).max() > 0.2  # the hand turns about the vertical while it carries
