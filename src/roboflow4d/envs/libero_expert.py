@@ -257,8 +257,8 @@ class TaskExpert:
         the robot and the floor."""
         sim = self.scene.sim
         mj, data = sim.model._model, sim.data._data
-        own = set().union(*(self._bodies(sim.model.body_name2id(self.scene.env.env.get_object(n).root_body))
-                            for n in names))
+        objects = [self.scene.env.env.get_object(n) for n in names]  # None: not an object (the table)
+        own = set().union(*(self._bodies(sim.model.body_name2id(o.root_body)) for o in objects if o is not None))
         robot = self._bodies(sim.model.body_name2id("robot0_base"))
         geoms = [g for g in range(mj.ngeom) if (mj.geom_contype[g] or mj.geom_conaffinity[g])
                  and mj.geom_bodyid[g] not in own | robot and mj.geom_bodyid[g] != 0]
