@@ -7,15 +7,17 @@ it starts, from the poses of that moment, and run with a proportional controller
 
 - **place** X on / in Y (an object, or a region: a burner, a drawer's inside, the cabinet's top): above X,
   down to the grasp, close, lift, over Y, down, open, up. The grasp closes across X's narrower horizontal side
-  (the hand turns about the vertical to match it); an object wider than the open gripper (a bowl) is held by
-  its rim on the side facing the robot. X's centre, not the hand, goes over Y.
+  (the hand turns about the vertical to match it); an object wider than the open gripper is held by its rim
+  (a bowl: on the side where the hand meets least, the robot's first) or its handle (a moka pot). Onto an
+  object, X's centre goes over Y's; into a region, X's origin goes to a free spot of it, an elongated X
+  turned along a narrow region. Something under an overhang is carried out from under it before it rises.
 - **push** X to a region is done as a placement onto it. LIBERO's one pushed object, a plate, sits 0.7 m out,
   where the arm cannot reach the table's height on its far side to push it (the elbow is straight), and its
   collision shape is one convex disk, so fingers cannot push its rim from inside either; held by the rim it
   is lifted and set down on the region, which often slips (the record gives the rate).
 - **open** a drawer: the hand turns to point into the drawer, its fingers closing vertically, grasps the
   handle (the drawer's part that stands out furthest along the way it opens), pulls it out along its slide and
-  lets go. **close** a drawer: the closed hand, pointing down, pushes its front back in.
+  lets go. **close** a drawer: the closed hand, pointing in the same way, pushes the handle back in.
 - **turn on / off** a stove: the hand grasps the knob's grip above its hinge and turns about the vertical.
 
 In clutter the hand can meet a neighbouring object on the way down; :data:`GRASP_VARIANTS` are the grasps that
@@ -122,6 +124,12 @@ def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
 
 
+def _overlap(obstacles: tuple[np.ndarray, np.ndarray], lo: np.ndarray, hi: np.ndarray) -> float:
+    """Volume (cubic metres) of the box ``lo``-``hi`` that the bounding boxes ``obstacles`` (low, high) fill."""
+    low, high = obstacles
+    return float(np.prod(np.clip(np.minimum(high, hi) - np.maximum(low, lo), 0.0, None), axis=1).sum())
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
@@ -220,16 +228,11 @@ class TaskExpert:
         own fixture (the caddy's walls, the burner) does not count."""
         centre, half = self._region_box(region)
         top = self._place_point(region)[2]
-        low, high = self._obstacles(name, self.scene.env.env.object_sites_dict[region].parent_name)  # not its own
+        obstacles = self._obstacles(name, self.scene.env.env.object_sites_dict[region].parent_name)  # not its own
         spots = [centre[:2] + half[:2] * np.array([i, j]) / 2 for i, j in FREE_SPOTS]
-        lo_z, hi_z = top + 0.01, top + 0.12
-
-        def met(spot: np.ndarray) -> float:
-            lo = np.array([*(spot + footprint.min(0)), lo_z])
-            hi = np.array([*(spot + footprint.max(0)), hi_z])
-            return float(np.prod(np.clip(np.minimum(high, hi) - np.maximum(low, lo), 0.0, None), axis=1).sum())
-
-        spot = spots[int(np.argmin([met(p) for p in spots]))]
+        met = [_overlap(obstacles, np.array([*(p + footprint.min(0)), top + 0.01]),
+                        np.array([*(p + footprint.max(0)), top + 0.12])) for p in spots]
+        spot = spots[int(np.argmin(met))]
         return np.array([spot[0], spot[1], top])
 
     def _aligning_turn(self, pts: np.ndarray, region: str) -> float:
@@ -289,8 +292,7 @@ class TaskExpert:
         extent = np.abs(along) * HAND_HALF[0] + np.abs(across) * HAND_HALF[1]
         lo = np.array([*(grasp[:2] - extent), grasp[2] + HAND_ABOVE[0]])
         hi = np.array([*(grasp[:2] + extent), grasp[2] + HAND_ABOVE[1]])
-        low, high = obstacles
-        return float(np.prod(np.clip(np.minimum(high, hi) - np.maximum(low, lo), 0.0, None), axis=1).sum())
+        return _overlap(obstacles, lo, hi)
 
     def _grasp_plan(self, name: str, pts: np.ndarray) -> tuple[np.ndarray, float]:
         """Grasp position of the grip site and the yaw of the closing direction: across the object's narrow
@@ -325,11 +327,10 @@ class TaskExpert:
         """A handle to hold a tall, wide object by (a moka pot): a thin part standing out at one end of the
         footprint's long axis. Its grip-site position (relative to the footprint centre, horizontally) and the
         closing yaw, across it; None when neither end is thin."""
-        reach = xy @ long
-        for end in (reach.max(), -reach.min()):
-            sign = 1.0 if end == reach.max() else -1.0
-            part = (sign * reach) > HANDLE_FROM * end
-            thin = np.array([-long[1], long[0]])
+        thin = np.array([-long[1], long[0]])
+        for sign in (1.0, -1.0):  # either end of the long axis
+            reach = sign * (xy @ long)
+            part = reach > HANDLE_FROM * reach.max()
             if part.sum() < 8 or np.ptp(xy[part] @ thin) > HANDLE_THICKNESS:
                 continue
             z = pts[part, 2]
@@ -339,12 +340,13 @@ class TaskExpert:
             return np.array([centre[0], centre[1], (z.max() + z.min()) / 2]), float(np.arctan2(thin[1], thin[0]))
         return None
 
-    def _joint(self, step: Step) -> tuple[str, object]:
-        """The joint a drawer region or a knob's fixture moves, and the fixture's LIBERO object (its ranges)."""
+    def _joint(self, step: Step) -> tuple[int, object]:
+        """The MuJoCo id of the joint a drawer region or a knob's fixture moves, and the fixture's LIBERO object
+        (its ranges)."""
         env = self.scene.env.env
         if step.subject in env.object_sites_dict:
             site = env.object_sites_dict[step.subject]
-            return site.joints[0], env.get_object(site.parent_name)
+            return self.scene.sim.model.joint_name2id(site.joints[0]), env.get_object(site.parent_name)
         fixture = env.get_object(step.subject)
         mj = self.scene.sim.model._model
         bodies = self._bodies(self.scene.sim.model.body_name2id(fixture.root_body))
@@ -352,12 +354,10 @@ class TaskExpert:
         if len(moving) != 1:
             raise RoboFlow4DError(f"{self.scene.task.env_id}: {step.subject} has {len(moving)} joints, the expert "
                                   f"can {step.kind} only a fixture with one")
-        return self.scene.sim.model.joint_id2name(moving[0]), fixture
+        return moving[0], fixture
 
     def _is_hinge(self, step: Step) -> bool:
-        joint, _ = self._joint(step)
-        sim = self.scene.sim
-        return int(sim.model._model.jnt_type[sim.model.joint_name2id(joint)]) == 3
+        return int(self.scene.sim.model._model.jnt_type[self._joint(step)[0]]) == 3
 
     # ---- control -----------------------------------------------------------------------------------
     def _tcp(self) -> tuple[np.ndarray, np.ndarray]:
@@ -372,7 +372,6 @@ class TaskExpert:
 
     def _place(self, step: Step) -> list:
         cfg = self.config
-        _, rot = self._tcp()
         pts = self._points(step.subject)
         grasp, narrow_yaw = self._grasp_plan(step.subject, pts)
         grasp_rot = self._turned(self._down, narrow_yaw + cfg.yaw_offset)
@@ -405,10 +404,8 @@ class TaskExpert:
 
     def _drawer(self, step: Step) -> list:
         cfg = self.config
-        sim = self.scene.sim
-        joint, fixture = self._joint(step)
-        mj, data = sim.model._model, sim.data._data
-        j = sim.model.joint_name2id(joint)
+        j, fixture = self._joint(step)
+        mj, data = self.scene.sim.model._model, self.scene.sim.data._data
         opens = min(fixture.object_properties["articulation"]["default_open_ranges"]) < 0
         axis = data.xmat[mj.jnt_bodyid[j]].reshape(3, 3) @ mj.jnt_axis[j]
         out = _unit((-axis if opens else axis)[:2])  # the way the drawer slides out, horizontal
@@ -451,10 +448,8 @@ class TaskExpert:
 
     def _knob(self, step: Step) -> list:
         cfg = self.config
-        sim = self.scene.sim
-        joint, _ = self._joint(step)
-        mj, data = sim.model._model, sim.data._data
-        j = sim.model.joint_name2id(joint)
+        j, _ = self._joint(step)
+        mj, data = self.scene.sim.model._model, self.scene.sim.data._data
         anchor = np.asarray(data.xanchor[j], dtype=np.float64)
         pts = self._geom_points({int(mj.jnt_bodyid[j])}, solid=True)
         near = pts[np.linalg.norm(pts[:, :2] - anchor[:2], axis=1) < 0.06]
