@@ -1,5 +1,7 @@
 """The action policies on tiny sizes: shapes, the flow encoder, plan handling, normalisation and files."""
 
+from pathlib import Path
+
 import pytest
 import torch
 from tiny import TINY_POLICY, policy_obs, policy_plan
@@ -181,3 +183,11 @@ def test_the_goal_offset_is_drawn_only_when_asked_so_default_training_is_unchang
     assert torch.equal(plain, again) and not torch.equal(plain, moved)
     with pytest.raises(RoboFlow4DError, match="plan_goal_offset and flow_noise_std are metres >= 0"):
         config.replace(plan_goal_offset=-0.01)
+
+
+def test_two_demo_folders_of_one_name_are_refused(tmp_path):
+    from roboflow4d.policy.train import demo_folders
+
+    assert demo_folders("a/demos") == [Path("a/demos")]
+    with pytest.raises(RoboFlow4DError, match="two demo folders are named 'demos'"):
+        demo_folders([tmp_path / "a" / "demos", tmp_path / "b" / "demos"])

@@ -51,6 +51,33 @@ def test_the_split_follows_the_flow_file(push_demos, push_flows):
     assert val.instructions and len(val) == read_episode(push_demos / f"{stem}.h5").num_steps
 
 
+def test_several_demo_folders_make_one_dataset_each_episode_with_its_own_flows(push_demos, tmp_path):
+    """A multi-task policy's demos: one folder per task. Episodes of the same file name in two folders are told
+    apart by their folder, as the flow file names them."""
+    import shutil
+
+    from roboflow4d.config import FlowConfig
+    from roboflow4d.data.flows import make_flows
+
+    first, second = episode_files(push_demos)
+    (tmp_path / "task_0").mkdir()
+    (tmp_path / "task_1").mkdir()
+    shutil.copy(first, tmp_path / "task_0" / first.name)
+    shutil.copy(second, tmp_path / "task_1" / first.name)  # the same stem in the other folder
+    folders = [tmp_path / "task_0", tmp_path / "task_1"]
+    flows = tmp_path / "flows.h5"
+    make_flows(folders, flows, FlowConfig(val_fraction=0.5), progress=False)
+    data = PolicyDataset(folders, "all", CONFIG.replace(use_flow=True), flows=flows)
+    steps = [read_episode(p).num_steps for p in (first, second)]
+    assert len(data) == sum(steps) and len(data.images) == 2
+    with h5py.File(flows) as f:
+        names = [n.decode() for n in f["episode_names"][()]]
+        used = {int(f["episode"][i]) for i in data.plan_index[steps[0]:] if i >= 0}
+    assert names == [f"task_0/{first.stem}", f"task_1/{first.stem}"] and used == {1}
+    with pytest.raises(RoboFlow4DError, match="has no flows for 2 of these demos"):
+        PolicyDataset([tmp_path / "task_0", push_demos], "all", CONFIG.replace(use_flow=True), flows=flows)
+
+
 def _train(**kw):
     return TrainConfig(steps=4, batch_size=8, warmup=1, save_every=2, eval_every=2, log_every=1, **kw)
 

@@ -78,11 +78,14 @@ def _cmd_eval(args: argparse.Namespace) -> None:
 
 def _cmd_eval_suite(args: argparse.Namespace) -> None:
     from roboflow4d.evaluate.suite import evaluate_suite
+    from roboflow4d.fileio import provenance
 
     table = evaluate_suite(args.suite, str(args.policy), None if args.planner is None else str(args.planner),
                            tasks=args.tasks, episodes=args.episodes, loop_for=lambda env: _loop_config(args, env),
-                           out_dir=args.out, compile=args.compile)
+                           out_dir=args.out, compile=args.compile, workers=args.workers,
+                           made_by=provenance(args.argv))
     print(table)
+    print(f"results in {args.out}/suite.json")
 
 
 def _cmd_eval_flow(args: argparse.Namespace) -> None:
@@ -164,7 +167,9 @@ def add_commands(sub) -> None:
     p.add_argument("--episodes", type=int, default=50, help="initial states per task, from 0")
     _loop_options(p)
     p.add_argument("--compile", action="store_true")
-    p.add_argument("--out", type=Path, required=True, help="folder for the per-task results and the table")
+    p.add_argument("--workers", type=int, default=1, help="processes per task, each with its own simulator")
+    p.add_argument("--out", type=Path, required=True,
+                   help="folder for the per-task results, suite.json and the table (re-run to resume)")
     p.set_defaults(func=_cmd_eval_suite)
 
     p = sub.add_parser("eval-flow", help="flow errors of a model and of the static / mean-motion baselines")

@@ -88,7 +88,8 @@ def add_commands(sub) -> None:
     p.set_defaults(func=_cmd_train_flow)
 
     p = sub.add_parser("train-policy", help="train a diffusion policy (dp or dit), with or without flow plans")
-    p.add_argument("--demos", required=True, type=Path, help="demo folder from `roboflow4d collect`")
+    p.add_argument("--demos", required=True, type=Path, nargs="+",
+                   help="demo folders from `roboflow4d collect` (several: one multi-task policy on all of them)")
     p.add_argument("--policy", default="dp", choices=["dp", "dit"])
     p.add_argument("--flow", default="none", help="none, oracle, or model:DIR (a trained RoboFlow4D)")
     p.add_argument("--flows", type=Path, default=None, help="the flow file of these demos (for oracle / model)")

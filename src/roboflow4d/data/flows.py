@@ -129,17 +129,19 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
                progress: bool = True) -> FlowReport:
     """Build the flow file from one or more demo folders; written atomically (all or nothing).
 
-    The held-out episodes are a seeded random ``config.val_fraction`` of them, or, with ``val_from``, the
+    The held-out episodes are a seeded random ``config.val_fraction`` of each folder's, or, with ``val_from``, the
     episodes held out in that earlier flow file (:func:`split_like`). With ``test`` every episode is a test
     episode: a sealed test file, made once from seeds nothing else used, that no choice ever looks at; its
     statistics are its own samples' (a model is never trained on it)."""
     start = time.perf_counter()
-    files = [f for d in demo_dirs for f in episode_files(d)]
+    per_folder = [episode_files(d) for d in demo_dirs]
+    files = [f for folder in per_folder for f in folder]
     _check_one_resolution(files)
     if test and val_from is not None:
         raise RoboFlow4DError("--test makes every episode a test episode: leave out --val-from")
-    is_val = (split_like(files, val_from) if val_from is not None
-              else split_episodes(len(files), config.val_fraction, config.split_seed))
+    # held out per folder (one per task in a multi-task file), so that every task keeps training episodes
+    is_val = (split_like(files, val_from) if val_from is not None else np.concatenate(
+        [split_episodes(len(folder), config.val_fraction, config.split_seed) for folder in per_folder]))
     split_code = np.full(len(files), SPLITS["test"]) if test else np.where(is_val, SPLITS["val"], SPLITS["train"])
     report = FlowReport(episodes=len(files),
                         track_sources_per="sample" if config.tracks.query_frame == "start" else "episode")

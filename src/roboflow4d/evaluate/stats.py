@@ -33,3 +33,13 @@ def paired_comparison(a: dict[int, bool], b: dict[int, bool]) -> dict:
     only_b = sum(b[s] and not a[s] for s in seeds)
     return {"seeds": len(seeds), "both": sum(a[s] and b[s] for s in seeds), "only_a": only_a, "only_b": only_b,
             "neither": sum(not a[s] and not b[s] for s in seeds), "p_value": mcnemar_exact(only_a, only_b)}
+
+
+def paired_difference_interval(only_a: int, only_b: int, pairs: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95% (Wald) interval of B's success rate minus A's on ``pairs`` paired trials, from the discordant
+    counts; (-1, 1) without pairs."""
+    if pairs == 0:
+        return -1.0, 1.0
+    d = (only_b - only_a) / pairs
+    half = z * math.sqrt(max((only_a + only_b) / pairs - d * d, 0.0) / pairs)
+    return max(-1.0, d - half), min(1.0, d + half)

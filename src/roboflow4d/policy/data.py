@@ -1,4 +1,5 @@
-"""Policy training samples from a demo folder, with flow plans from a flow file (oracle) or a world model.
+"""Policy training samples from demo folders (one per task for a multi-task policy), with flow plans from a
+flow file (oracle) or a world model.
 
 A sample is one control step t of a demonstration: the last ``obs_horizon`` frames and states (the first
 frame repeated before the start), the next ``pred_horizon`` actions (the last action repeated past the end),
@@ -14,6 +15,7 @@ frozen RoboFlow4D for the same flow samples, see :mod:`roboflow4d.policy.plans`)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -43,19 +45,20 @@ def resize_frames(rgb: np.ndarray, size: int) -> torch.Tensor:
 
 
 class PolicyDataset(Dataset):
-    def __init__(self, demos: str | Path, split: str, config: PolicyConfig, *, flows: str | Path | None = None,
-                 plans: np.ndarray | None = None, max_plan_age: int = 8, val_fraction: float = 0.1,
-                 seed: int = 0, progress: bool = False):
+    def __init__(self, demos: str | Path | Sequence[str | Path], split: str, config: PolicyConfig, *,
+                 flows: str | Path | None = None, plans: np.ndarray | None = None, max_plan_age: int = 8,
+                 val_fraction: float = 0.1, seed: int = 0, progress: bool = False):
         if split not in (*SPLITS, "all"):
             raise RoboFlow4DError(f"split must be 'train', 'val' or 'all', got {split!r}")
         if config.use_flow and flows is None:
             raise RoboFlow4DError("a flow policy needs a flow file (--flows FILE.h5 from `roboflow4d make-flows`)")
         self.config = config
-        files = episode_files(demos)
+        folders = [demos] if isinstance(demos, str | Path) else list(demos)
+        files = [f for folder in folders for f in episode_files(folder)]
         is_val = split_episodes(len(files), val_fraction, seed)
         flow_index = self._flow_episodes(flows, files) if flows is not None else None
         if flow_index is not None:  # the flow file's split decides, so a world model never saw val episodes
-            is_val = np.array([flow_index[f.stem][1] for f in files])
+            is_val = np.array([flow_index[f][1] for f in files])
         self.images, self.states, self.actions, self.instructions = [], [], [], []
         self.samples: list[tuple[int, int]] = []
         local_of_flow: dict[int, int] = {}  # flow-file episode index -> index into self.images
@@ -73,24 +76,34 @@ class PolicyDataset(Dataset):
             self.instructions.append(episode.instruction)
             self.samples += [(e, t) for t in range(episode.num_steps)]
             if flow_index is not None:
-                local_of_flow[flow_index[path.stem][0]] = e
+                local_of_flow[flow_index[path][0]] = e
         if not self.samples:
-            raise RoboFlow4DError(f"{demos} has no {split!r} episodes")
+            raise RoboFlow4DError(f"{', '.join(map(str, folders))} has no {split!r} episodes")
         self.plans = None
         if config.use_flow:
             self._attach_plans(flows, plans, local_of_flow, max_plan_age, seed)
 
     @staticmethod
     def _flow_episodes(flows: str | Path, files: list[Path]) -> dict:
+        """Each demo file's flow-file episode and whether it is held out, keyed by the file's stem. A flow
+        file names its episodes ``folder/stem`` (make-flows); the stem alone matches where it is unique (a
+        demo folder reached under another name)."""
         with open_flow_file(flows) as f:
             names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["episode_names"][()]]
             splits = [f[f"episodes/{i}"].attrs["split"] == "val" for i in range(len(names))]
-        by_stem = {Path(name).name: (i, split) for i, (name, split) in enumerate(zip(names, splits, strict=True))}
-        missing = [f.stem for f in files if f.stem not in by_stem]
+        by_name = {name: (i, split) for i, (name, split) in enumerate(zip(names, splits, strict=True))}
+        stems = [Path(name).name for name in names]
+        by_stem = {s: by_name[n] for s, n in zip(stems, names, strict=True)} if len(set(stems)) == len(stems) else {}
+        index, missing = {}, []
+        for path in files:
+            found = by_name.get(f"{path.parent.name}/{path.stem}") or by_stem.get(path.stem)
+            if found is None:
+                missing.append(f"{path.parent.name}/{path.stem}")
+            index[path] = found
         if missing:
-            raise RoboFlow4DError(f"{flows} has no flows for {len(missing)} demos of this folder (e.g. "
-                                  f"{missing[0]}); make the flow file from the same demo folder")
-        return by_stem
+            raise RoboFlow4DError(f"{flows} has no flows for {len(missing)} of these demos (e.g. "
+                                  f"{missing[0]}); make the flow file from the same demo folders")
+        return index
 
     def _attach_plans(self, flows, plans, local_of_flow: dict[int, int], max_plan_age: int, seed: int) -> None:
         with open_flow_file(flows) as f:

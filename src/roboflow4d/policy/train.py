@@ -48,7 +48,7 @@ def _plans(source: FlowSource, flows: Path | None, out: Path, progress: bool):
     return None
 
 
-def policy_datasets(demos: Path, config: PolicyConfig, source: FlowSource, flows: Path | None, out: Path, *,
+def policy_datasets(demos: list[Path], config: PolicyConfig, source: FlowSource, flows: Path | None, out: Path, *,
                     max_plan_age: int, seed: int, splits=("train", "val"), progress: bool = True):
     """The datasets of ``splits`` (a tuple), with the plans of ``source``."""
     if source.kind != "none" and flows is None:
@@ -59,29 +59,50 @@ def policy_datasets(demos: Path, config: PolicyConfig, source: FlowSource, flows
     return tuple(PolicyDataset(demos, split, config, **kwargs) for split in splits)
 
 
-def _demo_action_dim(demos: Path) -> int:
+def _demo_action_dim(demos: list[Path]) -> int:
+    """The demos' action size (ManiSkill joint targets: 8; LIBERO end-effector deltas: 7), one for all folders."""
     from roboflow4d.data.episodes import episode_files, read_episode
 
-    return int(read_episode(episode_files(demos)[0], images=False).actions.shape[1])
+    dims = {folder: int(read_episode(episode_files(folder)[0], images=False).actions.shape[1]) for folder in demos}
+    if len(set(dims.values())) > 1:
+        raise RoboFlow4DError("the demo folders have actions of different sizes ("
+                              + ", ".join(f"{folder}: {dim}" for folder, dim in dims.items())
+                              + "): train one policy per action space")
+    return next(iter(dims.values()))
 
 
-def train_policy(demos: str | Path, out: str | Path, config: PolicyConfig, train: TrainConfig, *,
+def demo_folders(demos: str | Path | list) -> list[Path]:
+    """``--demos`` as a list of folders (a run record of one folder holds a string); two folders of one name
+    are refused, since flow files name episodes by folder name."""
+    folders = [Path(demos)] if isinstance(demos, str | Path) else [Path(d) for d in demos]
+    names = [folder.name for folder in folders]
+    twice = sorted({name for name in names if names.count(name) > 1})
+    if twice:
+        raise RoboFlow4DError(f"two demo folders are named {twice[0]!r}: give each task's demos a folder of its own "
+                              "name (flow files name episodes by folder)")
+    return folders
+
+
+def train_policy(demos: str | Path | list, out: str | Path, config: PolicyConfig, train: TrainConfig, *,
                  flow: str = "none", flows: str | Path | None = None, max_plan_age: int = 8,
                  progress: bool = True, stop_after: int | None = None) -> Path:
     source = FlowSource.parse(flow)
-    out, demos = output_folder(out), Path(demos)
+    out, demos = output_folder(out), demo_folders(demos)
     flows = Path(flows) if flows else None
-    # the action space is the demos' (ManiSkill joint targets: 8; LIBERO end-effector deltas: 7)
     config = config.replace(use_flow=source.kind != "none", action_dim=_demo_action_dim(demos))
     train_set, val_set = policy_datasets(demos, config, source, flows, out, max_plan_age=max_plan_age,
                                          seed=train.seed, progress=progress)
     if config.use_flow:
         n, k = train_set.plans.shape[1:3]
         config = config.replace(num_points=int(n), num_keyframes=int(k))
+    tasks = sorted(set(train_set.instructions))
+    if len(tasks) > 1 and not config.use_language:
+        raise RoboFlow4DError(f"the demos hold {len(tasks)} tasks' instructions (e.g. {tasks[0]!r}): a multi-task "
+                              "policy reads its instruction, train it with --set use_language=true")
     if config.use_language:
         check_told_apart(train_set.instructions, lambda text: byte_readable(text, config.text_max_length), "policy")
     run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
-           "demos": str(demos), "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
+           "demos": [str(d) for d in demos], "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
     record_run(out, run, "policy", train)
     torch.manual_seed(train.seed)
     policy = FlowPolicy(config)
@@ -110,7 +131,7 @@ def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_sample
     policy.set_sampling(steps, spacing)
     source = FlowSource.parse(run["flow"])
     flows = Path(run["flows"]) if run["flows"] else None
-    (val_set,) = policy_datasets(Path(run["demos"]), policy.config, source, flows, run_dir, splits=("val",),
+    (val_set,) = policy_datasets(demo_folders(run["demos"]), policy.config, source, flows, run_dir, splits=("val",),
                                  max_plan_age=run["max_plan_age"], seed=run["train"]["seed"], progress=progress)
     loader = DataLoader(val_set, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
     g = torch.Generator().manual_seed(seed)

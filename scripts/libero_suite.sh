@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# One LIBERO suite, the paper's way, from scripted demos to its eval-suite records:
+#   bash scripts/libero_suite.sh libero_object|libero_spatial|libero_goal|libero_10
+# One multi-task, language-conditioned Diffusion Policy on every task's demos, trained twice (the base, and with
+# the flow file's plans), and one world model for the suite; both arms evaluated on each task's 50 initial
+# states by `roboflow4d eval-suite`. Re-run to continue: demos are collected where they stopped, files made are
+# kept, trainings and evaluations resume. DEMOS per task (default 20, LIBERO's own datasets hold 50),
+# STEPS per training (default 3000), EPISODES per task (default 50: all its initial states), TASKS (default
+# all of the suite's), WORKERS (evaluation processes, default 2); DATA, RUNS and RECORDS (default data/,
+# runs/libero/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/{dp,dp-plans}/.
+# PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50).
+set -euo pipefail
+suite=${1:?usage: scripts/libero_suite.sh libero_object|libero_spatial|libero_goal|libero_10}
+bin=${BIN:-.venv/bin}
+demos=${DEMOS:-20} steps=${STEPS:-3000} workers=${WORKERS:-2} preset=${PRESET:-cpu-tiny}
+data=${DATA:-data}/$suite run=${RUNS:-runs/libero}/$suite records=${RECORDS:-docs/results/libero/suites}
+record=$records/$suite
+episodes=${EPISODES:-50}
+tasks=${TASKS:-$("$bin/python" -c "from roboflow4d.envs.libero import suite_size; print(*range(suite_size('$suite')))")}
+rf() { "$bin/roboflow4d" "$@"; }
+made() { [[ -e "$1" ]] && echo "kept $1"; }
+text=(--set text_max_length=96)  # every LIBERO instruction read whole (the longest is 88 bytes)
+folders=()
+for t in $tasks; do
+  rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --out "$data/task_$t"
+  folders+=("$data/task_$t")
+done
+mkdir -p "$record"
+made "$data/flows.h5" || rf make-flows --demos "${folders[@]}" --out "$data/flows.h5" --query-frame first \
+  | tee "$record/make_flows.log"
+rf train-flow --flows "$data/flows.h5" --preset "$preset" --steps "$steps" "${text[@]}" --out "$run/world"
+policy=(--demos "${folders[@]}" --flows "$data/flows.h5" --policy dp --preset "$preset" --steps "$steps"
+        --set pred_horizon=20 --set use_language=true "${text[@]}")
+rf train-policy "${policy[@]}" --flow none --out "$run/dp"
+rf train-policy "${policy[@]}" --flow oracle --out "$run/dp-plans"
+for name in world dp dp-plans; do
+  mkdir -p "$record/train/$name" && cp "$run/$name/train_config.json" "$run/$name/metrics.jsonl" "$record/train/$name/"
+done
+# shellcheck disable=SC2086  # the task list is words
+rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp" --episodes "$episodes" --workers "$workers" \
+  --out "$record/dp"
+# shellcheck disable=SC2086
+rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp-plans" --planner "$run/world" \
+  --episodes "$episodes" --workers "$workers" --out "$record/dp-plans"
+"$bin/python" scripts/libero_table.py "$records" --out "$records/table.json"
