@@ -8,21 +8,23 @@
 # STEPS per training (default 3000), EPISODES per task (default 50: all its initial states), TASKS (default
 # all of the suite's), WORKERS (evaluation processes, default 2); DATA, RUNS and RECORDS (default data/,
 # runs/libero/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/{dp,dp-plans}/.
-# PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50).
+# PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50). WRIST=1 collects the wrist camera too and
+# adds a third arm, dp-wrist: the base policy seeing the wrist camera beside the agentview.
 set -euo pipefail
 suite=${1:?usage: scripts/libero_suite.sh libero_object|libero_spatial|libero_goal|libero_10}
 bin=${BIN:-.venv/bin}
 demos=${DEMOS:-20} steps=${STEPS:-3000} workers=${WORKERS:-2} preset=${PRESET:-cpu-tiny}
 data=${DATA:-data}/$suite run=${RUNS:-runs/libero}/$suite records=${RECORDS:-docs/results/libero/suites}
 record=$records/$suite
-episodes=${EPISODES:-50}
+episodes=${EPISODES:-50} wrist=${WRIST:-0}
 tasks=${TASKS:-$("$bin/python" -c "from roboflow4d.envs.libero import suite_size; print(*range(suite_size('$suite')))")}
 rf() { "$bin/roboflow4d" "$@"; }
 made() { [[ -e "$1" ]] && echo "kept $1"; }
 text=(--set text_max_length=96)  # every LIBERO instruction read whole (the longest is 88 bytes)
-folders=()
+folders=() wrist_flag=()
+[[ $wrist == 1 ]] && wrist_flag=(--wrist)
 for t in $tasks; do
-  rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --out "$data/task_$t"
+  rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --out "$data/task_$t" "${wrist_flag[@]}"
   folders+=("$data/task_$t")
 done
 mkdir -p "$record"
@@ -33,7 +35,12 @@ policy=(--demos "${folders[@]}" --flows "$data/flows.h5" --policy dp --preset "$
         --set pred_horizon=20 --set use_language=true "${text[@]}")
 rf train-policy "${policy[@]}" --flow none --out "$run/dp"
 rf train-policy "${policy[@]}" --flow oracle --out "$run/dp-plans"
-for name in world dp dp-plans; do
+arms=(world dp dp-plans)
+if [[ $wrist == 1 ]]; then
+  rf train-policy "${policy[@]}" --flow none --set wrist_camera=true --out "$run/dp-wrist"
+  arms+=(dp-wrist)
+fi
+for name in "${arms[@]}"; do
   mkdir -p "$record/train/$name" && cp "$run/$name/train_config.json" "$run/$name/metrics.jsonl" "$record/train/$name/"
 done
 # shellcheck disable=SC2086  # the task list is words
@@ -42,4 +49,9 @@ rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp" --episodes "$ep
 # shellcheck disable=SC2086
 rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp-plans" --planner "$run/world" \
   --episodes "$episodes" --workers "$workers" --out "$record/dp-plans"
+if [[ $wrist == 1 ]]; then
+  # shellcheck disable=SC2086
+  rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp-wrist" --episodes "$episodes" \
+    --workers "$workers" --out "$record/dp-wrist"
+fi
 "$bin/python" scripts/libero_table.py "$records" --out "$records/table.json"

@@ -3,7 +3,8 @@ records, with each plan arm paired against its base per suite (same tasks, same 
 exact test and the difference's 95% interval), beside the paper's numbers.
 
 Records are read from RESULTS/<suite>/<arm>/suite.json, arm one of dp, dp-plans, dit, dit-plans (the base
-policy and the same policy with RoboFlow4D plans). The table is printed; ``--out`` writes it as JSON too.
+policy and the same policy with RoboFlow4D plans) and dp-wrist (the base DP seeing the wrist camera too,
+paired against dp). The table is printed; ``--out`` writes it as JSON too.
 
 usage: python scripts/libero_table.py RESULTS [--out docs/results/libero/suite_table.json]
 """
@@ -19,7 +20,9 @@ from roboflow4d.evaluate.stats import paired_comparison, paired_difference_inter
 from roboflow4d.fileio import provenance, write_json
 
 SUITES = {"libero_spatial": "Spatial", "libero_object": "Object", "libero_goal": "Goal", "libero_10": "Long"}
-ARMS = {"dp": "DP", "dp-plans": "DP + RoboFlow4D", "dit": "DiT", "dit-plans": "DiT + RoboFlow4D"}
+ARMS = {"dp": "DP", "dp-plans": "DP + RoboFlow4D", "dit": "DiT", "dit-plans": "DiT + RoboFlow4D",
+        "dp-wrist": "DP, wrist camera too"}
+PAIRS = (("dp-plans", "dp"), ("dit-plans", "dit"), ("dp-wrist", "dp"))  # (arm, the base it is paired with)
 # the paper's Table 1 (success %, Spatial / Object / Goal / Long / Avg, as printed there)
 PAPER = {"dp": (81.6, 91.5, 78.4, 64.0, 78.9), "dp-plans": (89.8, 93.2, 85.2, 72.0, 85.1),
          "dit": (84.2, 96.3, 85.4, 68.8, 83.7), "dit-plans": (90.2, 97.0, 88.4, 75.2, 87.7)}
@@ -41,11 +44,10 @@ def read_records(results: Path) -> dict[str, dict[str, dict]]:
 
 
 def comparisons(records: dict[str, dict[str, dict]]) -> list[dict]:
-    """Each plan arm against its base, per suite, on the (task, initial state) pairs both ran."""
+    """Each arm of PAIRS against its base, per suite, on the (task, initial state) pairs both ran."""
     rows = []
     for suite, arms in records.items():
-        for arm in ("dp-plans", "dit-plans"):
-            base = arm.removesuffix("-plans")
+        for arm, base in PAIRS:
             if arm in arms and base in arms:
                 paired = paired_comparison(_outcomes(arms[base]), _outcomes(arms[arm]))
                 low, high = paired_difference_interval(paired["only_a"], paired["only_b"], paired["seeds"])
@@ -67,9 +69,9 @@ def markdown(records: dict[str, dict[str, dict]], paired: list[dict]) -> str:
         avg = f"{100 * sum(rates) / len(rates):.1f}" if len(rates) == len(SUITES) else "-"
         if any(c != "-" for c in cells):
             lines.append(f"| {label} (measured) | " + " | ".join(cells) + f" | {avg} |")
-    for arm, label in ARMS.items():
+    for arm, label in ((a, ARMS[a]) for a in PAPER):
         lines.append(f"| {label} (paper) | " + " | ".join(f"{v:.1f}" for v in PAPER[arm]) + " |")
-    lines += ["", "| suite | arm against its base | pairs | only base | only with plans | difference (95%) | "
+    lines += ["", "| suite | arm against its base | pairs | only base | only the arm | difference (95%) | "
                   "McNemar p |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for row in paired:
         low, high = row["difference_95"]

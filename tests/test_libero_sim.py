@@ -164,6 +164,38 @@ def test_flows_are_made_from_libero_episodes_like_any_other(scene, rollout, tmp_
     assert report.track_sources == {"mask": report.samples}
 
 
+def test_demos_collected_with_the_wrist_camera_feed_a_wrist_camera_policy(rollout, tmp_path):
+    from roboflow4d.config import CollectConfig
+    from roboflow4d.data.collect_libero import _episode
+    from roboflow4d.data.episodes import read_episode, write_episode
+    from roboflow4d.envs.libero import LiberoScene
+    from roboflow4d.evaluate.closed_loop import make_loop_env
+    from roboflow4d.policy.config import PolicyConfig
+    from roboflow4d.policy.data import PolicyDataset
+
+    wrist_scene = LiberoScene(ENV, wrist=True)
+    try:
+        config = CollectConfig(env_id=ENV, mesh_points_per_link=16, wrist=True)
+        episode = _episode(wrist_scene, config, 0, rollout.actions, rollout.states, rollout.success,
+                           wrist_scene.gripper_mesh_points(16, seed=0))
+    finally:
+        wrist_scene.close()
+    write_episode(tmp_path / "wrist" / "episode_000000.h5", episode)
+    back = read_episode(tmp_path / "wrist" / "episode_000000.h5")
+    assert back.frames["wrist_rgb"].shape == back.frames["rgb"].shape
+    assert np.abs(back.frames["wrist_rgb"].astype(int) - back.frames["rgb"]).mean() > 20  # another view
+    policy = PolicyConfig(action_dim=7, image_size=32, wrist_camera=True)
+    data = PolicyDataset(tmp_path / "wrist", "all", policy)
+    assert data[3]["wrist_images"].shape == data[3]["images"].shape == (2, 3, 32, 32)
+    del back.frames["wrist_rgb"]
+    write_episode(tmp_path / "agentview" / "episode_000000.h5", back)
+    assert "wrist_rgb" not in read_episode(tmp_path / "agentview" / "episode_000000.h5").frames
+    with pytest.raises(RoboFlow4DError, match="has no wrist camera images: collect the demos with --wrist"):
+        PolicyDataset(tmp_path / "agentview", "all", policy)
+    with pytest.raises(RoboFlow4DError, match="the PushCube-v1 loop renders one camera"):
+        make_loop_env("PushCube-v1", episodes=1, seed=0, planner=None, max_steps=10, wrist=True)
+
+
 def test_loop_env_starts_episodes_from_initial_states_and_refuses_what_it_cannot_run(scene):
     from roboflow4d.evaluate.closed_loop import default_max_steps, default_seed, make_loop_env
 

@@ -191,3 +191,41 @@ def test_two_demo_folders_of_one_name_are_refused(tmp_path):
     assert demo_folders("a/demos") == [Path("a/demos")]
     with pytest.raises(RoboFlow4DError, match="two demo folders are named 'demos'"):
         demo_folders([tmp_path / "a" / "demos", tmp_path / "b" / "demos"])
+
+
+def test_a_wrist_camera_policy_reads_the_wrist_view_through_its_own_encoder_and_refuses_acting_without_it(tmp_path):
+    torch.manual_seed(0)
+    config = TINY_POLICY.replace(wrist_camera=True)
+    policy = FlowPolicy(config).eval()
+    assert policy.cond_dim == FlowPolicy(TINY_POLICY).cond_dim + config.obs_horizon * config.vision_dim
+    obs = policy_obs()
+    with pytest.raises(RoboFlow4DError, match="reads the wrist camera too: pass wrist_images"):
+        policy.act(obs)
+    wrist = torch.rand(obs["images"].shape, generator=torch.Generator().manual_seed(3))
+    cond = policy.condition(obs["images"], obs["state"], wrist_images=wrist)
+    assert not torch.allclose(cond, policy.condition(obs["images"], obs["state"], wrist_images=wrist.flip(-1)))
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    chunk = policy.act({**obs, "wrist_images": wrist}, generator=g())
+    policy.save_pretrained(tmp_path / "p")
+    again = FlowPolicy.from_pretrained(tmp_path / "p")
+    assert torch.equal(again.act({**obs, "wrist_images": wrist}, generator=g()), chunk)
+
+
+def test_the_loops_executor_gives_a_language_policy_its_tasks_instruction():
+    import numpy as np
+
+    from roboflow4d.loop.adapters import PolicyExecutor
+
+    torch.manual_seed(0)
+    policy = FlowPolicy(TINY_POLICY.replace(use_language=True, state_dim=16)).eval()
+    rng = np.random.default_rng(0)
+    frame = {"rgb": rng.integers(0, 255, (40, 40, 3), dtype=np.uint8), "qpos": rng.normal(size=9),
+             "tcp_pose": rng.normal(size=7)}
+    chunks = {}
+    for text in ("put the soup in the basket", "put the milk in the basket"):
+        chunks[text] = PolicyExecutor(policy, instruction=text, seed=0).act([frame], None)
+    a, b = chunks.values()
+    assert not np.allclose(a, b)  # before, every instruction reached the policy as ""
+    wrist = PolicyExecutor(FlowPolicy(TINY_POLICY.replace(wrist_camera=True, state_dim=16)).eval())
+    with pytest.raises(RoboFlow4DError, match="reads the wrist camera, the environment's frames have no 'wrist_rgb'"):
+        wrist.act([frame], None)

@@ -112,6 +112,7 @@ class CollectConfig:
     robot: str = "auto"  # "auto": the Panda without wrist camera wherever the task allows it
     mesh_points_per_link: int = 256  # link-frame surface samples stored per gripper link
     show_goal: bool = True  # render goal markers that the task hides from cameras (PickCube's goal sphere)
+    wrist: bool = False  # LIBERO: frames also hold the eye-in-hand camera's view (obs/wrist_rgb)
 
     def __post_init__(self) -> None:
         _require(self.num_demos >= 1, f"--num-demos must be at least 1, got {self.num_demos}")

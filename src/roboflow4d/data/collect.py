@@ -24,7 +24,7 @@ from roboflow4d.fileio import TMP_SUFFIX, output_folder, write_json
 
 MANIFEST = "collect.json"
 # Settings that must match for a folder to be resumed (num_demos and max_attempts may grow).
-_FIXED = ("env_id", "seed", "resolution", "control_mode", "mesh_points_per_link", "robot")
+_FIXED = ("env_id", "seed", "resolution", "control_mode", "mesh_points_per_link", "robot", "wrist")
 
 
 @dataclass
@@ -122,6 +122,8 @@ def _source(config: CollectConfig):
         from roboflow4d.data.collect_libero import LiberoSource
 
         return LiberoSource(config)
+    if config.wrist:
+        raise RoboFlow4DError(f"--wrist is LIBERO's eye-in-hand camera; {config.env_id} demos render one camera")
     return ManiSkillSource(config)
 
 

@@ -59,7 +59,7 @@ class LiberoSource:
         from roboflow4d.envs.libero import LiberoScene
 
         self.config = config
-        self.scene = LiberoScene(config.env_id, resolution=config.resolution)
+        self.scene = LiberoScene(config.env_id, resolution=config.resolution, wrist=config.wrist)
         self.mesh_points = self.scene.gripper_mesh_points(config.mesh_points_per_link, seed=0)
 
     def episode(self, seed: int) -> Episode | str:

@@ -8,6 +8,7 @@ dataset                      shape, dtype           meaning
 ``obs/rgb``                  (T+1, H, W, 3) uint8   base camera image
 ``obs/depth``                (T+1, H, W) int16      depth along the optical axis, millimetres (0 = no depth)
 ``obs/segmentation``         (T+1, H, W) int16      per-pixel segmentation id (see ``link_seg_ids``)
+``obs/wrist_rgb``            (T+1, H, W, 3) uint8   optional: the wrist camera's image (LIBERO, collect --wrist)
 ``camera/intrinsic``         (T+1, 3, 3) float32    OpenCV intrinsics K
 ``camera/extrinsic``         (T+1, 3, 4) float32    world -> camera, OpenCV convention
 ``proprio/qpos``             (T+1, J) float32       joint positions (last two: fingers)
@@ -56,7 +57,8 @@ _FRAME_KEYS = {
     "proprio/finger_opening": "finger_opening",
     "gripper/link_poses": "link_poses",
 }
-_IMAGE_KEYS = ("obs/rgb", "obs/depth", "obs/segmentation")
+_IMAGE_KEYS = ("obs/rgb", "obs/depth", "obs/segmentation", "obs/wrist_rgb")
+_OPTIONAL_KEYS = {"obs/wrist_rgb": "wrist_rgb"}  # stored when the frames hold it (LIBERO, collect --wrist)
 
 
 @dataclass
@@ -117,7 +119,9 @@ def write_episode(path: str | Path, episode: Episode) -> None:
         )
         if episode.sim_states is not None:
             f["sim/states"] = episode.sim_states
-        for key, short in _FRAME_KEYS.items():
+        for key, short in {**_FRAME_KEYS, **_OPTIONAL_KEYS}.items():
+            if short not in episode.frames and key in _OPTIONAL_KEYS:
+                continue
             data = episode.frames[short]
             if key in _IMAGE_KEYS:
                 f.create_dataset(key, data=data, compression="gzip", compression_opts=4,
@@ -141,8 +145,8 @@ def read_episode(path: str | Path, *, images: bool = True) -> Episode:
                 raise RoboFlow4DError(
                     f"{path}: episode schema_version {version}, this roboflow4d reads {SCHEMA_VERSION}; {fix}"
                 )
-            keys = [k for k in _FRAME_KEYS if images or k not in _IMAGE_KEYS]
-            frames = {_FRAME_KEYS[k]: f[k][()] for k in keys}
+            names = {**_FRAME_KEYS, **{k: v for k, v in _OPTIONAL_KEYS.items() if k in f}}
+            frames = {short: f[k][()] for k, short in names.items() if images or k not in _IMAGE_KEYS}
             episode = Episode(
                 env_id=str(f.attrs["env_id"]), seed=int(f.attrs["seed"]),
                 instruction=str(f.attrs["instruction"]), control_mode=str(f.attrs["control_mode"]),

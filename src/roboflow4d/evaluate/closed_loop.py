@@ -121,11 +121,15 @@ def loop_sim_backend(env_id: str, backend: str) -> str:
     return "cpu"
 
 
-def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: int, sim_backend: str = "cpu"):
+def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: int, sim_backend: str = "cpu",
+                  wrist: bool = False):
     """The loop environment of a ManiSkill or LIBERO env id, after checking what it can run. ``sim_backend``:
-    as resolved by :func:`loop_sim_backend`."""
+    as resolved by :func:`loop_sim_backend`; ``wrist``: frames carry the wrist camera's view (LIBERO)."""
     from roboflow4d.envs.libero import NUM_INIT_STATES, is_libero, parse_env_id
 
+    if wrist and not is_libero(env_id):
+        raise RoboFlow4DError(f"the policy reads a wrist camera; the {env_id} loop renders one camera: use a policy "
+                              "trained without --set wrist_camera=true")
     if not is_libero(env_id):
         from roboflow4d.loop.maniskill import ManiSkillLoopEnv
 
@@ -138,7 +142,7 @@ def make_loop_env(env_id: str, *, episodes: int, seed: int, planner, max_steps: 
         raise RoboFlow4DError("--planner oracle needs ManiSkill's motion planner; on LIBERO use a RoboFlow4D model")
     from roboflow4d.loop.libero import LiberoLoopEnv
 
-    return LiberoLoopEnv(env_id)
+    return LiberoLoopEnv(env_id, wrist=wrist)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,8 +287,9 @@ def _run_episodes(job: EvalJob, seeds: list[int], out: Path, done: dict[int, dic
     elif job.planner is not None and job.planner != ORACLE:
         model = RoboFlow4D.from_pretrained(model_folder(Path(job.planner), "config.json"), readout=list(job.readout))
     env = make_loop_env(job.env_id, episodes=max(seeds) - job.seed + 1, seed=job.seed, planner=job.planner,
-                        max_steps=job.loop.max_steps, sim_backend=job.sim_backend)
-    executor = PolicyExecutor(fl_policy)
+                        max_steps=job.loop.max_steps, sim_backend=job.sim_backend,
+                        wrist=fl_policy.config.wrist_camera)
+    executor = PolicyExecutor(fl_policy, instruction=env.instruction)
     world = None
     try:
         first = env.reset(seeds[0])  # the gripper's segmentation ids are known after the first reset

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from roboflow4d.data.tracks import query_points
+from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.plan_request import LocalPlanner, PlanRequest
 from roboflow4d.model.planning import model_history
 from roboflow4d.policy.data import resize_frames
@@ -31,19 +32,30 @@ def frame_query_points(frame: dict, link_seg_ids: np.ndarray, num_points: int,
 
 
 class PolicyExecutor:
-    def __init__(self, policy, *, seed: int = 0):
+    """A policy acting on the last observations and the task's ``instruction`` (what a language-conditioned
+    policy reads); a wrist-camera policy reads each frame's ``wrist_rgb`` too."""
+
+    def __init__(self, policy, *, instruction: str = "", seed: int = 0):
         self.policy = policy
+        self.instruction = instruction
         self.obs_horizon = policy.config.obs_horizon
         self.generator = torch.Generator().manual_seed(seed)
 
     def reseed(self, seed: int) -> None:
         self.generator.manual_seed(seed)
 
+    def _views(self, frames: list[dict], key: str) -> torch.Tensor:
+        if key not in frames[0]:
+            raise RoboFlow4DError(f"the policy reads the wrist camera, the environment's frames have no {key!r}")
+        return resize_frames(np.stack([f[key] for f in frames]), self.policy.config.image_size)[None].float() / 255.0
+
     def act(self, history: list[dict], plan: np.ndarray | None) -> np.ndarray:
         frames = model_history(list(history), self.obs_horizon)
-        images = resize_frames(np.stack([f["rgb"] for f in frames]), self.policy.config.image_size)
         state = np.stack([np.concatenate([f["qpos"], f["tcp_pose"]]) for f in frames]).astype(np.float32)
-        obs = {"images": images[None].float() / 255.0, "state": torch.from_numpy(state)[None]}
+        obs = {"images": self._views(frames, "rgb"), "state": torch.from_numpy(state)[None],
+               "instruction": [self.instruction]}
+        if self.policy.config.wrist_camera:
+            obs["wrist_images"] = self._views(frames, "wrist_rgb")
         if self.policy.flow is None:
             plan = None
         tensor_plan = None if plan is None else torch.from_numpy(np.array(plan, dtype=np.float32))[None]

@@ -15,9 +15,9 @@ from roboflow4d.envs.libero import LiberoScene
 
 
 class LiberoLoopEnv:
-    def __init__(self, env_id: str, *, resolution: int = 128):
+    def __init__(self, env_id: str, *, resolution: int = 128, wrist: bool = False):
         self.env_id = env_id
-        self.scene = LiberoScene(env_id, resolution=resolution)
+        self.scene = LiberoScene(env_id, resolution=resolution, wrist=wrist)
         self.instruction = self.scene.task.instruction
         self.link_seg_ids = self.scene.link_seg_ids
 

@@ -48,6 +48,9 @@ class PolicyConfig:
     vision: str = "cnn"  # "cnn" (small GroupNorm CNN) or "resnet18" (transformers ResNet, GroupNorm)
     vision_weights: str | None = None  # a transformers ResNet hub id or local folder (resnet18 only)
     vision_dim: int = 128
+    # LIBERO's eye-in-hand camera beside the third-person view, through an image encoder of its own (episodes
+    # collected with --wrist; the authors' LIBERO policies see both)
+    wrist_camera: bool = False
     use_language: bool = False
     text_max_length: int = 32
     # the flow plan

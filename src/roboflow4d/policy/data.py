@@ -60,6 +60,7 @@ class PolicyDataset(Dataset):
         if flow_index is not None:  # the flow file's split decides, so a world model never saw val episodes
             is_val = np.array([flow_index[f][1] for f in files])
         self.images, self.states, self.actions, self.instructions = [], [], [], []
+        self.wrist_images = []
         self.samples: list[tuple[int, int]] = []
         local_of_flow: dict[int, int] = {}  # flow-file episode index -> index into self.images
         for path, val in zip(tqdm(files, desc=f"load {split}", disable=not progress), is_val, strict=True):
@@ -71,6 +72,11 @@ class PolicyDataset(Dataset):
                                       f"config says {config.action_dim}; set action_dim to match")
             e = len(self.images)
             self.images.append(resize_frames(episode.frames["rgb"], config.image_size))
+            if config.wrist_camera:
+                if "wrist_rgb" not in episode.frames:
+                    raise RoboFlow4DError(f"{path} has no wrist camera images: collect the demos with --wrist "
+                                          "for a wrist_camera policy")
+                self.wrist_images.append(resize_frames(episode.frames["wrist_rgb"], config.image_size))
             self.states.append(torch.from_numpy(episode_state(episode)))
             self.actions.append(torch.from_numpy(episode.actions.astype(np.float32)))
             self.instructions.append(episode.instruction)
@@ -143,6 +149,8 @@ class PolicyDataset(Dataset):
         steps = np.clip(np.arange(t, t + c.pred_horizon), None, len(self.actions[e]) - 1)
         item = {"images": self.images[e][frames].float() / 255.0, "state": self.states[e][frames],
                 "actions": self.actions[e][steps], "instruction": self.instructions[e]}
+        if self.wrist_images:
+            item["wrist_images"] = self.wrist_images[e][frames].float() / 255.0
         if self.plans is not None:
             i = int(self.plan_index[j])
             item["plan"] = self.plans[max(i, 0)] if i >= 0 else torch.zeros_like(self.plans[0])

@@ -1,10 +1,10 @@
 """A diffusion policy over action chunks, optionally conditioned on a RoboFlow4D flow plan.
 
-f_cond = [f_base ; f_flow]: f_base holds the image features and the proprioceptive state of the last
-``obs_horizon`` steps (and the instruction when ``use_language``), f_flow the pooled flow plan. Actions and
-states are scaled to [-1, 1] with the training set's per-dimension range (Diffusion Policy's convention),
-plans are standardised with the flow statistics. A chunk starts at the current step: ``act`` returns the
-first ``action_horizon`` of the ``pred_horizon`` predicted actions.
+f_cond = [f_base ; f_flow]: f_base holds the image features (of the wrist camera too with ``wrist_camera``)
+and the proprioceptive state of the last ``obs_horizon`` steps (and the instruction when ``use_language``),
+f_flow the pooled flow plan. Actions and states are scaled to [-1, 1] with the training set's per-dimension
+range (Diffusion Policy's convention), plans are standardised with the flow statistics. A chunk starts at
+the current step: ``act`` returns the first ``action_horizon`` of the ``pred_horizon`` predicted actions.
 """
 
 from __future__ import annotations
@@ -76,6 +76,7 @@ class FlowPolicy(nn.Module):
         super().__init__()
         self.config = config
         self.image = ImageEncoder(config, resnet_config)
+        self.wrist = ImageEncoder(config, resnet_config) if config.wrist_camera else None
         self.text = TextEncoder(config.vision_dim, config.text_max_length) if config.use_language else None
         self.flow = FlowEncoder(config) if config.use_flow else None
         self.actions = RangeNormaliser(config.action_dim)
@@ -88,7 +89,8 @@ class FlowPolicy(nn.Module):
     @property
     def cond_dim(self) -> int:
         c = self.config
-        return (c.obs_horizon * (c.vision_dim + c.state_dim) + (c.vision_dim if c.use_language else 0)
+        views = 2 if c.wrist_camera else 1
+        return (c.obs_horizon * (views * c.vision_dim + c.state_dim) + (c.vision_dim if c.use_language else 0)
                 + (c.flow_dim if c.use_flow else 0))
 
     def set_statistics(self, action_range, state_range, flow_mean=None, flow_std=None) -> None:
@@ -100,13 +102,21 @@ class FlowPolicy(nn.Module):
 
     # ---- conditioning --------------------------------------------------------------------------------
     def condition(self, images: torch.Tensor, state: torch.Tensor, instructions: list[str] | None = None,
-                  plan: torch.Tensor | None = None, has_plan: torch.Tensor | None = None) -> torch.Tensor:
-        """images (B, To, 3, H, W) in [0, 1], state (B, To, S), plan (B, N, K, 3) metres -> f_cond (B, D)."""
+                  plan: torch.Tensor | None = None, has_plan: torch.Tensor | None = None,
+                  wrist_images: torch.Tensor | None = None) -> torch.Tensor:
+        """images (B, To, 3, H, W) in [0, 1], state (B, To, S), plan (B, N, K, 3) metres, wrist_images like
+        images (a ``wrist_camera`` policy) -> f_cond (B, D)."""
         b, to = images.shape[:2]
         if to != self.config.obs_horizon or state.shape[1] != to:
             raise RoboFlow4DError(f"the policy observes {self.config.obs_horizon} steps, got images of {to} "
                                   f"and states of {state.shape[1]}")
-        parts = [self.image(images.flatten(0, 1)).view(b, -1), self.states.normalise(state).flatten(1)]
+        parts = [self.image(images.flatten(0, 1)).view(b, -1)]
+        if self.wrist is not None:
+            if wrist_images is None or wrist_images.shape != images.shape:
+                raise RoboFlow4DError("this policy reads the wrist camera too: pass wrist_images shaped like images"
+                                      f" {tuple(images.shape)}")
+            parts.append(self.wrist(wrist_images.flatten(0, 1)).view(b, -1))
+        parts.append(self.states.normalise(state).flatten(1))
         if self.text is not None:
             parts.append(self.text(instructions or [""] * b))
         if self.flow is not None:
@@ -132,7 +142,8 @@ class FlowPolicy(nn.Module):
                                                                        device=device)
             keep = torch.rand(b, generator=generator, device=device) >= self.config.plan_drop_prob
             has_plan = keep if has_plan is None else has_plan & keep
-        cond = self.condition(batch["images"], batch["state"], batch.get("instruction"), plan, has_plan)
+        cond = self.condition(batch["images"], batch["state"], batch.get("instruction"), plan, has_plan,
+                              batch.get("wrist_images"))
         noise = torch.randn(actions.shape, generator=generator, device=device)
         t = torch.randint(0, self.config.diffusion.train_timesteps, (b,), generator=generator, device=device)
         noisy = self._train_scheduler.add_noise(actions, noise, t)
@@ -147,15 +158,15 @@ class FlowPolicy(nn.Module):
     @torch.inference_mode()
     def predict(self, images: torch.Tensor, state: torch.Tensor, instructions: list[str] | None = None,
                 plan: torch.Tensor | None = None, *, allow_no_plan: bool = False, steps: int | None = None,
-                generator: torch.Generator | None = None) -> torch.Tensor:
+                generator: torch.Generator | None = None, wrist_images: torch.Tensor | None = None) -> torch.Tensor:
         """The whole predicted chunk (B, pred_horizon, A) in action units."""
         if self.flow is not None and plan is None and not allow_no_plan:
             raise RoboFlow4DError("this policy was trained with flow plans: pass a plan, or allow_no_plan=True "
                                   "to fall back to its no-plan token")
         if self.flow is None and plan is not None:
             raise RoboFlow4DError("this policy was trained without flow plans (--flow none): pass no plan")
-        return self.predict_from_condition(self.condition(images, state, instructions, plan), steps=steps,
-                                           generator=generator)
+        cond = self.condition(images, state, instructions, plan, wrist_images=wrist_images)
+        return self.predict_from_condition(cond, steps=steps, generator=generator)
 
     @torch.inference_mode()
     def predict_from_condition(self, cond: torch.Tensor, *, steps: int | None = None,
@@ -175,9 +186,10 @@ class FlowPolicy(nn.Module):
         self._sampler = _schedulers(self.config)[1]
 
     def act(self, obs: dict, plan: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
-        """obs: ``images`` (B, To, 3, H, W) in [0, 1], ``state`` (B, To, S), optional ``instruction``;
-        returns the chunk to execute, (B, action_horizon, A)."""
-        chunk = self.predict(obs["images"], obs["state"], obs.get("instruction"), plan, **kwargs)
+        """obs: ``images`` (B, To, 3, H, W) in [0, 1], ``state`` (B, To, S), optional ``instruction`` and
+        ``wrist_images``; returns the chunk to execute, (B, action_horizon, A)."""
+        chunk = self.predict(obs["images"], obs["state"], obs.get("instruction"), plan,
+                             wrist_images=obs.get("wrist_images"), **kwargs)
         return chunk[:, : self.config.action_horizon]
 
     # ---- files ---------------------------------------------------------------------------------------

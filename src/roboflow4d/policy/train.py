@@ -144,7 +144,7 @@ def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_sample
             batch = {k: v[: max_samples - count] for k, v in batch.items()}
         with torch.inference_mode():  # steps without a plan get the no-plan token, as the loop's fallback does
             cond = policy.condition(batch["images"], batch["state"], batch["instruction"], batch.get("plan"),
-                                    batch.get("has_plan"))
+                                    batch.get("has_plan"), batch.get("wrist_images"))
         pred = policy.predict_from_condition(cond, generator=g)
         err = (policy.actions.normalise(pred) - policy.actions.normalise(batch["actions"])) ** 2
         sums["mse"] += err[:, :h].mean((1, 2)).sum().item()
