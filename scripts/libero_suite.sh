@@ -9,14 +9,16 @@
 # all of the suite's), WORKERS (evaluation processes, default 2); DATA, RUNS and RECORDS (default data/,
 # runs/libero/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/{dp,dp-plans}/.
 # PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50). WRIST=1 collects the wrist camera too and
-# adds a third arm, dp-wrist: the base policy seeing the wrist camera beside the agentview.
+# adds a third arm, dp-wrist: the base policy seeing the wrist camera beside the agentview. DEBOUNCE (default 3,
+# as make-flows cuts its segments): executed steps a new gripper sign must hold before it ends an atomic task
+# and asks for a new plan (the policy's gripper output flickers while it grasps).
 set -euo pipefail
 suite=${1:?usage: scripts/libero_suite.sh libero_object|libero_spatial|libero_goal|libero_10}
 bin=${BIN:-.venv/bin}
 demos=${DEMOS:-20} steps=${STEPS:-3000} workers=${WORKERS:-2} preset=${PRESET:-cpu-tiny}
 data=${DATA:-data}/$suite run=${RUNS:-runs/libero}/$suite records=${RECORDS:-docs/results/libero/suites}
 record=$records/$suite
-episodes=${EPISODES:-50} wrist=${WRIST:-0}
+episodes=${EPISODES:-50} wrist=${WRIST:-0} debounce=${DEBOUNCE:-3}
 tasks=${TASKS:-$("$bin/python" -c "from roboflow4d.envs.libero import suite_size; print(*range(suite_size('$suite')))")}
 rf() { "$bin/roboflow4d" "$@"; }
 made() { [[ -e "$1" ]] && echo "kept $1"; }
@@ -48,7 +50,7 @@ rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp" --episodes "$ep
   --out "$record/dp"
 # shellcheck disable=SC2086
 rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp-plans" --planner "$run/world" \
-  --episodes "$episodes" --workers "$workers" --out "$record/dp-plans"
+  --gripper-debounce "$debounce" --episodes "$episodes" --workers "$workers" --out "$record/dp-plans"
 if [[ $wrist == 1 ]]; then
   # shellcheck disable=SC2086
   rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp-wrist" --episodes "$episodes" \
