@@ -217,11 +217,14 @@ def test_the_plan_error_ladder_pairs_each_rung_with_the_exact_plans_and_plots_it
     import dataclasses
 
     config = dataclasses.replace(CONFIG, flows=("none", "oracle"), ladder_task="PushCube-v1", ladder_policy="dp",
-                                 ladder_offsets=(0.0, 0.04))
-    names = [s.name for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work")]
-    assert names[-2:] == ["ladder-dp-0cm", "ladder-dp-4cm"]
-    ladder = [s for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work") if s.name == "ladder-dp-4cm"]
-    assert ladder[0].commands[0][-2:] == ["--plan-offset", "0.04"] and "oracle" in ladder[0].commands[0]
+                                 ladder_offsets=(0.0, 0.04), ladder_episodes=6)
+    planned = {s.name: s for s in stages.plan_stages(config, "PushCube-v1", tmp_path / "work")}
+    assert list(planned)[-2:] == ["ladder-dp-0cm", "ladder-dp-4cm"]
+    rung, exact = planned["ladder-dp-4cm"].commands[0], planned["eval-dp-oracle"].commands[0]
+    assert rung[-2:] == ["--plan-offset", "0.04"] and "oracle" in rung
+    # the rungs run on more seeds than the table's arms, from the same first seed
+    assert rung[rung.index("--episodes") + 1] == "6" and exact[exact.index("--episodes") + 1] == "4"
+    assert rung[rung.index("--seed") + 1] == exact[exact.index("--seed") + 1]
     report = _run(tmp_path, config).read_text()
     table = report.split("## The plan-error ladder (PushCube-v1, dp trained on exact plans)")[1].splitlines()
     assert next(line for line in table if line.startswith("| 0 cm |")).startswith("| 0 cm | 3/4 = 75% |")

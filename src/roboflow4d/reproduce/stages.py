@@ -51,6 +51,10 @@ class ReproduceConfig:
     ladder_task: str = "PickCube-v1"
     ladder_policy: str = "dit"
     ladder_offsets: tuple[float, ...] = (0.0, 0.01, 0.02, 0.04, 0.08)
+    # development seeds per rung, from eval_seed: on 50, the 8 cm rung's drop from exact plans (25 -> 17 of 50,
+    # 13 pairs lost against 5 won) left McNemar's p at 0.10, too few pairs to tell a policy that uses its plans
+    # from one that ignores them
+    ladder_episodes: int = 100
     # The sealed table, measured once at the end (--sealed): episodes on seeds no choice saw, paired across
     # arms; each task's headline policy (named before the sealed run) with its base and plan arms trained
     # with every training seed; StackCube only its headline policy's arms, until exact plans pay there.
@@ -204,7 +208,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
             evaluations[arm] = evaluate
             if task == config.ladder_task and arm == f"{config.ladder_policy}-oracle":
                 stages += ladder_stages(evaluate, root, train, config.ladder_offsets,
-                                        evaluations.get(f"{config.ladder_policy}-model"))
+                                        evaluations.get(f"{config.ladder_policy}-model"), config.ladder_episodes)
             if task == config.ablation_task and arm == "dp-model":
                 for r in ablated_ratios(config):
                     name = f"eval-{arm}-" + (f"r{r}" if r else "atomic")
@@ -361,16 +365,18 @@ def _make_flows_stage(task: str, name: str, demos: Stage, out: Path, args: tuple
 
 
 def ladder_stages(oracle_eval: Stage, root: Path, train: Stage, offsets: tuple[float, ...],
-                  model_eval: Stage | None = None) -> list[Stage]:
-    """The rungs of the plan-error ladder: ``oracle_eval``'s command with its plans' goal moved by each offset,
-    and (given the same policy's evaluation with the world model's plans) by lengths drawn from the world
-    model's own in-loop goal errors, ``ladder-P-model``."""
+                  model_eval: Stage | None = None, episodes: int | None = None) -> list[Stage]:
+    """The rungs of the plan-error ladder: ``oracle_eval``'s command (on ``episodes`` seeds, default its own)
+    with its plans' goal moved by each offset, and (given the same policy's evaluation with the world model's
+    plans) by lengths drawn from the world model's own in-loop goal errors, ``ladder-P-model``."""
     rungs = []
     arm = oracle_eval.name.removeprefix("eval-").removesuffix("-oracle")
 
     def rung(name: str, option: list[str], needs: list[Stage]) -> Stage:
         out = root / "eval" / f"{name}.json"
         command = [c if c != str(oracle_eval.output) else str(out) for c in oracle_eval.commands[0]]
+        if episodes is not None:
+            command[command.index("--episodes") + 1] = str(episodes)
         return Stage(oracle_eval.task, name, [[*command, *option]], out, out, needs, output=out)
 
     for offset in offsets:
