@@ -1,6 +1,6 @@
 """The scripted LIBERO expert's skills beyond pick-and-place, each on a real task read off its BDDL goal:
-opening a drawer, turning on the stove, placements in a row, a bowl under an open drawer, a pot by its handle, a
-book turned to fit a slot, and the clear refusal of a hinged door."""
+opening a drawer, turning on the stove, placements in a row, two objects into one basket, a bowl under an
+open drawer, a pot by its handle, a book turned to fit a slot, and the clear refusal of a hinged door."""
 
 from __future__ import annotations
 
@@ -51,6 +51,13 @@ def test_the_expert_does_two_placements_in_the_goals_order():
     assert before == [False, False] and after == [True, True] and rollout.succeeded
     grasps = np.flatnonzero(np.diff((rollout.actions[:, -1] > 0).astype(int)) == 1)
     assert len(grasps) == 2  # closes twice: one grasp per mug
+
+
+def test_two_objects_into_one_basket_leave_each_other_room():
+    # the first can goes down off the basket's centre, so that the second fits beside it (placement 104: both
+    # cans aimed at the centre and halfway to the rim left the second on the first, with every grasp variant)
+    rollout, before, after = _run("libero_10/0", 104)  # the alphabet soup and the tomato sauce in the basket
+    assert before == [False, False] and after == [True, True] and rollout.succeeded
 
 
 def test_a_hinged_door_is_refused_by_name():

@@ -50,6 +50,10 @@ HANDLE_THICKNESS = 0.03  # metres: a handle is at most this thick across (and at
 ELONGATED = 1.5  # a region or footprint this many times longer than wide has a long side to align
 # spots of a region tried for a placement, in halves of its half extents: its centre first
 FREE_SPOTS = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+# where the first of two objects going into one region goes (off its centre, on a diagonal, so that the
+# second finds room on the other side: two cans side by side do not fit across a basket), and where the
+# second may go
+SHARED_SPOTS = ((0.7, 0.7), (0.7, -0.7), (-0.7, 0.7), (-0.7, -0.7))
 RIM_TURNS = (0.0, np.pi / 4, -np.pi / 4, np.pi / 2, -np.pi / 2)  # sides of a rim grasp tried, from the robot's
 ROT_TOLERANCE = 0.05  # radians: a waypoint's orientation is reached
 VIA_LOOSENESS = 3.0  # a via point's tolerances are this many times a waypoint's (2.4 cm, 0.15 rad)
@@ -221,17 +225,21 @@ class TaskExpert:
         env = self.scene.env.env
         return np.asarray(self.scene.sim.data.body_xpos[env.obj_body_id[name]][:2], dtype=np.float64).copy()
 
-    def _free_spot(self, name: str, region: str, footprint: np.ndarray) -> np.ndarray:
+    def _free_spot(self, name: str, region: str, footprint: np.ndarray, *, shared: bool = False) -> np.ndarray:
         """Where in a region an object's origin goes down to (at the region's top): its centre, or where
         something already stands there (a second pot on the burner), the spot of those halfway to its edge
-        where the object's footprint (``footprint``: its points about its origin) meets least of it. The region's
-        own fixture (the caddy's walls, the burner) does not count."""
+        where the object's footprint (``footprint``: its points about its origin) meets least of it. At the
+        centre the region's own container or fixture (the caddy's walls, the burner) does not count; off it,
+        its walls do. ``shared``: another object goes into the region later, so this one goes off the centre,
+        to the diagonal spot (SHARED_SPOTS) where it meets least, and leaves the other side free."""
         centre, half = self._region_box(region)
         top = self._place_point(region)[2]
-        obstacles = self._obstacles(name, self.scene.env.env.object_sites_dict[region].parent_name)  # not its own
-        spots = [centre[:2] + half[:2] * np.array([i, j]) / 2 for i, j in FREE_SPOTS]
-        met = [_overlap(obstacles, np.array([*(p + footprint.min(0)), top + 0.01]),
-                        np.array([*(p + footprint.max(0)), top + 0.12])) for p in spots]
+        inside = self._obstacles(name, self.scene.env.env.object_sites_dict[region].parent_name)  # not its own
+        walls = self._obstacles(name)
+        grid = SHARED_SPOTS if shared else FREE_SPOTS + SHARED_SPOTS
+        spots = [centre[:2] + half[:2] * np.array([i, j]) / 2 for i, j in grid]
+        met = [_overlap(inside if (i, j) == (0, 0) else walls, np.array([*(p + footprint.min(0)), top + 0.01]),
+                        np.array([*(p + footprint.max(0)), top + 0.12])) for p, (i, j) in zip(spots, grid, strict=True)]
         spot = spots[int(np.argmin(met))]
         return np.array([spot[0], spot[1], top])
 
@@ -382,7 +390,8 @@ class TaskExpert:
             turn = self._aligning_turn(pts, step.target)  # a book turned to fit the caddy's slot
             carry_rot = _rot_z(turn) @ grasp_rot
             footprint = (pts[:, :2] - origin) @ _rot_z(turn)[:2, :2].T
-            place = self._free_spot(step.subject, step.target, footprint)
+            later = [s for s in self.steps[self._next + 1:] if s.kind in (PLACE, PUSH) and s.target == step.target]
+            place = self._free_spot(step.subject, step.target, footprint, shared=bool(later))
             place = place + np.array([*(_rot_z(turn)[:2, :2] @ (grasp[:2] - origin)), 0.0])
         else:  # the object's centre over the target's
             place = self._place_point(step.target) + np.array([*(grasp[:2] - _footprint_centre(pts)), 0.0])
