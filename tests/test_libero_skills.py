@@ -39,6 +39,13 @@ def test_the_expert_opens_a_drawer_by_its_handle():
     assert np.linalg.norm(pulled.mean(0)) > 0.3  # the held hand moves (a pull), not only grips
 
 
+def test_the_hand_points_down_into_a_drawer_past_a_plate_in_front_of_it():
+    # placement 104 stands the plate in front of the cabinet: the horizontal hand met it below the handle and
+    # stopped short of the bar, with every grasp variant; tipped down 0.35 rad it clears the plate
+    rollout, before, after = _run("libero_goal/0", 104)  # "open the middle drawer of the cabinet"
+    assert before == [False] and after == [True] and rollout.succeeded
+
+
 def test_the_expert_turns_the_stove_on():
     rollout, before, after = _run("libero_goal/7", 0)  # "turn on the stove"
     assert before == [False] and after == [True] and rollout.succeeded

@@ -54,6 +54,10 @@ FREE_SPOTS = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1)
 # second finds room on the other side: two cans side by side do not fit across a basket), and where the
 # second may go
 SHARED_SPOTS = ((0.7, 0.7), (0.7, -0.7), (-0.7, 0.7), (-0.7, -0.7))
+# how far below the horizontal the hand may point into a drawer (radians), tried in turn until its body clears
+# what stands in front of the cabinet (a plate on the table below the handle); the pads then close on the bar
+# across a tilted line
+DRAWER_PITCHES = (0.0, 0.35, 0.6)
 RIM_TURNS = (0.0, np.pi / 4, -np.pi / 4, np.pi / 2, -np.pi / 2)  # sides of a rim grasp tried, from the robot's
 ROT_TOLERANCE = 0.05  # radians: a waypoint's orientation is reached
 VIA_LOOSENESS = 3.0  # a via point's tolerances are this many times a waypoint's (2.4 cm, 0.15 rad)
@@ -428,13 +432,19 @@ class TaskExpert:
         # closes along the slide, then tipped forward by a right angle (the least turn there is). Closing too:
         # pushed from above, the forearm meets the cabinet's top.
         level = self._turned(self._down, float(np.arctan2(out[1], out[0])))
-        rot = _rotation(np.cross([0.0, 0.0, -1.0], [*-out, 0.0]), np.pi / 2) @ level
+        tip_axis = np.cross([0.0, 0.0, -1.0], [*-out, 0.0])
+        rot = _rotation(tip_axis, np.pi / 2) @ level
         along = np.array([*out, 0.0])
         if step.kind == OPEN:
             grip = centre  # the pads either side of the bar, above and below it
+            # tipped less where the horizontal hand would meet something on its way in (pointing down and in)
+            obstacles = self._obstacles(fixture.name)
+            turns = [_rotation(tip_axis, np.pi / 2 - pitch) @ level for pitch in DRAWER_PITCHES]
+            met = [self._drawer_hand_overlap(obstacles, grip, r, cfg.handle_standoff) for r in turns]
+            rot = turns[int(np.argmin(met))]  # the least tipped of those that meet least
+            start = grip - rot[:, 2] * cfg.handle_standoff  # out along the hand's own axis
             end = grip + along * cfg.drawer_pull
-            moves = [Move(grip + along * cfg.handle_standoff + [0, 0, 0.05], OPENED, rot, via=True),
-                     Move(grip + along * cfg.handle_standoff, OPENED), Move(grip, OPENED),
+            moves = [Move(start + [0, 0, 0.05], OPENED, rot, via=True), Move(start, OPENED), Move(grip, OPENED),
                      Hold(cfg.close_steps, CLOSED), Move(end, CLOSED, via=True), Hold(cfg.open_steps, OPENED)]
             gripper = OPENED
         else:
@@ -454,6 +464,17 @@ class TaskExpert:
             Move(self._towards_base(back, cfg.retreat), gripper, via=True),
             Move(self._home, gripper, self._down, via=True),
         ]
+
+    @staticmethod
+    def _drawer_hand_overlap(obstacles: tuple[np.ndarray, np.ndarray], grip: np.ndarray, rot: np.ndarray,
+                             standoff: float) -> float:
+        """What the hand's body (fingers closing along ``rot``'s x, pointing along its z) meets on its way in
+        along its axis from ``standoff`` out to fingertips at ``grip`` (cubic metres of bounding boxes)."""
+        behind = (-(HAND_ABOVE[1] + standoff), -HAND_ABOVE[0])  # the body's span behind the fingertips, swept
+        local = np.array([[x, y, z] for x in (-HAND_HALF[0], HAND_HALF[0]) for y in (-HAND_HALF[1], HAND_HALF[1])
+                          for z in behind])
+        corners = grip + local @ rot.T
+        return _overlap(obstacles, corners.min(0), corners.max(0))
 
     def _knob(self, step: Step) -> list:
         cfg = self.config
