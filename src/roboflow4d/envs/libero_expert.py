@@ -54,9 +54,9 @@ FREE_SPOTS = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1)
 # second finds room on the other side: two cans side by side do not fit across a basket), and where the
 # second may go
 SHARED_SPOTS = ((0.7, 0.7), (0.7, -0.7), (-0.7, 0.7), (-0.7, -0.7))
-# how far below the horizontal the hand may point into a drawer (radians), tried in turn until its body clears
-# what stands in front of the cabinet (a plate on the table below the handle); the pads then close on the bar
-# across a tilted line
+# how far below the horizontal the hand may point into a drawer (radians): the least tipped of those whose body
+# meets least of what stands in front of the cabinet (a plate on the table below the handle); the pads then
+# close on the bar across a tilted line
 DRAWER_PITCHES = (0.0, 0.35, 0.6)
 RIM_TURNS = (0.0, np.pi / 4, -np.pi / 4, np.pi / 2, -np.pi / 2)  # sides of a rim grasp tried, from the robot's
 ROT_TOLERANCE = 0.05  # radians: a waypoint's orientation is reached
