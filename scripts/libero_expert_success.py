@@ -59,7 +59,8 @@ def main() -> None:
     parser.add_argument("--tasks", type=int, nargs="*", default=None)
     parser.add_argument("--seeds", type=int, default=10, help="placements per task")
     parser.add_argument("--first-seed", type=int, default=0,
-                        help="the first placement seed (the expert was tuned on seeds 0-4; 100 on are untouched)")
+                        help="the first placement seed (the expert was tuned on seeds 0-4, and for LIBERO-Goal and "
+                             "LIBERO-10 on 100-109 too; 200 on are untouched)")
     parser.add_argument("--out", required=True)
     parser.add_argument("--demos", default=None, help="folder for the official-schema demo files")
     args = parser.parse_args()
