@@ -79,6 +79,21 @@ def test_interrupted_collection_resumes_to_the_same_episodes(tmp_path, monkeypat
         collect(CollectConfig(env_id="PushCube-v1", num_demos=3, resolution=64), run, progress=False)
 
 
+def test_two_workers_collect_what_one_process_does(push_demos, tmp_path):
+    config = CollectConfig(env_id="PushCube-v1", num_demos=3, seed=0)
+    report = collect(config, tmp_path, progress=False, workers=2)
+    # the workers ran ahead to seed 3 while seed 2 was recorded; one process stops at 2, so 3 is dropped
+    assert report.kept == [0, 1, 2] and json.loads((tmp_path / MANIFEST).read_text())["kept"] == [0, 1, 2]
+    assert sorted(p.name for p in tmp_path.glob("episode_*")) == [f"episode_00000{i}.h5" for i in range(3)]
+    for name in ("episode_000000.h5", "episode_000001.h5"):  # the same arrays as the one-process fixture's
+        mine, theirs = read_episode(tmp_path / name), read_episode(push_demos / name)
+        np.testing.assert_array_equal(mine.actions, theirs.actions)
+        for key in theirs.frames:
+            np.testing.assert_array_equal(mine.frames[key], theirs.frames[key], err_msg=f"{name} {key}")
+    with pytest.raises(RoboFlow4DError, match="--workers must be at least 1"):
+        collect(config, tmp_path, progress=False, workers=0)
+
+
 def test_unknown_env_and_zero_demos_are_refused_before_any_output(tmp_path, capsys):
     assert main(["collect", "--env", "PushCub-v1", "--out", str(tmp_path / "a")]) == 2
     assert "unknown or unsupported env id 'PushCub-v1'" in capsys.readouterr().err

@@ -16,7 +16,7 @@ def _cmd_collect(args: argparse.Namespace) -> None:
     config = CollectConfig(env_id=args.env, num_demos=args.num_demos, seed=args.seed,
                            max_attempts=args.max_attempts, resolution=args.resolution,
                            sim_backend=args.sim_backend, show_goal=not args.hide_goal, wrist=args.wrist)
-    report = collect(config, args.out, overwrite=args.overwrite)
+    report = collect(config, args.out, overwrite=args.overwrite, workers=args.workers)
     print(report.summary())
     if len(report.kept) < config.num_demos:
         print(f"warning: asked for {config.num_demos} demos but only {len(report.kept)} succeeded within "
@@ -140,6 +140,9 @@ def add_commands(sub) -> None:
     p.add_argument("--sim-backend", default="auto", choices=["auto", "cpu", "gpu"])
     p.add_argument("--hide-goal", action="store_true",
                    help="keep goal markers hidden from the camera where the task hides them (PickCube)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes, each with its own simulator (the same demos as one process: those of the "
+                        "first --num-demos seeds that succeed)")
     p.add_argument("--wrist", action="store_true",
                    help="LIBERO: also store the wrist camera's view (for a policy with --set wrist_camera=true)")
     p.add_argument("--overwrite", action="store_true", help="delete the folder's episodes and start afresh")

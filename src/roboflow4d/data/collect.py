@@ -4,7 +4,10 @@ The expert is ManiSkill's motion planner (its actions replayed with the camera),
 pick-and-place of :mod:`roboflow4d.envs.libero_expert` (its states rendered; :mod:`.collect_libero`).
 
 Resumable: each seed's episode is written atomically as ``episode_<seed>.h5``, and ``collect.json`` records
-which seeds were kept and which failed, so a re-run skips both and continues with the next seed.
+which seeds were kept and which failed, so a re-run skips both and continues with the next seed. With
+``workers`` > 1, worker processes (each with its own simulator) take the seeds in order; since a seed's demo
+depends on the seed alone, the folder ends as one process would have left it: the first ``num_demos``
+successful seeds, those tried beyond them dropped.
 """
 
 from __future__ import annotations
@@ -107,9 +110,6 @@ class ManiSkillSource:
             success=success, config_json=json.dumps(dataclasses.asdict(config)),
         )
 
-    def finish(self, out_dir: Path, report: CollectReport) -> None:
-        pass
-
     def close(self) -> None:
         self.planning_env.close()
         self.render_env.close()
@@ -136,10 +136,48 @@ def check_collect_env(env_id: str) -> None:
         maniskill.check_env_id(env_id)
 
 
+def _finish(config: CollectConfig, out_dir: Path, report: CollectReport) -> None:
+    """What a finished collection writes besides its episodes: on LIBERO, the official-schema file."""
+    from roboflow4d.envs.libero import get_task, is_libero
+
+    if is_libero(config.env_id):
+        from roboflow4d.data.collect_libero import write_official_file
+
+        write_official_file(out_dir, get_task(config.env_id), [episode_path(out_dir, s) for s in sorted(report.kept)])
+
+
+def _record(report: CollectReport, seed: int, outcome: str) -> None:
+    {"kept": report.kept, "plan": report.failed_plan, "replay": report.failed_replay}[outcome].append(seed)
+    for seeds in (report.kept, report.failed_plan, report.failed_replay):
+        seeds.sort()
+
+
+def _enough(config: CollectConfig, report: CollectReport) -> int | None:
+    """The seed after which one process would have stopped (its ``num_demos``-th success), once every seed up
+    to it has been tried; None before."""
+    if len(report.kept) < config.num_demos:
+        return None
+    last = sorted(report.kept)[config.num_demos - 1]
+    tried = set(report.kept) | set(report.failed_plan) | set(report.failed_replay)
+    return last if all(s in tried for s in range(config.seed, last + 1)) else None
+
+
+def _drop_beyond(out_dir: Path, report: CollectReport, last: int) -> None:
+    """Forget the seeds tried beyond ``last`` (workers ran ahead of where one process stops)."""
+    for seed in [s for s in report.kept if s > last]:
+        episode_path(out_dir, seed).unlink(missing_ok=True)
+    report.kept = [s for s in report.kept if s <= last]
+    report.failed_plan = [s for s in report.failed_plan if s <= last]
+    report.failed_replay = [s for s in report.failed_replay if s <= last]
+
+
 def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = False,
-            progress: bool = True) -> CollectReport:
-    """Collect ``config.num_demos`` successful demos, trying seeds from ``config.seed`` upwards."""
+            progress: bool = True, workers: int = 1) -> CollectReport:
+    """Collect ``config.num_demos`` successful demos, trying seeds from ``config.seed`` upwards (``workers``
+    processes at once; the same result)."""
     check_collect_env(config.env_id)
+    if workers < 1:
+        raise RoboFlow4DError(f"--workers must be at least 1, got {workers}")
     out_dir = Path(out_dir)
     output_folder(out_dir)
     for stale in out_dir.glob("*" + TMP_SUFFIX):  # left by an interrupted run
@@ -149,6 +187,8 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
     todo = [s for s in range(config.seed, config.seed + config.attempts) if s not in done]
     if len(report.kept) >= config.num_demos or not todo:
         return report
+    if workers > 1:
+        return _collect_in_workers(config, out_dir, report, todo, workers, progress)
 
     import torch
 
@@ -174,9 +214,88 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
                 bar.update(1)
             report.seconds = time.perf_counter() - start
             _save_manifest(out_dir, config, report)
-        source.finish(out_dir, report)
+        _finish(config, out_dir, report)
     finally:
         bar.close()
         source.close()
         torch.set_num_threads(threads)
+    return report
+
+
+def _worker(config: CollectConfig, out_dir: Path, seeds, outcomes) -> None:
+    """A worker process: demos of the seeds it takes from ``seeds`` (until None), each written atomically;
+    (seed, outcome, sim backend) back on ``outcomes``, or (None, error text, None) when it fails."""
+    import traceback
+
+    import torch
+
+    torch.set_num_threads(1)
+    try:
+        source = _source(config)
+    except Exception:  # noqa: BLE001 (reported to the parent, which raises it)
+        outcomes.put((None, traceback.format_exc(), None))
+        return
+    try:
+        while (seed := seeds.get()) is not None:
+            episode = source.episode(seed)
+            if not isinstance(episode, str):
+                write_episode(episode_path(out_dir, seed), episode)
+            outcomes.put((seed, episode if isinstance(episode, str) else "kept", source.sim_backend))
+    except Exception:  # noqa: BLE001
+        outcomes.put((None, traceback.format_exc(), None))
+    finally:
+        source.close()
+
+
+def _collect_in_workers(config: CollectConfig, out_dir: Path, report: CollectReport, todo: list[int],
+                        workers: int, progress: bool) -> CollectReport:
+    import multiprocessing
+    import queue
+
+    context = multiprocessing.get_context("spawn")  # the simulators' renderers do not survive a fork
+    seeds, outcomes = context.Queue(), context.Queue()
+    processes = [context.Process(target=_worker, args=(config, out_dir, seeds, outcomes), daemon=True)
+                 for _ in range(min(workers, len(todo)))]
+    for process in processes:
+        process.start()
+    start = time.perf_counter() - report.seconds
+    bar = tqdm(total=config.num_demos, initial=min(len(report.kept), config.num_demos),
+               desc=f"collect {config.env_id}", disable=not progress, unit="demo")
+    waiting, upcoming = 0, iter(todo)
+    try:
+        while True:
+            while waiting < len(processes) and _enough(config, report) is None \
+                    and (seed := next(upcoming, None)) is not None:
+                seeds.put(seed)
+                waiting += 1
+            if waiting == 0:
+                break
+            try:
+                seed, outcome, backend = outcomes.get(timeout=10)
+            except queue.Empty:
+                if not all(p.is_alive() for p in processes):
+                    raise RoboFlow4DError("a collect worker died (out of memory?): re-run the command to "
+                                          "resume") from None
+                continue
+            if seed is None:
+                raise RoboFlow4DError(f"a collect worker failed:\n{outcome}")
+            waiting -= 1
+            report.sim_backend = backend
+            _record(report, seed, outcome)
+            bar.update(outcome == "kept" and len(report.kept) <= config.num_demos)
+            report.seconds = time.perf_counter() - start
+            _save_manifest(out_dir, config, report)
+        last = _enough(config, report)
+        if last is not None:
+            _drop_beyond(out_dir, report, last)
+            _save_manifest(out_dir, config, report)
+        _finish(config, out_dir, report)
+    finally:
+        bar.close()
+        for _ in processes:
+            seeds.put(None)
+        for process in processes:
+            process.join(timeout=30)
+            if process.is_alive():
+                process.terminate()
     return report

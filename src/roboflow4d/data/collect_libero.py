@@ -75,11 +75,6 @@ class LiberoSource:
         return _episode(self.scene, self.config, seed, rollout.actions, rollout.states, rollout.success,
                         self.mesh_points)
 
-    def finish(self, out_dir: Path, report) -> None:
-        from roboflow4d.data.episodes import episode_path
-
-        write_official_file(out_dir, self.scene.task, [episode_path(out_dir, s) for s in sorted(report.kept)])
-
     def close(self) -> None:
         self.scene.close()
 

@@ -159,7 +159,7 @@ def plan_stages(config: ReproduceConfig, task: str, work: Path) -> list[Stage]:
     root = work / task
     demos, flows, world = root / "demos", root / "flows.h5", root / "world"
     threads = ["--threads", str(config.threads)]
-    collect = _collect_stage(task, "collect", config.demos, config.seed, demos)
+    collect = _collect_stage(task, "collect", config.demos, config.seed, demos, config.workers)
     # the reproduction's flow files keep the points of each episode's first frame (its records were made so)
     make_flows = Stage(task, "flows", [["make-flows", "--demos", str(demos), "--out", str(flows),
                                         "--query-frame", "first"]],
@@ -312,7 +312,8 @@ def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage
     stages = []
     demos = collect
     if recipe.demos != config.demos:  # a world model may learn from more demos of the task than the policies
-        demos = _collect_stage(task, "world-demos", recipe.demos, config.seed, root / "world-demos")
+        demos = _collect_stage(task, "world-demos", recipe.demos, config.seed, root / "world-demos",
+                               config.workers)
         stages.append(demos)
     flows = _make_flows_stage(task, "world-flows", demos, root / "world-flows.h5", recipe.flow_args)
     stages.append(flows)
@@ -334,7 +335,7 @@ def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage
     ], world / "model" / "model.safetensors", world / "eval_val.json", [flows, *views],
         defaults={"recipe": recipe.name, "preset": to_jsonable(dataclasses.asdict(preset(recipe.preset)))},
         output=world)
-    test_demos = _collect_stage(task, "test-demos", TEST_DEMOS, TEST_SEED, root / "test-demos")
+    test_demos = _collect_stage(task, "test-demos", TEST_DEMOS, TEST_SEED, root / "test-demos", config.workers)
     test_flows = _make_flows_stage(task, "test-flows", test_demos, root / "test-flows.h5", (*recipe.flow_args,
                                                                                               "--test"))
     out = root / "world-test.json"
@@ -352,10 +353,11 @@ def _world_stages(config: ReproduceConfig, task: str, root: Path, collect: Stage
     return stages, train_world, plan_flows
 
 
-def _collect_stage(task: str, name: str, demos: int, seed: int, out: Path) -> Stage:
-    """Collecting ``demos`` demos from ``seed``; a fix of the task's frames (:data:`FRAME_FIXES`) re-runs it."""
+def _collect_stage(task: str, name: str, demos: int, seed: int, out: Path, workers: int = 1) -> Stage:
+    """Collecting ``demos`` demos from ``seed`` (in ``workers`` processes, the same demos); a fix of the task's
+    frames (:data:`FRAME_FIXES`) re-runs it."""
     return Stage(task, name, [["collect", "--env", task, "--num-demos", str(demos), "--seed", str(seed),
-                               "--out", str(out)]],
+                               "--out", str(out), "--workers", str(workers)]],
                  out / "collect.json", out / "collect.json", output=out, defaults=FRAME_FIXES.get(task, {}))
 
 
