@@ -6,7 +6,7 @@
 # states by `roboflow4d eval-suite`. Re-run to continue: demos are collected where they stopped, files made are
 # kept, trainings and evaluations resume. DEMOS per task (default 20, LIBERO's own datasets hold 50),
 # STEPS per training (default 3000), EPISODES per task (default 50: all its initial states), TASKS (default
-# all of the suite's), WORKERS (evaluation processes, default 2); DATA, RUNS and RECORDS (default data/,
+# all of the suite's), WORKERS (collect and evaluation processes, default 2); DATA, RUNS and RECORDS (default data/,
 # runs/libero/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/{dp,dp-plans}/.
 # PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50). WRIST=1 collects the wrist camera too and
 # adds a third arm, dp-wrist: the base policy seeing the wrist camera beside the agentview. DEBOUNCE (default 3,
@@ -26,7 +26,8 @@ text=(--set text_max_length=96)  # every LIBERO instruction read whole (the long
 folders=() wrist_flag=()
 [[ $wrist == 1 ]] && wrist_flag=(--wrist)
 for t in $tasks; do
-  rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --out "$data/task_$t" "${wrist_flag[@]}"
+  rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --workers "$workers" --out "$data/task_$t" \
+    "${wrist_flag[@]}"
   folders+=("$data/task_$t")
 done
 mkdir -p "$record"

@@ -2,7 +2,8 @@
 # One named recipe of docs/recipes.md, from demos to its records: bash scripts/recipe.sh push|stack-goal|pick-goal
 # Re-run to continue: demos are collected where they stopped, files already made are kept, training resumes.
 # DATA (default data/) and RUNS (default runs/recipes/) say where; the records go to docs/results/recipes/NAME/
-# (training seed SEED, default 0; another seed trains into NAME-seedS and records into NAME/seedS/).
+# (training seed SEED, default 0; another seed trains into NAME-seedS and records into NAME/seedS/); WORKERS
+# collect processes (default 1).
 # Records: eval_val.json on the held-out split (what choices were made on) and eval_test.json on the task's
 # sealed test file: 30 demos from seed 30000, which no demo, choice or closed-loop evaluation uses.
 set -euo pipefail
@@ -10,6 +11,7 @@ name=${1:?usage: scripts/recipe.sh push|stack-goal|pick-goal}
 bin=${BIN:-.venv/bin}
 data=${DATA:-data}
 seed=${SEED:-0}
+workers=${WORKERS:-1}  # collect processes (the same demos whatever the count)
 run=${RUNS:-runs/recipes}/$name
 record=docs/results/recipes/$name
 if [[ $seed != 0 ]]; then run=$run-seed$seed record=$record/seed$seed; fi
@@ -25,7 +27,7 @@ eval "$settings"
 views=()
 demo_dir=$data/$env-$demos
 flows=$data/${name}_flows.h5
-rf collect --env "$env" --num-demos "$demos" --seed 0 --out "$demo_dir"
+rf collect --env "$env" --num-demos "$demos" --seed 0 --workers "$workers" --out "$demo_dir"
 cp "$demo_dir/collect.json" "$record/collect.json"
 made "$flows" || report make-flows --demos "$demo_dir" --out "$flows" "${flows_args[@]}"
 for spec in "${goal_views[@]}"; do  # VIEWS:FRAME, e.g. 24:first
@@ -42,7 +44,7 @@ cp "$run/train_config.json" "$run/metrics.jsonl" "$record/"
 made "$record/eval_val.json" || rf eval-flow --model "$run/model" --flows "$flows" --split val \
   --out "$record/eval_val.json"
 test_demos=$data/$env-test test_flows=$data/${name}_test.h5
-rf collect --env "$env" --num-demos 30 --seed 30000 --out "$test_demos"
+rf collect --env "$env" --num-demos 30 --seed 30000 --workers "$workers" --out "$test_demos"
 cp "$test_demos/collect.json" "docs/results/recipes/$name/collect_test.json"
 made "$test_flows" || report make-flows --demos "$test_demos" --out "$test_flows" "${flows_args[@]}" --test
 made "$record/eval_test.json" || rf eval-flow --model "$run/model" --flows "$test_flows" --split test \
