@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
 # One LIBERO suite, the paper's way, from scripted demos to its eval-suite records:
 #   bash scripts/libero_suite.sh libero_object|libero_spatial|libero_goal|libero_10
-# One multi-task, language-conditioned Diffusion Policy on every task's demos, trained twice (the base, and with
-# the flow file's plans), and one world model for the suite; both arms evaluated on each task's 50 initial
-# states by `roboflow4d eval-suite`. Re-run to continue: demos are collected where they stopped, files made are
-# kept, trainings and evaluations resume. DEMOS per task (default 20, LIBERO's own datasets hold 50),
-# STEPS per training (default 3000), EPISODES per task (default 50: all its initial states), TASKS (default
-# all of the suite's), WORKERS (collect and evaluation processes, default 2); DATA, RUNS and RECORDS (default data/,
-# runs/libero/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/{dp,dp-plans}/.
+# One multi-task, language-conditioned Diffusion Policy on every task's demos, trained twice (the base, and
+# with the flow file's plans), and one world model for the suite; both arms evaluated on each task's 50
+# initial states by `roboflow4d eval-suite`. Re-run to continue: demos are collected where they stopped,
+# files made are kept, trainings and evaluations resume. The trained models are shipped as
+# checkpoints/SUITE-{world,dp,dp-plans} (with their training configs and logs) and evaluated from there, so
+# that the evaluations, hours long on a CPU, resume on any machine from the records they have written.
+# DEMOS per task (default 20; LIBERO's own datasets hold 50), STEPS per training (default 3000), EPISODES per
+# task (default 50: all its initial states), TASKS (default all of the suite's), WORKERS (collect and
+# evaluation processes, default 2); DATA, RUNS, CHECKPOINTS and RECORDS (default data/, runs/libero/,
+# checkpoints/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/ARM/.
 # PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50). WRIST=1 collects the wrist camera too and
-# adds a third arm, dp-wrist: the base policy seeing the wrist camera beside the agentview. DEBOUNCE (default 3,
-# as make-flows cuts its segments): executed steps a new gripper sign must hold before it ends an atomic task
+# adds the arm dp-wrist: the base policy seeing the wrist camera beside the agentview. DEBOUNCE (default 3, as
+# make-flows cuts its segments): executed steps a new gripper sign must hold before it ends an atomic task
 # and asks for a new plan (the policy's gripper output flickers while it grasps).
 set -euo pipefail
 suite=${1:?usage: scripts/libero_suite.sh libero_object|libero_spatial|libero_goal|libero_10}
@@ -23,38 +26,42 @@ tasks=${TASKS:-$("$bin/python" -c "from roboflow4d.envs.libero import suite_size
 rf() { "$bin/roboflow4d" "$@"; }
 made() { [[ -e "$1" ]] && echo "kept $1"; }
 text=(--set text_max_length=96)  # every LIBERO instruction read whole (the longest is 88 bytes)
-folders=() wrist_flag=()
-[[ $wrist == 1 ]] && wrist_flag=(--wrist)
-for t in $tasks; do
-  rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --workers "$workers" --out "$data/task_$t" \
-    "${wrist_flag[@]}"
-  folders+=("$data/task_$t")
-done
-mkdir -p "$record"
-made "$data/flows.h5" || rf make-flows --demos "${folders[@]}" --out "$data/flows.h5" --query-frame first \
-  | tee "$record/make_flows.log"
-rf train-flow --flows "$data/flows.h5" --preset "$preset" --steps "$steps" "${text[@]}" --out "$run/world"
-policy=(--demos "${folders[@]}" --flows "$data/flows.h5" --policy dp --preset "$preset" --steps "$steps"
-        --set pred_horizon=20 --set use_language=true "${text[@]}")
-rf train-policy "${policy[@]}" --flow none --out "$run/dp"
-rf train-policy "${policy[@]}" --flow oracle --out "$run/dp-plans"
 arms=(world dp dp-plans)
-if [[ $wrist == 1 ]]; then
-  rf train-policy "${policy[@]}" --flow none --set wrist_camera=true --out "$run/dp-wrist"
-  arms+=(dp-wrist)
+[[ $wrist == 1 ]] && arms+=(dp-wrist)
+ckpt=${CHECKPOINTS:-checkpoints}/$suite  # the trained models, shipped: evaluations resume from them anywhere
+shipped() { for name in "${arms[@]}"; do [[ -f $ckpt-$name/train_config.json ]] || return 1; done; }
+ship() {  # a finished run's model, with its training config and log, as checkpoints/SUITE-NAME
+  mkdir -p "$(dirname "$ckpt")" && rm -rf "$ckpt-$1.tmp" && cp -r "$run/$1/model" "$ckpt-$1.tmp"
+  cp "$run/$1/train_config.json" "$run/$1/metrics.jsonl" "$ckpt-$1.tmp/" && mv "$ckpt-$1.tmp" "$ckpt-$1"
+}
+if ! shipped; then
+  folders=() wrist_flag=()
+  [[ $wrist == 1 ]] && wrist_flag=(--wrist)
+  for t in $tasks; do
+    rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --workers "$workers" --out "$data/task_$t" \
+      "${wrist_flag[@]}"
+    folders+=("$data/task_$t")
+  done
+  mkdir -p "$record"
+  made "$data/flows.h5" || rf make-flows --demos "${folders[@]}" --out "$data/flows.h5" --query-frame first \
+    | tee "$record/make_flows.log"
+  rf train-flow --flows "$data/flows.h5" --preset "$preset" --steps "$steps" "${text[@]}" --out "$run/world"
+  policy=(--demos "${folders[@]}" --flows "$data/flows.h5" --policy dp --preset "$preset" --steps "$steps"
+          --set pred_horizon=20 --set use_language=true "${text[@]}")
+  rf train-policy "${policy[@]}" --flow none --out "$run/dp"
+  rf train-policy "${policy[@]}" --flow oracle --out "$run/dp-plans"
+  [[ $wrist == 1 ]] && rf train-policy "${policy[@]}" --flow none --set wrist_camera=true --out "$run/dp-wrist"
+  for name in "${arms[@]}"; do [[ -d $ckpt-$name ]] || ship "$name"; done
 fi
-for name in "${arms[@]}"; do
-  mkdir -p "$record/train/$name" && cp "$run/$name/train_config.json" "$run/$name/metrics.jsonl" "$record/train/$name/"
-done
 # shellcheck disable=SC2086  # the task list is words
-rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp" --episodes "$episodes" --workers "$workers" \
+rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp" --episodes "$episodes" --workers "$workers" \
   --out "$record/dp"
 # shellcheck disable=SC2086
-rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp-plans" --planner "$run/world" \
+rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-plans" --planner "$ckpt-world" \
   --gripper-debounce "$debounce" --episodes "$episodes" --workers "$workers" --out "$record/dp-plans"
 if [[ $wrist == 1 ]]; then
   # shellcheck disable=SC2086
-  rf eval-suite --suite "$suite" --tasks $tasks --policy "$run/dp-wrist" --episodes "$episodes" \
+  rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-wrist" --episodes "$episodes" \
     --workers "$workers" --out "$record/dp-wrist"
 fi
 "$bin/python" scripts/libero_table.py "$records" --out "$records/table.json"
