@@ -28,21 +28,23 @@ def main() -> None:
     if not paths:
         raise SystemExit(__doc__)
     print("| suite | task | instruction | expert success | seconds |\n| --- | --- | --- | --- | --- |")
-    summary = []
+    by_suite: dict[str, tuple[list[dict], list[Path]]] = {}  # a suite's tasks may come in several records
     for path in paths:
-        record = json.loads(path.read_text())
-        tasks = record["tasks"]
-        for t in tasks:
+        for t in json.loads(path.read_text())["tasks"]:
             suite, index = t["env"].split("/")
             note = f" ({t['error'].split(': ', 1)[1]})" if t.get("error") else ""
             print(f"| {suite} | {index} | {t['instruction']} | {t['successes']}/{t['tried']}{note} | "
                   f"{t['seconds']:.0f} |")
+            tasks, files = by_suite.setdefault(suite, ([], []))
+            tasks.append(t)
+            if path not in files:
+                files.append(path)
+    print("\n| suite | tasks at >= 80% | all placements | record |\n| --- | --- | --- | --- |")
+    for suite, (tasks, files) in by_suite.items():
         good = sum(t["successes"] >= GOOD * t["tried"] for t in tasks)
         wins, tried = sum(t["successes"] for t in tasks), sum(t["tried"] for t in tasks)
-        summary.append(f"| {tasks[0]['env'].split('/')[0]} | {good} of {len(tasks)} | {wins}/{tried} | "
-                       f"[{path.name}]({_link(path)}) |")
-    print("\n| suite | tasks at >= 80% | all placements | record |\n| --- | --- | --- | --- |")
-    print("\n".join(summary))
+        links = ", ".join(f"[{path.name}]({_link(path)})" for path in files)
+        print(f"| {suite} | {good} of {len(tasks)} | {wins}/{tried} | {links} |")
 
 
 if __name__ == "__main__":
