@@ -9,15 +9,17 @@ it starts, from the poses of that moment, and run with a proportional controller
   down to the grasp, close, lift, over Y, down, open, up. The grasp closes across X's narrower horizontal side
   (the hand turns about the vertical to match it); an object wider than the open gripper is held by its rim
   (a bowl: on the side where the hand meets least, the robot's first) or its handle (a moka pot). Onto an
-  object, X's centre goes over Y's; into a region, X's origin goes to a free spot of it, an elongated X
-  turned along a narrow region. Something under an overhang is carried out from under it before it rises.
+  object, X's centre goes over Y's; into a region, X's origin goes to a free spot of it (off its centre when
+  a second object goes there later, so that both fit), an elongated X turned along a narrow region.
+  Something under an overhang is carried out from under it before it rises.
 - **push** X to a region is done as a placement onto it. LIBERO's one pushed object, a plate, sits 0.7 m out,
   where the arm cannot reach the table's height on its far side to push it (the elbow is straight), and its
   collision shape is one convex disk, so fingers cannot push its rim from inside either; held by the rim it
   is lifted and set down on the region, which often slips (the record gives the rate).
-- **open** a drawer: the hand turns to point into the drawer, its fingers closing vertically, grasps the
-  handle (the drawer's part that stands out furthest along the way it opens), pulls it out along its slide and
-  lets go. **close** a drawer: the closed hand, pointing in the same way, pushes the handle back in.
+- **open** a drawer: the hand turns to point into the drawer, its fingers closing vertically (tipped down
+  where its body would meet what stands in front of the cabinet), grasps the handle (the drawer's part that
+  stands out furthest along the way it opens), pulls it out along its slide and lets go. **close** a drawer:
+  the closed hand, pointing in the same way, pushes the handle back in.
 - **turn on / off** a stove: the hand grasps the knob's grip above its hinge and turns about the vertical.
 
 In clutter the hand can meet a neighbouring object on the way down; :data:`GRASP_VARIANTS` are the grasps that
