@@ -14,7 +14,7 @@ from roboflow4d.errors import RoboFlow4DError  # noqa: E402
 pytestmark = pytest.mark.sim
 
 
-def _run(env_id: str, seed: int):
+def _run(env_id: str, seed: int, config=None):
     from roboflow4d.envs.libero import LiberoScene
     from roboflow4d.envs.libero_expert import run_expert
 
@@ -23,7 +23,7 @@ def _run(env_id: str, seed: int):
         scene.reset_random(seed)
         goal = scene.env.env.parsed_problem["goal_state"]
         before = [bool(scene.env.env._eval_predicate(p)) for p in goal]
-        rollout = run_expert(scene, max_steps=scene.task.max_steps)
+        rollout = run_expert(scene, max_steps=scene.task.max_steps, config=config)
         after = [bool(scene.env.env._eval_predicate(p)) for p in goal]
         return rollout, before, after
     finally:
@@ -44,6 +44,16 @@ def test_the_hand_points_down_into_a_drawer_past_a_plate_in_front_of_it():
     # stopped short of the bar, with every grasp variant; tipped down 0.35 rad it clears the plate
     rollout, before, after = _run("libero_goal/0", 104)  # "open the middle drawer of the cabinet"
     assert before == [False] and after == [True] and rollout.succeeded
+
+
+def test_a_leaning_hand_takes_the_bowl_from_beside_the_open_drawer():
+    # placement 100: the opened top drawer overhangs the bowl, and the upright hand meets it above the rim with
+    # every one of the first four grasp variants; leaning away from it, the hand clears it
+    from roboflow4d.envs.libero_expert import GRASP_VARIANTS, ExpertConfig
+
+    assert GRASP_VARIANTS[6] == ExpertConfig(lean=True, grasp_shift=-0.015)
+    rollout, before, after = _run("libero_goal/3", 100, GRASP_VARIANTS[6])  # "open the top drawer and put the
+    assert before == [False] and after == [True] and rollout.succeeded  # bowl inside" (the opening is implied)
 
 
 def test_the_expert_turns_the_stove_on():

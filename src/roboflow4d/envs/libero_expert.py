@@ -60,6 +60,10 @@ SHARED_SPOTS = ((0.7, 0.7), (0.7, -0.7), (-0.7, 0.7), (-0.7, -0.7))
 # meets least of what stands in front of the cabinet (a plate on the table below the handle); the pads then
 # close on the bar across a tilted line
 DRAWER_PITCHES = (0.0, 0.35, 0.6)
+# how far the hand may lean (radians, about the horizontal across its closing direction, either way) to grasp
+# an object under an overhang (a bowl beside an open drawer), in the grasp variant that leans: the lean whose
+# body meets least
+UNDER_LEANS = (0.35, -0.35, 0.6, -0.6)
 RIM_TURNS = (0.0, np.pi / 4, -np.pi / 4, np.pi / 2, -np.pi / 2)  # sides of a rim grasp tried, from the robot's
 ROT_TOLERANCE = 0.05  # radians: a waypoint's orientation is reached
 VIA_LOOSENESS = 3.0  # a via point's tolerances are this many times a waypoint's (2.4 cm, 0.15 rad)
@@ -80,6 +84,7 @@ class ExpertConfig:
     settle_after_success: int = 0  # extra no-op steps recorded after the task's success
     yaw_offset: float = 0.0  # radians added to the grasp's turn (pi/2: close across the wide side instead)
     grasp_shift: float = 0.0  # metres along the closing direction (room for the hand beside a neighbour)
+    lean: bool = False  # under an overhang, the hand leans away from it (UNDER_LEANS)
     rim_inset: float = 0.012  # metres inside the rim that a rim grasp closes on (the wall's middle)
     rim_depth: float = 0.02  # metres below the rim's top that a rim grasp holds it
     handle_standoff: float = 0.10  # metres out from a drawer's handle that the hand lines up before going in
@@ -405,8 +410,15 @@ class TaskExpert:
         # under something (an open drawer above it): out from under it, towards the robot, before going up
         out = self._out_from_under(step.subject, pts, carry_z - grasp[2])
         lifted = self._towards_base(grasp + [0, 0, 0.01], out)
+        above = grasp + [0, 0, cfg.hover]
+        if out and cfg.lean:  # leaning away from what is above, the hand's body clears it (it levels again
+            obstacles = self._obstacles(step.subject)  # on the way over)
+            leans = [_rotation(grasp_rot[:, 1], lean) @ grasp_rot for lean in UNDER_LEANS]
+            met = [self._swept_hand_overlap(obstacles, grasp, r, cfg.hover) for r in leans]
+            grasp_rot = leans[int(np.argmin(met))]
+            above = grasp - grasp_rot[:, 2] * cfg.hover  # in along the hand's own axis
         return [
-            Move(grasp + [0, 0, cfg.hover], OPENED, grasp_rot, via=True),
+            Move(above, OPENED, grasp_rot, via=True),
             Move(grasp, OPENED),
             Hold(cfg.close_steps, CLOSED),
             *([Move(grasp + [0, 0, 0.01], CLOSED), Move(lifted, CLOSED, via=True)] if out else []),
@@ -442,7 +454,7 @@ class TaskExpert:
             # tipped less where the horizontal hand would meet something on its way in (pointing down and in)
             obstacles = self._obstacles(fixture.name)
             turns = [_rotation(tip_axis, np.pi / 2 - pitch) @ level for pitch in DRAWER_PITCHES]
-            met = [self._drawer_hand_overlap(obstacles, grip, r, cfg.handle_standoff) for r in turns]
+            met = [self._swept_hand_overlap(obstacles, grip, r, cfg.handle_standoff) for r in turns]
             rot = turns[int(np.argmin(met))]  # the least tipped of those that meet least
             start = grip - rot[:, 2] * cfg.handle_standoff  # out along the hand's own axis
             end = grip + along * cfg.drawer_pull
@@ -468,7 +480,7 @@ class TaskExpert:
         ]
 
     @staticmethod
-    def _drawer_hand_overlap(obstacles: tuple[np.ndarray, np.ndarray], grip: np.ndarray, rot: np.ndarray,
+    def _swept_hand_overlap(obstacles: tuple[np.ndarray, np.ndarray], grip: np.ndarray, rot: np.ndarray,
                              standoff: float) -> float:
         """What the hand's body (fingers closing along ``rot``'s x, pointing along its z) meets on its way in
         along its axis from ``standoff`` out to fingertips at ``grip`` (cubic metres of bounding boxes)."""
@@ -547,7 +559,8 @@ class TaskExpert:
 
 
 GRASP_VARIANTS = (ExpertConfig(), ExpertConfig(grasp_shift=0.015), ExpertConfig(grasp_shift=-0.015),
-                  ExpertConfig(yaw_offset=np.pi / 2))
+                  ExpertConfig(yaw_offset=np.pi / 2),
+                  *(ExpertConfig(lean=True, grasp_shift=shift) for shift in (0.0, 0.015, -0.015)))
 
 
 @dataclass
