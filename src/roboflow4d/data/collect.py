@@ -147,6 +147,7 @@ def _finish(config: CollectConfig, out_dir: Path, report: CollectReport) -> None
 
 
 def _record(report: CollectReport, seed: int, outcome: str) -> None:
+    """A seed's outcome ("kept", or why there is no demo: "plan", "replay") into the report, in seed order."""
     {"kept": report.kept, "plan": report.failed_plan, "replay": report.failed_replay}[outcome].append(seed)
     for seeds in (report.kept, report.failed_plan, report.failed_replay):
         seeds.sort()
@@ -204,14 +205,10 @@ def collect(config: CollectConfig, out_dir: str | Path, *, overwrite: bool = Fal
             if len(report.kept) >= config.num_demos:
                 break
             episode = source.episode(seed)
-            if episode == "plan":
-                report.failed_plan.append(seed)
-            elif episode == "replay":
-                report.failed_replay.append(seed)
-            else:
+            if not isinstance(episode, str):
                 write_episode(episode_path(out_dir, seed), episode)
-                report.kept.append(seed)
                 bar.update(1)
+            _record(report, seed, episode if isinstance(episode, str) else "kept")
             report.seconds = time.perf_counter() - start
             _save_manifest(out_dir, config, report)
         _finish(config, out_dir, report)

@@ -32,8 +32,25 @@ def env_instruction(env_id: str) -> str:
     return INSTRUCTIONS[env_id]
 
 
+MODEL_FILES = {"policy": (POLICY_CONFIG, "policy.safetensors", "policy"),
+               "planner": (PLANNER_CONFIG, "model.safetensors", "RoboFlow4D model")}
+
+
+def folder_meta(path: str | Path, kind: str) -> dict:
+    """The saved description of a policy or planner folder (``kind``: "policy" or "planner"), or of the
+    training run folder holding it; a folder that is not one is refused by name."""
+    config_name, weights_name, what = MODEL_FILES[kind]
+    return read_model_meta(model_folder(path, config_name), weights_name=weights_name, config_name=config_name,
+                           what=what)
+
+
+def trained_instructions(meta: dict) -> list[str] | None:
+    """The instructions a saved model was trained on (None for a folder saved before it recorded them)."""
+    return (meta.get(TRAINED_ON) or {}).get("instructions")
+
+
 def _check_trained_on(meta: dict, instruction: str, what: str, env_id: str) -> None:
-    known = (meta.get(TRAINED_ON) or {}).get("instructions")
+    known = trained_instructions(meta)
     if known and instruction not in known:  # folders saved before the record name no task: nothing to check
         raise RoboFlow4DError(f"{what} was trained on {' / '.join(map(repr, known))}, not {env_id} "
                               f"({instruction!r}): use one trained on {env_id}'s demos, or --env of its task")
@@ -49,8 +66,7 @@ def _planner_meta(planner: str | Path, token_file: str | None) -> dict:
         health = client_for(str(planner), token_file).health()
         return {TRAINED_ON: health.get("trained_on"),
                 "model": {k: health.get(k) for k in ("num_points", "num_keyframes")}}
-    return read_model_meta(model_folder(planner, PLANNER_CONFIG), weights_name="model.safetensors",
-                           config_name=PLANNER_CONFIG, what="RoboFlow4D model")
+    return folder_meta(planner, "planner")
 
 
 def check_loop_models(env_id: str, policy: str | Path, planner: str | Path | None, *,
@@ -59,8 +75,7 @@ def check_loop_models(env_id: str, policy: str | Path, planner: str | Path | Non
     and a planner whose plans (N points, K keyframes) are not the shape the policy reads. A served planner
     (``ws://`` URL) is asked for its description."""
     instruction = env_instruction(env_id)
-    policy_meta = read_model_meta(model_folder(policy, POLICY_CONFIG), weights_name="policy.safetensors",
-                                  config_name=POLICY_CONFIG, what="policy")
+    policy_meta = folder_meta(policy, "policy")
     _check_trained_on(policy_meta, instruction, f"the policy {policy}", env_id)
     if planner is None or str(planner) == ORACLE:
         return

@@ -16,10 +16,15 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
-from roboflow4d.checkpoint import TRAINED_ON, read_model_meta
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
-from roboflow4d.evaluate.compatibility import PLANNER_CONFIG, POLICY_CONFIG, check_loop_models, model_folder
+from roboflow4d.evaluate.compatibility import (
+    MODEL_FILES,
+    check_loop_models,
+    folder_meta,
+    model_folder,
+    trained_instructions,
+)
 from roboflow4d.evaluate.stats import wilson_interval
 from roboflow4d.fileio import atomic_path, output_folder, write_json
 
@@ -47,35 +52,27 @@ def suite_tasks(suite: str, tasks: list[int] | None) -> list[int]:
     return indices
 
 
-def _trained_on(folder: str, config_name: str, weights_name: str, what: str) -> list[str] | None:
-    """The instructions a model folder was trained on (None for a folder saved before it recorded them)."""
-    meta = read_model_meta(model_folder(folder, config_name), weights_name=weights_name, config_name=config_name,
-                           what=what)
-    return (meta.get(TRAINED_ON) or {}).get("instructions")
-
-
 def check_suite(suite: str, indices: list[int], policy: str, planner: str | None) -> dict[int, str]:
     """Every task's instruction, after refusing (before any simulator starts) a missing policy or planner
     folder and one trained on other tasks; then each task's own loop checks (the plans' N and K)."""
     from roboflow4d.envs.libero import get_task
 
     instructions = {i: get_task(f"{suite}/{i}").instruction for i in indices}
-    models = [(policy, POLICY_CONFIG, "policy.safetensors", "policy")]
-    if planner is not None:
-        models.append((planner, PLANNER_CONFIG, "model.safetensors", "RoboFlow4D model"))
-    for pattern, config_name, weights_name, what in models:
-        name = "planner" if config_name == PLANNER_CONFIG else "policy"
+    for kind, pattern in (("policy", policy), ("planner", planner)):
+        if pattern is None:
+            continue
+        config_name = MODEL_FILES[kind][0]
         missing = [i for i in indices if not model_folder(_for_task(pattern, i), config_name).joinpath(
             config_name).is_file()]
         if missing:
-            raise RoboFlow4DError(f"no {name} for task {missing[0]} of {suite} ({_for_task(pattern, missing[0])} "
+            raise RoboFlow4DError(f"no {kind} for task {missing[0]} of {suite} ({_for_task(pattern, missing[0])} "
                                   f"holds no {config_name}; {len(missing)} of {len(indices)} tasks lack one): "
                                   f"train it, or leave the task out with --tasks")
-        untrained = [i for i in indices if (known := _trained_on(_for_task(pattern, i), config_name, weights_name,
-                                                                 what)) and instructions[i] not in known]
+        untrained = [i for i in indices if (known := trained_instructions(folder_meta(_for_task(pattern, i), kind)))
+                     and instructions[i] not in known]
         if untrained:
             i = untrained[0]
-            raise RoboFlow4DError(f"the {name} {_for_task(pattern, i)} was not trained on {len(untrained)} of the "
+            raise RoboFlow4DError(f"the {kind} {_for_task(pattern, i)} was not trained on {len(untrained)} of the "
                                   f"{len(indices)} tasks of {suite} (e.g. task {i}, {instructions[i]!r}): give one "
                                   f"trained on this suite's demos")
     for i in indices:
