@@ -196,6 +196,18 @@ def test_demos_collected_with_the_wrist_camera_feed_a_wrist_camera_policy(rollou
         make_loop_env("PushCube-v1", episodes=1, seed=0, planner=None, max_steps=10, wrist=True)
 
 
+def test_a_scene_renders_its_own_view_after_another_scene_was_opened_and_closed(scene):
+    from roboflow4d.envs.libero import LiberoScene
+
+    scene.reset(0)
+    before = scene.render()
+    LiberoScene(ENV).close()
+    after = scene.render()
+    assert before["depth"].min() > 0 and before["depth"].max() < 5000  # mm, a table-top scene
+    for key in ("rgb", "depth", "segmentation"):
+        assert np.array_equal(after[key], before[key]), key
+
+
 def test_loop_env_starts_episodes_from_initial_states_and_refuses_what_it_cannot_run(scene):
     from roboflow4d.evaluate.closed_loop import default_max_steps, default_seed, make_loop_env
 
@@ -207,8 +219,6 @@ def test_loop_env_starts_episodes_from_initial_states_and_refuses_what_it_cannot
 
 
 def test_a_libero_demo_goes_out_as_lerobot_and_in_as_a_release_tracks_file(scene, rollout, tmp_path):
-    # (before the test that opens a scene of its own: once another scene has been opened and closed, this
-    # module's scene renders garbage depth; a robosuite offscreen-context matter not fixed here)
     import h5py
 
     from roboflow4d.config import CollectConfig, FilterConfig, TrackConfig

@@ -167,6 +167,16 @@ def read_episode(path: str | Path, *, images: bool = True) -> Episode:
     return episode
 
 
+def episode_task(path: str | Path) -> tuple[str, str]:
+    """An episode file's task, (env_id, instruction), read from its attributes alone."""
+    try:
+        with h5py.File(path, "r") as f:
+            return str(f.attrs["env_id"]), str(f.attrs["instruction"])
+    except (OSError, KeyError) as err:
+        raise RoboFlow4DError(f"{path} is not a readable roboflow4d episode ({err}); delete it and re-run "
+                              "`roboflow4d collect` on its folder to remake it") from err
+
+
 def _validate(ep: Episode, path: Path, fix: str) -> None:
     t1 = ep.num_steps + 1
     bad = [name for name, arr in ep.frames.items() if arr.shape[0] != t1]

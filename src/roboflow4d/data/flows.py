@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from roboflow4d.config import FlowConfig
-from roboflow4d.data.episodes import episode_files, image_size, read_episode
+from roboflow4d.data.episodes import episode_files, episode_task, image_size, read_episode
 from roboflow4d.data.flow_file import FLOW_SCHEMA_VERSION, SPLITS, open_flow_file
 from roboflow4d.data.segments import atomic_segments, gripper_signal, keyframe_times, start_frames
 from roboflow4d.data.teacher import geometric_teacher, imported_teacher
@@ -54,6 +54,19 @@ def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> np.ndar
         num_val = max(num_val, 1)
     is_val = np.zeros(num_episodes, dtype=bool)
     is_val[np.random.default_rng(seed).permutation(num_episodes)[:num_val]] = True
+    return is_val
+
+
+def split_per_task(files: list[Path], val_fraction: float, seed: int) -> np.ndarray:
+    """Boolean (E,) mask of validation episodes, chosen per task (:func:`split_episodes` over each task's files).
+
+    In a multi-task file every task keeps training episodes; in a one-task file, however many folders its episodes
+    come from, this is :func:`split_episodes` over all of them."""
+    tasks = [episode_task(path) for path in files]
+    is_val = np.zeros(len(files), dtype=bool)
+    for task in dict.fromkeys(tasks):
+        members = np.flatnonzero([t == task for t in tasks])
+        is_val[members] = split_episodes(len(members), val_fraction, seed)
     return is_val
 
 
@@ -129,19 +142,17 @@ def make_flows(demo_dirs: list[str | Path], out: str | Path, config: FlowConfig,
                progress: bool = True) -> FlowReport:
     """Build the flow file from one or more demo folders; written atomically (all or nothing).
 
-    The held-out episodes are a seeded random ``config.val_fraction`` of each folder's, or, with ``val_from``, the
-    episodes held out in that earlier flow file (:func:`split_like`). With ``test`` every episode is a test
-    episode: a sealed test file, made once from seeds nothing else used, that no choice ever looks at; its
-    statistics are its own samples' (a model is never trained on it)."""
+    The held-out episodes are a seeded random ``config.val_fraction`` of each task's (:func:`split_per_task`), or,
+    with ``val_from``, the episodes held out in that earlier flow file (:func:`split_like`). With ``test`` every
+    episode is a test episode: a sealed test file, made once from seeds nothing else used, that no choice ever
+    looks at; its statistics are its own samples' (a model is never trained on it)."""
     start = time.perf_counter()
-    per_folder = [episode_files(d) for d in demo_dirs]
-    files = [f for folder in per_folder for f in folder]
+    files = [f for d in demo_dirs for f in episode_files(d)]
     _check_one_resolution(files)
     if test and val_from is not None:
         raise RoboFlow4DError("--test makes every episode a test episode: leave out --val-from")
-    # held out per folder (one per task in a multi-task file), so that every task keeps training episodes
-    is_val = (split_like(files, val_from) if val_from is not None else np.concatenate(
-        [split_episodes(len(folder), config.val_fraction, config.split_seed) for folder in per_folder]))
+    is_val = (split_like(files, val_from) if val_from is not None
+              else split_per_task(files, config.val_fraction, config.split_seed))
     split_code = np.full(len(files), SPLITS["test"]) if test else np.where(is_val, SPLITS["val"], SPLITS["train"])
     report = FlowReport(episodes=len(files),
                         track_sources_per="sample" if config.tracks.query_frame == "start" else "episode")

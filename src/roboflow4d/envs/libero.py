@@ -303,6 +303,9 @@ class LiberoScene:
 
         res = self.resolution
         out = {}
+        # robosuite renders into whichever GL context is current; once another scene was opened (and perhaps
+        # closed) in this process that is not this scene's, and the images come back garbage
+        self.sim._render_context_offscreen.gl_ctx.make_current()
         if depth:
             rgb, z = self.sim.render(camera_name=camera, width=res, height=res, depth=True)
             out["depth"] = np.round(get_real_depth_map(self.sim, z)[::-1] * 1000).clip(0, 32767).astype(np.int16)
