@@ -26,6 +26,13 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def format_p(p_value: float) -> str:
+    """A p-value for a table: two decimals, or one significant digit below 0.01 ("p = 0.003"; "p < 0.001")."""
+    if p_value < 0.001:
+        return "p < 0.001"
+    return f"p = {p_value:.2f}" if p_value >= 0.01 else f"p = {p_value:.1g}"
+
+
 def paired_comparison(a: dict[int, bool], b: dict[int, bool]) -> dict:
     """Per-seed comparison of two arms' successes on the seeds both ran."""
     seeds = sorted(set(a) & set(b))

@@ -10,6 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+from roboflow4d.evaluate.stats import format_p
 from roboflow4d.reproduce.stages import (
     STEP_BUDGETS,
     ReproduceConfig,
@@ -202,7 +203,7 @@ def _paired_cell(row: dict) -> str:
     if "paired" not in row:
         return "-"
     p = row["paired"]
-    return f"+{p['only_b']} / -{p['only_a']} (p = {p['p_value']:.2f})"
+    return f"+{p['only_b']} / -{p['only_a']} ({format_p(p['p_value'])})"
 
 
 def plot_ladder(rows: list[dict], task: str, policy: str, out: Path) -> Path | None:
@@ -355,7 +356,7 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         paired = "-"
         if "paired" in r:
             p = r["paired"]
-            paired = f"+{p['only_b']} / -{p['only_a']} (p = {p['p_value']:.2f})"
+            paired = f"+{p['only_b']} / -{p['only_a']} ({format_p(p['p_value'])})"
         mse = f"{r['val_mse']:.4f}" if "val_mse" in r else "-"
         ms = "-" if r["planner_ms"] is None else f"{r['planner_ms'] * 1e3:.0f}"
         hours = r.get("train_hours", 0.0) + r["hours"]
