@@ -12,16 +12,18 @@
 # evaluation processes, default 2); DATA, RUNS, CHECKPOINTS and RECORDS (default data/, runs/libero/,
 # checkpoints/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/ARM/.
 # PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50). WRIST=1 collects the wrist camera too and
-# adds the arm dp-wrist: the base policy seeing the wrist camera beside the agentview. DEBOUNCE (default 3, as
-# make-flows cuts its segments): executed steps a new gripper sign must hold before it ends an atomic task
-# and asks for a new plan (the policy's gripper output flickers while it grasps).
+# adds the arm dp-wrist: the base policy seeing the wrist camera beside the agentview. The plan arm gets a new
+# plan every action chunk, the rule of the ManiSkill table (docs/decisions.md: a plan per atomic task leaves the
+# policy acting on plans older than any it was trained on). REPLAN=atomic adds the arm dp-plans-atomicD, the
+# paper's rule: a new plan when the atomic task ends, read from the executed gripper command once its new sign
+# has held for DEBOUNCE steps (default 3, as make-flows cuts its segments; 1: at once).
 set -euo pipefail
 suite=${1:?usage: scripts/libero_suite.sh libero_object|libero_spatial|libero_goal|libero_10}
 bin=${BIN:-.venv/bin}
 demos=${DEMOS:-20} steps=${STEPS:-3000} workers=${WORKERS:-2} preset=${PRESET:-cpu-tiny}
 data=${DATA:-data}/$suite run=${RUNS:-runs/libero}/$suite records=${RECORDS:-docs/results/libero/suites}
 record=$records/$suite
-episodes=${EPISODES:-50} wrist=${WRIST:-0} debounce=${DEBOUNCE:-3}
+episodes=${EPISODES:-50} wrist=${WRIST:-0} replan=${REPLAN:-chunk} debounce=${DEBOUNCE:-3}
 tasks=${TASKS:-$("$bin/python" -c "from roboflow4d.envs.libero import suite_size; print(*range(suite_size('$suite')))")}
 rf() { "$bin/roboflow4d" "$@"; }
 made() { [[ -e "$1" ]] && echo "kept $1"; }
@@ -58,7 +60,14 @@ rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp" --episodes "$e
   --out "$record/dp"
 # shellcheck disable=SC2086
 rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-plans" --planner "$ckpt-world" \
-  --gripper-debounce "$debounce" --episodes "$episodes" --workers "$workers" --out "$record/dp-plans"
+  --replan every --replan-every 1 --replan-unit chunk --episodes "$episodes" --workers "$workers" \
+  --out "$record/dp-plans"
+if [[ $replan == atomic ]]; then
+  # shellcheck disable=SC2086
+  rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-plans" --planner "$ckpt-world" \
+    --replan atomic --gripper-debounce "$debounce" --episodes "$episodes" --workers "$workers" \
+    --out "$record/dp-plans-atomic$debounce"
+fi
 if [[ $wrist == 1 ]]; then
   # shellcheck disable=SC2086
   rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-wrist" --episodes "$episodes" \

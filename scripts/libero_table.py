@@ -3,8 +3,10 @@ records, with each plan arm paired against its base per suite (same tasks, same 
 exact test and the difference's 95% interval), beside the paper's numbers.
 
 Records are read from RESULTS/<suite>/<arm>/suite.json, arm one of dp, dp-plans, dit, dit-plans (the base
-policy and the same policy with RoboFlow4D plans) and dp-wrist (the base DP seeing the wrist camera too,
-paired against dp). The table is printed; ``--out`` writes it as JSON too.
+policy and the same policy with RoboFlow4D plans, a new plan every action chunk), dp-wrist (the base DP seeing
+the wrist camera too, paired against dp) and dp-plans-atomic1 / -atomic3 (the plan arm with a plan per atomic
+task, its end read at once or after 3 steps of the new gripper sign; paired with each other). The table is
+printed; ``--out`` writes it as JSON too.
 
 usage: python scripts/libero_table.py RESULTS [--out docs/results/libero/suite_table.json]
 """
@@ -21,8 +23,10 @@ from roboflow4d.fileio import provenance, write_json
 
 SUITES = {"libero_spatial": "Spatial", "libero_object": "Object", "libero_goal": "Goal", "libero_10": "Long"}
 ARMS = {"dp": "DP", "dp-plans": "DP + RoboFlow4D", "dit": "DiT", "dit-plans": "DiT + RoboFlow4D",
-        "dp-wrist": "DP, wrist camera too"}
-PAIRS = (("dp-plans", "dp"), ("dit-plans", "dit"), ("dp-wrist", "dp"))  # (arm, the base it is paired with)
+        "dp-wrist": "DP, wrist camera too", "dp-plans-atomic1": "DP + RoboFlow4D, a plan per atomic task",
+        "dp-plans-atomic3": "DP + RoboFlow4D, a plan per atomic task, debounced over 3 steps"}
+# (arm, the base it is paired with); the last: what debouncing the atomic-task signal changes
+PAIRS = (("dp-plans", "dp"), ("dit-plans", "dit"), ("dp-wrist", "dp"), ("dp-plans-atomic3", "dp-plans-atomic1"))
 # the paper's Table 1 (success %, Spatial / Object / Goal / Long / Avg, as printed there)
 PAPER = {"dp": (81.6, 91.5, 78.4, 64.0, 78.9), "dp-plans": (89.8, 93.2, 85.2, 72.0, 85.1),
          "dit": (84.2, 96.3, 85.4, 68.8, 83.7), "dit-plans": (90.2, 97.0, 88.4, 75.2, 87.7)}

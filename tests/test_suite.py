@@ -136,3 +136,19 @@ def test_the_paper_table_pairs_each_plan_arm_with_its_base_per_task_and_state(tm
     assert row["p_value"] == mcnemar_exact(1, 3) and row["difference"] == 0.25
     low, high = row["difference_95"]
     assert low < 0.25 < high
+
+
+def test_the_debounced_atomic_rule_is_paired_with_the_undebounced_one(tmp_path, capsys):
+    from script_loader import load_script
+
+    table = load_script("libero_table")
+    before = {0: [True, False, False, True]}
+    after = {0: [True, True, False, True]}
+    for arm, outcomes in (("dp-plans-atomic1", before), ("dp-plans-atomic3", after)):
+        (tmp_path / "libero_goal" / arm).mkdir(parents=True)
+        (tmp_path / "libero_goal" / arm / "suite.json").write_text(json.dumps(_record(outcomes)))
+    table.main([str(tmp_path), "--out", str(tmp_path / "table.json")])
+    assert "| DP + RoboFlow4D, a plan per atomic task, debounced over 3 steps (measured) | - | - | 75.0 (3/4)" \
+        in capsys.readouterr().out
+    (row,) = json.loads((tmp_path / "table.json").read_text())["paired"]
+    assert (row["arm"], row["base"], row["only_a"], row["only_b"]) == ("dp-plans-atomic3", "dp-plans-atomic1", 0, 1)
