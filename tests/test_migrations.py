@@ -81,12 +81,14 @@ def test_the_reproductions_recorded_world_stages_are_still_the_current_preset():
 
     records = sorted((RECORDS.parent / "maniskill").glob("*/world.json"))
     assert len(records) == 3
-    versions = []
     for record in records:
         settings = json.loads(record.read_text())["settings"]
         recipe = settings["defaults"].get("recipe")
         current = to_jsonable(dataclasses.asdict(preset(get_recipe(recipe).preset if recipe else "cpu-tiny")))
-        versions.append(settings["defaults"]["preset"].get("config_version", 1))
         assert _normalised(settings)["defaults"]["preset"] == current, record
-    assert 1 in versions  # records written by version 1 still migrate
+    # a world stage recorded by config version 1 (PushCube's was, with this very config) still migrates
+    v1 = _v1("push_world_pm_hi")
+    assert v1.get("config_version", 1) == 1
+    old = {**settings, "defaults": {"preset": v1}}
+    assert _normalised(old)["defaults"]["preset"] == to_jsonable(dataclasses.asdict(preset("cpu-tiny")))
 
