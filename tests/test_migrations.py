@@ -89,6 +89,6 @@ def test_the_reproductions_recorded_world_stages_are_still_the_current_preset():
     # a world stage recorded by config version 1 (PushCube's was, with this very config) still migrates
     v1 = _v1("push_world_pm_hi")
     assert v1.get("config_version", 1) == 1
-    old = {**settings, "defaults": {"preset": v1}}
+    old = {**json.loads(records[0].read_text())["settings"], "defaults": {"preset": v1}}
     assert _normalised(old)["defaults"]["preset"] == to_jsonable(dataclasses.asdict(preset("cpu-tiny")))
 

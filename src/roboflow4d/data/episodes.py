@@ -134,10 +134,15 @@ def write_episode(path: str | Path, episode: Episode) -> None:
         f["success"] = episode.success
 
 
+def _remake(path: Path | str) -> str:
+    """What to do about a damaged episode file."""
+    return f"delete {path} and re-run `roboflow4d collect` on its folder to remake it"
+
+
 def read_episode(path: str | Path, *, images: bool = True) -> Episode:
     """Read and validate one episode file; a damaged file raises an error that names it and the fix."""
     path = Path(path)
-    fix = f"delete {path} and re-run `roboflow4d collect` on its folder to remake it"
+    fix = _remake(path)
     try:
         with h5py.File(path, "r") as f:
             version = int(f.attrs.get("schema_version", -1))
@@ -173,8 +178,7 @@ def episode_task(path: str | Path) -> tuple[str, str]:
         with h5py.File(path, "r") as f:
             return str(f.attrs["env_id"]), str(f.attrs["instruction"])
     except (OSError, KeyError) as err:
-        raise RoboFlow4DError(f"{path} is not a readable roboflow4d episode ({err}); delete it and re-run "
-                              "`roboflow4d collect` on its folder to remake it") from err
+        raise RoboFlow4DError(f"{path} is not a readable roboflow4d episode ({err}); {_remake(path)}") from err
 
 
 def _validate(ep: Episode, path: Path, fix: str) -> None:

@@ -353,10 +353,7 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
             lines.append(f"| {r['task']} | {r['policy']} | {r['flow']} | not yet run | | | {paper} | | | |")
             continue
         lo, hi = r["wilson"]
-        paired = "-"
-        if "paired" in r:
-            p = r["paired"]
-            paired = f"+{p['only_b']} / -{p['only_a']} ({format_p(p['p_value'])})"
+        paired = _paired_cell(r)
         mse = f"{r['val_mse']:.4f}" if "val_mse" in r else "-"
         ms = "-" if r["planner_ms"] is None else f"{r['planner_ms'] * 1e3:.0f}"
         hours = r.get("train_hours", 0.0) + r["hours"]
