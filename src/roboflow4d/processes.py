@@ -4,6 +4,7 @@ holds a piece of work (a lock file), so drivers side by side never repeat or mix
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import subprocess
 import threading
@@ -30,6 +31,31 @@ def run_child(argv: list[str], *, grace_s: float = 30.0) -> int:
         raise
 
 
+def signal_raiser(make_exception: Callable[[int], BaseException]):
+    """A signal handler that raises ``make_exception(signum)`` in the main thread, but never inside a
+    finalizer (``__del__``): Python prints and drops an exception raised there, so the stop would be lost and
+    the object left half torn down (a SAPIEN scene interrupted so hangs the next reset). Caught inside one,
+    the signal is sent again 50 ms later, by when the finalizer is done."""
+
+    def handler(signum, frame):
+        if _in_finalizer(frame):
+            again = threading.Timer(0.05, os.kill, (os.getpid(), signum))
+            again.daemon = True
+            again.start()
+            return
+        raise make_exception(signum)
+
+    return handler
+
+
+def _in_finalizer(frame) -> bool:
+    while frame is not None:
+        if frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
+
+
 @contextlib.contextmanager
 def sigterm_exits():
     """While inside, SIGTERM raises SystemExit (143) in the main thread, so ``finally`` blocks and
@@ -38,10 +64,7 @@ def sigterm_exits():
         yield
         return
 
-    def stop(signum, frame):
-        raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, stop)
+    previous = signal.signal(signal.SIGTERM, signal_raiser(lambda signum: SystemExit(128 + signum)))
     try:
         yield
     finally:

@@ -23,16 +23,21 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
+    from roboflow4d.processes import signal_raiser
+
     args = build_parser().parse_args(argv)
     args.argv = ["roboflow4d", *(sys.argv[1:] if argv is None else argv)]  # for the records a command writes
     stopped_by = []
 
-    def on_sigterm(signum, frame):  # stop as Ctrl-C does: work is saved as it goes, the command says where
-        stopped_by.append(signum)
-        raise KeyboardInterrupt
+    def stop(signum: int) -> KeyboardInterrupt:  # SIGTERM stops as Ctrl-C does: work is saved as it goes
+        if signum == signal.SIGTERM:
+            stopped_by.append(signum)
+        return KeyboardInterrupt()
 
+    previous = {}
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, on_sigterm)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, signal_raiser(stop))
     try:
         args.func(args)
     except RoboFlow4DError as err:
@@ -42,4 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"roboflow4d {args.command}: {'terminated' if stopped_by else 'interrupted'}; finished work is "
               "kept, re-run the same command to continue", file=sys.stderr)
         return 143 if stopped_by else 130
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     return 0
