@@ -3,7 +3,8 @@
 # Re-run to continue: demos are collected where they stopped, files already made are kept, training resumes.
 # DATA (default data/) and RUNS (default runs/recipes/) say where; the records go to docs/results/recipes/NAME/
 # (training seed SEED, default 0; another seed trains into NAME-seedS and records into NAME/seedS/); WORKERS
-# collect processes (default 1).
+# collect processes (default 1); THREADS for training (default 2; it changes the speed, the weights only by float
+# rounding: two trainings side by side on two cores run best with THREADS=1 each).
 # Records: eval_val.json on the held-out split (what choices were made on) and eval_test.json on the task's
 # sealed test file: 30 demos from seed 30000, which no demo, choice or closed-loop evaluation uses.
 set -euo pipefail
@@ -12,6 +13,7 @@ bin=${BIN:-.venv/bin}
 data=${DATA:-data}
 seed=${SEED:-0}
 workers=${WORKERS:-1}  # collect processes (the same demos whatever the count)
+threads=${THREADS:-2}
 run=${RUNS:-runs/recipes}/$name
 record=docs/results/recipes/$name
 if [[ $seed != 0 ]]; then run=$run-seed$seed record=$record/seed$seed; fi
@@ -38,7 +40,7 @@ for spec in "${goal_views[@]}"; do  # VIEWS:FRAME, e.g. 24:first
     --frame "$frame" --out "$file"
   views+=("$option" "$file")
 done
-rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size "$batch" --threads 2 "${views[@]}" \
+rf train-flow --flows "$flows" --preset "$preset" --steps "$steps" --batch-size "$batch" --threads "$threads" "${views[@]}" \
   --seed "$seed" --out "$run"
 cp "$run/train_config.json" "$run/metrics.jsonl" "$record/"
 made "$record/eval_val.json" || rf eval-flow --model "$run/model" --flows "$flows" --split val \
