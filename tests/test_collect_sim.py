@@ -94,6 +94,23 @@ def test_two_workers_collect_what_one_process_does(push_demos, tmp_path):
         collect(config, tmp_path, progress=False, workers=0)
 
 
+def test_a_seed_is_planned_the_same_whatever_was_planned_before_it():
+    from roboflow4d.envs import maniskill
+
+    plans = []
+    for before in ([], [51]):  # after seed 51, seed 52's plan differed (and seed 51's own after other seeds)
+        env = maniskill.make_env("PickCube-v1", render=False, sim_backend="cpu", control_mode="pd_joint_pos",
+                                 robot="panda")
+        try:
+            for seed in before:
+                maniskill.plan_demo(env, seed)
+            plans.append(maniskill.plan_demo(env, 52))
+        finally:
+            env.close()
+    assert plans[0] is not None
+    np.testing.assert_array_equal(plans[1], plans[0])
+
+
 def test_unknown_env_and_zero_demos_are_refused_before_any_output(tmp_path, capsys):
     assert main(["collect", "--env", "PushCub-v1", "--out", str(tmp_path / "a")]) == 2
     assert "unknown or unsupported env id 'PushCub-v1'" in capsys.readouterr().err

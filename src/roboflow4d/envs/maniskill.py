@@ -152,8 +152,12 @@ class _ActionRecorder:
 
 
 def plan_demo(planning_env, seed: int) -> np.ndarray | None:
-    """Run ManiSkill's motion-planning solution for one seed; the actions (T, A) if it succeeded, else None."""
+    """Run ManiSkill's motion-planning solution for one seed; the actions (T, A) if it succeeded, else None.
+    The seed is planned in a freshly built scene: in a scene that ran other seeds before, the physics carries
+    some of their state, and the plan changes with them (PickCube's seed 51 fails alone, succeeds after seeds
+    0, 2, ..., 50), so that a demo would depend on which seeds were tried before it, and in which process."""
     env_id = planning_env.unwrapped.spec.id
+    reset_in_fresh_scene(planning_env, seed)
     recorder = _ActionRecorder(planning_env)
     try:
         result = _solution(env_id)(recorder, seed=seed, debug=False, vis=False)
