@@ -55,22 +55,17 @@ if ! shipped; then
   [[ $wrist == 1 ]] && rf train-policy "${policy[@]}" --flow none --set wrist_camera=true --out "$run/dp-wrist"
   for name in "${arms[@]}"; do [[ -d $ckpt-$name ]] || ship "$name"; done
 fi
+# one arm on every task's initial states: evaluate ARM [eval-suite options]
 # shellcheck disable=SC2086  # the task list is words
-rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp" --episodes "$episodes" --workers "$workers" \
-  --out "$record/dp"
-# shellcheck disable=SC2086
-rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-plans" --planner "$ckpt-world" \
-  --replan every --replan-every 1 --replan-unit chunk --episodes "$episodes" --workers "$workers" \
-  --out "$record/dp-plans"
+evaluate() { local arm=$1; shift; rf eval-suite --suite "$suite" --tasks $tasks --episodes "$episodes" \
+  --workers "$workers" --out "$record/$arm" "$@"; }
+plans=(--policy "$ckpt-dp-plans" --planner "$ckpt-world")
+evaluate dp --policy "$ckpt-dp"
+evaluate dp-plans "${plans[@]}" --replan every --replan-every 1 --replan-unit chunk
 if [[ $replan == atomic ]]; then
-  # shellcheck disable=SC2086
-  rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-plans" --planner "$ckpt-world" \
-    --replan atomic --gripper-debounce "$debounce" --episodes "$episodes" --workers "$workers" \
-    --out "$record/dp-plans-atomic$debounce"
+  evaluate "dp-plans-atomic$debounce" "${plans[@]}" --replan atomic --gripper-debounce "$debounce"
 fi
 if [[ $wrist == 1 ]]; then
-  # shellcheck disable=SC2086
-  rf eval-suite --suite "$suite" --tasks $tasks --policy "$ckpt-dp-wrist" --episodes "$episodes" \
-    --workers "$workers" --out "$record/dp-wrist"
+  evaluate dp-wrist --policy "$ckpt-dp-wrist"
 fi
 "$bin/python" scripts/libero_table.py "$records" --out "$records/table.json"
