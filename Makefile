@@ -49,14 +49,15 @@ test-fast: setup
 lint: setup
 	$(BIN)/ruff check src tests benchmarks scripts
 
-# Every speed table of docs/results/speed.md in one run; the compiled path's accuracy is measured on the
-# held-out samples of six fresh PushCube demos (seeds 40000.., used nowhere else), made first if missing.
-BENCH_FLOWS = outputs/bench/push_flows.h5
+# Every speed table of docs/results/speed.md in one run, on the shipped PushCube pair; the compiled path's
+# accuracy is measured on the held-out samples of six fresh PushCube demos (seeds 40000.., used nowhere
+# else), made first if missing, as the world model's recipe (`push`) makes its flows.
+BENCH_FLOWS = outputs/bench/push_recipe_flows.h5
 bench: setup
 	test -f $(BENCH_FLOWS) || { $(BIN)/roboflow4d collect --env PushCube-v1 --num-demos 6 --seed 40000 \
 		--out outputs/bench/push_demos && $(BIN)/roboflow4d make-flows --demos outputs/bench/push_demos \
-		--out $(BENCH_FLOWS) --query-frame first --val-fraction 0.5; }
-	$(BIN)/python benchmarks/plan_latency.py --model checkpoints/pushcube-cpu-tiny --flows $(BENCH_FLOWS) \
+		--out $(BENCH_FLOWS) --val-fraction 0.5; }
+	$(BIN)/python benchmarks/plan_latency.py --model checkpoints/pushcube-push --flows $(BENCH_FLOWS) \
 		--out outputs/bench/plan_latency.json
 
 # The named recipes of docs/recipes.md, from demos to their records in docs/results/recipes/; re-run to continue.

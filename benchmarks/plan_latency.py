@@ -18,7 +18,7 @@ history and batch; the policies per action chunk (eager, and compiled with fewer
 closed-loop control step with the shipped checkpoints. Run it on a quiet machine: other load makes every row slower.
 
 The ``shipped`` section times the shipped PushCube checkpoints themselves, each speed-up its own row (the
-release's loop -> encode once -> the model's own step count -> compiled), the DP chunk in the same run, and,
+release's loop -> encode once -> the model's own step count -> compiled), the policy's chunk in the same run, and,
 given ``--flows``, the compiled path's accuracy measured directly against the eager path on the same samples.
 """
 
@@ -38,6 +38,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
 
+from roboflow4d.demo import shipped_pair
 from roboflow4d.model import diffusion
 from roboflow4d.model.config import preset
 from roboflow4d.model.fast import optimise_for_acting, optimise_for_planning
@@ -236,7 +237,7 @@ def accuracy_rows(model_dir: str, flow_file: str, samples: int) -> list[dict]:
 
 def shipped_rows(model_dir: str, policy_dir: str, repeats: int, flow_file: str | None = None,
                  samples: int = 64, compiled: bool = True) -> dict:
-    """The shipped checkpoints in one run: each speed-up of a plan as its own row, the DP chunk eager and
+    """The shipped checkpoints in one run: each speed-up of a plan as its own row, the policy's chunk eager and
     compiled, and (given ``flow_file``) the compiled plan's accuracy against the eager one on the same samples."""
     from roboflow4d.policy.policy import FlowPolicy
 
@@ -267,11 +268,12 @@ def shipped_rows(model_dir: str, policy_dir: str, repeats: int, flow_file: str |
     size, c = policy.config.image_size, policy.config
     obs = {"images": torch.rand(1, c.obs_horizon, 3, size, size), "state": torch.randn(1, c.obs_horizon, c.state_dim)}
     plan = torch.randn(1, c.num_points, c.num_keyframes, 3) * 0.05
-    chunk = [{"what": "DP chunk, eager", "steps": c.diffusion.sample_steps,
+    name = {"dp": "DP", "dit": "DiT"}.get(c.denoiser, c.denoiser)
+    chunk = [{"what": f"{name} chunk, eager", "steps": c.diffusion.sample_steps,
               **timed(lambda: policy.act(obs, plan), repeats)}]
     if compiled:
         optimise_for_acting(policy)
-        chunk.append({"what": "DP chunk, compiled", "steps": c.diffusion.sample_steps,
+        chunk.append({"what": f"{name} chunk, compiled", "steps": c.diffusion.sample_steps,
                       **timed(lambda: policy.act(obs, plan), repeats, warmup=3)})
     result = {"model": str(model_dir), "policy": str(policy_dir), "plan": rows, "release_loop_over_fast": total,
               "eager_plan_ms": eager_ms, "chunk": chunk}
@@ -407,8 +409,8 @@ def main() -> None:
     parser.add_argument("--sections", nargs="+", default=["shipped", "plans", "scaling", "policies", "loop"],
                         choices=["shipped", "plans", "scaling", "policies", "loop"], help="which tables to measure")
     parser.add_argument("--shipped", nargs=2, metavar=("MODEL", "POLICY"),
-                        default=["checkpoints/pushcube-cpu-tiny", "checkpoints/pushcube-dp-cpu-tiny"],
-                        help="the checkpoints of the shipped section")
+                        default=[str(p) for p in shipped_pair("PushCube-v1")],
+                        help="the checkpoints of the shipped section (default: the shipped PushCube pair)")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/plan_latency.json"))
     args = parser.parse_args()
     if args.threads:

@@ -1,6 +1,6 @@
 """The planner service under load: 1, 4 and 16 concurrent clients on loopback, each for a fixed time.
 
-usage: python benchmarks/serve_load.py [--model checkpoints/pushcube-cpu-tiny] [--clients 1 4 16] [--seconds 60]
+usage: python benchmarks/serve_load.py [--model checkpoints/pushcube-push] [--clients 1 4 16] [--seconds 60]
                                        [--out FILE.json]
 
 Every reply is checked against the in-process plan of the same request and seed (computed first, in this
@@ -87,7 +87,7 @@ def load(url: str, clients: int, seconds: float, requests: list[PlanRequest], ex
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, default=Path("checkpoints/pushcube-cpu-tiny"))
+    parser.add_argument("--model", type=Path, default=Path("checkpoints/pushcube-push"))
     parser.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16])
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the server")

@@ -8,12 +8,12 @@ from pathlib import Path
 import pytest
 
 from roboflow4d.cli import main
+from roboflow4d.demo import shipped_pair
 from roboflow4d.envs.maniskill import INSTRUCTIONS
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.evaluate.compatibility import check_loop_models
 
-SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
-POLICY, PLANNER = SHIPPED / "pushcube-dp-cpu-tiny", SHIPPED / "pushcube-cpu-tiny"
+PLANNER, POLICY = shipped_pair("PushCube-v1")
 
 
 def _copy_with(folder: Path, tmp_path: Path, config: str, edit) -> Path:

@@ -239,19 +239,6 @@ def test_point_crop_feeds_the_point_tokens_and_round_trips(tmp_path):
                                cond.point_embed, rtol=0, atol=0)
 
 
-def test_the_shipped_pushcube_checkpoint_loads_and_plans():
-    from pathlib import Path
-
-    folder = Path(__file__).parents[1] / "checkpoints" / "pushcube-cpu-tiny"
-    model = RoboFlow4D.from_pretrained(folder)
-    assert (model.config.num_points, model.config.num_keyframes, model.config.history) == (32, 10, 2)
-    images = torch.rand(1, 2, 3, 128, 128, generator=torch.Generator().manual_seed(0))
-    plan = model.plan(images, ["push the cube to the goal region"], generator=torch.Generator().manual_seed(0))
-    assert plan.shape == (1, 1, 32, 10, 3) and torch.isfinite(plan).all()
-    # plans live in the robot's workspace (metres, base frame), not in normalised units
-    assert plan.abs().max() < 1.0 and plan[..., 2].min() > -0.05
-
-
 def test_training_timesteps_start_at_train_t_min(model, monkeypatch):
     config = TINY.replace(diffusion=DiffusionConfig(train_t_min=0.9))
     high = RoboFlow4D(config)

@@ -124,22 +124,6 @@ def test_resnet18_views_load_local_pretrained_weights_with_groupnorm(tmp_path):
     assert torch.equal(a, b)
 
 
-def test_the_shipped_pushcube_policy_loads_and_acts_on_a_plan():
-    from pathlib import Path
-
-    folder = Path(__file__).parents[1] / "checkpoints" / "pushcube-dp-cpu-tiny"
-    policy = FlowPolicy.from_pretrained(folder)
-    c = policy.config
-    assert (c.denoiser, c.use_flow, c.action_dim, c.num_points, c.num_keyframes) == ("dp", True, 8, 32, 10)
-    g = torch.Generator().manual_seed(0)
-    obs = {"images": torch.rand(1, 2, 3, 128, 128, generator=g),
-           "state": policy.states.denormalise(torch.zeros(1, 2, c.state_dim))}
-    plan = policy.flow_mean + 0.05 * torch.randn(1, 32, 10, 3, generator=g)
-    chunk = policy.act(obs, plan, generator=g)
-    assert chunk.shape == (1, 8, 8) and torch.isfinite(chunk).all()
-    assert (chunk >= policy.actions.low - 1e-4).all() and (chunk <= policy.actions.high + 1e-4).all()
-
-
 def test_set_sampling_moves_the_steps_and_rejects_an_unknown_spacing():
     policy = _policy("dp", False)
     policy.set_sampling(steps=2, spacing="trailing")

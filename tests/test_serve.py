@@ -13,6 +13,7 @@ import pytest
 import torch
 from tiny import TINY
 
+from roboflow4d.demo import shipped_pair
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.model.plan_request import LocalPlanner, PlanRequest
 from roboflow4d.model.roboflow4d import RoboFlow4D
@@ -268,4 +269,4 @@ def test_a_service_started_to_snap_ends_every_plan_at_the_goal_the_model_reads_a
     read = goal_model.read_goal(images, [request.instruction], torch.from_numpy(request.query_points)[None])[0]
     np.testing.assert_allclose(plans[0, :, -1].mean(0), read.numpy(), atol=1e-5)
     with pytest.raises(RoboFlow4DError, match="--snap-goal ends plans at the goal a model reads: .* reads none"):
-        serve_model("checkpoints/pushcube-cpu-tiny", "127.0.0.1", 0, snap=True)
+        serve_model(str(shipped_pair("PushCube-v1")[0]), "127.0.0.1", 0, snap=True)

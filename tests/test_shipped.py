@@ -1,83 +1,89 @@
-"""The shipped checkpoints give the outputs they were shipped with, on a stored real observation.
+"""The shipped checkpoints give the outputs they were shipped with, and are as accurate as when shipped.
 
-The reference (``tests/data/shipped_reference.safetensors``, made by ``scripts/shipped_reference.py``): two
-history frames of a PushCube-v1 episode, the policy's state there, the world model's plan (sampling seed 0)
-and the policy's action chunk on that plan (seed 0). A change to the model code that changes what a
-shipped checkpoint computes fails here.
+Per task with a shipped pair (``roboflow4d.demo.SHIPPED``), two references made by
+``scripts/shipped_reference.py``: ``tests/data/shipped_reference_TASK.safetensors``, one real flow sample
+(history frames, query points, the true flow) with the world model's plan on it as the loop plans it, and
+the policy's action chunk on that plan; and ``shipped_test_set_TASK.safetensors``, 8 samples of the task's
+sealed test file with the world model's horizon L2 on each. A change to the model code that changes what a
+shipped checkpoint computes fails here, and so does a checkpoint that no longer plans well.
 """
 
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
+from roboflow4d.demo import SHIPPED, shipped_pair
+from roboflow4d.evaluate.flow_metrics import flow_errors
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.policy.policy import FlowPolicy
 
-ROOT = Path(__file__).parents[1]
-REFERENCE = load_file(str(Path(__file__).parent / "data" / "shipped_reference.safetensors"))
-TOLERANCE = 1e-4  # metres for the plan (0.1 mm), action units for the chunk: float rounding across CPUs
+DATA = Path(__file__).parent / "data"
+TASKS = sorted(SHIPPED)
+TOLERANCE = 1e-4  # metres for plans and errors (0.1 mm), action units for the chunk: float rounding across CPUs
 
 
-def _observation() -> tuple[torch.Tensor, list[str]]:
-    images = REFERENCE["rgb"].permute(0, 3, 1, 2)[None].float() / 255.0
-    return images, [bytes(REFERENCE["instruction"].tolist()).decode()]
+def _stored(task: str, kind: str) -> dict[str, torch.Tensor]:
+    """The task's reference file, named as scripts/shipped_reference.py names it."""
+    return load_file(str(DATA / f"shipped_{kind}_{task.removesuffix('-v1').lower()}.safetensors"))
 
 
-def test_the_shipped_world_model_plans_as_it_was_shipped():
-    model = RoboFlow4D.from_pretrained(ROOT / "checkpoints" / "pushcube-cpu-tiny")
-    images, instruction = _observation()
-    plan = model.plan(images, instruction, generator=torch.Generator().manual_seed(0))[0, 0]
-    torch.testing.assert_close(plan, REFERENCE["plan"], atol=TOLERANCE, rtol=0)
-    # the plan moves the points: a reference of a model that plans nothing would pass the line above too
-    assert (plan[:, -1] - plan[:, 0]).norm(dim=-1).mean() > 0.01
+def _inputs(stored: dict) -> tuple[torch.Tensor, str, torch.Tensor]:
+    """The stored history frames as the model takes them, (B, n, 3, H, W) in [0, 1], the instruction, query_uv."""
+    history = stored["history"]
+    history = history[None] if history.dim() == 4 else history
+    return history.movedim(-1, -3).float() / 255.0, bytes(stored["instruction"].tolist()).decode(), stored["query_uv"]
 
 
-def _acts_as_shipped(folder: str, images: torch.Tensor, reference: dict) -> None:
-    """The shipped policy's chunk on the stored plan is the stored chunk, and it follows the plan."""
-    policy = FlowPolicy.from_pretrained(ROOT / "checkpoints" / folder)
-    observation = {"images": images, "state": reference["state"][None]}
-    chunk = policy.act(observation, reference["plan"][None], generator=torch.Generator().manual_seed(0))[0]
-    torch.testing.assert_close(chunk, reference["chunk"], atol=TOLERANCE, rtol=0)
-    other = policy.act(observation, reference["plan"][None] + 0.05, generator=torch.Generator().manual_seed(0))[0]
+@pytest.mark.parametrize("task", TASKS)
+def test_the_shipped_world_model_plans_as_it_was_shipped_near_the_truth(task):
+    stored = _stored(task, "reference")
+    model = RoboFlow4D.from_pretrained(shipped_pair(task)[0])
+    history, instruction, uv = _inputs(stored)
+    snap = SHIPPED[task].snap_goal
+    plan = model.plan(history, [instruction], uv[None], snap=snap, generator=torch.Generator().manual_seed(0))[0, 0]
+    torch.testing.assert_close(plan, stored["plan"], atol=TOLERANCE, rtol=0)
+    if snap:  # the loop's plans end at the goal the model reads
+        torch.testing.assert_close(plan[:, -1].mean(0), model.read_goal(history, [instruction], uv[None])[0],
+                                   atol=1e-5, rtol=0)
+    # a real sample whose points move: the plan ends nearer where they went than the static baseline does
+    # (a reference of a model that plans nothing would pass the first check too)
+    truth = stored["flow"]
+    error, static = ((x[:, -1] - truth[:, -1]).norm(dim=-1).mean() for x in (plan, truth[:, :1].expand_as(truth)))
+    assert static > 0.05 and error < 0.6 * static, (error, static)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_shipped_world_model_is_as_accurate_on_stored_test_samples_as_when_shipped(task):
+    stored = _stored(task, "test_set")
+    model = RoboFlow4D.from_pretrained(shipped_pair(task)[0])
+    history, instruction, uv = _inputs(stored)
+    plan = model.plan(history, [instruction] * len(history), uv, generator=torch.Generator().manual_seed(0))[:, 0]
+    errors = flow_errors(plan, stored["flow"])["horizon_l2"]
+    torch.testing.assert_close(errors, stored["horizon_l2"], atol=TOLERANCE, rtol=0)
+    static = flow_errors(stored["flow"][:, :, :1].expand_as(stored["flow"]), stored["flow"])["horizon_l2"]
+    torch.testing.assert_close(static, stored["static_horizon_l2"], atol=1e-6, rtol=0)  # the stored truth
+    assert errors.mean() < 0.4 * static.mean(), (errors.mean(), static.mean())
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_shipped_policy_acts_as_it_was_shipped_and_follows_its_plan(task):
+    stored = _stored(task, "reference")
+    policy = FlowPolicy.from_pretrained(shipped_pair(task)[1])
+    observation = {"images": stored["rgb"].movedim(-1, -3)[None].float() / 255.0, "state": stored["state"][None]}
+    chunk = policy.act(observation, stored["plan"][None], generator=torch.Generator().manual_seed(0))[0]
+    torch.testing.assert_close(chunk, stored["chunk"], atol=TOLERANCE, rtol=0)
+    assert (chunk >= policy.actions.low - 1e-4).all() and (chunk <= policy.actions.high + 1e-4).all()
+    other = policy.act(observation, stored["plan"][None] + 0.05, generator=torch.Generator().manual_seed(0))[0]
     assert (other - chunk).abs().max() > 10 * TOLERANCE  # the chunk follows the plan
 
 
-def test_the_shipped_policy_acts_as_it_was_shipped():
-    _acts_as_shipped("pushcube-dp-cpu-tiny", _observation()[0], REFERENCE)
-
-
-def test_loading_a_model_warns_of_nothing(capfd):
-    RoboFlow4D.from_pretrained(ROOT / "checkpoints" / "pushcube-cpu-tiny")
+@pytest.mark.parametrize("task", TASKS)
+def test_loading_a_shipped_model_warns_of_nothing(task, capfd):
+    RoboFlow4D.from_pretrained(shipped_pair(task)[0])
     err = capfd.readouterr().err
     assert "token_id" not in err and "Warning" not in err, err
-
-
-PICK = load_file(str(Path(__file__).parent / "data" / "shipped_reference_pickcube.safetensors"))
-
-
-def _pick_inputs() -> tuple[torch.Tensor, list[str], torch.Tensor]:
-    history = PICK["history"].permute(0, 3, 1, 2)[None].float() / 255.0
-    return history, [bytes(PICK["instruction"].tolist()).decode()], PICK["query_uv"][None]
-
-
-def test_the_shipped_pickcube_world_model_plans_a_carry_as_it_was_shipped_near_the_truth():
-    model = RoboFlow4D.from_pretrained(ROOT / "checkpoints" / "pickcube-pick-goal")
-    history, instruction, uv = _pick_inputs()
-    plan = model.plan(history, instruction, uv, snap=True, generator=torch.Generator().manual_seed(0))[0, 0]
-    torch.testing.assert_close(plan, PICK["plan"], atol=TOLERANCE, rtol=0)
-    torch.testing.assert_close(plan[:, -1].mean(0), model.read_goal(history, instruction, uv)[0], atol=1e-5,
-                               rtol=0)  # the loop's plans end at the goal the model reads
-    # a real carry sample, to a goal 23 cm up: the plan ends nearer where the points went than the static
-    # baseline (9.9 against 17.3 cm; the goal is read 9 cm low, the height shortfall of the diagnostics page;
-    # over the sealed test file the model is at 1/3.6 of static, eval_test.json)
-    truth = PICK["flow"]
-    error, static = ((x[:, -1] - truth[:, -1]).norm(dim=-1).mean() for x in (plan, truth[:, :1].expand_as(truth)))
-    assert static > 0.15 and error < 0.6 * static, (error, static)
-
-
-def test_the_shipped_pickcube_policy_acts_as_it_was_shipped():
-    _acts_as_shipped("pickcube-dit-cpu-tiny", PICK["rgb"].permute(0, 3, 1, 2)[None].float() / 255.0, PICK)
 
 
 def test_plan_with_snap_goal_ends_the_shipped_pickcube_plan_at_its_reading(tmp_path, capsys):
@@ -87,18 +93,19 @@ def test_plan_with_snap_goal_ends_the_shipped_pickcube_plan_at_its_reading(tmp_p
 
     from roboflow4d.cli import main
 
+    stored = _stored("PickCube-v1", "reference")
     paths = []
-    for i, frame in enumerate(PICK["history"].numpy()):
+    for i, frame in enumerate(stored["history"].numpy()):
         paths.append(tmp_path / f"frame{i}.png")
         Image.fromarray(frame).save(paths[-1])
-    (tmp_path / "points.json").write_text(json.dumps(PICK["query_uv"].tolist()))
-    instruction = bytes(PICK["instruction"].tolist()).decode()
-    args = ["plan", "--model", str(ROOT / "checkpoints" / "pickcube-pick-goal"), "--history", str(paths[0]),
+    (tmp_path / "points.json").write_text(json.dumps(stored["query_uv"].tolist()))
+    instruction = bytes(stored["instruction"].tolist()).decode()
+    args = ["plan", "--model", str(shipped_pair("PickCube-v1")[0]), "--history", str(paths[0]),
             "--image", str(paths[1]), "--instruction", instruction, "--points", str(tmp_path / "points.json")]
     assert main([*args, "--snap-goal", "--out", str(tmp_path / "plan.json")]) == 0
     flow = torch.tensor(json.loads((tmp_path / "plan.json").read_text())["flow"])[0]
-    torch.testing.assert_close(flow, PICK["plan"], atol=TOLERANCE, rtol=0)  # the loop's plan, from image files
-    args[2] = str(ROOT / "checkpoints" / "pushcube-cpu-tiny")
+    torch.testing.assert_close(flow, stored["plan"], atol=TOLERANCE, rtol=0)  # the loop's plan, from image files
+    args[2] = str(shipped_pair("PushCube-v1")[0])  # a model that reads no goal
     capsys.readouterr()
     assert main([*args[:3], "--image", str(paths[1]), "--instruction", "push the cube to the goal region",
                  "--snap-goal", "--out", str(tmp_path / "push.json")]) != 0

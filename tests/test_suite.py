@@ -8,11 +8,11 @@ from types import SimpleNamespace
 
 import pytest
 
+from roboflow4d.demo import shipped_pair
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.evaluate import closed_loop, suite
 from roboflow4d.loop.config import LoopConfig
 
-SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
 TASKS = {0: "put the soup in the basket", 1: "put the cheese in the basket", 2: "put the milk in the basket"}
 
 
@@ -30,9 +30,9 @@ def fake_suite(monkeypatch):
 
 
 def _policy(tmp_path: Path, name: str, instructions) -> Path:
-    """A copy of the shipped DP policy that says it was trained on ``instructions``."""
+    """A copy of the shipped PushCube policy that says it was trained on ``instructions``."""
     copy = tmp_path / name
-    shutil.copytree(SHIPPED / "pushcube-dp-cpu-tiny", copy)
+    shutil.copytree(shipped_pair("PushCube-v1")[1], copy)
     meta = json.loads((copy / "policy_config.json").read_text())
     meta["trained_on"] = {"instructions": list(instructions)}
     (copy / "policy_config.json").write_text(json.dumps(meta))

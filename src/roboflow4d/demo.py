@@ -28,9 +28,11 @@ class ShippedPair:
     snap_goal: bool = False  # plans snapped onto the world model's goal reading (eval --snap-goal)
 
 
+# each as the reproduction's model arm runs it: a plan every action chunk, the task's step budget
+# (reproduce.stages.STEP_BUDGETS); PickCube's plans end at the goal its world model reads
 SHIPPED = {
-    "PushCube-v1": ShippedPair("pushcube-cpu-tiny", "pushcube-dp-cpu-tiny"),
-    # the reproduction's model arm: a plan every action chunk, 150 steps, plans ending at the goal read
+    "PushCube-v1": ShippedPair("pushcube-push", "pushcube-dit-cpu-tiny",
+                               LoopConfig(replan="every", replan_every=1, replan_unit="chunk", max_steps=100)),
     "PickCube-v1": ShippedPair("pickcube-pick-goal", "pickcube-dit-cpu-tiny",
                                LoopConfig(replan="every", replan_every=1, replan_unit="chunk", max_steps=150),
                                snap_goal=True),
