@@ -14,7 +14,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from roboflow4d.demo import SHIPPED, shipped_pair
+from roboflow4d.demo import CHECKPOINTS, SHIPPED, shipped_pair
 from roboflow4d.evaluate.flow_metrics import flow_errors
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.policy.policy import FlowPolicy
@@ -110,3 +110,24 @@ def test_plan_with_snap_goal_ends_the_shipped_pickcube_plan_at_its_reading(tmp_p
     assert main([*args[:3], "--image", str(paths[1]), "--instruction", "push the cube to the goal region",
                  "--snap-goal", "--out", str(tmp_path / "push.json")]) != 0
     assert "snapping bends plans onto the goal a model reads: this model reads none" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("folder", sorted(p.name for p in CHECKPOINTS.iterdir() if p.is_dir()))
+def test_each_checkpoints_readme_says_what_its_config_and_weights_hold(folder):
+    import json
+    import re
+
+    path = CHECKPOINTS / folder
+    text = " ".join((path / "README.md").read_text().split())
+    count = sum(t.numel() for t in load_file(str(next(path.glob("*.safetensors")))).values())
+    assert f"{count / 1e6:.2f}M parameters" in text, (folder, count)
+    if (path / "config.json").exists():  # a world model
+        c = json.loads((path / "config.json").read_text())["model"]
+        said = [f"{c['num_points']} points and {c['num_keyframes']} keyframes from {c['history']} frames"]
+    else:
+        c = json.loads((path / "policy_config.json").read_text())["policy"]
+        said = [f"from {c['obs_horizon']} steps", f"{c['pred_horizon']} pd_joint_pos actions, "
+                                                   f"{c['action_horizon']} executed"]
+    assert set(re.findall(r"(\d+)x(\d+) RGB", text)) == {(str(c["image_size"]),) * 2}, folder
+    for phrase in said:
+        assert phrase in text, (folder, phrase)
