@@ -193,18 +193,37 @@ def test_a_fault_on_the_first_plan_falls_back_to_no_plan():
 
 
 def test_async_mode_acts_on_the_previous_plan_while_the_next_is_computed():
-    planner = RecordingPlanner(delay=0.05)
+    """Every plan after the first is held back until the loop has taken 8 steps: only a loop that acts while
+    a plan is computed gets there (a loop that waits would time out), and the replans due meanwhile are
+    skipped, not queued. No clock decides it: the gate is the loop's own step count."""
+    release = threading.Event()
 
-    class SlowEnv(LineEnv):
+    class GatedPlanner(RecordingPlanner):
+        def __init__(self):
+            super().__init__()
+            self.started = []  # the step each call began at, before any wait
+
+        def plan(self, history):
+            self.started.append(history[-1]["t"])
+            if len(self.started) > 1:
+                release.wait(5.0)
+            return super().plan(history)
+
+    class GatingEnv(LineEnv):
         def step(self, action):
-            time.sleep(0.02)
-            return super().step(action)
+            obs, success = super().step(action)
+            if self.t == 8:
+                release.set()
+            return obs, success
 
+    planner = GatedPlanner()
     config = LoopConfig(mode="async", replan="every", replan_every=2, max_steps=12)
-    result, executor = run(config, planner, env=SlowEnv(goal=10.0))
-    assert result.steps == 12 and result.planner_calls >= 2
-    assert sum(result.faults.values()) == 0
-    assert len(planner.calls) < 6  # sync would have planned 6 times: async skips while one is in flight
+    result, executor = run(config, planner, env=GatingEnv(goal=10.0))
+    # the second plan began at step 2 and was held until step 8: the loop went on acting meanwhile, and the
+    # replans due at steps 4 and 6 were skipped (a waiting loop would have timed out at step 2)
+    assert planner.started[:2] == [0, 2] and release.is_set()
+    assert result.steps == 12 and sum(result.faults.values()) == 0
+    assert 4 not in planner.started and 6 not in planner.started and len(planner.started) <= 4
 
 
 def test_async_mode_never_lets_the_policy_read_a_half_written_plan():
