@@ -18,19 +18,9 @@ import shutil
 from pathlib import Path
 
 from roboflow4d.fileio import write_json
+from roboflow4d.reproduce.stages import portable
 
 ROOT = Path(__file__).parents[1]
-
-
-def portable(value, work: str):
-    """``value`` with ``work`` written as WORK in every string."""
-    if isinstance(value, str):
-        return value.replace(work, "WORK")
-    if isinstance(value, dict):
-        return {k: portable(v, work) for k, v in value.items()}
-    if isinstance(value, list):
-        return [portable(v, work) for v in value]
-    return value
 
 
 def main() -> None:
@@ -53,14 +43,13 @@ def main() -> None:
     missing = [str(p) for p in records.values() if not p.is_file()]
     if missing:
         raise SystemExit(f"missing records: {', '.join(missing)}")
-    work = str(args.work.resolve())
     staging = out.with_name(out.name + ".partial")
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     for path in weights:
         shutil.copy2(path, staging / path.name)
     for name, path in records.items():
-        write_json(staging / name, portable(json.loads(path.read_text()), work))
+        write_json(staging / name, portable(json.loads(path.read_text()), args.work.resolve()))
     staging.rename(out)
     print(f"{out}: " + ", ".join(sorted(p.name for p in out.iterdir())))
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.loop.config import LoopConfig
+from roboflow4d.reproduce.stages import STEP_BUDGETS, ReproduceConfig
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 
@@ -28,13 +29,16 @@ class ShippedPair:
     snap_goal: bool = False  # plans snapped onto the world model's goal reading (eval --snap-goal)
 
 
-# each as the reproduction's model arm runs it: a plan every action chunk, the task's step budget
-# (reproduce.stages.STEP_BUDGETS); PickCube's plans end at the goal its world model reads
+def _model_arm_loop(env_id: str) -> LoopConfig:
+    """The loop of the reproduction's model arm: a plan every ``plan_every`` action chunks, the task's step budget."""
+    return LoopConfig(replan="every", replan_every=ReproduceConfig.plan_every, replan_unit="chunk",
+                      max_steps=STEP_BUDGETS[env_id])
+
+
+# each run as the reproduction's model arm runs it; PickCube's plans end at the goal its world model reads
 SHIPPED = {
-    "PushCube-v1": ShippedPair("pushcube-push", "pushcube-dit-cpu-tiny",
-                               LoopConfig(replan="every", replan_every=1, replan_unit="chunk", max_steps=100)),
-    "PickCube-v1": ShippedPair("pickcube-pick-goal", "pickcube-dit-cpu-tiny",
-                               LoopConfig(replan="every", replan_every=1, replan_unit="chunk", max_steps=150),
+    "PushCube-v1": ShippedPair("pushcube-push", "pushcube-dit-cpu-tiny", _model_arm_loop("PushCube-v1")),
+    "PickCube-v1": ShippedPair("pickcube-pick-goal", "pickcube-dit-cpu-tiny", _model_arm_loop("PickCube-v1"),
                                snap_goal=True),
 }
 WORLD_MODEL, POLICY = (CHECKPOINTS / SHIPPED["PushCube-v1"].world_model, CHECKPOINTS / SHIPPED["PushCube-v1"].policy)

@@ -18,7 +18,6 @@ from roboflow4d.reproduce.stages import (
     Stage,
     _flows_summary,
     _marker,
-    _portable,
     _small,
     _unfinished,
     _views_summary,
@@ -26,6 +25,7 @@ from roboflow4d.reproduce.stages import (
     current_record,
     ledger_path,
     plan_stages,
+    portable,
     record_path,
 )
 
@@ -47,7 +47,7 @@ def run_stage(stage: Stage, results: Path, work: Path, *, dry_run: bool = False,
         _views_summary(stage.artifact, stage.result_file)
     run = {"seconds": time.time() - start, "machine": f"{platform.machine()}, {_cores()} cores, {platform.system()}",
            "date": time.strftime("%Y-%m-%d")}
-    result = _portable(_small(json.loads(stage.result_file.read_text())), work)
+    result = portable(_small(json.loads(stage.result_file.read_text())), work)
     earlier = current_record(results, stage, work)
     if earlier is not None and earlier.get("result") == result:  # both as read from JSON
         # rebuilt (a fresh machine) to the very same result: the record keeps its first run and lists this one

@@ -406,14 +406,14 @@ def current_record(results: Path, stage: Stage, work: Path) -> dict | None:
     return record if same_settings(record.get("settings"), stage.settings(work)) else None
 
 
-def _portable(value, work: Path):
+def portable(value, work: Path):
     """``value`` with the work folder's path written as ``WORK`` in every string: records hold no machine path."""
     if isinstance(value, str):
         return value.replace(str(work), "WORK")
     if isinstance(value, dict):
-        return {k: _portable(v, work) for k, v in value.items()}
+        return {k: portable(v, work) for k, v in value.items()}
     if isinstance(value, list):
-        return [_portable(v, work) for v in value]
+        return [portable(v, work) for v in value]
     return value
 
 
