@@ -32,6 +32,8 @@ def main() -> None:
                         help="further JSON records to ship under NAME (default: the run's train_config.json "
                              "and eval_val.json)")
     args = parser.parse_args()
+    if Path(args.name).name != args.name or args.name.startswith("."):
+        raise SystemExit(f"{args.name!r} is not a folder name: give the name alone, e.g. pushcube-push")
     out = ROOT / "checkpoints" / args.name
     if out.exists():
         raise SystemExit(f"{out} exists: remove it first to replace a shipped checkpoint on purpose")
