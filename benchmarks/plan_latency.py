@@ -359,19 +359,20 @@ def policy_rows(device: str, repeats: int, compiled: bool, baseline_steps: int =
 
 
 def loop_rows(episodes: int, compiled: bool) -> list[dict]:
-    """One full closed-loop control step on PushCube-v1 with the shipped checkpoints: simulation and rendering,
-    the policy's chunks and the planner's plans together, per executed step (sync mode, 1 thread, as ``eval``)."""
+    """One full closed-loop control step on PushCube-v1 with the shipped checkpoints, run as ``demo`` runs them
+    (the pair's own loop rule and step budget): simulation and rendering, the policy's chunks and the
+    planner's plans together, per executed step (sync mode, 1 thread, as ``eval``)."""
     import tempfile
 
-    from roboflow4d.demo import POLICY, WORLD_MODEL
+    from roboflow4d.demo import SHIPPED, shipped_pair
     from roboflow4d.evaluate.closed_loop import evaluate_closed_loop
-    from roboflow4d.loop.config import LoopConfig
 
+    world_model, policy = shipped_pair("PushCube-v1")
     rows = []
     for mode in ("eager", "compiled") if compiled else ("eager",):
         with tempfile.TemporaryDirectory() as tmp:
-            s = evaluate_closed_loop("PushCube-v1", POLICY, WORLD_MODEL, episodes=episodes, seed=1000,
-                                     loop=LoopConfig(), out=Path(tmp) / "r.json", progress=False,
+            s = evaluate_closed_loop("PushCube-v1", policy, world_model, episodes=episodes, seed=1000,
+                                     loop=SHIPPED["PushCube-v1"].loop, out=Path(tmp) / "r.json", progress=False,
                                      compile=mode == "compiled")
         rows.append({"mode": mode, "episodes": episodes, "control_step_ms": s["control_step_s"] * 1e3,
                      "planner_ms": s["planner_latency_s"]["median"] * 1e3,

@@ -41,7 +41,6 @@ SHIPPED = {
     "PickCube-v1": ShippedPair("pickcube-pick-goal", "pickcube-dit-cpu-tiny", _model_arm_loop("PickCube-v1"),
                                snap_goal=True),
 }
-WORLD_MODEL, POLICY = (CHECKPOINTS / SHIPPED["PushCube-v1"].world_model, CHECKPOINTS / SHIPPED["PushCube-v1"].policy)
 
 
 def shipped_pair(env_id: str) -> tuple[Path, Path]:
