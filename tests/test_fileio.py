@@ -59,7 +59,28 @@ def test_a_record_is_replaced_only_by_a_result_on_the_same_inputs(tmp_path):
         refuse_other_inputs(cut, inputs)
     with pytest.raises(RoboFlow4DError, match="is a folder; give a file name"):
         refuse_other_inputs(tmp_path, inputs)
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    with pytest.raises(RoboFlow4DError, match="lies under .*a-file, which is a file"):  # before any work, not after it
+        refuse_other_inputs(blocker / "eval.json", inputs)
     assert json.loads(out.read_text())["inputs"] == inputs  # nothing refused was touched
+
+
+def test_inputs_recorded_since_a_later_version_are_compared_where_a_record_has_them(tmp_path):
+    import pytest
+
+    from roboflow4d.errors import RoboFlow4DError
+    from roboflow4d.fileio import refuse_other_inputs, write_json
+
+    inputs = {"model": "runs/a/model", "flows": "data/f.h5"}
+    older = tmp_path / "older.json"  # written before records named the weights
+    write_json(older, {"horizon_l2": 0.02, "inputs": inputs})
+    refuse_other_inputs(older, {**inputs, "weights": "aaaa"}, added=("weights",))
+    newer = tmp_path / "newer.json"
+    write_json(newer, {"horizon_l2": 0.02, "inputs": {**inputs, "weights": "aaaa"}})
+    refuse_other_inputs(newer, {**inputs, "weights": "aaaa"}, added=("weights",))
+    with pytest.raises(RoboFlow4DError, match="other inputs \\(weights 'aaaa'\\)"):  # retrained at the same path
+        refuse_other_inputs(newer, {**inputs, "weights": "bbbb"}, added=("weights",))
 
 
 def test_file_digest_names_the_bytes(tmp_path):

@@ -328,3 +328,36 @@ def test_plan_checks_its_inputs_at_the_boundary(tmp_path):
     config = json.loads((tmp_path / "m" / "config.json").read_text())
     (tmp_path / "m" / "config.json").write_text(json.dumps({**config, "trained_on": {"instructions": [long]}}))
     assert plan_from_files(tmp_path / "m", square, long)["warnings"] == []
+    # where the plan goes is checked before the model is even loaded
+    with pytest.raises(RoboFlow4DError, match="is a folder; give a file name"):
+        plan_from_files(tmp_path / "missing-model", square, short, out=tmp_path)
+    with pytest.raises(RoboFlow4DError, match="lies under .*square.png, which is a file"):
+        plan_from_files(tmp_path / "missing-model", square, short, out=square / "plan.json")
+
+
+def test_a_cut_instruction_is_reported_once_per_model_by_the_loop_and_the_service(tmp_path, capsys):
+    import numpy as np
+
+    from roboflow4d.model.plan_request import LocalPlanner, PlanRequest
+
+    planner = LocalPlanner(RoboFlow4D(TINY).eval())
+    frames = np.zeros((TINY.history, 48, 48, 3), np.uint8)
+    long = "pick up the red cube and stack it on the green cube"
+    for _ in range(3):  # an episode asks with one instruction plan after plan
+        planner.plan(PlanRequest(frames, long, None, seed=0))
+    planner.plan(PlanRequest(frames, "push the cube", None, seed=0))
+    warnings = capsys.readouterr().err.strip().splitlines()
+    assert len(warnings) == 1 and f"it reads {long[:TINY.text_max_length - 1]!r}" in warnings[0]
+
+
+def test_training_says_which_instructions_its_text_encoder_reads_in_part():
+    from roboflow4d.model.encoders import byte_readable, report_cut
+
+    lines = []
+    texts = ["push the cube to the goal region", "pick up the cube and move it to the goal position", "lift"]
+    report_cut(texts, lambda text: byte_readable(text, 32), "world model", log=lines.append)
+    assert lines == ["note: the world model's text encoder reads 2 of 3 instructions in part, told apart still "
+                     "(e.g. 'pick up the cube and move it to the goal position' as 'pick up the cube and move it to"
+                     "'); --set text_max_length=50 reads them whole"]
+    report_cut(texts, lambda text: byte_readable(text, 64), "world model", log=lines.append)
+    assert len(lines) == 1  # nothing cut, nothing said

@@ -87,6 +87,9 @@ def output_file(path: str | Path) -> Path:
     path = Path(path)
     if path.is_dir():
         raise RoboFlow4DError(f"--out {path} is a folder; give a file name")
+    blocked = next((p for p in path.parents if p.exists()), None)  # the nearest part of the path that is there
+    if blocked is not None and not blocked.is_dir():
+        raise RoboFlow4DError(f"--out {path} lies under {blocked}, which is a file; give a path in a folder")
     output_folder(path.parent)
     return path
 
@@ -102,15 +105,18 @@ def file_digest(path: str | Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def refuse_other_inputs(path: str | Path, inputs: dict, legacy: tuple[str, ...] = ()) -> None:
+def refuse_other_inputs(path: str | Path, inputs: dict, legacy: tuple[str, ...] = (),
+                        added: tuple[str, ...] = ()) -> None:
     """Before a command writes its record to ``path``: refuse when a record there was made from other
     ``inputs`` (the record's ``"inputs"``; for a record from before it had them, its ``legacy`` fields), so a
-    result is never replaced by one on other data. A re-run on the same inputs may replace its own."""
+    result is never replaced by one on other data. A re-run on the same inputs may replace its own. ``added``:
+    inputs recorded only since a later version (e.g. a weights digest), compared where a record has them."""
     from roboflow4d.errors import RoboFlow4DError
 
     path = Path(path)
     if path.is_dir():
         raise RoboFlow4DError(f"--out {path} is a folder; give a file name, e.g. {path / 'eval.json'}")
+    output_file(path)  # a folder that cannot be written is refused now, before the work
     if not path.exists():
         return
     try:
@@ -122,6 +128,7 @@ def refuse_other_inputs(path: str | Path, inputs: dict, legacy: tuple[str, ...] 
     if earlier is None and isinstance(previous, dict):
         earlier = {k: previous[k] for k in legacy if k in previous}
         now = {k: v for k, v in now.items() if k in earlier}
+    now = {k: v for k, v in now.items() if k not in added or k in (earlier or {})}
     differ = sorted(k for k in set(now) | set(earlier or {}) if (earlier or {}).get(k) != now.get(k))
     if differ:
         detail = ", ".join(f"{k} {earlier.get(k)!r}" for k in differ)

@@ -14,14 +14,21 @@ def _default_out(command: str, *names: str) -> Path:
     return Path("outputs") / command / ("_".join(n.replace("/", "_") for n in names if n) + ".json")
 
 
+def _digest(path: Path) -> str | None:
+    """What names a file's content in an evaluation's inputs (None: no such file; the command says why)."""
+    from roboflow4d.fileio import file_digest
+
+    return file_digest(path) if path.is_file() else None
+
+
 def _cmd_eval_policy(args: argparse.Namespace) -> None:
     from roboflow4d.fileio import provenance, refuse_other_inputs, write_json
     from roboflow4d.policy.train import evaluate_policy
 
     out = args.out or _default_out("eval-policy", Path(args.run).name)
     inputs = {"run": str(args.run), "max_samples": args.max_samples, "seed": args.seed, "steps": args.steps,
-              "spacing": args.spacing}
-    refuse_other_inputs(out, inputs)
+              "spacing": args.spacing, "weights": _digest(Path(args.run) / "model" / "policy.safetensors")}
+    refuse_other_inputs(out, inputs, added=("weights",))
     result = evaluate_policy(args.run, max_samples=args.max_samples, seed=args.seed, steps=args.steps,
                              spacing=args.spacing)
     print(json.dumps(result, indent=2))
@@ -89,6 +96,7 @@ def _cmd_eval_suite(args: argparse.Namespace) -> None:
 
 
 def _cmd_eval_flow(args: argparse.Namespace) -> None:
+    from roboflow4d.evaluate.compatibility import model_folder
     from roboflow4d.evaluate.flow_metrics import evaluate_flow
     from roboflow4d.fileio import provenance, refuse_other_inputs, write_json
 
@@ -97,8 +105,10 @@ def _cmd_eval_flow(args: argparse.Namespace) -> None:
                                    Path(args.flows).stem, args.split)
     inputs = {"model": str(args.model), "flows": str(args.flows), "split": args.split, "steps": args.steps,
               "seed": args.seed, "max_samples": args.max_samples, "readout": args.readout,
-              "train_flows": None if args.train_flows is None else str(args.train_flows)}
-    refuse_other_inputs(out, inputs, legacy=("model", "flows"))
+              "train_flows": None if args.train_flows is None else str(args.train_flows),
+              "weights": _digest(model_folder(model, "config.json") / "model.safetensors"),
+              "flows_sha256": _digest(Path(args.flows))}
+    refuse_other_inputs(out, inputs, legacy=("model", "flows"), added=("weights", "flows_sha256"))
     result = evaluate_flow(args.model, args.flows, split=args.split, steps=args.steps, seed=args.seed,
                            max_samples=args.max_samples, readout=args.readout, train_flows=args.train_flows)
     print(json.dumps(result, indent=2))

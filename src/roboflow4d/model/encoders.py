@@ -67,6 +67,19 @@ def check_told_apart(instructions, read, what: str) -> None:
         seen[kept] = instruction
 
 
+def report_cut(instructions, read, what: str, log=print) -> None:
+    """Say, in one line, which of the training ``instructions`` the text encoder reads only in part (``read``:
+    instruction -> the part it reads), when they are still told apart: never cut silently."""
+    kept = {i: read(i) for i in sorted(set(instructions))}
+    cut = {i: k for i, k in kept.items() if k != i}
+    if cut:
+        first = next(iter(cut))
+        longest = max(len(i.encode("utf-8")) for i in cut)
+        log(f"note: the {what}'s text encoder reads {len(cut)} of {len(set(instructions))} instructions in part, "
+            f"told apart still (e.g. {first!r} as {cut[first]!r}); --set text_max_length={longest + 1} reads "
+            "them whole")
+
+
 def _dinov2(config: ModelConfig, hf_config: dict | None = None):
     from transformers import Dinov2Config, Dinov2Model
 

@@ -128,11 +128,36 @@ def check_request(request: PlanRequest, spec: ModelSpec) -> None:
         _refuse("give both the intrinsic and the extrinsic of the current frame, or neither")
 
 
+def instruction_warning(model, instruction: str) -> str | None:
+    """A warning (None: none) when ``instruction`` is longer than the model reads, unless the model was trained
+    on that very instruction (it learned from the same cut)."""
+    kept = model.observation.readable_instruction(instruction)
+    trained = (getattr(model, "trained_on", None) or {}).get("instructions") or []
+    if kept != instruction and instruction not in trained:
+        return (f"warning: the model reads at most {model.config.text_max_length} tokens of an instruction; of "
+                f"{instruction!r} it reads {kept!r} (a model trained with --set text_max_length=N reads more)")
+    return None
+
+
+def report_cut_instruction(model, instruction: str) -> None:
+    """Print :func:`instruction_warning` to stderr, once per model and instruction (an episode, or a client,
+    repeats one instruction plan after plan)."""
+    reported = model.__dict__.setdefault("_reported_instructions", set())
+    if instruction not in reported:
+        reported.add(instruction)
+        warning = instruction_warning(model, instruction)
+        if warning:
+            import sys
+
+            print(warning, file=sys.stderr)
+
+
 def run_request(model, request: PlanRequest, goal: np.ndarray | None = None, snap: bool = False) -> np.ndarray:
     """The model's plans (S, N, K, 3), metres, world frame, for a request :func:`check_request` accepted;
     ``goal`` (3,), metres, world frame: given to a goal model in place of its own reading (the ladder's
     rung of a perfect reading, :mod:`roboflow4d.loop.ladder`); ``snap``: each plan bent to end at the goal
     (:meth:`~roboflow4d.model.roboflow4d.RoboFlow4D.plan`). Neither is part of the service's protocol."""
+    report_cut_instruction(model, request.instruction)
     images = torch.from_numpy(np.ascontiguousarray(request.images)).permute(0, 3, 1, 2)
     images = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
     uv = None if request.query_points is None else torch.from_numpy(np.asarray(request.query_points))[None]

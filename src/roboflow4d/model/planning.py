@@ -10,8 +10,8 @@ import numpy as np
 import torch
 
 from roboflow4d.errors import RoboFlow4DError
-from roboflow4d.fileio import write_json
-from roboflow4d.model.plan_request import ModelSpec, PlanRequest
+from roboflow4d.fileio import output_file, write_json
+from roboflow4d.model.plan_request import ModelSpec, PlanRequest, instruction_warning
 from roboflow4d.model.roboflow4d import RoboFlow4D
 
 
@@ -59,12 +59,7 @@ def check_instruction(model: RoboFlow4D, instruction: str) -> str | None:
     """Refuse an empty instruction; a warning (None: none) when it is longer than the model reads, unless the
     model was trained on that very instruction (it learned from the same cut)."""
     refuse_empty(instruction)
-    kept = model.observation.readable_instruction(instruction)
-    trained = (getattr(model, "trained_on", None) or {}).get("instructions") or []
-    if kept != instruction and instruction not in trained:
-        return (f"warning: the model reads at most {model.config.text_max_length} tokens of an instruction; of "
-                f"{instruction!r} it reads {kept!r} (a model trained with --set text_max_length=N reads more)")
-    return None
+    return instruction_warning(model, instruction)
 
 
 def model_history(frames: list, n: int, first_frame: bool = False) -> list:
@@ -87,6 +82,8 @@ def plan_from_files(model_dir: str | Path, image: str | Path, instruction: str, 
     exactly at that goal (:meth:`~roboflow4d.model.roboflow4d.RoboFlow4D.plan`)."""
     from roboflow4d.serve import is_planner_url
 
+    if out:
+        output_file(out)  # before any work: a folder or an unwritable place is refused now, not after planning
     remote = is_planner_url(str(model_dir))
     if remote and (goal is not None or readout or snap):
         raise RoboFlow4DError("--goal, --readout and --snap-goal change a model in this process; a served model "

@@ -14,7 +14,7 @@ from roboflow4d.data.goal_views import GoalViewDataset
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import output_folder
 from roboflow4d.model.config import ModelConfig
-from roboflow4d.model.encoders import check_told_apart, readable_instruction
+from roboflow4d.model.encoders import check_told_apart, readable_instruction, report_cut
 from roboflow4d.model.roboflow4d import RoboFlow4D
 from roboflow4d.training import TrainConfig, fit, record_run
 
@@ -96,6 +96,7 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
     instructions = train_set.instructions()
     # before anything is written: a model of this config could not tell these tasks apart
     check_told_apart(instructions, lambda text: readable_instruction(model_config, text), "world model")
+    report_cut(instructions, lambda text: readable_instruction(model_config, text), "world model")
     out = output_folder(out)
     saved = out / "train_config.json"
     views = {"goal_views": _path_or_none(goal_views), "start_views": _path_or_none(start_views)}

@@ -7,8 +7,10 @@ loop is the world model's (:func:`roboflow4d.training.fit`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import tempfile
 from pathlib import Path
 
 import torch
@@ -17,7 +19,7 @@ from torch.utils.data import DataLoader
 from roboflow4d.data.dataset import collate_samples
 from roboflow4d.errors import RoboFlow4DError
 from roboflow4d.fileio import output_folder
-from roboflow4d.model.encoders import byte_readable, check_told_apart
+from roboflow4d.model.encoders import byte_readable, check_told_apart, report_cut
 from roboflow4d.policy.config import PolicyConfig
 from roboflow4d.policy.data import PolicyDataset
 from roboflow4d.policy.plans import cached_plans
@@ -101,6 +103,7 @@ def train_policy(demos: str | Path | list, out: str | Path, config: PolicyConfig
                               "policy reads its instruction, train it with --set use_language=true")
     if config.use_language:
         check_told_apart(train_set.instructions, lambda text: byte_readable(text, config.text_max_length), "policy")
+        report_cut(train_set.instructions, lambda text: byte_readable(text, config.text_max_length), "policy")
     run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
            "demos": [str(d) for d in demos], "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
     record_run(out, run, "policy", train)
@@ -123,16 +126,27 @@ def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_sample
     the same over the whole predicted horizon. The validation samples and their plans are those of training.
     ``steps`` and ``spacing`` override the policy's sampler settings.
     """
-    from tqdm import tqdm
-
     run_dir = Path(policy_dir)
     run = json.loads((run_dir / "train_config.json").read_text())
     policy = FlowPolicy.from_pretrained(run_dir / "model")
     policy.set_sampling(steps, spacing)
     source = FlowSource.parse(run["flow"])
     flows = Path(run["flows"]) if run["flows"] else None
-    (val_set,) = policy_datasets(demo_folders(run["demos"]), policy.config, source, flows, run_dir, splits=("val",),
-                                 max_plan_age=run["max_plan_age"], seed=run["train"]["seed"], progress=progress)
+    with contextlib.ExitStack() as stack:
+        # the plans training cached in the run folder; made again elsewhere when gone: the run is only read
+        plans_dir = run_dir if (run_dir / "plans.h5").exists() else Path(stack.enter_context(
+            tempfile.TemporaryDirectory(prefix="eval-policy-plans-")))
+        (val_set,) = policy_datasets(demo_folders(run["demos"]), policy.config, source, flows, plans_dir,
+                                     splits=("val",), max_plan_age=run["max_plan_age"], seed=run["train"]["seed"],
+                                     progress=progress)
+        return _action_errors(policy, val_set, source, max_samples, seed, batch_size, progress)
+
+
+def _action_errors(policy: FlowPolicy, val_set, source: FlowSource, max_samples: int | None, seed: int,
+                   batch_size: int, progress: bool) -> dict:
+    """:func:`evaluate_policy`'s numbers on ``val_set``."""
+    from tqdm import tqdm
+
     loader = DataLoader(val_set, batch_size=batch_size, collate_fn=collate_samples, shuffle=False)
     g = torch.Generator().manual_seed(seed)
     h = policy.config.action_horizon
