@@ -263,3 +263,57 @@ def test_a_sealed_test_file_holds_only_test_episodes(push_demos, push_flows, tmp
     assert main(["make-flows", "--demos", str(push_demos), "--out", str(tmp_path / "t2.h5"), "--test",
                  "--val-from", str(push_flows)]) == 2
     assert "--test makes every episode a test episode: leave out --val-from" in capsys.readouterr().err
+
+
+def _contents(path) -> dict:
+    """Every dataset and attribute of an HDF5 file by name (a byte comparison would also compare HDF5's object
+    timestamps, which differ between two runs by design)."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        out.update({f"@{k}": v for k, v in f.attrs.items()})
+        f.visititems(lambda name, obj: out.update(
+            {name: obj[()], **{f"{name}@{k}": v for k, v in obj.attrs.items()}} if isinstance(obj, h5py.Dataset)
+            else {f"{name}@{k}": v for k, v in obj.attrs.items()}))
+    return out
+
+
+def test_make_flows_interrupted_leaves_nothing_and_its_rerun_equals_an_uninterrupted_run(push_demos, tmp_path,
+                                                                                         monkeypatch):
+    import roboflow4d.data.flows as flows_module
+
+    whole = tmp_path / "whole.h5"
+    make_flows([push_demos], whole, FlowConfig(), progress=False)
+    teacher, calls = flows_module.geometric_teacher, []
+
+    def stop_at_the_second_episode(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # Ctrl-C, or the SIGTERM handler's exit, half-way through the episodes
+        return teacher(*args, **kwargs)
+
+    monkeypatch.setattr(flows_module, "geometric_teacher", stop_at_the_second_episode)
+    out = tmp_path / "out" / "flows.h5"
+    with pytest.raises(KeyboardInterrupt):
+        make_flows([push_demos], out, FlowConfig(), progress=False)
+    assert list(out.parent.iterdir()) == []  # no half-written file for a later command to trust
+    monkeypatch.setattr(flows_module, "geometric_teacher", teacher)
+    make_flows([push_demos], out, FlowConfig(), progress=False)
+    a, b = _contents(whole), _contents(out)
+    assert a.keys() == b.keys() and len(a) > 20
+    for key in a:
+        assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+
+
+def test_a_flow_file_damaged_mid_file_is_a_one_line_error_naming_the_fix(push_flows, tmp_path):
+    damaged = tmp_path / "flows.h5"
+    shutil.copy(push_flows, damaged)
+    with h5py.File(damaged, "r") as f:
+        chunk = f["episodes/0/rgb"].id.get_chunk_info(0)  # frame 0 of episode 0, gzip-compressed
+    with damaged.open("r+b") as f:  # the middle of the chunk overwritten: the file still opens
+        f.seek(chunk.byte_offset + chunk.size // 4)
+        f.write(bytes(range(256)) * (chunk.size // 512))
+    dataset = FlowDataset(damaged, "all")
+    reads_frame_0 = (dataset._index["episode"] == 0) & (dataset._index["history_t"] == 0).any(1)
+    first = int(np.flatnonzero(reads_frame_0)[0])
+    with pytest.raises(RoboFlow4DError, match=r"flows.h5 is damaged: its sample \d+ cannot be read .*remake it"):
+        dataset[first]

@@ -81,6 +81,13 @@ class FlowDataset(Dataset):
         return self._episodes[episode]
 
     def __getitem__(self, item: int) -> dict:
+        try:
+            return self._sample(item)
+        except OSError as err:  # HDF5 could not read or decompress what the file holds there
+            raise RoboFlow4DError(f"{self.path} is damaged: its sample {item} cannot be read ({err}); remake it "
+                                  f"with `roboflow4d make-flows --out {self.path}`") from err
+
+    def _sample(self, item: int) -> dict:
         f = self._h5()
         i = int(self.indices[item])
         episode, start, instruction = (self._index[name][item] for name in ("episode", "start_t", "instruction"))
