@@ -23,6 +23,16 @@ def _plan_of(model: RoboFlow4D, batch: dict) -> torch.Tensor:
                       generator=torch.Generator().manual_seed(3))
 
 
+def _graphs_compiled(call) -> int:
+    """How many graphs torch.compile made during ``call()`` (0: everything ran eagerly)."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    call()
+    return counters["stats"]["unique_graphs"]
+
+
 def test_text_cache_runs_the_text_tower_once_per_instruction_and_changes_nothing(monkeypatch):
     model, batch = _model(), tiny_batch(b=3)
     batch["instruction"] = ["push the cube", "pick the cube", "push the cube"]
@@ -48,6 +58,8 @@ def test_compiled_planner_matches_eager_and_saves_the_same_weights(tmp_path):
     expected = _plan_of(model, batch)
     keys = list(model.state_dict())
     optimise_for_planning(model)
+    compiled = _graphs_compiled(lambda: _plan_of(model, batch))
+    assert compiled == 2  # the visual encoder and the FlowDiT, each one graph: no break, no eager fallback
     torch.testing.assert_close(_plan_of(model, batch), expected, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(_plan_of(model, batch), expected, rtol=1e-4, atol=1e-5)  # the replayed graph
     assert list(model.state_dict()) == keys and not any(p.requires_grad for p in model.parameters())
@@ -66,5 +78,6 @@ def test_compiled_policy_matches_eager():
 
     expected = act()
     optimise_for_acting(policy)
+    assert _graphs_compiled(act) == 3  # the image encoder, the flow encoder and the denoiser
     torch.testing.assert_close(act(), expected, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(act(), expected, rtol=1e-4, atol=1e-5)

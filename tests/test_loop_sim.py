@@ -181,11 +181,26 @@ def test_oracle_plan_starts_at_the_gripper_and_follows_the_expert():
 
 
 def test_eval_with_the_oracle_planner(trained, tmp_path):
+    """Two episodes of 20 steps, a new exact plan every action chunk (4 steps), as the reproduction's oracle
+    arm runs: a plan at steps 0, 4, ..., 16 of each, the episodes as seeded, and the same again when re-run."""
     _, policy = trained
-    summary = evaluate_closed_loop("PushCube-v1", policy, "oracle", episodes=1, seed=0,
-                                   loop=LoopConfig(max_steps=6), out=tmp_path / "r.json", progress=False)
-    assert summary["planner_calls_per_episode"] >= 1 and summary["faults"]["error"] == 0
-    assert json.loads((tmp_path / "r.json").read_text())["meta"]["planner"] == "oracle"
+    loop = LoopConfig(replan="every", replan_every=1, replan_unit="chunk", max_steps=20)
+    summary = evaluate_closed_loop("PushCube-v1", policy, "oracle", episodes=2, seed=0, loop=loop,
+                                   out=tmp_path / "r.json", progress=False)
+    record = json.loads((tmp_path / "r.json").read_text())
+    assert record["meta"]["planner"] == "oracle" and summary["faults"]["error"] == 0
+    assert [e["seed"] for e in record["episodes"]] == [0, 1]
+    for episode in record["episodes"]:
+        if not episode["success"]:  # a tiny policy, trained for a few steps, does not push the cube home
+            # the first plan at reset, then one per chunk (plan_steps lists those after step 0)
+            assert episode["steps"] == 20 and episode["planner_calls"] == 5 and episode["plan_steps"] == [4, 8, 12, 16]
+            assert episode["fallbacks"] == {"last_plan": 0, "no_plan": 0}
+    assert record["episodes"][0]["tcp_path"] != record["episodes"][1]["tcp_path"]
+    evaluate_closed_loop("PushCube-v1", policy, "oracle", episodes=2, seed=0, loop=loop, out=tmp_path / "again.json",
+                         progress=False)
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert [_episode_without_timings(e) for e in again["episodes"]] == [_episode_without_timings(e)
+                                                                         for e in record["episodes"]]
 
 
 def _episode_without_timings(record: dict) -> dict:

@@ -92,6 +92,30 @@ def test_train_and_eval_policy_end_to_end_with_oracle_flows(push_demos, push_flo
     result = evaluate_policy(tmp_path, progress=False)
     assert result["flow"] == "oracle" and result["samples"] > 10
     assert np.isfinite(result["mse"]) and result["mse"] > 0
+    assert evaluate_policy(tmp_path, progress=False) == result  # seeded: the same numbers again
+    assert evaluate_policy(tmp_path, max_samples=5, progress=False)["samples"] == 5
+
+
+def test_eval_policy_measures_the_squared_error_in_the_normalised_action_space(push_demos, push_flows, tmp_path,
+                                                                              monkeypatch):
+    """Whatever the data: a policy predicting the constant c (normalised) everywhere has error E[(c - y)^2],
+    so c = 1 and c = -1 together exceed twice c = 0 by exactly 2, for the executed and for the whole chunk."""
+    from roboflow4d.policy.policy import FlowPolicy
+
+    train_policy(push_demos, tmp_path, CONFIG, _train(), progress=False)
+
+    def errors(c: float) -> dict:
+        def constant(self, cond, *, steps=None, generator=None):
+            shape = (cond.shape[0], self.config.pred_horizon, self.config.action_dim)
+            return self.actions.denormalise(torch.full(shape, c))
+
+        monkeypatch.setattr(FlowPolicy, "predict_from_condition", constant)
+        return evaluate_policy(tmp_path, progress=False)
+
+    low, zero, high = errors(-1.0), errors(0.0), errors(1.0)
+    for key in ("mse", "mse_full"):
+        assert high[key] + low[key] - 2 * zero[key] == pytest.approx(2.0, abs=1e-3)  # float32 round trips
+        assert zero[key] > 0  # E[y^2]
 
 
 def test_model_plans_are_cached_once_and_a_foreign_cache_is_refused(push_demos, push_flows, tmp_path):
@@ -107,6 +131,11 @@ def test_model_plans_are_cached_once_and_a_foreign_cache_is_refused(push_demos, 
     other = train_flow(push_flows, tmp_path / "world2", TINY_MODEL, _train(seed=1), progress=False)
     with pytest.raises(RoboFlow4DError, match="plans of another model"):
         train_policy(push_demos, run, CONFIG, _train(), flow=f"model:{other}", flows=push_flows, progress=False)
+    # eval-policy only reads the run: its plans, once gone, are made again elsewhere, not into the run
+    (run / "plans.h5").unlink()
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    assert evaluate_policy(run, progress=False)["samples"] > 10
+    assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
 
 
 def test_the_command_line_names_what_a_flow_policy_is_missing(push_demos, tmp_path, capsys):

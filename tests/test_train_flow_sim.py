@@ -58,6 +58,19 @@ def test_eval_flow_reports_the_model_beside_both_baselines(tiny_model, push_flow
     for key in ("horizon_l2", "ade"):
         assert result[key] > 0 and result["static"][key] > 0 and result["mean_motion"][key] > 0
     assert result["static"]["ade"] < result["static"]["horizon_l2"]  # static error grows towards the goal
+    # the numbers, computed here from the flow file's first 8 validation samples and the model's plans of them
+    from roboflow4d.data.dataset import FlowDataset, collate_samples
+    from roboflow4d.model.roboflow4d import RoboFlow4D
+
+    val = collate_samples([FlowDataset(push_flows, "val")[i] for i in range(8)])
+    true = val["flow"]
+    static = torch.linalg.norm(true[:, :, -1] - true[:, :, :1].squeeze(2), dim=-1).mean()
+    assert result["static"]["horizon_l2"] == pytest.approx(static.item(), rel=1e-5)
+    plans = RoboFlow4D.from_pretrained(model).plan(val["images"], val["instruction"], val["query_uv"],
+                                                    generator=torch.Generator().manual_seed(0))[:, 0]
+    assert result["horizon_l2"] == pytest.approx(torch.linalg.norm(plans[:, :, -1] - true[:, :, -1], dim=-1)
+                                                 .mean().item(), rel=1e-5)
+    assert len(result["inputs"]["weights"]) == 16 and len(result["inputs"]["flows_sha256"]) == 16  # named
     assert result["samples"] == 8  # exactly: the last batch is cut
     assert result["inputs"]["flows"] == str(push_flows) and result["machine"]
     saved = json.loads((model / "config.json").read_text())

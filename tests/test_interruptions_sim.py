@@ -1,0 +1,80 @@
+"""Trainings stopped by a signal between two checkpoints, as a user or a scheduler stops them, resume to the
+very weights of an uninterrupted run: SIGTERM (the command says where it resumes from) for train-flow, SIGKILL
+(no word, perhaps in the middle of writing a checkpoint) for train-policy."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from roboflow4d.checkpoint import current_state
+
+pytestmark = pytest.mark.sim
+STEPS, SAVE_EVERY, STOP_PAST = 24, 4, 9  # the signal comes once step 8's checkpoint is current: between saves
+
+
+def _command(args: list[str]) -> list[str]:
+    return [sys.executable, "-m", "roboflow4d.cli", *args]
+
+
+def _run(args: list[str]) -> None:
+    subprocess.run(_command(args), check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def _saved_step(run) -> int:
+    try:
+        return json.loads((current_state(run / "checkpoint") / "state.json").read_text())["step"]
+    except Exception:  # nothing saved yet, or a save being switched in
+        return 0
+
+
+def _stop_past(args: list[str], run, signum: int) -> tuple[int, str]:
+    """Start the command, send ``signum`` once its saved state is past step ``STOP_PAST - 1``; its exit code and
+    stderr."""
+    process = subprocess.Popen(_command(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 300
+    while _saved_step(run) < STOP_PAST - 1:
+        assert process.poll() is None, f"the run ended before the signal: {process.stderr.read()[-2000:]}"
+        assert time.monotonic() < deadline, "no checkpoint within 5 minutes"
+        time.sleep(0.05)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=120)
+    return process.returncode, err
+
+
+def _same_weights(a, b) -> None:
+    a, b = load_file(str(a)), load_file(str(b))
+    assert a.keys() == b.keys() and a
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def _options(out) -> list[str]:
+    return ["--out", str(out), "--steps", str(STEPS), "--save-every", str(SAVE_EVERY), "--batch-size", "4",
+            "--seed", "0", "--threads", "1"]
+
+
+def test_train_flow_stopped_by_sigterm_between_saves_resumes_to_the_uninterrupted_weights(push_flows, tmp_path):
+    args = ["train-flow", "--flows", str(push_flows)]
+    _run([*args, *_options(tmp_path / "straight")])
+    code, err = _stop_past([*args, *_options(tmp_path / "stopped")], tmp_path / "stopped", signal.SIGTERM)
+    assert code == 128 + signal.SIGTERM
+    assert "a re-run of the same command resumes from step" in err and not (tmp_path / "stopped/model").exists()
+    _run([*args, *_options(tmp_path / "stopped")])
+    _same_weights(tmp_path / "straight/model/model.safetensors", tmp_path / "stopped/model/model.safetensors")
+
+
+def test_train_policy_killed_between_saves_resumes_to_the_uninterrupted_weights(push_demos, tmp_path):
+    args = ["train-policy", "--demos", str(push_demos), "--policy", "dp", "--flow", "none"]
+    _run([*args, *_options(tmp_path / "straight")])
+    code, _ = _stop_past([*args, *_options(tmp_path / "killed")], tmp_path / "killed", signal.SIGKILL)
+    assert code == -signal.SIGKILL and _saved_step(tmp_path / "killed") < STEPS
+    _run([*args, *_options(tmp_path / "killed")])
+    _same_weights(tmp_path / "straight/model/policy.safetensors", tmp_path / "killed/model/policy.safetensors")
