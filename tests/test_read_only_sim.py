@@ -1,6 +1,6 @@
 """The documented read-only commands change nothing they read: run against the shipped checkpoints, with their
 default outputs (under the working folder's outputs/) or --out elsewhere, they add, remove or change no file
-under checkpoints/, nor the flow file they read."""
+under checkpoints/, nor the flow file they read (nor, in a git checkout, anything git sees)."""
 
 import hashlib
 from pathlib import Path
@@ -22,10 +22,22 @@ def _snapshot(root: Path) -> dict[str, tuple]:
                                               hashlib.sha256(p.read_bytes()).hexdigest()) for p in files}
 
 
+def _git_status() -> str | None:
+    """``git status --porcelain`` of the checkout holding checkpoints/ (None outside a git checkout)."""
+    import subprocess
+
+    try:
+        done = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=CHECKPOINTS.parent,
+                              capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
 @pytest.mark.sim
 def test_read_only_commands_write_nothing_into_the_shipped_checkpoints_or_their_inputs(push_flows, tmp_path,
-                                                                                        monkeypatch):
-    before = {**_snapshot(CHECKPOINTS), **_snapshot(push_flows)}
+                                                                                        monkeypatch, capsys):
+    before, git_status = {**_snapshot(CHECKPOINTS), **_snapshot(push_flows)}, _git_status()
     world, policy = (str(p) for p in shipped_pair("PushCube-v1"))
     frames = load_file(str(DATA / "shipped_test_set_pushcube.safetensors"))["history"][0]
     for i, frame in enumerate(frames):
@@ -42,5 +54,11 @@ def test_read_only_commands_write_nothing_into_the_shipped_checkpoints_or_their_
     ]
     for command in commands:
         assert main(command) == 0, command
+    # a shipped policy has no training data beside it: eval-policy says so in one line and writes nothing
+    assert main(["eval-policy", "--run", policy]) == 2
+    assert "is a policy folder without its training data: eval-policy reads a train-policy --out folder" in \
+        capsys.readouterr().err
     assert {**_snapshot(CHECKPOINTS), **_snapshot(push_flows)} == before
+    if git_status is not None:  # in a git checkout: nothing tracked or untracked changed either
+        assert _git_status() == git_status
     assert (tmp_path / "outputs").is_dir() and (tmp_path / "elsewhere" / "results.json").is_file()

@@ -127,6 +127,12 @@ def evaluate_policy(policy_dir: str | Path, *, progress: bool = True, max_sample
     ``steps`` and ``spacing`` override the policy's sampler settings.
     """
     run_dir = Path(policy_dir)
+    if not (run_dir / "model" / "policy_config.json").is_file() or not (run_dir / "train_config.json").is_file():
+        what = ("a policy folder without its training data" if (run_dir / "policy_config.json").is_file()
+                else "not a train-policy run folder")
+        raise RoboFlow4DError(f"{run_dir} is {what}: eval-policy reads a train-policy --out folder (its model/ and "
+                              f"the demos it names); run a policy in the closed loop with `roboflow4d eval --policy "
+                              f"{run_dir}`")
     run = json.loads((run_dir / "train_config.json").read_text())
     policy = FlowPolicy.from_pretrained(run_dir / "model")
     policy.set_sampling(steps, spacing)
