@@ -153,6 +153,15 @@ def test_killed_and_resumed_policy_training_ends_where_an_uninterrupted_run_does
                             progress=False)
     train_policy(push_demos, tmp_path / "b", config, _train(), flow="oracle", flows=push_flows, progress=False,
                  stop_after=2)
+    saved = (tmp_path / "b/train_config.json").read_text()
+    other = tmp_path / "other_flows.h5"
+    other.write_bytes(push_flows.read_bytes())
+    with pytest.raises(RoboFlow4DError, match=r"other inputs"):  # a resume on other data is refused
+        train_policy(push_demos, tmp_path / "b", config, _train(), flow="oracle", flows=other, progress=False)
+    with pytest.raises(RoboFlow4DError, match=r"other settings"):
+        train_policy(push_demos, tmp_path / "b", config, _train(seed=1), flow="oracle", flows=push_flows,
+                     progress=False)
+    assert (tmp_path / "b/train_config.json").read_text() == saved  # untouched
     resumed = train_policy(push_demos, tmp_path / "b", config, _train(), flow="oracle", flows=push_flows,
                            progress=False)
     a, b = load_file(str(straight / "policy.safetensors")), load_file(str(resumed / "policy.safetensors"))

@@ -1,6 +1,7 @@
 """Pretrained encoders from tiny models saved locally: loaded from a folder, saved into the model folder, and a
 saved model loaded with no source folder and no network; a hub id that cannot be fetched is a one-line error."""
 
+import re
 import shutil
 import socket
 
@@ -83,6 +84,17 @@ def test_a_hub_id_that_cannot_be_fetched_is_a_one_line_error(no_network):
                                               "local folder, and the model hub did not give them") as err:
         RoboFlow4D(TINY.replace(vision_weights="nobody/no-such-model"))
     assert "\n" not in str(err.value)
+
+
+def test_a_mistyped_weights_folder_is_refused_without_asking_the_hub(tmp_path, monkeypatch):
+    from roboflow4d.hub import is_hub_id, load_pretrained
+
+    asked = []
+    for name in (str(tmp_path / "dinov2-smal"), "./weights/dinov2", "~/models/siglip", "runs/a/b/model"):
+        with pytest.raises(RoboFlow4DError, match=f"weights '{re.escape(name)}': no such folder; give the folder"):
+            load_pretrained(asked.append, name, "DINOv2 (--vision-weights)")
+    assert asked == []  # nothing went to the hub
+    assert is_hub_id("facebook/dinov2-small") and is_hub_id("google/siglip-base-patch16-224")
 
 
 def test_a_policy_with_a_pretrained_resnet_loads_without_its_source(tmp_path, no_network):

@@ -19,6 +19,9 @@ def load_pretrained(load: Callable[[str], T], name: str, what: str) -> T:
     local = Path(name).expanduser()
     if local.is_dir():
         return load(str(local))
+    if not is_hub_id(name):  # written as a path: a mistyped folder must not become a download
+        raise RoboFlow4DError(f"{what} weights {name!r}: no such folder; give the folder the weights were saved "
+                              "in, or a model hub id such as facebook/dinov2-small")
     try:
         return load(name)
     except (OSError, ValueError) as err:  # transformers' errors for a missing repo, a failed download, offline
@@ -26,3 +29,9 @@ def load_pretrained(load: Callable[[str], T], name: str, what: str) -> T:
         raise RoboFlow4DError(f"{what} weights {name!r}: no such local folder, and the model hub did not give "
                               f"them ({first[:160]}); download them where the hub is reachable and pass the "
                               "folder") from err
+
+
+def is_hub_id(name: str) -> bool:
+    """Whether ``name`` reads as a model hub id (``name`` or ``org/name``) rather than a path on this machine."""
+    return (not name.startswith((".", "/", "~")) and name.count("/") <= 1 and "\\" not in name
+            and Path(name).suffix != ".safetensors")
