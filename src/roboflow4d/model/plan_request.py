@@ -142,6 +142,8 @@ def instruction_warning(model, instruction: str) -> str | None:
 def report_cut_instruction(model, instruction: str) -> None:
     """Print :func:`instruction_warning` to stderr, once per model and instruction (an episode, or a client,
     repeats one instruction plan after plan)."""
+    if not hasattr(model, "observation"):  # a stand-in for the model (a test's) reads no text
+        return
     reported = model.__dict__.setdefault("_reported_instructions", set())
     if instruction not in reported:
         reported.add(instruction)
