@@ -11,7 +11,9 @@ git clone -q "$repo" "$work/roboflow4d"
 cd "$work/roboflow4d"
 commit=$(git rev-parse --short HEAD)  # the commit tested, whatever the checkout does meanwhile
 start=$(date +%s)
-make test > "$work/test.log" 2>&1 || { tail -30 "$work/test.log"; exit 1; }
+make test > "$work/test.log" 2>&1 || {
+  mkdir -p "$repo/outputs" && cp "$work/test.log" "$repo/outputs/fresh_clone_test.log"
+  tail -30 "$work/test.log"; echo "the whole log: outputs/fresh_clone_test.log"; exit 1; }
 test_s=$(( $(date +%s) - start ))
 start=$(date +%s)
 make demo > "$work/demo.log" 2>&1 || { tail -30 "$work/demo.log"; exit 1; }

@@ -151,10 +151,11 @@ def test_eval_stopped_by_sigterm_mid_run_resumes_to_the_episodes_of_an_uninterru
         assert process.poll() is None and time.monotonic() < deadline, "no episode recorded before the end"
         time.sleep(0.05)
     process.send_signal(signal.SIGTERM)
-    process.communicate(timeout=120)
-    assert process.returncode == 128 + signal.SIGTERM
+    _, err = process.communicate(timeout=120)
     kept = json.loads(stopped.read_text())["episodes"]
-    assert 1 <= len(kept) < 3
+    said = f"exit {process.returncode}, {len(kept)} episodes kept; stderr: {err[-1500:]}"
+    assert process.returncode == 128 + signal.SIGTERM, said
+    assert 1 <= len(kept) < 3, said
     resumed = run(stopped)
     assert resumed[:len(kept)] == kept  # taken over, not run again
     timing = {"seconds", "seconds_to_success", "planner_latency", "policy_latency"}
