@@ -187,6 +187,29 @@ def test_each_planner_fault_leads_to_the_fallback_and_the_episode_goes_on(fault,
     assert executor.seen[-1] is not None  # the next good plan is used again
 
 
+def test_an_interrupted_episode_waits_for_the_planner_call_in_flight_before_it_unwinds():
+    """Ctrl-C or SIGTERM while the loop waits for a plan: the planner's thread is let finish first, since a
+    process that ends while that thread is inside the model aborts."""
+    import os
+    import signal
+
+    finished = []
+
+    class SlowPlanner(RecordingPlanner):
+        def plan(self, history):
+            out = super().plan(history)
+            finished.append(time.monotonic())
+            return out
+
+    # a real SIGINT, while the first plan is computed: it wakes the loop's wait at once
+    timer = threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        run(LoopConfig(replan="every", replan_every=4, max_steps=8, planner_timeout=5.0), SlowPlanner(delay=0.6))
+    timer.join()
+    assert len(finished) == 1  # the call ended before run() let the interruption through
+
+
 def test_a_fault_on_the_first_plan_falls_back_to_no_plan():
     result, executor = run(LoopConfig(replan="every", replan_every=4, max_steps=4), FaultyPlanner({0: "raise"}))
     assert result.fallbacks == {"last_plan": 0, "no_plan": 1} and executor.seen[0] is None

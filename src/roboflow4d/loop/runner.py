@@ -148,6 +148,20 @@ class ClosedLoop:
 
     # ---- one episode ---------------------------------------------------------------------------------
     def run(self, env: LoopEnv, seed: int) -> EpisodeResult:
+        try:
+            return self._run(env, seed)
+        except BaseException:  # Ctrl-C, SIGTERM: the process may end now
+            self._let_the_planner_finish()
+            raise
+
+    def _let_the_planner_finish(self) -> None:
+        """Wait (at most the planner timeout) for a planner call in flight: a process that ends while the
+        planner's thread is inside the model aborts ("terminate called without an active exception")."""
+        call = getattr(self, "_pending", None)
+        if call is not None:
+            call.done.wait(self.config.planner_timeout)
+
+    def _run(self, env: LoopEnv, seed: int) -> EpisodeResult:
         cfg = self.config
         result = EpisodeResult(seed=seed)
         self._result, self._slot, self._env = result, PlanSlot(), env
