@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -95,8 +96,9 @@ def train_flow(flow_file: str | Path, out: str | Path, model_config: ModelConfig
                  else GoalViewDataset(flow_file, goal_views, "train", start_views))
     instructions = train_set.instructions()
     # before anything is written: a model of this config could not tell these tasks apart
-    check_told_apart(instructions, lambda text: readable_instruction(model_config, text), "world model")
-    report_cut(instructions, lambda text: readable_instruction(model_config, text), "world model")
+    read = functools.cache(lambda text: readable_instruction(model_config, text))  # a tokenizer load per call
+    check_told_apart(instructions, read, "world model")
+    report_cut(instructions, read, "world model")
     out = output_folder(out)
     saved = out / "train_config.json"
     views = {"goal_views": _path_or_none(goal_views), "start_views": _path_or_none(start_views)}

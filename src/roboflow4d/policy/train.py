@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import tempfile
 from pathlib import Path
@@ -102,8 +103,9 @@ def train_policy(demos: str | Path | list, out: str | Path, config: PolicyConfig
         raise RoboFlow4DError(f"the demos hold {len(tasks)} tasks' instructions (e.g. {tasks[0]!r}): a multi-task "
                               "policy reads its instruction, train it with --set use_language=true")
     if config.use_language:
-        check_told_apart(train_set.instructions, lambda text: byte_readable(text, config.text_max_length), "policy")
-        report_cut(train_set.instructions, lambda text: byte_readable(text, config.text_max_length), "policy")
+        read = functools.partial(byte_readable, max_length=config.text_max_length)
+        check_told_apart(train_set.instructions, read, "policy")
+        report_cut(train_set.instructions, read, "policy")
     run = {"policy": dataclasses.asdict(config), "train": dataclasses.asdict(train), "flow": str(source),
            "demos": [str(d) for d in demos], "flows": str(flows) if flows else None, "max_plan_age": max_plan_age}
     record_run(out, run, "policy", train)
