@@ -1,7 +1,9 @@
-"""Trainings stopped by a signal between two checkpoints, as a user or a scheduler stops them, resume to the
-very weights of an uninterrupted run: SIGTERM (the command says where it resumes from) for train-flow, SIGKILL
-(no word, perhaps in the middle of writing a checkpoint) for train-policy."""
+"""Long jobs stopped by a signal, as a user or a scheduler stops them. Trainings stopped between two checkpoints
+resume to the very weights of an uninterrupted run: SIGTERM (the command says where it resumes from) for
+train-flow, SIGKILL (no word, perhaps in the middle of writing a checkpoint) for train-policy. The reproduction's
+driver, stopped in the middle of a stage twice, keeps what it finished and makes the rest on the next run."""
 
+import hashlib
 import json
 import os
 import signal
@@ -9,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -78,3 +81,54 @@ def test_train_policy_killed_between_saves_resumes_to_the_uninterrupted_weights(
     assert code == -signal.SIGKILL and _saved_step(tmp_path / "killed") < STEPS
     _run([*args, *_options(tmp_path / "killed")])
     _same_weights(tmp_path / "straight/model/policy.safetensors", tmp_path / "killed/model/policy.safetensors")
+
+
+def _stop_when(args: list[str], started) -> str:
+    """Run the command, SIGTERM it once ``started()`` holds, check it exits 143; its stderr."""
+    process = subprocess.Popen(_command(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 300
+    while not started():
+        assert process.poll() is None, f"the run ended before the signal: {process.stderr.read()[-2000:]}"
+        assert time.monotonic() < deadline, "the stage did not start within 5 minutes"
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 128 + signal.SIGTERM, err[-2000:]
+    return err
+
+
+def _digests(folder) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.glob("*.h5"))}
+
+
+def test_reproduce_stopped_in_two_stages_keeps_what_it_finished_and_makes_the_rest(push_demos, tmp_path):
+    """``roboflow4d reproduce`` on real commands (PushCube, 2 demos, the base DP arm), stopped by SIGTERM while
+    collecting, then while training the policy; the third run trains and evaluates, and its demos are those of
+    an uninterrupted collect."""
+    from roboflow4d.data.episodes import episode_files, read_episode
+
+    work, results = tmp_path / "work", tmp_path / "results"
+    args = ["reproduce", "--work", str(work), "--results", str(results), "--tasks", "PushCube-v1", "--demos", "2",
+            "--episodes", "1", "--policy-steps", "4", "--threads", "1", "--only", "eval-dp-none"]
+    demos, records = work / "PushCube-v1" / "demos", results / "PushCube-v1"
+    _stop_when(args, lambda: (demos / "episode_000000.h5").is_file())
+    assert not (records / "collect.json").exists() and (demos.parent / "demos.stage.json").is_file()  # unfinished
+    _stop_when(args, lambda: (work / "PushCube-v1" / "policy" / "dp-none").is_dir())
+    assert {p.name for p in records.glob("*.json")} == {"collect.json", "flows.json"}
+    collected = _digests(demos)
+    done = subprocess.run(_command(args), check=True, capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    ran = [line.split("]")[1].split(":")[0].strip() for line in done.stdout.splitlines()
+           if line.startswith("[PushCube-v1]")]
+    assert ran == ["policy-dp-none", "eval-dp-none"], done.stdout[-2000:]
+    assert _digests(demos) == collected  # kept, not collected again
+    assert len(json.loads((records / "eval-dp-none.json").read_text())["result"]["episodes"]) == 1
+    straight = [read_episode(p) for p in episode_files(push_demos)]  # the same two seeds, uninterrupted
+    resumed = [read_episode(p) for p in episode_files(demos)]
+    assert [e.seed for e in resumed] == [e.seed for e in straight] == [0, 1]
+    for a, b in zip(resumed, straight, strict=True):
+        assert np.array_equal(a.actions, b.actions)
+        assert a.frames.keys() == b.frames.keys()
+        for key in a.frames:
+            assert np.array_equal(a.frames[key], b.frames[key]), key

@@ -58,6 +58,25 @@ def test_reset_to_an_initial_state_is_deterministic_whatever_ran_before(scene):
     assert np.abs(scene.get_state() - first).max() > 1e-3  # another initial state is another scene
 
 
+
+def test_a_signal_during_a_reset_stops_the_reset(scene, monkeypatch):
+    """LIBERO's own reset retries on any exception: Ctrl-C or SIGTERM in the middle of one was lost (or looped
+    for ever on a half-rebuilt simulator) instead of stopping the episode."""
+    real, calls = scene.env.env.reset, []
+
+    def interrupted_once():
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        return real()
+
+    monkeypatch.setattr(scene.env.env, "reset", interrupted_once)
+    with pytest.raises(KeyboardInterrupt):
+        scene.reset(0)
+    assert len(calls) == 1
+    monkeypatch.undo()
+    scene.reset(0)  # and the scene still works
+
 def test_projected_gripper_points_land_on_the_gripper_in_the_agentview(scene):
     scene.reset(0)
     frame = scene.observe(lazy=False)
@@ -342,3 +361,63 @@ def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
     finally:
         scene.close()
 
+
+
+def test_eval_suite_stopped_by_sigterm_resumes_to_the_episodes_of_an_uninterrupted_run(scene, rollout, tmp_path):
+    """A real ``roboflow4d eval-suite`` process (a tiny policy trained on the expert's rollout, one task x two
+    initial states), stopped once its first episode is recorded; re-run, it runs only the other one. Episodes
+    compare whole but for their wall-clock timings."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tiny import TINY_POLICY
+
+    from roboflow4d.config import CollectConfig
+    from roboflow4d.data.collect_libero import _episode
+    from roboflow4d.data.episodes import write_episode
+    from roboflow4d.policy.train import train_policy
+    from roboflow4d.training import TrainConfig
+
+    episode = _episode(scene, CollectConfig(env_id=ENV, mesh_points_per_link=16), 0, rollout.actions,
+                       rollout.states, rollout.success, scene.gripper_mesh_points(16, seed=0))
+    for name in ("episode_000000.h5", "episode_000001.h5"):  # one of them the validation episode
+        write_episode(tmp_path / "demos" / name, episode)
+    policy = train_policy(tmp_path / "demos", tmp_path / "policy", TINY_POLICY.replace(state_dim=16),
+                          TrainConfig(steps=2, batch_size=4, warmup=1, save_every=2, eval_every=2, log_every=1),
+                          progress=False)
+    args = ["eval-suite", "--suite", "libero_object", "--tasks", "0", "--episodes", "2", "--max-steps", "8",
+            "--policy", str(policy.parent)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def run(out):
+        subprocess.run([sys.executable, "-m", "roboflow4d.cli", *args, "--out", str(out)], check=True, env=env,
+                       capture_output=True)
+        return json.loads((out / "suite.json").read_text()), json.loads((out / "task_0.json").read_text())["episodes"]
+
+    straight_suite, straight = run(tmp_path / "straight")
+    stopped = tmp_path / "stopped"
+    process = subprocess.Popen([sys.executable, "-m", "roboflow4d.cli", *args, "--out", str(stopped)], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (stopped / "task_0.json").is_file():
+        assert process.poll() is None and time.monotonic() < deadline, "no episode recorded before the end"
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    kept = json.loads((stopped / "task_0.json").read_text())["episodes"]
+    said = f"exit {process.returncode}, {len(kept)} episodes kept; stderr: {err[-1500:]}"
+    assert process.returncode == 128 + signal.SIGTERM and len(kept) == 1, said
+    assert not (stopped / "suite.json").exists()  # the suite's record waits for its last task
+    resumed_suite, resumed = run(stopped)
+    assert resumed[0] == kept[0]  # taken over, not run again
+    timing = {"seconds", "seconds_to_success", "planner_latency", "policy_latency"}
+    assert [{k: v for k, v in e.items() if k not in timing} for e in resumed] == \
+        [{k: v for k, v in e.items() if k not in timing} for e in straight]
+    assert [e["seed"] for e in resumed] == [0, 1]
+    for record in (straight_suite, resumed_suite):
+        assert record["episodes"] == 2 and record["tasks"][0]["success_by_state"].keys() == {"0", "1"}
+    assert resumed_suite["tasks"][0]["success_by_state"] == straight_suite["tasks"][0]["success_by_state"]

@@ -48,7 +48,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
     from roboflow4d.reproduce import ReproduceConfig, reproduce
     from roboflow4d.reproduce.report import write_report
 
-    config = ReproduceConfig(tasks=tuple(args.tasks), episodes=args.episodes, policy_steps=args.policy_steps,
+    config = ReproduceConfig(tasks=tuple(args.tasks), demos=args.demos, episodes=args.episodes,
+                             policy_steps=args.policy_steps,
                              world_steps=args.world_steps, threads=args.threads, workers=args.workers,
                              sealed=args.sealed)
     work = Path(args.work).resolve()
@@ -112,6 +113,8 @@ def add_commands(sub) -> None:
     p.add_argument("--results", type=Path, default=Path("docs/results/maniskill"),
                    help="the stage records (small JSON, meant to be committed)")
     p.add_argument("--tasks", nargs="+", default=list(r.tasks))
+    p.add_argument("--demos", type=int, default=r.demos,
+                   help="motion-planned demos per task (the paper's protocol: 100; another count re-runs the task)")
     p.add_argument("--episodes", type=int, default=r.episodes, help="closed-loop episodes per arm")
     p.add_argument("--policy-steps", type=int, default=r.policy_steps)
     p.add_argument("--world-steps", type=int, default=r.world_steps)

@@ -194,7 +194,7 @@ class LiberoScene:
         self._closed = False
         atexit.register(self.close)  # free the EGL context while EGL is still up (else noise at exit)
         self._init_states = self.task.init_states()
-        self.env.reset()
+        self._reset_env()
         model = self.sim.model
         self._bodies = [model.body_name2id(n) for n in GRIPPER_LINKS]
         self._tcp = model.site_name2id(TCP_SITE)
@@ -224,9 +224,22 @@ class LiberoScene:
         if not 0 <= init_index < len(self._init_states):
             raise RoboFlow4DError(f"{self.task.env_id} has initial states 0..{len(self._init_states) - 1}, "
                                   f"not {init_index}")
-        self.env.reset()
+        self._reset_env()
         self.env.set_init_state(self._init_states[init_index])
         self._settle()
+
+    def _reset_env(self) -> None:
+        """A new placement, drawn again while the placement sampler fails. Not the wrapper's ``reset``: it
+        retries on any exception, Ctrl-C and SIGTERM included, so a signal during a reset was lost, or looped
+        for ever when it left the simulator half-rebuilt."""
+        from robosuite.utils.errors import RandomizationError
+
+        while True:
+            try:
+                self.env.env.reset()
+                return
+            except RandomizationError:
+                continue
 
     def reset_random(self, seed: int) -> None:
         """Reset to a new placement drawn from the task's own initial-state distribution (its BDDL regions,
@@ -235,7 +248,7 @@ class LiberoScene:
         saved = np.random.get_state()  # robosuite's and LIBERO's placement samplers draw from NumPy's global RNG
         try:
             np.random.seed(seed)
-            self.env.reset()
+            self._reset_env()
         finally:
             np.random.set_state(saved)
         self._settle()
