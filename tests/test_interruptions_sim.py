@@ -93,7 +93,10 @@ def _stop_when(args: list[str], started) -> str:
         assert time.monotonic() < deadline, "the stage did not start within 5 minutes"
         time.sleep(0.05)
     process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=120)
+    try:
+        _, err = process.communicate(timeout=120)
+    finally:
+        process.kill()  # not left running when it hangs
     assert process.returncode == 128 + signal.SIGTERM, err[-2000:]
     return err
 

@@ -407,7 +407,10 @@ def test_eval_suite_stopped_by_sigterm_resumes_to_the_episodes_of_an_uninterrupt
         assert process.poll() is None and time.monotonic() < deadline, "no episode recorded before the end"
         time.sleep(0.05)
     process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=120)
+    try:
+        _, err = process.communicate(timeout=120)
+    finally:
+        process.kill()  # not left running when it hangs
     kept = json.loads((stopped / "task_0.json").read_text())["episodes"]
     said = f"exit {process.returncode}, {len(kept)} episodes kept; stderr: {err[-1500:]}"
     assert process.returncode == 128 + signal.SIGTERM and len(kept) == 1, said
