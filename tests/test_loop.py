@@ -201,12 +201,17 @@ def test_an_interrupted_episode_waits_for_the_planner_call_in_flight_before_it_u
             finished.append(time.monotonic())
             return out
 
-    # a real SIGINT, while the first plan is computed: it wakes the loop's wait at once
+    # a real SIGINT, while the first plan is computed: it wakes the loop's wait at once. Python's own handler,
+    # set here: a suite started in the background (`make test &`) inherits SIGINT ignored
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(0.1, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        run(LoopConfig(replan="every", replan_every=4, max_steps=8, planner_timeout=5.0), SlowPlanner(delay=0.6))
-    timer.join()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run(LoopConfig(replan="every", replan_every=4, max_steps=8, planner_timeout=5.0), SlowPlanner(delay=0.6))
+    finally:
+        timer.join()
+        signal.signal(signal.SIGINT, previous)
     assert len(finished) == 1  # the call ended before run() let the interruption through
 
 
