@@ -153,19 +153,11 @@ def test_the_pickcube_goal_marker_is_rendered_unless_asked_to_stay_hidden():
 
 
 def test_sigterm_stops_a_command_with_a_word_on_what_is_kept(tmp_path):
-    import signal
-    import subprocess
-    import sys
-    import time
+    from stopping import stop_when
 
-    child = subprocess.Popen([sys.executable, "-m", "roboflow4d.cli", "collect", "--env", "PushCube-v1",
-                              "--num-demos", "50", "--out", str(tmp_path / "demos")], stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while not list((tmp_path / "demos").glob("episode_*.h5")) and time.time() < deadline:  # well under way
-        time.sleep(0.5)
-    child.send_signal(signal.SIGTERM)
-    _, err = child.communicate(timeout=120)
-    assert child.returncode == 143
+    code, err = stop_when(["collect", "--env", "PushCube-v1", "--num-demos", "50", "--out", str(tmp_path / "demos")],
+                          lambda: any((tmp_path / "demos").glob("episode_*.h5")))  # well under way
+    assert code == 143
     assert "roboflow4d collect: terminated; finished work is kept, re-run the same command to continue" in err
     kept = list((tmp_path / "demos").glob("episode_*.h5"))
     assert 1 <= len(kept) < 50 and all(read_episode(p).success[-1] for p in kept)  # whole episodes only

@@ -5,29 +5,18 @@ driver, stopped in the middle of a stage twice, keeps what it finished and makes
 
 import hashlib
 import json
-import os
 import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from stopping import run_cli, stop_when
 
 from roboflow4d.checkpoint import current_state
 
 pytestmark = pytest.mark.sim
 STEPS, SAVE_EVERY, STOP_PAST = 24, 4, 9  # the signal comes once step 8's checkpoint is current: between saves
-
-
-def _command(args: list[str]) -> list[str]:
-    return [sys.executable, "-m", "roboflow4d.cli", *args]
-
-
-def _run(args: list[str]) -> None:
-    subprocess.run(_command(args), check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
 def _saved_step(run) -> int:
@@ -38,18 +27,8 @@ def _saved_step(run) -> int:
 
 
 def _stop_past(args: list[str], run, signum: int) -> tuple[int, str]:
-    """Start the command, send ``signum`` once its saved state is past step ``STOP_PAST - 1``; its exit code and
-    stderr."""
-    process = subprocess.Popen(_command(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                               env={**os.environ, "OMP_NUM_THREADS": "1"})
-    deadline = time.monotonic() + 300
-    while _saved_step(run) < STOP_PAST - 1:
-        assert process.poll() is None, f"the run ended before the signal: {process.stderr.read()[-2000:]}"
-        assert time.monotonic() < deadline, "no checkpoint within 5 minutes"
-        time.sleep(0.05)
-    process.send_signal(signum)
-    _, err = process.communicate(timeout=120)
-    return process.returncode, err
+    """Send ``signum`` once the command's saved state is past step ``STOP_PAST - 1``; its exit code and stderr."""
+    return stop_when(args, lambda: _saved_step(run) >= STOP_PAST - 1, signum)
 
 
 def _same_weights(a, b) -> None:
@@ -66,39 +45,26 @@ def _options(out) -> list[str]:
 
 def test_train_flow_stopped_by_sigterm_between_saves_resumes_to_the_uninterrupted_weights(push_flows, tmp_path):
     args = ["train-flow", "--flows", str(push_flows)]
-    _run([*args, *_options(tmp_path / "straight")])
+    run_cli([*args, *_options(tmp_path / "straight")])
     code, err = _stop_past([*args, *_options(tmp_path / "stopped")], tmp_path / "stopped", signal.SIGTERM)
     assert code == 128 + signal.SIGTERM
     assert "a re-run of the same command resumes from step" in err and not (tmp_path / "stopped/model").exists()
-    _run([*args, *_options(tmp_path / "stopped")])
+    run_cli([*args, *_options(tmp_path / "stopped")])
     _same_weights(tmp_path / "straight/model/model.safetensors", tmp_path / "stopped/model/model.safetensors")
 
 
 def test_train_policy_killed_between_saves_resumes_to_the_uninterrupted_weights(push_demos, tmp_path):
     args = ["train-policy", "--demos", str(push_demos), "--policy", "dp", "--flow", "none"]
-    _run([*args, *_options(tmp_path / "straight")])
+    run_cli([*args, *_options(tmp_path / "straight")])
     code, _ = _stop_past([*args, *_options(tmp_path / "killed")], tmp_path / "killed", signal.SIGKILL)
     assert code == -signal.SIGKILL and _saved_step(tmp_path / "killed") < STEPS
-    _run([*args, *_options(tmp_path / "killed")])
+    run_cli([*args, *_options(tmp_path / "killed")])
     _same_weights(tmp_path / "straight/model/policy.safetensors", tmp_path / "killed/model/policy.safetensors")
 
 
-def _stop_when(args: list[str], started) -> str:
-    """Run the command, SIGTERM it once ``started()`` holds, check it exits 143; its stderr."""
-    process = subprocess.Popen(_command(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                               env={**os.environ, "OMP_NUM_THREADS": "1"})
-    deadline = time.monotonic() + 300
-    while not started():
-        assert process.poll() is None, f"the run ended before the signal: {process.stderr.read()[-2000:]}"
-        assert time.monotonic() < deadline, "the stage did not start within 5 minutes"
-        time.sleep(0.05)
-    process.send_signal(signal.SIGTERM)
-    try:
-        _, err = process.communicate(timeout=120)
-    finally:
-        process.kill()  # not left running when it hangs
-    assert process.returncode == 128 + signal.SIGTERM, err[-2000:]
-    return err
+def _stop_when(args: list[str], ready) -> None:
+    code, err = stop_when(args, ready)
+    assert code == 128 + signal.SIGTERM, err[-2000:]
 
 
 def _digests(folder) -> dict[str, str]:
@@ -120,8 +86,7 @@ def test_reproduce_stopped_in_two_stages_keeps_what_it_finished_and_makes_the_re
     _stop_when(args, lambda: (work / "PushCube-v1" / "policy" / "dp-none").is_dir())
     assert {p.name for p in records.glob("*.json")} == {"collect.json", "flows.json"}
     collected = _digests(demos)
-    done = subprocess.run(_command(args), check=True, capture_output=True, text=True,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    done = run_cli(args)
     ran = [line.split("]")[1].split(":")[0].strip() for line in done.stdout.splitlines()
            if line.startswith("[PushCube-v1]")]
     assert ran == ["policy-dp-none", "eval-dp-none"], done.stdout[-2000:]

@@ -368,12 +368,9 @@ def test_eval_suite_stopped_by_sigterm_resumes_to_the_episodes_of_an_uninterrupt
     initial states), stopped once its first episode is recorded; re-run, it runs only the other one. Episodes
     compare whole but for their wall-clock timings."""
     import json
-    import os
     import signal
-    import subprocess
-    import sys
-    import time
 
+    from stopping import run_cli, stop_when
     from tiny import TINY_POLICY
 
     from roboflow4d.config import CollectConfig
@@ -391,29 +388,17 @@ def test_eval_suite_stopped_by_sigterm_resumes_to_the_episodes_of_an_uninterrupt
                           progress=False)
     args = ["eval-suite", "--suite", "libero_object", "--tasks", "0", "--episodes", "2", "--max-steps", "8",
             "--policy", str(policy.parent)]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
 
     def run(out):
-        subprocess.run([sys.executable, "-m", "roboflow4d.cli", *args, "--out", str(out)], check=True, env=env,
-                       capture_output=True)
+        run_cli([*args, "--out", str(out)])
         return json.loads((out / "suite.json").read_text()), json.loads((out / "task_0.json").read_text())["episodes"]
 
     straight_suite, straight = run(tmp_path / "straight")
     stopped = tmp_path / "stopped"
-    process = subprocess.Popen([sys.executable, "-m", "roboflow4d.cli", *args, "--out", str(stopped)], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while not (stopped / "task_0.json").is_file():
-        assert process.poll() is None and time.monotonic() < deadline, "no episode recorded before the end"
-        time.sleep(0.05)
-    process.send_signal(signal.SIGTERM)
-    try:
-        _, err = process.communicate(timeout=120)
-    finally:
-        process.kill()  # not left running when it hangs
+    code, err = stop_when([*args, "--out", str(stopped)], (stopped / "task_0.json").is_file)
     kept = json.loads((stopped / "task_0.json").read_text())["episodes"]
-    said = f"exit {process.returncode}, {len(kept)} episodes kept; stderr: {err[-1500:]}"
-    assert process.returncode == 128 + signal.SIGTERM and len(kept) == 1, said
+    said = f"exit {code}, {len(kept)} episodes kept; stderr: {err[-1500:]}"
+    assert code == 128 + signal.SIGTERM and len(kept) == 1, said
     assert not (stopped / "suite.json").exists()  # the suite's record waits for its last task
     resumed_suite, resumed = run(stopped)
     assert resumed[0] == kept[0]  # taken over, not run again

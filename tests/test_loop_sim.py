@@ -126,35 +126,24 @@ def test_eval_runs_episodes_deterministically_and_resumes(trained, tmp_path):
 def test_eval_stopped_by_sigterm_mid_run_resumes_to_the_episodes_of_an_uninterrupted_run(trained, tmp_path):
     """A real ``roboflow4d eval`` process, stopped once its first episode is recorded; re-run, it runs only the
     rest. Episodes compare whole but for their wall-clock timings, which no two runs share."""
-    import os
     import signal
-    import subprocess
-    import sys
-    import time
+
+    from stopping import run_cli, stop_when
 
     world, policy = trained
     args = ["eval", "--env", "PushCube-v1", "--policy", str(policy.parent), "--planner", str(world), "--episodes",
             "3", "--seed", "5", "--max-steps", "6", "--replan", "every", "--replan-every", "3"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
 
     def run(out):
-        subprocess.run([sys.executable, "-m", "roboflow4d.cli", *args, "--out", str(out)], check=True, env=env,
-                       capture_output=True)
+        run_cli([*args, "--out", str(out)])
         return json.loads(out.read_text())["episodes"]
 
     straight = run(tmp_path / "straight.json")
     stopped = tmp_path / "stopped.json"
-    process = subprocess.Popen([sys.executable, "-m", "roboflow4d.cli", *args, "--out", str(stopped)], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while not stopped.is_file():
-        assert process.poll() is None and time.monotonic() < deadline, "no episode recorded before the end"
-        time.sleep(0.05)
-    process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=120)
+    code, err = stop_when([*args, "--out", str(stopped)], stopped.is_file)
     kept = json.loads(stopped.read_text())["episodes"]
-    said = f"exit {process.returncode}, {len(kept)} episodes kept; stderr: {err[-1500:]}"
-    assert process.returncode == 128 + signal.SIGTERM, said
+    said = f"exit {code}, {len(kept)} episodes kept; stderr: {err[-1500:]}"
+    assert code == 128 + signal.SIGTERM, said
     assert 1 <= len(kept) < 3, said
     resumed = run(stopped)
     assert resumed[:len(kept)] == kept  # taken over, not run again
