@@ -280,6 +280,34 @@ def record_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str
             if current and record.get("note")]
 
 
+def weights_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
+    """One line per policy or world model that the current evaluation records ran as more than one set of
+    weights: a training re-made on another machine differs from the first in floating point and replaces its
+    record, while the evaluations made before keep theirs. Each evaluation names the weights it ran
+    (``meta.weights_sha256``); this says which arms were not run by the same weights."""
+    ran: dict[tuple[str, str, str], dict[str, list[str]]] = {}
+    undated: list[str] = []
+    for task, stage, record, current in _stored_records(config, work, results):
+        command = stage.commands[-1]
+        digests = record.get("result", {}).get("meta", {}).get("weights_sha256") or {}
+        if not current or command[0] != "eval":
+            continue
+        for role in ("policy", "planner"):
+            path = command[command.index(f"--{role}") + 1] if f"--{role}" in command else None
+            if path is not None and role in digests:
+                folder = Path(path).parent.name if Path(path).name == "model" else Path(path).name
+                ran.setdefault((task, role, folder), {}).setdefault(digests[role], []).append(stage.name)
+        if not digests:  # made before evaluations named their weights: only the dates tell
+            for need in stage.needs:
+                made = current_record(results, need, work)
+                if made is not None and made.get("date", "") > record.get("date", ""):
+                    undated.append(f"{task} {stage.name} (recorded {record.get('date')}) ran an earlier training "
+                                   f"than {need.name}'s record (made {made['date']}), and names no weights")
+    return [f"{task} {role} {folder}: " + "; ".join(f"weights {digest} ran {', '.join(stages)}"
+                                                     for digest, stages in by_digest.items())
+            for (task, role, folder), by_digest in ran.items() if len(by_digest) > 1] + undated
+
+
 def reported_tasks(config: ReproduceConfig, results: Path) -> tuple[str, ...]:
     """The run's tasks and every other one with records, so that a run restricted to one task (``--tasks``)
     rewrites the report without dropping the others' rows; the default order first."""
@@ -326,7 +354,7 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     lines = [
         "# ManiSkill3: base policies against policies with RoboFlow4D plans",
         "",
-        "Written by `roboflow4d reproduce --report` from the stage records in `maniskill/` (commands, settings,",
+        f"Written by `roboflow4d reproduce --report` from the stage records in `{results.name}/` (commands, settings,",
         "machine, date and wall time of every stage are in those records). Settings:",
         f"policies on {config.demos} motion-planned demos per task, {config.policy_steps} steps x 64; each task's "
         "world model its named recipe (docs/recipes.md, below); training seed "
@@ -420,7 +448,7 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
             lines += ["", f"![success against the goal offset](../images/{image.name})"]
         if (results / task / "diagnostics.md").is_file():
             lines += ["", f"What the ladder says of the world model's plans, with the arms that tell its causes "
-                          f"apart: [{task}/diagnostics.md](maniskill/{task}/diagnostics.md)."]
+                          f"apart: [{task}/diagnostics.md]({results.name}/{task}/diagnostics.md)."]
     progress = [r for r in rows if r.get("milestones")]
     if progress:
         lines += ["", "## How far the episodes got", "",
@@ -433,6 +461,14 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     notes = record_notes(config, work, results)
     if notes:
         lines += ["", "## Notes on the records", ""] + [f"- {line}" for line in notes]
+    mixed = weights_notes(config, work, results)
+    if mixed:
+        lines += ["", "## Arms run by different trainings of one model", "",
+                  "The same command trained again (on another machine, whose floating point differs) gives weights "
+                  "that differ from the first training's in the last digits; its record replaces the first one, "
+                  "while the evaluations made before it keep theirs. Each evaluation's record names the weights it "
+                  "ran (the first 16 hex digits of their SHA-256):", ""]
+        lines += [f"- {line}" for line in mixed]
     stale = stale_records(config, work, results)
     if stale:
         lines += ["", "## Records from earlier settings", "",
