@@ -11,6 +11,7 @@
 # task (default 50: all its initial states), TASKS (default all of the suite's), WORKERS (collect and
 # evaluation processes, default 2); DATA, RUNS, CHECKPOINTS and RECORDS (default data/, runs/libero/,
 # checkpoints/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/ARM/.
+# COLLECT_ONLY=1 stops after the demos (LIBERO-10: TASKS="0 2 4 5 6 7 8", the tasks the expert solves).
 # PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50). WRIST=1 collects the wrist camera too and
 # adds the arm dp-wrist: the base policy seeing the wrist camera beside the agentview. The plan arm gets a new
 # plan every action chunk, the rule of the ManiSkill table (docs/decisions.md: a plan per atomic task leaves the
@@ -44,6 +45,7 @@ if ! shipped; then
       "${wrist_flag[@]}"
     folders+=("$data/task_$t")
   done
+  if [[ ${COLLECT_ONLY:-0} == 1 ]]; then echo "demos in $data (COLLECT_ONLY=1: nothing trained)"; exit 0; fi
   mkdir -p "$record"
   made "$data/flows.h5" || rf make-flows --demos "${folders[@]}" --out "$data/flows.h5" --query-frame first \
     | tee "$record/make_flows.log"
