@@ -195,12 +195,12 @@ def test_report_pairs_each_flow_arm_with_its_base_on_the_same_seeds(tmp_path, fa
     assert carry == "| PushCube-v1 | dp | 1 | 4 | 12.0 cm | 2 | 4.5 cm | 5.5 cm |"
 
 
-def test_the_report_names_arms_run_by_different_trainings_of_one_policy(tmp_path, fake):
+def test_the_report_names_records_made_from_earlier_inputs(tmp_path, fake):
     """A training re-made on another machine replaces its record; evaluations made before keep theirs, and
     the report says which arms ran which weights (or, for records too old to name them, which ran a training
     older than the record)."""
     report = _run(tmp_path).read_text()
-    assert "## Arms run by different trainings" not in report
+    assert "## Records made from earlier inputs" not in report
     records = tmp_path / "results" / "maniskill" / "PushCube-v1"
     for name, digest in (("eval-dp-model", "aaaa"), ("eval-dp-model-r2", "bbbb"), ("eval-dp-model-r1", "bbbb")):
         record = json.loads((records / f"{name}.json").read_text())
@@ -209,10 +209,10 @@ def test_the_report_names_arms_run_by_different_trainings_of_one_policy(tmp_path
     base = json.loads((records / "eval-dp-none.json").read_text())
     (records / "eval-dp-none.json").write_text(json.dumps({**base, "date": "2000-01-01"}))
     report = rr.write_report(CONFIG, tmp_path / "work", tmp_path / "results" / "maniskill").read_text()
-    lines = report.split("## Arms run by different trainings of one model")[1].split("\n## ")[0]
+    lines = report.split("## Records made from earlier inputs")[1].split("\n## ")[0]
     assert "- PushCube-v1 policy dp-model: weights aaaa ran eval-dp-model; weights bbbb ran eval-dp-model-r2, " \
            "eval-dp-model-r1" in lines
-    assert "- PushCube-v1 eval-dp-none (recorded 2000-01-01) ran an earlier training than policy-dp-none's " \
+    assert "- PushCube-v1 eval-dp-none (recorded 2000-01-01) was made from an earlier policy-dp-none than its " \
            "record" in lines
 
 

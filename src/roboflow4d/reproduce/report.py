@@ -281,31 +281,34 @@ def record_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str
 
 
 def weights_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
-    """One line per policy or world model that the current evaluation records ran as more than one set of
-    weights: a training re-made on another machine differs from the first in floating point and replaces its
-    record, while the evaluations made before keep theirs. Each evaluation names the weights it ran
-    (``meta.weights_sha256``); this says which arms were not run by the same weights."""
+    """Current records made from other inputs than those their inputs' records describe. A stage re-made
+    (a training on another machine differs from the first in floating point; a flow file re-made by changed
+    code) replaces its record, while the later stages' records made before keep theirs. An evaluation names
+    the weights it ran (``meta.weights_sha256``): one line per policy or world model that the evaluations
+    ran as more than one set of weights. A record that names none is older than an input's record when
+    that one was made on a later day."""
     ran: dict[tuple[str, str, str], dict[str, list[str]]] = {}
-    undated: list[str] = []
+    older: list[str] = []
     for task, stage, record, current in _stored_records(config, work, results):
+        if not current:
+            continue
         command = stage.commands[-1]
         digests = record.get("result", {}).get("meta", {}).get("weights_sha256") or {}
-        if not current or command[0] != "eval":
-            continue
         for role in ("policy", "planner"):
             path = command[command.index(f"--{role}") + 1] if f"--{role}" in command else None
-            if path is not None and role in digests:
+            if command[0] == "eval" and path is not None and role in digests:
                 folder = Path(path).parent.name if Path(path).name == "model" else Path(path).name
                 ran.setdefault((task, role, folder), {}).setdefault(digests[role], []).append(stage.name)
-        if not digests:  # made before evaluations named their weights: only the dates tell
-            for need in stage.needs:
-                made = current_record(results, need, work)
-                if made is not None and made.get("date", "") > record.get("date", ""):
-                    undated.append(f"{task} {stage.name} (recorded {record.get('date')}) ran an earlier training "
-                                   f"than {need.name}'s record (made {made['date']}), and names no weights")
+        if digests:
+            continue
+        for need in stage.needs:
+            made = current_record(results, need, work)
+            if made is not None and made.get("date", "") > record.get("date", ""):
+                older.append(f"{task} {stage.name} (recorded {record.get('date')}) was made from an earlier "
+                             f"{need.name} than its record (made {made['date']})")
     return [f"{task} {role} {folder}: " + "; ".join(f"weights {digest} ran {', '.join(stages)}"
                                                      for digest, stages in by_digest.items())
-            for (task, role, folder), by_digest in ran.items() if len(by_digest) > 1] + undated
+            for (task, role, folder), by_digest in ran.items() if len(by_digest) > 1] + older
 
 
 def reported_tasks(config: ReproduceConfig, results: Path) -> tuple[str, ...]:
@@ -463,11 +466,11 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
         lines += ["", "## Notes on the records", ""] + [f"- {line}" for line in notes]
     mixed = weights_notes(config, work, results)
     if mixed:
-        lines += ["", "## Arms run by different trainings of one model", "",
-                  "The same command trained again (on another machine, whose floating point differs) gives weights "
-                  "that differ from the first training's in the last digits; its record replaces the first one, "
-                  "while the evaluations made before it keep theirs. Each evaluation's record names the weights it "
-                  "ran (the first 16 hex digits of their SHA-256):", ""]
+        lines += ["", "## Records made from earlier inputs", "",
+                  "A stage made again replaces its record when the result differs (a training on another machine, "
+                  "whose floating point differs, gives weights that differ in the last digits), while the records "
+                  "of later stages made before keep theirs. Each evaluation's record names the weights it ran (the "
+                  "first 16 hex digits of their SHA-256); for older records, the dates tell:", ""]
         lines += [f"- {line}" for line in mixed]
     stale = stale_records(config, work, results)
     if stale:
