@@ -525,6 +525,9 @@ def test_the_sealed_table_runs_every_arm_on_the_sealed_seeds_the_headline_with_e
     report = (tmp_path / "results/maniskill.md").read_text()
     # one earlier run per training seed
     assert "| PushCube-v1 | dit | model | seed 0: 3/4, seed 1: 3/4 | 75% ± 0 | +4 / -0 (p = 0.12) | 2 |" in report
+    # a later run without --sealed (make reproduce-maniskill) keeps the sealed table in the report
+    again = _run(tmp_path, dataclasses.replace(config, sealed_episodes=3, sealed=False)).read_text()
+    assert "| PushCube-v1 | dit | model | seed 0: 3/4, seed 1: 3/4 | 75% ± 0 | +4 / -0 (p = 0.12) | 2 |" in again
 
 
 @pytest.mark.recipes

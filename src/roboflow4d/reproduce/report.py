@@ -353,6 +353,8 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     from roboflow4d.fileio import atomic_path
 
     config = dataclasses.replace(config, tasks=reported_tasks(config, results))
+    if any((results / task / "sealed_ledger.json").is_file() for task in config.tasks):
+        config = dataclasses.replace(config, sealed=True)  # a run without --sealed keeps the sealed table
     rows = report_rows(config, work, results)
     lines = [
         "# ManiSkill3: base policies against policies with RoboFlow4D plans",
