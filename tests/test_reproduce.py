@@ -216,6 +216,20 @@ def test_the_report_names_records_made_from_earlier_inputs(tmp_path, fake):
            "record" in lines
 
 
+def test_a_stage_named_to_rerun_runs_once_more_whatever_its_record(tmp_path, fake):
+    _run(tmp_path)
+    fake.calls.clear()
+    record = tmp_path / "results" / "maniskill" / "PushCube-v1" / "eval-dp-none.json"
+    record.write_text(json.dumps({**json.loads(record.read_text()), "date": "2000-01-01"}))
+    _run(tmp_path, only=["eval-dp-none"], rerun=["PushCube-v1/eval-dp-none"])
+    assert fake.calls == ["eval"]  # its inputs are recorded and present: only the stage itself
+    again = json.loads(record.read_text())  # the same result here: the record keeps its run and lists this one
+    assert again["date"] == "2000-01-01" and len(again["rebuilt"]) == 1
+    fake.calls.clear()
+    _run(tmp_path, only=["eval-dp-none"])
+    assert fake.calls == []
+
+
 def test_another_thread_or_worker_count_reruns_nothing(tmp_path, fake):
     _run(tmp_path)
     fake.calls.clear()

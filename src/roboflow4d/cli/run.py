@@ -56,7 +56,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
     if args.report:
         print(f"report in {write_report(config, work, args.results)}")
         return
-    print(f"report in {reproduce(config, work, args.results, only=args.only, dry_run=args.dry_run)}")
+    print(f"report in {reproduce(config, work, args.results, only=args.only, rerun=args.rerun, dry_run=args.dry_run)}")
 
 def snap_argument(p) -> None:
     p.add_argument("--snap-goal", action="store_true",
@@ -122,6 +122,10 @@ def add_commands(sub) -> None:
     p.add_argument("--workers", type=int, default=r.workers,
                    help="processes per closed-loop evaluation (eval --workers); like --threads, re-runs nothing")
     p.add_argument("--only", nargs="+", default=None, help="stage names (e.g. eval-dp-model), TASK/STAGE or tasks")
+    p.add_argument("--rerun", nargs="+", default=None,
+                   help="stages (NAME or TASK/NAME) to run again though recorded, e.g. world-test after the world "
+                        "model was trained again (with --only to run only those): a result that differs replaces "
+                        "the record, the same one is listed under rebuilt; a sealed stage's run joins the ledger")
     p.add_argument("--sealed", action="store_true",
                    help="also the sealed table: every arm on the sealed seeds, the headline arms with each training "
                         "seed (once, at the end: each run is listed in the task's sealed_ledger.json)")

@@ -79,12 +79,16 @@ def _cores() -> int:
 
 
 def ensure(stage: Stage, results: Path, work: Path, *, need_artifact: bool, dry_run: bool, ran: set[str],
-           log=print) -> None:
+           log=print, rerun: frozenset[str] = frozenset()) -> None:
     """Make ``stage`` recorded (and, when ``need_artifact``, its outputs present), running what is missing;
-    ``ran`` holds the stages run (or, in a dry run, listed) by this invocation."""
+    ``ran`` holds the stages run (or, in a dry run, listed) by this invocation; a stage named in ``rerun``
+    (NAME or TASK/NAME) runs once more whatever its record."""
     key = f"{stage.task}/{stage.name}"
+    forced = stage.name in rerun or key in rerun
 
     def done() -> bool:
+        if forced and key not in ran:
+            return False
         recorded = current_record(results, stage, work) is not None
         present = stage.artifact.exists() and not _unfinished(stage)  # e.g. demos still being collected
         return key in ran or recorded and (not need_artifact or present)
@@ -92,7 +96,7 @@ def ensure(stage: Stage, results: Path, work: Path, *, need_artifact: bool, dry_
     if done():
         return
     for dep in stage.needs:
-        ensure(dep, results, work, need_artifact=True, dry_run=dry_run, ran=ran, log=log)
+        ensure(dep, results, work, need_artifact=True, dry_run=dry_run, ran=ran, log=log, rerun=rerun)
     with _stage_lock(stage, log, dry_run=dry_run):
         if done():  # another driver ran it while this one waited
             return
@@ -113,16 +117,18 @@ def _stage_lock(stage: Stage, log=print, *, dry_run: bool = False):
 
 
 def reproduce(config: ReproduceConfig, work: Path, results: Path, *, only: list[str] | None = None,
-              dry_run: bool = False, log=print) -> Path:
-    """Run every missing stage (``only``: stage names or TASK/STAGE to restrict to), then the report."""
+              rerun: list[str] | None = None, dry_run: bool = False, log=print) -> Path:
+    """Run every missing stage (``only``: stage names or TASK/STAGE to restrict to; ``rerun``: stages to run
+    again though recorded, e.g. an evaluation of a model trained again since), then the report."""
     work, results = Path(work).resolve(), Path(results)
     ran: set[str] = set()
+    again = frozenset(rerun or ())
     with sigterm_exits():
         for task in config.tasks:
             for stage in plan_stages(config, task, work):
                 if only and stage.name not in only and f"{task}/{stage.name}" not in only and task not in only:
                     continue
-                ensure(stage, results, work, need_artifact=False, dry_run=dry_run, ran=ran, log=log)
+                ensure(stage, results, work, need_artifact=False, dry_run=dry_run, ran=ran, log=log, rerun=again)
     from roboflow4d.reproduce.report import write_report
 
     return write_report(config, work, results)
