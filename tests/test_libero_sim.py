@@ -58,7 +58,6 @@ def test_reset_to_an_initial_state_is_deterministic_whatever_ran_before(scene):
     assert np.abs(scene.get_state() - first).max() > 1e-3  # another initial state is another scene
 
 
-
 def test_a_signal_during_a_reset_stops_the_reset(scene, monkeypatch):
     """LIBERO's own reset retries on any exception: Ctrl-C or SIGTERM in the middle of one was lost (or looped
     for ever on a half-rebuilt simulator) instead of stopping the episode."""
@@ -76,6 +75,7 @@ def test_a_signal_during_a_reset_stops_the_reset(scene, monkeypatch):
     assert len(calls) == 1
     monkeypatch.undo()
     scene.reset(0)  # and the scene still works
+
 
 def test_projected_gripper_points_land_on_the_gripper_in_the_agentview(scene):
     scene.reset(0)
@@ -360,7 +360,6 @@ def test_the_expert_holds_a_bowl_by_its_rim_and_sets_it_on_the_plate():
         assert result.succeeded
     finally:
         scene.close()
-
 
 
 def test_eval_suite_stopped_by_sigterm_resumes_to_the_episodes_of_an_uninterrupted_run(scene, rollout, tmp_path):

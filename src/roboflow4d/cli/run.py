@@ -49,9 +49,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> None:
     from roboflow4d.reproduce.report import write_report
 
     config = ReproduceConfig(tasks=tuple(args.tasks), demos=args.demos, episodes=args.episodes,
-                             policy_steps=args.policy_steps,
-                             world_steps=args.world_steps, threads=args.threads, workers=args.workers,
-                             sealed=args.sealed)
+                             policy_steps=args.policy_steps, world_steps=args.world_steps, threads=args.threads,
+                             workers=args.workers, sealed=args.sealed)
     work = Path(args.work).resolve()
     if args.report:
         print(f"report in {write_report(config, work, args.results)}")

@@ -14,6 +14,7 @@ from roboflow4d.evaluate.stats import format_p
 from roboflow4d.reproduce.stages import (
     STEP_BUDGETS,
     ReproduceConfig,
+    _value,
     current_record,
     plan_stages,
     policy_stage,
@@ -280,32 +281,29 @@ def record_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str
             if current and record.get("note")]
 
 
-def weights_notes(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
+def earlier_inputs(config: ReproduceConfig, work: Path, results: Path) -> list[str]:
     """Current records made from other inputs than those their inputs' records describe. A stage re-made
     (a training on another machine differs from the first in floating point; a flow file re-made by changed
     code) replaces its record, while the later stages' records made before keep theirs. An evaluation names
     the weights it ran (``meta.weights_sha256``): one line per policy or world model that the evaluations
     ran as more than one set of weights. A record that names none is older than an input's record when
     that one was made on a later day."""
+    current = [(task, stage, record) for task, stage, record, ok in _stored_records(config, work, results) if ok]
+    dates = {(task, stage.name): record.get("date", "") for task, stage, record in current}
     ran: dict[tuple[str, str, str], dict[str, list[str]]] = {}
     older: list[str] = []
-    for task, stage, record, current in _stored_records(config, work, results):
-        if not current:
-            continue
+    for task, stage, record in current:
         command = stage.commands[-1]
         digests = record.get("result", {}).get("meta", {}).get("weights_sha256") or {}
-        for role in ("policy", "planner"):
-            path = command[command.index(f"--{role}") + 1] if f"--{role}" in command else None
-            if command[0] == "eval" and path is not None and role in digests:
-                folder = Path(path).parent.name if Path(path).name == "model" else Path(path).name
-                ran.setdefault((task, role, folder), {}).setdefault(digests[role], []).append(stage.name)
-        if digests:
-            continue
-        for need in stage.needs:
-            made = current_record(results, need, work)
-            if made is not None and made.get("date", "") > record.get("date", ""):
+        for role in digests if command[0] == "eval" else ():
+            path = Path(_value(command, f"--{role}") or "")
+            folder = path.parent.name if path.name == "model" else path.name
+            ran.setdefault((task, role, folder), {}).setdefault(digests[role], []).append(stage.name)
+        for need in () if digests else stage.needs:
+            made = dates.get((task, need.name))
+            if made is not None and made > record.get("date", ""):
                 older.append(f"{task} {stage.name} (recorded {record.get('date')}) was made from an earlier "
-                             f"{need.name} than its record (made {made['date']})")
+                             f"{need.name} than its record (made {made})")
     return [f"{task} {role} {folder}: " + "; ".join(f"weights {digest} ran {', '.join(stages)}"
                                                      for digest, stages in by_digest.items())
             for (task, role, folder), by_digest in ran.items() if len(by_digest) > 1] + older
@@ -466,7 +464,7 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     notes = record_notes(config, work, results)
     if notes:
         lines += ["", "## Notes on the records", ""] + [f"- {line}" for line in notes]
-    mixed = weights_notes(config, work, results)
+    mixed = earlier_inputs(config, work, results)
     if mixed:
         lines += ["", "## Records made from earlier inputs", "",
                   "A stage made again replaces its record when the result differs (a training on another machine, "
