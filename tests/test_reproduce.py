@@ -566,6 +566,16 @@ def test_by_default_the_model_arm_runs_the_oracle_arms_policy_and_snaps_a_goal_m
     assert "--snap-goal" not in push["eval-dit-model"].commands[0]  # the push recipe reads no goal
 
 
+@pytest.mark.recipes
+@pytest.mark.parametrize("task", ["PushCube-v1", "PickCube-v1", "StackCube-v1"])
+def test_every_tasks_sealed_table_has_all_six_arms_and_the_headline_arms_three_training_seeds(tmp_path, task):
+    config = stages.ReproduceConfig(tasks=(task,), sealed=True)
+    sealed = sorted(s.name for s in stages.plan_stages(config, task, tmp_path) if s.name.startswith("sealed-"))
+    arms = [f"sealed-{policy}-{flow}" for policy in ("dit", "dp") for flow in ("model", "none", "oracle")]
+    seeded = [f"sealed-dit-{flow}-seed{seed}" for flow in ("model", "none") for seed in (1, 2)]
+    assert sealed == sorted(arms + seeded)
+
+
 def test_the_plan_arms_replan_every_chunk_and_the_ablation_pairs_the_other_rules_against_it(tmp_path, fake):
     import dataclasses
 

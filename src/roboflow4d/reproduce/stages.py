@@ -57,12 +57,11 @@ class ReproduceConfig:
     ladder_episodes: int = 100
     # The sealed table, measured once at the end (--sealed): episodes on seeds no choice saw, paired across
     # arms; each task's headline policy (named before the sealed run) with its base and plan arms trained
-    # with every training seed; StackCube only its headline policy's arms, until exact plans pay there.
+    # with every training seed, the other policy's arms with the first.
     sealed: bool = False
     sealed_seed: int = 20000
     sealed_episodes: int = 100
     headline: tuple[tuple[str, str], ...] = (("PushCube-v1", "dit"), ("PickCube-v1", "dit"), ("StackCube-v1", "dit"))
-    headline_only: tuple[str, ...] = ("StackCube-v1",)  # tasks whose sealed table has the headline policy alone
     training_seeds: tuple[int, ...] = (0, 1, 2)
 
     def headline_policy(self, task: str) -> str | None:
@@ -240,10 +239,9 @@ def sealed_stages(config: ReproduceConfig, task: str, root: Path, planned: list[
     sealed evaluation (``policy-P-F-seedS``, ``sealed-P-F-seedS``). Every run is listed in the task's ledger."""
     by_name = {s.name: s for s in planned}
     headline = config.headline_policy(task)
-    policies = (headline,) if task in config.headline_only and headline else config.policies
     out_stages = []
     seeded: dict[str, Stage] = {}
-    for policy in policies:
+    for policy in config.policies:
         for flow in config.flows:
             arm = f"{policy}-{flow}"
             seeds = config.training_seeds if policy == headline and flow in ("none", "model") else (config.seed,)
