@@ -10,7 +10,8 @@
 # DEMOS per task (default 20; LIBERO's own datasets hold 50), STEPS per training (default 3000), EPISODES per
 # task (default 50: all its initial states), TASKS (default all of the suite's), WORKERS (collect and
 # evaluation processes, default 2); DATA, RUNS, CHECKPOINTS and RECORDS (default data/, runs/libero/,
-# checkpoints/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/ARM/.
+# checkpoints/ and docs/results/libero/suites/) say where; the records go to RECORDS/SUITE/ARM/, each task's
+# collect record (the seeds kept, those the expert failed) to RECORDS/SUITE/collect/.
 # COLLECT_ONLY=1 stops after the demos (LIBERO-10: TASKS="0 2 4 5 6 7 8", the tasks the expert solves).
 # PRESET=paper gives the paper's sizes (for a GPU, with DEMOS=50). WRIST=1 collects the wrist camera too and
 # adds the arm dp-wrist: the base policy seeing the wrist camera beside the agentview. The plan arm gets a new
@@ -43,6 +44,7 @@ if ! shipped; then
   for t in $tasks; do
     rf collect --env "$suite/$t" --num-demos "$demos" --seed 0 --workers "$workers" --out "$data/task_$t" \
       "${wrist_flag[@]}"
+    mkdir -p "$record/collect" && cp "$data/task_$t/collect.json" "$record/collect/task_$t.json"  # seeds kept, failed
     folders+=("$data/task_$t")
   done
   if [[ ${COLLECT_ONLY:-0} == 1 ]]; then echo "demos in $data (COLLECT_ONLY=1: nothing trained)"; exit 0; fi

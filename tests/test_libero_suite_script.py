@@ -15,7 +15,7 @@ echo "$*" >> "$LOG"
 out=""; prev=""
 for a in "$@"; do [[ $prev == --out ]] && out=$a; prev=$a; done
 case $1 in
-  collect) mkdir -p "$out" ;;
+  collect) mkdir -p "$out"; echo '{"kept": [0]}' > "$out/collect.json" ;;
   make-flows) touch "$out" ;;
   train-flow|train-policy) mkdir -p "$out/model"; echo '{}' > "$out/train_config.json"; : > "$out/metrics.jsonl" ;;
   eval-suite) mkdir -p "$out"; echo '{}' > "$out/suite.json" ;;
@@ -48,6 +48,8 @@ def test_a_suite_collects_trains_ships_then_evaluates_both_arms_and_a_rerun_only
     steps = _run(tmp_path, stand_in)
     assert steps == ["collect", "collect", "make-flows", "train-flow", "train-policy", "train-policy", "eval-suite",
                      "eval-suite", "python"]
+    for task in (0, 1):  # each task's collect record beside the suite's records
+        assert (tmp_path / "rec" / "libero_object" / "collect" / f"task_{task}.json").read_text() == '{"kept": [0]}\n'
     for arm in ("world", "dp", "dp-plans"):  # shipped with their training configs and logs
         assert (tmp_path / "ckpt" / f"libero_object-{arm}" / "train_config.json").is_file()
     log = (tmp_path / "log").read_text().splitlines()
