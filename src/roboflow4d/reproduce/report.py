@@ -12,10 +12,12 @@ from pathlib import Path
 
 from roboflow4d.evaluate.stats import format_p
 from roboflow4d.reproduce.stages import (
+    SEALED_PREFIX,
     STEP_BUDGETS,
     ReproduceConfig,
-    _value,
     current_record,
+    ledger_path,
+    option_value,
     plan_stages,
     policy_stage,
     record_path,
@@ -94,7 +96,6 @@ def sealed_rows(config: ReproduceConfig, work: Path, results: Path) -> list[dict
     import statistics
 
     from roboflow4d.evaluate.stats import paired_comparison
-    from roboflow4d.reproduce.stages import SEALED_PREFIX, ledger_path
 
     if not config.sealed:
         return []
@@ -296,7 +297,7 @@ def earlier_inputs(config: ReproduceConfig, work: Path, results: Path) -> list[s
         command = stage.commands[-1]
         digests = record.get("result", {}).get("meta", {}).get("weights_sha256") or {}
         for role in digests if command[0] == "eval" else ():
-            path = Path(_value(command, f"--{role}") or "")
+            path = Path(option_value(command, f"--{role}") or "")
             folder = path.parent.name if path.name == "model" else path.name
             ran.setdefault((task, role, folder), {}).setdefault(digests[role], []).append(stage.name)
         for need in () if digests else stage.needs:
@@ -351,7 +352,7 @@ def write_report(config: ReproduceConfig, work: Path, results: Path) -> Path:
     from roboflow4d.fileio import atomic_path
 
     config = dataclasses.replace(config, tasks=reported_tasks(config, results))
-    if any((results / task / "sealed_ledger.json").is_file() for task in config.tasks):
+    if any(ledger_path(results, task).is_file() for task in config.tasks):
         config = dataclasses.replace(config, sealed=True)  # a run without --sealed keeps the sealed table
     rows = report_rows(config, work, results)
     lines = [

@@ -102,10 +102,11 @@ def same_settings(recorded: dict | None, current: dict) -> bool:
 # used: the driver now writes them out, and a command without one is the same command as with this value.
 # A value may depend on the command: eval-policy wrote into its --run folder until it had to be told to.
 IMPLICIT_OPTIONS = {"make-flows": {"--query-frame": "first"},
-                    "eval-policy": {"--out": lambda command: f"{_value(command, '--run')}/eval_val.json"}}
+                    "eval-policy": {"--out": lambda command: f"{option_value(command, '--run')}/eval_val.json"}}
 
 
-def _value(command: list[str], option: str) -> str | None:
+def option_value(command: list[str], option: str) -> str | None:
+    """The value given to ``option`` in ``command``, or None where it is not given."""
     return command[command.index(option) + 1] if option in command[:-1] else None
 
 
